@@ -54,6 +54,8 @@ class RunResult:
     traces: dict[str, VehicleTrace]
     links: dict[tuple[str, str], Link]
     wall_s: float = 0.0
+    timing: dict | None = None  # real time: realtime_factor, step overruns, jitter (None: virtual time)
+    events: list = field(default_factory=list)  # testbed.messages.Event of the run (process lost, ...)
 
 
 def true_leaders(specs: list[VehicleSpec], states: dict[str, KinState]):

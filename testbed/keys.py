@@ -11,7 +11,13 @@
 * ``tick``: the coordinator's tick k;
 * ``done/<process>``: a process's acknowledgement of a tick;
 * ``alive/<process>``: liveliness tokens;
-* ``ctl``: run control (abort).
+* ``state/<vehicle>``: what a vehicle did at tick k (true state + decision + internals); in
+  lockstep it is also the acknowledgement of tick k; the channel publishes it for a ghost (a
+  vehicle whose process was lost);
+* ``channel/stats``: the channel's per-link statistics (periodically and a final one);
+* ``start``: the coordinator's start message (real time: the wall-clock origin of step 0);
+* ``events``: run events (process lost, collisions, takeovers);
+* ``ctl``: run control (abort, stop).
 """
 
 from __future__ import annotations
@@ -67,6 +73,27 @@ def alive(run: str, process: str = "*") -> str:
 
 def ctl(run: str) -> str:
     return f"{run_prefix(run)}/ctl"
+
+
+def state(run: str, vehicle: str = "*") -> str:
+    return f"{run_prefix(run)}/state/{_chunk(vehicle)}"
+
+
+def stats(run: str) -> str:
+    return f"{run_prefix(run)}/channel/stats"
+
+
+def start(run: str) -> str:
+    return f"{run_prefix(run)}/start"
+
+
+def events(run: str) -> str:
+    return f"{run_prefix(run)}/events"
+
+
+def everything(run: str) -> str:
+    """Every key of a run (the recorder's subscription)."""
+    return f"{run_prefix(run)}/**"
 
 
 def last(key: str) -> str:

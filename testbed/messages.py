@@ -151,28 +151,17 @@ class Rx:
 
 
 def encode_rx(m: Rx) -> bytes:
-    r = m.reading
-    sensor = ({"detected": True, "gap_m": float(r.gap_m), "speed_mps": float(r.speed_mps)}
-              if r.detected else {"detected": False})
     return _dump({"v": VERSION, "type": "rx", "receiver": m.receiver, "k": int(m.k),
-                  "beacons": [_beacon_dict(b) for b in m.beacons], "sensor": sensor})
+                  "beacons": [_beacon_dict(b) for b in m.beacons], "sensor": _reading_dict(m.reading)})
 
 
 def decode_rx(payload, senders: Container[str]) -> Rx | None:
     def build(obj: dict) -> Rx:
         beacons = obj.get("beacons")
-        sensor = obj.get("sensor")
-        if not isinstance(beacons, list) or not isinstance(sensor, dict):
-            raise _Bad("beacons/sensor")
-        detected = sensor.get("detected")
-        if detected is True:
-            reading = SensorReading(True, _float(sensor, "gap_m"), _float(sensor, "speed_mps"))
-        elif detected is False:
-            reading = NO_READING
-        else:
-            raise _Bad("detected")
+        if not isinstance(beacons, list):
+            raise _Bad("beacons")
         return Rx(_str(obj, "receiver"), _int(obj, "k"),
-                  tuple(_beacon_from(b, senders) for b in beacons), reading)
+                  tuple(_beacon_from(b, senders) for b in beacons), _reading_from(obj.get("sensor")))
 
     return _decode(payload, "rx", build)
 
@@ -221,3 +210,198 @@ def decode_ctl(payload) -> tuple[str, str] | None:
     if not isinstance(cmd, str) or not isinstance(reason, str):
         return None
     return cmd, reason
+
+
+# --- state: what a vehicle did at tick k (the acknowledgement of k, and the recorder's record) ----
+
+def _opt_float(obj: dict, key: str) -> float:
+    """A float that may be absent/None in the payload (NaN in Python: 'not defined at this step')."""
+    x = obj.get(key)
+    if x is None:
+        return math.nan
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+        raise _Bad(key)
+    return float(x)
+
+
+def _nan_to_none(x: float) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+@dataclass(frozen=True, slots=True)
+class State:
+    """Vehicle ``vehicle`` at tick k: its true state at t_k and its decision on that snapshot.
+
+    ``accel_mps2`` is the decision's acceleration (v_{k+1} - v_k)/dt as the engine records it;
+    ``internals`` the controller's internals (NaN: not defined for this controller). ``by`` is
+    ``vehicle`` or ``ghost`` (the channel stepping a vehicle whose process was lost).
+    In real time ``lateness_s`` is how late the step started against its wall-clock slot and
+    ``busy_s`` how long it took; ``latency_errors`` (final state only) the applied - drawn latency
+    of every beacon the vehicle received, per sender.
+    """
+
+    vehicle: str
+    k: int
+    t_s: float
+    position_m: float
+    speed_mps: float
+    accel_mps2: float
+    source: str
+    bound: str
+    internals: dict
+    by: str = "vehicle"
+    lateness_s: float | None = None
+    busy_s: float | None = None
+    final: bool = False
+    latency_errors: dict | None = None
+
+
+STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
+
+
+def encode_state(m: State) -> bytes:
+    obj = {"v": VERSION, "type": "state", "vehicle": m.vehicle, "k": int(m.k), "t_s": float(m.t_s),
+           "position_m": float(m.position_m), "speed_mps": float(m.speed_mps),
+           "accel_mps2": float(m.accel_mps2), "source": m.source, "bound": m.bound,
+           "internals": {key: _nan_to_none(x) for key, x in m.internals.items()}, "by": m.by,
+           "final": bool(m.final)}
+    if m.lateness_s is not None:
+        obj["lateness_s"] = float(m.lateness_s)
+    if m.busy_s is not None:
+        obj["busy_s"] = float(m.busy_s)
+    if m.latency_errors is not None:
+        obj["latency_errors"] = {s: [float(x) for x in xs] for s, xs in m.latency_errors.items()}
+    return _dump(obj)
+
+
+def decode_state(payload, vehicles: Container[str]) -> State | None:
+    def build(obj: dict) -> State:
+        vid = _str(obj, "vehicle")
+        if vid not in vehicles:
+            raise _Bad("vehicle")
+        internals = obj.get("internals")
+        if not isinstance(internals, dict):
+            raise _Bad("internals")
+        source, by, final = _str(obj, "source"), _str(obj, "by"), obj.get("final", False)
+        if source not in STATE_SOURCES or by not in ("vehicle", "ghost") or not isinstance(final, bool):
+            raise _Bad("source/by/final")
+        errors = obj.get("latency_errors")
+        if errors is not None:
+            if not isinstance(errors, dict) or not all(
+                    isinstance(xs, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                 and math.isfinite(x) for x in xs) for xs in errors.values()):
+                raise _Bad("latency_errors")
+            errors = {str(s): [float(x) for x in xs] for s, xs in errors.items()}
+        return State(
+            vid, _int(obj, "k"), _float(obj, "t_s"), _float(obj, "position_m"), _float(obj, "speed_mps"),
+            _float(obj, "accel_mps2"), source, _str(obj, "bound"),
+            {str(key): _opt_float(internals, key) for key in internals}, by,
+            None if obj.get("lateness_s") is None else _float(obj, "lateness_s"),
+            None if obj.get("busy_s") is None else _float(obj, "busy_s"),
+            final, errors,
+        )
+
+    return _decode(payload, "state", build)
+
+
+# --- channel stats, run start, events -------------------------------------------------------------
+
+def encode_stats(links: list[dict], dropped: dict, *, k: int, final: bool, extra: dict | None = None) -> bytes:
+    """The channel's per-link stats (``LinkStats`` as dicts, ``burst_hist`` as [[len, count], ...])."""
+    return _dump({"v": VERSION, "type": "stats", "k": int(k), "final": bool(final), "links": links,
+                  "dropped": dropped, **(extra or {})})
+
+
+def decode_stats(payload) -> dict | None:
+    def build(obj: dict) -> dict:
+        if not isinstance(obj.get("links"), list) or not isinstance(obj.get("dropped"), dict):
+            raise _Bad("links/dropped")
+        _int(obj, "k")
+        return obj
+
+    return _decode(payload, "stats", build)
+
+
+def encode_start(t0_unix_s: float, mode: str) -> bytes:
+    """The coordinator's start: step k runs at wall time ``t0_unix_s + k * step_s`` (real time)."""
+    return _dump({"v": VERSION, "type": "start", "t0_unix_s": float(t0_unix_s), "mode": mode})
+
+
+def decode_start(payload) -> tuple[float, str] | None:
+    return _decode(payload, "start", lambda obj: (_float(obj, "t0_unix_s"), _str(obj, "mode")))
+
+
+EVENT_KINDS = ("process_lost", "process_ready", "collision", "fallback_sensor", "fallback_v2x",
+               "burst_start", "burst_end", "takeover", "run_start", "run_end", "clock_offset")
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    kind: str
+    t_s: float  # simulation time
+    wall_unix_s: float
+    subject: str = ""
+    detail: str = ""
+
+
+def encode_event(e: Event) -> bytes:
+    return _dump({"v": VERSION, "type": "event", "kind": e.kind, "t_s": float(e.t_s),
+                  "wall_unix_s": float(e.wall_unix_s), "subject": e.subject, "detail": e.detail})
+
+
+def decode_event(payload) -> Event | None:
+    def build(obj: dict) -> Event:
+        kind = _str(obj, "kind")
+        if kind not in EVENT_KINDS:
+            raise _Bad("kind")
+        return Event(kind, _float(obj, "t_s"), _float(obj, "wall_unix_s"), _str(obj, "subject"),
+                     _str(obj, "detail"))
+
+    return _decode(payload, "event", build)
+
+
+# --- real time: single deliveries and sensor readings ------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class Delivery:
+    """One beacon the channel hands ``receiver`` at its due time (real time), with its drawn latency."""
+
+    receiver: str
+    beacon: Beacon
+    drawn_latency_s: float
+
+
+def encode_delivery(m: Delivery) -> bytes:
+    return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver, "beacon": _beacon_dict(m.beacon),
+                  "drawn_latency_s": float(m.drawn_latency_s)})
+
+
+def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
+    return _decode(payload, "delivery", lambda obj: Delivery(
+        _str(obj, "receiver"), _beacon_from(obj.get("beacon"), senders), _float(obj, "drawn_latency_s")))
+
+
+def _reading_dict(r: SensorReading) -> dict:
+    return ({"detected": True, "gap_m": float(r.gap_m), "speed_mps": float(r.speed_mps)}
+            if r.detected else {"detected": False})
+
+
+def _reading_from(sensor) -> SensorReading:
+    if not isinstance(sensor, dict):
+        raise _Bad("sensor")
+    detected = sensor.get("detected")
+    if detected is True:
+        return SensorReading(True, _float(sensor, "gap_m"), _float(sensor, "speed_mps"))
+    if detected is False:
+        return NO_READING
+    raise _Bad("detected")
+
+
+def encode_sensor(vehicle: str, k: int, reading: SensorReading) -> bytes:
+    return _dump({"v": VERSION, "type": "sensor", "vehicle": vehicle, "k": int(k), "sensor": _reading_dict(reading)})
+
+
+def decode_sensor(payload) -> tuple[str, int, SensorReading] | None:
+    return _decode(payload, "sensor", lambda obj: (_str(obj, "vehicle"), _int(obj, "k"),
+                                                    _reading_from(obj.get("sensor"))))

@@ -144,5 +144,6 @@ def compute_metrics(result: RunResult) -> dict:
             "realtime_factor": (s.duration_s / result.wall_s) if result.wall_s > 0 else None,
             "step_overrun_count": 0,
             "step_jitter_p99_s": 0.0,
+            **(result.timing or {}),
         },
     }

@@ -1,18 +1,25 @@
-"""Zenoh configurations of a run: loopback only, no multicast scouting (docs/design.md).
+"""Zenoh configurations of a run: explicit endpoints, no multicast or gossip scouting (docs/design.md).
 
-The launcher hosts the run's session as a Zenoh router listening on ``tcp/127.0.0.1:<port>``
-(a free port picked by binding to 127.0.0.1:0); every other process is a client that connects to
-that one endpoint. Nothing ever listens on 0.0.0.0 and nothing joins multicast.
+Defaults are loopback only: ``testbed run`` hosts the run's router on ``tcp/127.0.0.1:<free port>``
+and every process of the run is a client of that one endpoint. Across hosts (docs/deploy.md) the
+endpoints are given explicitly (``--connect`` / ``--listen``); nothing ever listens anywhere it was
+not told to, and nothing joins multicast.
+
+Authentication is Zenoh's own ``usrpwd``: a client passes ``user``/``password``; a router checks
+them against a dictionary file of ``user:password`` lines (``auth_file``).
 """
 
 from __future__ import annotations
 
 import json
 import socket
+from collections.abc import Sequence
 
 import zenoh
 
 LOOPBACK = "127.0.0.1"
+DEFAULT_PORT = 7447
+PROTOCOLS = ("tcp/", "udp/", "quic/", "tls/", "unixsock-stream/")
 
 
 def free_port() -> int:
@@ -22,36 +29,47 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/{LOOPBACK}:{port}"
+def endpoint(port: int, host: str = LOOPBACK) -> str:
+    return f"tcp/{host}:{port}"
 
 
-def _check_loopback(ep: str) -> None:
-    if not ep.startswith(f"tcp/{LOOPBACK}:"):
-        raise ValueError(f"endpoint {ep!r}: only tcp/{LOOPBACK}:<port> is allowed")
+def check_endpoint(ep: str) -> str:
+    """``ep`` if it looks like a Zenoh locator (``tcp/HOST:PORT``, ...), else ValueError naming it."""
+    if not isinstance(ep, str) or not ep.startswith(PROTOCOLS) or ":" not in ep.split("/", 1)[1]:
+        raise ValueError(f"endpoint {ep!r}: expected PROTOCOL/HOST:PORT, e.g. tcp/{LOOPBACK}:{DEFAULT_PORT}")
+    return ep
 
 
-def _base(mode: str) -> zenoh.Config:
+def session_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
+                   user: str | None = None, password: str | None = None,
+                   auth_file: str | None = None, connect_timeout_ms: int | None = None) -> zenoh.Config:
+    """A session that listens exactly on ``listen`` and connects exactly to ``connect``."""
+    if mode not in ("router", "client", "peer"):
+        raise ValueError(f"mode {mode!r}: allowed router, client, peer")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
+    conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
+    if connect_timeout_ms is not None:
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+    if (user is None) != (password is None):
+        raise ValueError("authentication needs both a user and a password")
+    if user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if auth_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth_file)))
     return conf
 
 
-def router_config(listen: str) -> zenoh.Config:
-    """The run's hub: a router listening on one loopback endpoint, connecting nowhere."""
-    _check_loopback(listen)
-    conf = _base("router")
-    conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    conf.insert_json5("connect/endpoints", "[]")
-    return conf
+def router_config(listen: str, **kw) -> zenoh.Config:
+    """The run's hub: a router listening on ``listen``, connecting nowhere."""
+    return session_config("router", listen=[listen], **kw)
 
 
-def client_config(connect: str) -> zenoh.Config:
-    """A process of the run: a client of the hub, listening nowhere."""
-    _check_loopback(connect)
-    conf = _base("client")
-    conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    conf.insert_json5("listen/endpoints", "[]")
-    return conf
+def client_config(connect: str | Sequence[str], **kw) -> zenoh.Config:
+    """A process of the run: a client of the hub(s), listening nowhere unless told to."""
+    eps = [connect] if isinstance(connect, str) else list(connect)
+    return session_config("client", connect=eps, **kw)

@@ -13,12 +13,14 @@ import queue
 import signal
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 STEP_TIMEOUT_S = 30.0  # a process gives up when nothing it waits for comes for this long
 POLL_S = 0.25
+CONNECT_TIMEOUT_S = 30.0
 
 
 class ProcessExit(Exception):
@@ -31,7 +33,11 @@ class ProcessExit(Exception):
 
 
 class Inbox:
-    """(kind, payload bytes) items from Zenoh callbacks, with deadlines, signals and a parent watch."""
+    """Items from Zenoh callbacks, with deadlines, signals and a parent watch.
+
+    ``feeder(kind)`` items are ``(kind, payload bytes, wall-clock arrival time)``; callers may put
+    items of their own shape (the channel puts ``(kind, (key, payload, arrival))``).
+    """
 
     def __init__(self, *, max_wall_s: float, step_timeout_s: float = STEP_TIMEOUT_S) -> None:
         self.q: queue.Queue = queue.Queue()
@@ -44,17 +50,52 @@ class Inbox:
         q = self.q
 
         def callback(sample: zenoh.Sample) -> None:
-            q.put((kind, sample.payload.to_bytes()))
+            q.put((kind, sample.payload.to_bytes(), time.time()))
 
         return callback
 
     def install_signals(self) -> None:
         def handler(signum, _frame):
             self.signalled = signum
-            self.q.put(("signal", b""))
+            self.q.put(("signal", b"", 0.0))
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+
+    def get_until(self, wall_unix_s: float, what: str):
+        """The next item, or None once the wall clock reaches ``wall_unix_s`` (real-time loops)."""
+        while True:
+            if self.signalled is not None:
+                raise ProcessExit(0, f"stopped by signal {self.signalled}")
+            if time.monotonic() > self.deadline:
+                raise ProcessExit(1, f"run wall-clock limit reached while waiting for {what}")
+            if os.getppid() != self.parent:
+                raise ProcessExit(1, "the launcher is gone")
+            left = wall_unix_s - time.time()
+            if left <= 0:
+                return None
+            try:
+                item = self.q.get(timeout=min(left, POLL_S))
+            except queue.Empty:
+                continue
+            if item[0] == "signal":
+                continue
+            return item
+
+    def wait_stop(self, decode_ctl, timeout_s: float = 10.0) -> None:
+        """After the last step: keep the session (and the liveliness token) until the coordinator's
+        ``ctl`` stop, so the coordinator has every message before it sees the token go. Raises
+        ProcessExit(0) on stop or a signal; returns after ``timeout_s`` without one."""
+        end = time.time() + timeout_s
+        while True:
+            item = self.get_until(end, "the coordinator's stop")
+            if item is None:
+                return
+            if item[0] == "ctl":
+                payload = item[1][1] if isinstance(item[1], tuple) else item[1]
+                msg = decode_ctl(payload)
+                if msg is not None:
+                    raise ProcessExit(0 if msg[0] == "stop" else 1, f"{msg[0]} from the coordinator: {msg[1]}")
 
     def get(self, what: str) -> tuple[str, bytes]:
         """The next item; raises ProcessExit on a signal, a dead parent or a timeout."""
@@ -76,6 +117,65 @@ class Inbox:
             if item[0] == "signal":
                 continue  # handled at the top of the loop
             return item
+
+
+@dataclass(frozen=True)
+class ProcOptions:
+    """What every single process of a run is started with (``testbed vehicle|channel|coordinator|recorder``)."""
+
+    run_dir: Path
+    run_id: str
+    connect: tuple[str, ...]
+    listen: tuple[str, ...] = ()
+    scenario: str | None = None  # a path or built-in name; None: ``run_dir/scenario.yaml``
+    overrides: tuple[str, ...] = ()
+    user: str | None = None
+    password: str | None = None
+    mode: str = "lockstep"
+    max_wall_s: float = 600.0
+    step_timeout_s: float = STEP_TIMEOUT_S
+    extra: dict = field(default_factory=dict)
+
+    def load_scenario(self):
+        from testbed.scenario import load_scenario
+
+        if self.scenario is not None:
+            return load_scenario(self.scenario, list(self.overrides))
+        return load_scenario(str(Path(self.run_dir) / "scenario.yaml"))
+
+    def open_session(self) -> zenoh.Session:
+        from testbed.zenoh_conf import session_config
+
+        # retry for a while if the router is not up yet (compose starts services in any order)
+        return zenoh.open(session_config("client", connect=self.connect, listen=self.listen,
+                                         user=self.user, password=self.password,
+                                         connect_timeout_ms=int(1000 * min(CONNECT_TIMEOUT_S, self.max_wall_s))))
+
+
+def run_main(name: str, body) -> int:
+    """Run ``body()`` (returns the exit code) turning Zenoh errors and ProcessExit into exit codes."""
+    try:
+        code = body()
+    except zenoh.ZError as exc:
+        log(name, f"zenoh: {exc}")
+        return 1
+    except ProcessExit as exc:
+        log(name, exc.reason)
+        return exc.code
+    return code
+
+
+def sleep_until(wall_unix_s: float, spin_s: float = 0.0008) -> None:
+    """Sleep until the wall clock reads ``wall_unix_s``: ``time.sleep`` then a short spin (sub-ms).
+
+    The spin yields the GIL at every turn (``sleep(0)``): a bare busy loop would hold it for the
+    interpreter's whole switch interval (5 ms) and delay the Zenoh callback threads by as much.
+    """
+    left = wall_unix_s - time.time()
+    if left > spin_s:
+        time.sleep(left - spin_s)
+    while time.time() < wall_unix_s:
+        time.sleep(0)
 
 
 def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -1,47 +1,74 @@
-"""``testbed channel``: the radio and sensor emulation of a lockstep run, the only path between vehicles.
+"""``testbed channel``: the radio and sensor emulation of a multi-process run, the only path between vehicles.
 
-It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>``. For tick k, once it holds the
-truth of every vehicle and the beacon of every connected vehicle for k, it runs the engine's phases
-1-3 exactly as testbed/engine.py does (same links from ``make_links``, senders in scenario order,
-receivers in link order, ``pop_due(t_k)`` per receiver, ``sense`` per vehicle with
-``rng_for(seed, "sensor", id)``), and publishes one ``rx/<id>`` message per vehicle.
+It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>`` and applies the channel library per
+directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`` objects
+``make_links`` builds for the in-process engine) and the sensor emulation (``sense`` with
+``rng_for(seed, "sensor", id)``).
+
+* lockstep: for tick k, once it holds the truth of every vehicle and the beacon of every connected
+  vehicle for k, it runs the engine's phases 1-3 exactly as testbed/engine.py does (senders in
+  scenario order, receivers in link order, ``pop_due(t_k)`` per receiver, ``sense`` per vehicle) and
+  publishes one ``rx/<id>`` message per vehicle: bit-identical to ``inprocess``.
+* realtime: beacons are fed to their links as they come (generation time = the beacon's t_k) and
+  each is published on ``rx/<receiver>`` at wall time ``t0 + delivery time``, early by the measured
+  one-hop transport latency so the applied latency matches the drawn one; the sensor readings of
+  step k are published on ``sensor/<id>`` once every vehicle's truth of k is in (or a quarter step
+  after the slot, with the newest truths it has).
+
+Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle is still on the road
+but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
+controller on its sensor alone (no V2X in or out), starting at the tick after its last ``state``,
+and publishes its ``state`` (``by: ghost``) so the run goes on. Its followers stop getting its
+beacons and fall back to their sensors. In real time a lost vehicle is taken off the road instead.
 
 Anything on its inputs that does not decode (bad bytes/JSON, wrong version or type, missing field,
 NaN/inf, unknown sender, key and payload naming different vehicles, a stale or duplicate tick) is
-dropped and counted by reason. After the last tick it writes ``procs/channel.json``: the link stats
-(``LinkStats`` fields), the true leader/gap/leader-speed series per vehicle (for the recorder
-columns of the trajectories) and the drop counters; then it acknowledges ``done/channel`` (final)
-and exits 0.
+dropped and counted by reason. It publishes its link stats on ``channel/stats`` every
+``STATS_EVERY_S`` of simulated time and a final one after the last step, then exits 0.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
-from pathlib import Path
+import time
+from collections import Counter, deque
 
 import zenoh
 
 from testbed import keys
-from testbed.engine import make_links, sense, true_leaders
-from testbed.messages import Done, Rx, decode_beacon, decode_ctl, decode_truth, encode_done, encode_rx
-from testbed.procs import STEP_TIMEOUT_S, Inbox, ProcessExit, log, publisher, write_json_atomic
-from testbed.scenario import load_scenario, time_at, vehicle_specs
+from testbed.engine import INTERNAL_KEYS, make_links, sense
+from testbed.messages import (Delivery, Rx, State, decode_beacon, decode_ctl, decode_start, decode_state,
+                              decode_truth, encode_delivery, encode_rx, encode_sensor, encode_state,
+                              encode_stats)
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
+from testbed.scenario import time_at, vehicle_specs
 from channel.seeding import rng_for
-from vehicles.kinematics import KinState
+from vehicles.kinematics import KinState, integrate
+from vehicles.perception import NO_READING
+from vehicles.vehicle import decide
 
 NAME = "channel"
+STATS_EVERY_S = 5.0
+SENSOR_DEADLINE_STEPS = 0.25
+HOP_EWMA = 0.05
 
 
-def stats_path(run_dir: Path) -> Path:
-    return Path(run_dir) / "procs" / "channel.json"
+def stats_dict(link) -> dict:
+    d = dataclasses.asdict(link.stats())
+    d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
+    return d
 
 
-def main(*, run_dir: Path, run_id: str, connect: str, max_wall_s: float = 600.0,
-         step_timeout_s: float = STEP_TIMEOUT_S) -> int:
-    run_dir = Path(run_dir)
-    s = load_scenario(str(run_dir / "scenario.yaml"))
+def ghost_spec(spec):
+    """A vehicle whose process is lost: its own controller on its own sensor, no V2X in or out."""
+    return dataclasses.replace(spec, connected=False, v2x=None)
+
+
+def main(opts: ProcOptions) -> int:
+    s = opts.load_scenario()
+    run_id = opts.run_id
     specs = vehicle_specs(s)
+    by_id = {v.id: v for v in specs}
     ids = [v.id for v in specs]
     names = frozenset(ids)
     connected = [v.id for v in specs if v.connected]
@@ -50,111 +77,267 @@ def main(*, run_dir: Path, run_id: str, connect: str, max_wall_s: float = 600.0,
     inbound = {v.id: [(key, link) for key, link in links.items() if key[1] == v.id] for v in specs}
     outbound = {v.id: [(key, link) for key, link in links.items() if key[0] == v.id] for v in specs}
     rngs = {v.id: rng_for(s.seed, "sensor", v.id) for v in specs if v.sensor is not None}
-    leaders_rec = {vid: {"leader": [], "gap_m": [], "leader_speed_mps": []} for vid in ids}
     dropped: Counter = Counter()
-    truths: dict[int, dict] = {}
-    beacons: dict[int, dict] = {}
-    inbox = Inbox(max_wall_s=max_wall_s, step_timeout_s=step_timeout_s)
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
+    lost: set[str] = set()
+    ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k"}
+    state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
+    readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
+    stats_every = max(1, round(STATS_EVERY_S / dt))
 
-    def take(kind: str, key_last: str, payload: bytes, k_now: int) -> None:
-        if kind == "ctl":
-            msg = decode_ctl(payload)
-            if msg is None:
-                dropped["ctl_malformed"] += 1
-                return
-            raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
-        if kind == "truth":
-            m = decode_truth(payload, names)
-            if m is None or m.vehicle != key_last:
-                dropped["truth_malformed"] += 1
-            elif m.k < k_now or m.vehicle in truths.get(m.k, ()):
-                dropped["truth_stale_or_duplicate"] += 1
-            else:
-                truths.setdefault(m.k, {})[m.vehicle] = m
-            return
-        b = decode_beacon(payload, names)
-        if b is None or b.sender != key_last or b.sender not in connected:
-            dropped["tx_malformed"] += 1
-        elif b.seq < k_now or b.sender in beacons.get(b.seq, ()):
-            dropped["tx_stale_or_duplicate"] += 1
+    def stats_payload(k: int, final: bool) -> bytes:
+        return encode_stats([{"sender": a, "receiver": b, "stats": stats_dict(link)} for (a, b), link in links.items()],
+                            dict(sorted(dropped.items())), k=k, final=final,
+                            extra={"ghosts": {vid: g["from_k"] for vid, g in ghosts.items()}})
+
+    def on_ctl(payload: bytes) -> None:
+        msg = decode_ctl(payload)
+        if msg is None:
+            dropped["ctl_malformed"] += 1
+        elif msg[0] == "stop":
+            raise ProcessExit(0, f"stopped by the coordinator: {msg[1]}")
         else:
-            beacons.setdefault(b.seq, {})[b.sender] = b
+            raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
 
     def feeder(kind: str):
         q = inbox.q
 
         def callback(sample: zenoh.Sample) -> None:
-            q.put((kind, (keys.last(sample.key_expr), sample.payload.to_bytes())))
+            q.put((kind, (keys.last(sample.key_expr), sample.payload.to_bytes(), time.time())))
 
         return callback
 
-    try:
-        with zenoh.open(client_config_for(connect)) as session, \
+    def on_alive(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            inbox.q.put(("gone", (keys.last(sample.key_expr), b"", time.time())))
+
+    # --- lockstep -------------------------------------------------------------------------------
+    def lockstep(session, pubs, pub_state, pub_stats) -> int:
+        truths: dict[int, dict] = {}
+        beacons: dict[int, dict] = {}
+        k_done = -1
+
+        def take(kind: str, key_last: str, payload: bytes, k_now: int) -> None:
+            if kind == "ctl":
+                on_ctl(payload)
+            elif kind == "gone":
+                if key_last in names and key_last not in lost:
+                    lose(key_last)
+            elif kind == "state":
+                if key_last in names:  # decoded only if the vehicle is lost
+                    state_history.setdefault(key_last, deque(maxlen=4)).append(payload)
+            elif kind == "truth":
+                m = decode_truth(payload, names)
+                if m is None or m.vehicle != key_last:
+                    dropped["truth_malformed"] += 1
+                elif m.k < k_now or m.vehicle in truths.get(m.k, ()):
+                    dropped["truth_stale_or_duplicate"] += 1
+                else:
+                    truths.setdefault(m.k, {})[m.vehicle] = m
+            elif kind == "tx":
+                b = decode_beacon(payload, names)
+                if b is None or b.sender != key_last or b.sender not in connected:
+                    dropped["tx_malformed"] += 1
+                elif b.seq < k_now or b.sender in beacons.get(b.seq, ()):
+                    dropped["tx_stale_or_duplicate"] += 1
+                else:
+                    beacons.setdefault(b.seq, {})[b.sender] = b
+            else:
+                dropped[f"{kind}_unexpected"] += 1
+
+        def lose(vid: str) -> None:
+            """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state."""
+            lost.add(vid)
+            last = None
+            for raw in reversed(state_history.get(vid, ())):
+                m = decode_state(raw, names)
+                if m is not None and m.vehicle == vid and m.by == "vehicle" and (last is None or m.k > last.k):
+                    last = m
+            spec = by_id[vid]
+            if last is None:
+                from_k, st = 0, KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
+            else:
+                from_k = last.k + 1
+                prev = KinState(last.position_m, last.speed_mps, 0.0)
+                st = integrate(prev, last.speed_mps + last.accel_mps2 * dt, dt, s.integration)
+            ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k}
+            log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+            if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
+                step_ghost(vid, k_done, readings_k.get(vid, (k_done, None))[1])
+
+        def step_ghost(vid: str, k: int, reading) -> None:
+            g = ghosts[vid]
+            t = time_at(k, dt)
+            st = g["state"]
+            decision = decide(g["spec"], st, t, dt, reading if reading is not None else NO_READING, {})
+            accel = (decision.speed_next_mps - st.speed_mps) / dt
+            internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
+            pub_state[vid].put(encode_state(State(vid, k, t, st.position_m, st.speed_mps, accel, decision.leader.source,
+                                             decision.internals.get("bound", ""), internals, by="ghost",
+                                             final=k == n)))
+            if k < n:
+                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration)
+
+        for k in range(n + 1):
+            t = time_at(k, dt)
+            while True:
+                live = [vid for vid in ids if vid not in lost]
+                have_t = truths.get(k, {})
+                have_b = beacons.get(k, {})
+                if all(vid in have_t for vid in live) and all(
+                        vid in have_b for vid in connected if vid not in lost):
+                    break
+                kind, item = inbox.get(f"truth and tx of tick {k}")
+                take(kind, item[0], item[1], k)
+            got_truth = truths.pop(k, {})
+            got_tx = beacons.pop(k, {})
+            states = {}
+            for vid in ids:
+                if vid in ghosts and vid not in got_truth:
+                    states[vid] = ghosts[vid]["state"]
+                else:
+                    m = got_truth[vid]
+                    states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
+            for spec in specs:  # 1. tx (the engine's order)
+                if spec.connected and spec.id in got_tx:
+                    beacon = got_tx[spec.id]
+                    for (_, rxid), link in outbound[spec.id]:
+                        distance = abs(states[rxid].position_m - beacon.position_m)
+                        link.send(beacon, gen_time_s=t, distance_m=distance)
+            delivered = {spec.id: [b for _, link in inbound[spec.id] for b in link.pop_due(t)]
+                         for spec in specs}  # 2. deliver
+            for spec in specs:  # 3. sense, then hand over
+                reading = sense(spec, specs, states, rngs.get(spec.id))
+                readings_k[spec.id] = (k, reading)
+                if spec.id in ghosts and ghosts[spec.id]["from_k"] <= k:
+                    step_ghost(spec.id, k, reading)
+                elif spec.id not in lost:
+                    pubs[spec.id].put(encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
+            k_done = k
+            if k % stats_every == 0 and k < n:
+                pub_stats.put(stats_payload(k, final=False))
+        pub_stats.put(stats_payload(n, final=True))
+        log(NAME, f"done: {n + 1} steps, dropped {dict(dropped)}, ghosts {sorted(ghosts)}")
+        inbox.wait_stop(decode_ctl)
+        return 0
+
+    # --- real time ------------------------------------------------------------------------------
+    def realtime(session, pubs, pub_state, pub_stats) -> int:
+        t0 = None
+        latest: dict[str, tuple[int, KinState]] = {}
+        sensor_k = 0  # the next step whose sensor readings are due
+        hop_s = 0.0  # one-hop transport latency, measured on the beacons that come in
+        boxes = {}
+
+        def take(kind: str, key_last: str, payload: bytes, arrived: float) -> None:
+            nonlocal t0, hop_s
+            if kind == "ctl":
+                on_ctl(payload)
+            elif kind == "gone":
+                if key_last in names and key_last not in lost:
+                    lost.add(key_last)
+                    latest.pop(key_last, None)
+                    log(NAME, f"vehicle {key_last} lost: taken off the road (real time)")
+            elif kind == "start":
+                m = decode_start(payload)
+                if m is None:
+                    dropped["start_malformed"] += 1
+                elif t0 is None:
+                    t0 = m[0]
+            elif kind == "truth":
+                m = decode_truth(payload, names)
+                if m is None or m.vehicle != key_last:
+                    dropped["truth_malformed"] += 1
+                elif m.vehicle not in lost and (m.vehicle not in latest or m.k > latest[m.vehicle][0]):
+                    latest[m.vehicle] = (m.k, KinState(m.position_m, m.speed_mps, m.accel_mps2))
+                else:
+                    dropped["truth_stale_or_duplicate"] += 1
+            elif kind == "tx":
+                b = decode_beacon(payload, names)
+                if b is None or b.sender != key_last or b.sender not in connected or t0 is None:
+                    dropped["tx_malformed"] += 1
+                    return
+                hop_s += HOP_EWMA * ((arrived - (t0 + b.gen_time_s)) - hop_s)
+                for (_, rxid), link in outbound[b.sender]:
+                    if rxid in lost:
+                        continue
+                    # the receiver's newest truth (none yet at the very start: distance 0)
+                    distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
+                    box = [b, None]
+                    due = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
+                    if due is not None:
+                        box[1] = due - b.gen_time_s
+                        boxes[id(box)] = box
+            elif kind == "state":
+                pass  # recorded by the coordinator
+            else:
+                dropped[f"{kind}_unexpected"] += 1
+
+        while t0 is None:
+            kind, item = inbox.get("the coordinator's start")
+            take(kind, *item)
+        end = t0 + time_at(n, dt) + dt
+        next_stats = STATS_EVERY_S
+        while True:
+            now = time.time()
+            if now >= end:
+                break
+            dues = [link.next_due_s() for link in links.values() if link.pending]
+            next_due = t0 + min(dues) - hop_s if dues else end
+            sensor_deadline = t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
+            wake = min(next_due, sensor_deadline, end)
+            item = inbox.get_until(wake - 0.001, "channel input")
+            if item is not None:
+                take(item[0], *item[1])
+            else:
+                sleep_until(min(next_due, wake))
+            now_sim = time.time() - t0 + hop_s
+            for (a, b), link in links.items():
+                if link.pending and link.next_due_s() <= now_sim:
+                    for box in link.pop_due(now_sim):
+                        boxes.pop(id(box), None)
+                        if b not in lost:
+                            pubs[b].put(encode_delivery(Delivery(b, box[0], box[1])))
+            all_in = all(latest.get(vid, (-1,))[0] >= sensor_k for vid in ids if vid not in lost)
+            if sensor_k <= n and (all_in or time.time() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
+                states = {vid: st for vid, (_, st) in latest.items()}
+                present = [spec for spec in specs if spec.id in states]
+                for spec in present:
+                    pub = session_sensor[spec.id]
+                    pub.put(encode_sensor(spec.id, sensor_k, sense(spec, present, states, rngs.get(spec.id))))
+                sensor_k += 1
+                if not all_in:
+                    dropped["sensor_step_with_late_truths"] += 1
+            if time.time() - t0 >= next_stats:
+                pub_stats.put(stats_payload(sensor_k, final=False))
+                next_stats += STATS_EVERY_S
+        pub_stats.put(stats_payload(n, final=True))
+        log(NAME, f"done: real time, dropped {dict(dropped)}, hop latency {hop_s * 1e6:.0f} us")
+        inbox.wait_stop(decode_ctl)
+        return 0
+
+    session_sensor: dict = {}
+
+    def body() -> int:
+        with opts.open_session() as session, \
                 session.declare_subscriber(keys.truth(run_id), feeder("truth")), \
                 session.declare_subscriber(keys.tx(run_id), feeder("tx")), \
+                session.declare_subscriber(keys.state(run_id), feeder("state")), \
+                session.declare_subscriber(keys.start(run_id), feeder("start")), \
                 session.declare_subscriber(keys.ctl(run_id), feeder("ctl")), \
-                publisher(session, keys.done(run_id, NAME)) as pub_done, \
+                session.liveliness().declare_subscriber(keys.alive(run_id), on_alive), \
+                publisher(session, keys.stats(run_id)) as pub_stats, \
                 session.liveliness().declare_token(keys.alive(run_id, NAME)):
             pubs = {vid: publisher(session, keys.rx(run_id, vid)) for vid in ids}
+            pub_state = {vid: publisher(session, keys.state(run_id, vid)) for vid in ids}
+            session_sensor.update({vid: publisher(session, keys.sensor(run_id, vid)) for vid in ids})
+
             try:
-                for k in range(n + 1):
-                    t = time_at(k, dt)
-                    while len(truths.get(k, ())) < len(ids) or len(beacons.get(k, ())) < len(connected):
-                        kind, item = inbox.get(f"truth and tx of tick {k}")
-                        if kind == "ctl":
-                            take(kind, "", item, k)
-                        else:
-                            take(kind, item[0], item[1], k)
-                    got_truth = truths.pop(k)
-                    got_tx = beacons.pop(k, {})
-                    states = {vid: KinState(m.position_m, m.speed_mps, m.accel_mps2)
-                              for vid, m in ((vid, got_truth[vid]) for vid in ids)}
-                    for spec in specs:  # 1. tx (the engine's order)
-                        if spec.connected:
-                            beacon = got_tx[spec.id]
-                            for (_, rxid), link in outbound[spec.id]:
-                                distance = abs(states[rxid].position_m - beacon.position_m)
-                                link.send(beacon, gen_time_s=t, distance_m=distance)
-                    delivered = {spec.id: [b for _, link in inbound[spec.id] for b in link.pop_due(t)]
-                                 for spec in specs}  # 2. deliver
-                    leaders = true_leaders(specs, states)
-                    for spec in specs:  # 3. sense, then hand over
-                        reading = sense(spec, specs, states, rngs.get(spec.id))
-                        pubs[spec.id].put(encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
-                        rec = leaders_rec[spec.id]
-                        lead = leaders[spec.id]
-                        rec["leader"].append(lead[0])
-                        rec["gap_m"].append(lead[1])
-                        rec["leader_speed_mps"].append(lead[2])
-                write_json_atomic(stats_path(run_dir), {
-                    "steps": n + 1,
-                    "links": [{"sender": a, "receiver": b, "stats": _stats_dict(link)}
-                              for (a, b), link in links.items()],
-                    "leaders": leaders_rec,
-                    "dropped": dict(sorted(dropped.items())),
-                })
-                pub_done.put(encode_done(Done(NAME, n, final=True)))
+                loop = realtime if opts.mode == "realtime" else lockstep
+                return loop(session, pubs, pub_state, pub_stats)
             finally:
-                for p in pubs.values():
+                for p in (*pubs.values(), *pub_state.values(), *session_sensor.values()):
                     p.undeclare()
-    except zenoh.ZError as exc:
-        log(NAME, f"zenoh: {exc}")
-        return 1
-    except ProcessExit as exc:
-        log(NAME, exc.reason)
-        return exc.code
-    log(NAME, f"done: {n + 1} steps, dropped {dict(dropped)}")
-    return 0
 
-
-def client_config_for(connect: str):
-    from testbed.zenoh_conf import client_config
-
-    return client_config(connect)
-
-
-def _stats_dict(link) -> dict:
-    d = dataclasses.asdict(link.stats())
-    d["burst_hist"] = [[int(k), int(v)] for k, v in d["burst_hist"].items()]
-    return d
+    return run_main(NAME, body)

@@ -1,44 +1,48 @@
-"""``testbed vehicle``: one vehicle of a lockstep run, in its own OS process.
+"""``testbed vehicle``: one vehicle of a multi-process run, in its own OS process.
 
-Per tick k (the phases of testbed/engine.py): on ``tick`` k it publishes its true state at t_k on
-``truth/<id>`` and, if connected, its beacon on ``tx/<id>``; it then waits for the channel's
-``rx/<id>`` message of tick k (delivered beacons + sensor reading), decides with
-``vehicles.vehicle.decide``, records, integrates and acknowledges on ``done/<id>``. It never sees
-another vehicle's truth. After the last tick it writes ``procs/<id>.trace.json`` (its
-``VehicleTrace``; the true leader/gap columns are filled in by the launcher from the channel) and
-exits 0.
+It never sees another vehicle's truth: its inputs are the beacons and sensor readings the channel
+hands it. Per step k (the phases of testbed/engine.py) it publishes its true state at t_k on
+``truth/<id>`` and, if connected, its beacon on ``tx/<id>``, then decides on what it got for k
+with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>``.
+
+* lockstep: step k starts on the coordinator's ``tick`` k; the channel's ``rx/<id>`` message of k
+  (delivered beacons + sensor reading) is awaited; ``state`` k is the acknowledgement.
+* realtime: step k starts at the wall-clock slot ``t0 + k * step_s`` of the coordinator's ``start``
+  message; beacons arrive one by one on ``rx/<id>`` at their due time and are stored as they come;
+  the sensor reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this
+  step, counted). Each state carries the step's lateness against its slot and its busy time; the
+  final one carries the applied - drawn latency of every beacon received.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
-from pathlib import Path
+import time
 
-import zenoh
 
 from testbed import keys
-from testbed.engine import VehicleTrace, record
-from testbed.messages import Done, Truth, decode_ctl, decode_rx, decode_tick, encode_beacon, encode_done, encode_truth
-from testbed.procs import STEP_TIMEOUT_S, Inbox, ProcessExit, log, publisher, write_json_atomic
-from testbed.scenario import load_scenario, time_at, vehicle_specs
-from testbed.zenoh_conf import client_config
+from testbed.engine import INTERNAL_KEYS, VehicleTrace, record
+from testbed.messages import (State, Truth, decode_ctl, decode_delivery, decode_rx, decode_sensor, decode_start,
+                              decode_tick, encode_beacon, encode_state, encode_truth)
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
+from testbed.scenario import time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
-from vehicles.perception import newest_beacons
+from vehicles.perception import NO_READING, newest_beacons
 from vehicles.vehicle import beacon_of, decide
 
 NO_LEADER = (None, math.nan, math.nan)
+SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
 
 
-def trace_path(run_dir: Path, vehicle_id: str) -> Path:
-    return Path(run_dir) / "procs" / f"{vehicle_id}.trace.json"
+def state_of(vehicle_id: str, k: int, t: float, trace: VehicleTrace, **kw) -> State:
+    """The ``State`` message of the last step recorded in ``trace`` (the engine's record)."""
+    return State(vehicle_id, k, t, trace.position_m[-1], trace.speed_mps[-1], trace.accel_mps2[-1],
+                 trace.source[-1], trace.bound[-1], {key: trace.internals[key][-1] for key in INTERNAL_KEYS}, **kw)
 
 
-def main(*, run_dir: Path, run_id: str, vehicle_id: str, connect: str, max_wall_s: float = 600.0,
-         step_timeout_s: float = STEP_TIMEOUT_S) -> int:
+def main(opts: ProcOptions, vehicle_id: str) -> int:
     name = vehicle_id
-    run_dir = Path(run_dir)
-    s = load_scenario(str(run_dir / "scenario.yaml"))
+    s = opts.load_scenario()
     specs = vehicle_specs(s)
     by_id = {v.id: v for v in specs}
     if vehicle_id not in by_id:
@@ -47,32 +51,41 @@ def main(*, run_dir: Path, run_id: str, vehicle_id: str, connect: str, max_wall_
     spec = by_id[vehicle_id]
     senders = frozenset(by_id)
     dt, n = s.step_s, s.n_steps
-    inbox = Inbox(max_wall_s=max_wall_s, step_timeout_s=step_timeout_s)
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
     dropped = 0
     early: dict[tuple[str, int], object] = {}
 
+    def on_ctl(payload: bytes) -> None:
+        nonlocal dropped
+        msg = decode_ctl(payload)
+        if msg is None:
+            dropped += 1
+        elif msg[0] == "stop":
+            raise ProcessExit(0, f"stopped by the coordinator: {msg[1]}")
+        else:
+            raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
+
     def wait_for(kind: str, k: int):
-        """The message of ``kind`` ('tick' or 'rx') for tick k; anything else is sorted or dropped."""
+        """Lockstep: the message of ``kind`` ('tick' or 'rx') for tick k; anything else is sorted or dropped."""
         nonlocal dropped
         if (kind, k) in early:
             return early.pop((kind, k))
         while True:
-            got_kind, payload = inbox.get(f"{kind} {k}")
+            got_kind, payload, _ = inbox.get(f"{kind} {k}")
             if got_kind == "ctl":
-                msg = decode_ctl(payload)
-                if msg is None:
-                    dropped += 1
-                    continue
-                raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
+                on_ctl(payload)
+                continue
             if got_kind == "tick":
-                got_k, msg = decode_tick(payload), None
-                msg = got_k
-            else:
+                msg = got_k = decode_tick(payload)
+            elif got_kind == "rx":
                 msg = decode_rx(payload, senders)
                 if msg is not None and msg.receiver != vehicle_id:
                     msg = None
                 got_k = None if msg is None else msg.k
+            else:
+                dropped += 1  # a real-time message in a lockstep run
+                continue
             if got_k is None:
                 dropped += 1
             elif got_kind == kind and got_k == k:
@@ -83,41 +96,118 @@ def main(*, run_dir: Path, run_id: str, vehicle_id: str, connect: str, max_wall_
                 dropped += 1  # a duplicate or a stale message
 
     state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
-    store: dict = {}
     trace = VehicleTrace()
-    try:
-        with zenoh.open(client_config(connect)) as session, \
-                session.declare_subscriber(keys.tick(run_id), inbox.feeder("tick")), \
-                session.declare_subscriber(keys.rx(run_id, vehicle_id), inbox.feeder("rx")), \
-                session.declare_subscriber(keys.ctl(run_id), inbox.feeder("ctl")), \
-                publisher(session, keys.truth(run_id, vehicle_id)) as pub_truth, \
-                publisher(session, keys.tx(run_id, vehicle_id)) as pub_tx, \
-                publisher(session, keys.done(run_id, vehicle_id)) as pub_done, \
-                session.liveliness().declare_token(keys.alive(run_id, vehicle_id)):
-            for k in range(n + 1):
-                wait_for("tick", k)
-                t = time_at(k, dt)
-                pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps,
-                                                 state.accel_mps2)))
-                if spec.connected:
-                    pub_tx.put(encode_beacon(beacon_of(spec, state, k, t)))
-                rx = wait_for("rx", k)
-                if rx.beacons:
-                    store = newest_beacons(store, rx.beacons)
-                decision = decide(spec, state, t, dt, rx.reading, store)
-                record(trace, state, decision, NO_LEADER, dt)
-                if k < n:
-                    state = integrate(state, decision.speed_next_mps, dt, s.integration)
+
+    def lockstep(pub_truth, pub_tx, pub_state) -> int:
+        nonlocal state
+        store: dict = {}
+        for k in range(n + 1):
+            wait_for("tick", k)
+            t = time_at(k, dt)
+            pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
+            if spec.connected:
+                pub_tx.put(encode_beacon(beacon_of(spec, state, k, t)))
+            rx = wait_for("rx", k)
+            if rx.beacons:
+                store = newest_beacons(store, rx.beacons)
+            decision = decide(spec, state, t, dt, rx.reading, store)
+            record(trace, state, decision, NO_LEADER, dt)
+            pub_state.put(encode_state(state_of(vehicle_id, k, t, trace, final=k == n)))
+            if k < n:
+                state = integrate(state, decision.speed_next_mps, dt, s.integration)
+        log(name, f"done: {n + 1} steps, {dropped} messages dropped")
+        inbox.wait_stop(decode_ctl)
+        return 0
+
+    def realtime(pub_truth, pub_tx, pub_state) -> int:
+        nonlocal state, dropped
+        store: dict = {}
+        errors: dict[str, list[float]] = {}
+        readings: dict[int, object] = {}
+        t0 = None
+        missed_sensor = 0
+
+        def take(item) -> None:
+            """Sort one inbox item (real time)."""
+            nonlocal dropped, t0
+            kind, payload, arrived = item
+            if kind == "ctl":
+                on_ctl(payload)
+            elif kind == "rx":
+                m = decode_delivery(payload, senders)
+                if m is None or m.receiver != vehicle_id:
+                    dropped += 1
+                    return
+                store.update(newest_beacons(store, (m.beacon,)))
+                if t0 is not None:
+                    applied = arrived - (t0 + m.beacon.gen_time_s)
+                    errors.setdefault(m.beacon.sender, []).append(applied - m.drawn_latency_s)
+            elif kind == "sensor":
+                m = decode_sensor(payload)
+                if m is None or m[0] != vehicle_id:
+                    dropped += 1
                 else:
-                    write_json_atomic(trace_path(run_dir, vehicle_id), {
-                        "vehicle": vehicle_id, "steps": n + 1, "dropped": dropped, "trace": asdict(trace),
-                    })
-                pub_done.put(encode_done(Done(vehicle_id, k, final=k == n)))
-    except zenoh.ZError as exc:
-        log(name, f"zenoh: {exc}")
-        return 1
-    except ProcessExit as exc:
-        log(name, exc.reason)
-        return exc.code
-    log(name, f"done: {n + 1} steps, {dropped} messages dropped")
-    return 0
+                    readings[m[1]] = m[2]
+            elif kind == "start":
+                m = decode_start(payload)
+                if m is None:
+                    dropped += 1
+                elif t0 is None:
+                    t0 = m[0]
+            else:
+                dropped += 1
+
+        while t0 is None:
+            take(inbox.get("the coordinator's start"))
+        for k in range(n + 1):
+            slot = t0 + time_at(k, dt)
+            while True:  # until the slot: keep sorting what comes in
+                item = inbox.get_until(slot - 0.002, f"step {k}")
+                if item is None:
+                    break
+                take(item)
+            sleep_until(slot)
+            began = time.time()
+            t = time_at(k, dt)
+            pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
+            if spec.connected:
+                pub_tx.put(encode_beacon(beacon_of(spec, state, k, t)))
+            if spec.sensor is not None and spec.role != "scripted":
+                wait_end = slot + SENSOR_WAIT_STEPS * dt
+                while k not in readings:
+                    item = inbox.get_until(wait_end, f"sensor reading {k}")
+                    if item is None:
+                        missed_sensor += 1
+                        break
+                    take(item)
+            reading = readings.pop(k, NO_READING)
+            for old in [j for j in readings if j < k]:
+                del readings[old]
+            decision = decide(spec, state, t, dt, reading, store)
+            record(trace, state, decision, NO_LEADER, dt)
+            final = k == n
+            pub_state.put(encode_state(state_of(
+                vehicle_id, k, t, trace, lateness_s=began - slot, busy_s=time.time() - began, final=final,
+                latency_errors=errors if final else None)))
+            if k < n:
+                state = integrate(state, decision.speed_next_mps, dt, s.integration)
+        log(name, f"done: {n + 1} real-time steps, {dropped} messages dropped, "
+                  f"{missed_sensor} sensor readings late or missing")
+        inbox.wait_stop(decode_ctl)
+        return 0
+
+    def body() -> int:
+        with opts.open_session() as session, \
+                session.declare_subscriber(keys.tick(opts.run_id), inbox.feeder("tick")), \
+                session.declare_subscriber(keys.start(opts.run_id), inbox.feeder("start")), \
+                session.declare_subscriber(keys.rx(opts.run_id, vehicle_id), inbox.feeder("rx")), \
+                session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), inbox.feeder("sensor")), \
+                session.declare_subscriber(keys.ctl(opts.run_id), inbox.feeder("ctl")), \
+                publisher(session, keys.truth(opts.run_id, vehicle_id)) as pub_truth, \
+                publisher(session, keys.tx(opts.run_id, vehicle_id)) as pub_tx, \
+                publisher(session, keys.state(opts.run_id, vehicle_id)) as pub_state, \
+                session.liveliness().declare_token(keys.alive(opts.run_id, vehicle_id)):
+            loop = realtime if opts.mode == "realtime" else lockstep
+            return loop(pub_truth, pub_tx, pub_state)
+
+    return run_main(name, body)

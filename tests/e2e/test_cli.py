@@ -268,20 +268,12 @@ def test_run_bad_set_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("mode", ["realtime"])
-def test_run_modes_not_built_exit_2(tmp_path, capsys, mode):
+def test_run_external_must_name_a_vehicle(tmp_path, capsys):
     out = tmp_path / "x"
-    argv = ["run", "paper-platoon", "--mode", mode, "--rerun", "none", "--out", str(out)]
-    assert main(argv) == 2
+    argv = ["run", "paper-platoon", "--mode", "lockstep", "--external", "cav9", "--rerun", "none", "--out", str(out)]
+    assert main(argv) == 1
     err = capsys.readouterr().err
-    assert f"--mode {mode} is not built yet" in err
-    assert not out.exists()
-
-
-def test_run_realtime_subprocess_exits_2(tmp_path):
-    p = cli("run", "paper-platoon", "--mode", "realtime", "--rerun", "none", "--out",
-                str(tmp_path / "x"), cwd=tmp_path)
-    assert p.returncode == 2 and "not built yet" in p.stderr
+    assert "--external cav9: not a vehicle of paper-platoon" in err and "cav4" in err
 
 
 def test_run_bad_rerun_value_exits_2(tmp_path, capsys):
@@ -290,7 +282,7 @@ def test_run_bad_rerun_value_exits_2(tmp_path, capsys):
     assert "allowed none, save, spawn, connect URL, serve" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["sweep", "report", "replay", "compose", "coordinator", "recorder"])
+@pytest.mark.parametrize("command", ["sweep", "report", "replay", "recorder"])
 def test_commands_not_built_exit_2(capsys, command):
     assert main([command, "x"]) == 2
     assert f"testbed {command}: not built yet" in capsys.readouterr().err

@@ -1,0 +1,393 @@
+"""``testbed coordinator``: start/stop, lockstep ticks, liveliness watch, events, and the run directory.
+
+1. Writes the resolved ``scenario.yaml`` into the run directory; waits (liveliness tokens, no
+   sleeps) until the channel, every vehicle of the scenario and every ``--expect`` name are up.
+2. lockstep: per tick k publishes ``tick`` k and waits for the ``state`` of k of every vehicle (a
+   vehicle's own, or its ghost's from the channel once its process is lost).
+   realtime: publishes ``start`` with the wall-clock origin t0 (a short lead ahead), then collects
+   the states as the vehicles step on their own clocks.
+3. Watches every process's liveliness token: a lost process is reported at once (an event on
+   ``events`` with the detection time, a line on stderr). A lost vehicle goes on as the channel's
+   ghost; a lost channel means no V2X any more, and in lockstep the coordinator takes over the
+   sensor emulation (``rng_for(seed, "sensor-takeover", id)``) so every CAV drives on its sensor.
+4. After the last step it takes the channel's final ``channel/stats``, assembles the same
+   ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
+   with ``true_leaders``), writes ``metrics.json``, ``trajectories.csv``, ``events.jsonl`` and
+   ``procs/coordinator.json`` (dropped messages, lost processes, timing), publishes ``ctl`` stop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from channel.link import LinkStats
+from channel.seeding import rng_for
+from testbed import keys
+from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
+from testbed.messages import (Event, Rx, decode_stats, decode_state, decode_truth, encode_ctl, encode_event,
+                              encode_rx, encode_start, encode_tick)
+from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
+from testbed.procs.channel import NAME as CHANNEL
+from testbed.scenario import dump_yaml, time_at, vehicle_specs
+from vehicles.kinematics import KinState
+
+NAME = "coordinator"
+READY_TIMEOUT_S = 60.0
+FINAL_STATS_TIMEOUT_S = 10.0
+START_LEAD_S = 0.5  # real time: how far ahead of now step 0 is scheduled
+POLL_S = 0.2
+
+
+class RunFailed(Exception):
+    pass
+
+
+class FinishedLink:
+    """A link of a finished multi-process run: only its stats, as ``Link.stats()`` gives them."""
+
+    def __init__(self, sender: str, receiver: str, final_stats: LinkStats) -> None:
+        self.sender, self.receiver, self.final_stats = sender, receiver, final_stats
+
+    def stats(self) -> LinkStats:
+        return self.final_stats
+
+
+def link_stats_from(d: dict) -> LinkStats:
+    st = dict(d)
+    st["burst_hist"] = {int(k): int(v) for k, v in st["burst_hist"]}
+    return LinkStats(**st)
+
+
+def main(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
+    return run_main(NAME, lambda: coordinate(opts, expect))
+
+
+def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
+    started = time.perf_counter()
+    s = opts.load_scenario()
+    out = Path(opts.run_dir)
+    (out / "procs").mkdir(parents=True, exist_ok=True)
+    tmp = out / "scenario.yaml.tmp"  # atomically: the other processes may be reading it
+    tmp.write_text(dump_yaml(s), encoding="utf-8")
+    tmp.replace(out / "scenario.yaml")
+    run_id, mode = opts.run_id, opts.mode
+    specs = vehicle_specs(s)
+    vids = [v.id for v in specs]
+    names = frozenset(vids)
+    dt, n = s.step_s, s.n_steps
+    wanted = {CHANNEL, *vids, *expect}
+    q: queue.Queue = queue.Queue()
+    deadline = time.monotonic() + opts.max_wall_s
+    dropped: Counter = Counter()
+    states: dict[str, dict[int, object]] = {vid: {} for vid in vids}
+    truths: dict[int, dict[str, KinState]] = {}
+    arrivals: dict[str, dict[int, float]] = {vid: {} for vid in vids}  # wall time each state came in
+    recent_truths: deque = deque(maxlen=4 * len(vids) + 8)  # raw, until the channel is lost
+    final_stats: dict | None = None
+    last_stats: dict | None = None
+    lost: dict[str, float] = {}
+    events: list[Event] = []
+    alive: set[str] = set()
+    t0_holder = {"t0": None}
+    takeover_rngs = {v.id: rng_for(s.seed, "sensor-takeover", v.id) for v in specs if v.sensor is not None}
+
+    def cb(kind: str):
+        def callback(sample: zenoh.Sample) -> None:
+            q.put((kind, keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()))
+        return callback
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
+        q.put((kind, keys.last(sample.key_expr), b"", time.time()))
+
+    def sim_now() -> float:
+        t0 = t0_holder["t0"]
+        return 0.0 if t0 is None else max(0.0, time.time() - t0)
+
+    def emit(pub_events, kind: str, subject: str = "", detail: str = "", t_s: float | None = None,
+             wall: float | None = None) -> None:
+        e = Event(kind, sim_now() if t_s is None else t_s, time.time() if wall is None else wall, subject, detail)
+        events.append(e)
+        pub_events.put(encode_event(e))
+
+    def handle(item, pub_events, k_now: int) -> None:
+        nonlocal final_stats, last_stats
+        kind, who, payload, wall = item
+        if kind == "state":
+            m = decode_state(payload, names)
+            if m is None or m.vehicle != who:
+                dropped["state_malformed"] += 1
+            elif m.k in states[m.vehicle]:
+                dropped["state_duplicate"] += 1
+            else:
+                states[m.vehicle][m.k] = m
+                arrivals[m.vehicle][m.k] = wall
+        elif kind == "truth":
+            recent_truths.append((who, payload))  # raw: decoded only to take over from a lost channel
+            if CHANNEL in lost:
+                decode_truths(k_now)
+        elif kind == "stats":
+            m = decode_stats(payload)
+            if m is None:
+                dropped["stats_malformed"] += 1
+            else:
+                last_stats = m
+                if m["final"]:
+                    final_stats = m
+        elif kind == "alive":
+            if who not in alive:
+                alive.add(who)
+        elif kind == "gone":
+            alive.discard(who)
+            if who == CHANNEL and k_now > n:
+                return  # after the last tick: its final stats may trail its token
+            if who in wanted and who not in lost and not _finished(who):
+                lost[who] = wall
+                what = "its ghost drives on (sensor only)" if who in names else (
+                    "no V2X any more; every CAV on its sensor" if who == CHANNEL else "")
+                log(NAME, f"process {who} lost at t={sim_now():.2f} s ({(time.time() - wall) * 1e3:.1f} ms "
+                          f"after its token went); {what}")
+                emit(pub_events, "process_lost", who, what, wall=wall)
+
+    def decode_truths(k_now: int) -> None:
+        while recent_truths:
+            who, raw = recent_truths.popleft()
+            m = decode_truth(raw, names)
+            if m is None or m.vehicle != who:
+                dropped["truth_malformed"] += 1
+            elif m.k >= k_now:
+                truths.setdefault(m.k, {})[m.vehicle] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
+
+    def _finished(who: str) -> bool:
+        if who in names:
+            st = states[who].get(n)
+            return st is not None
+        if who == CHANNEL:
+            return final_stats is not None
+        return False
+
+    def next_item(what: str, timeout_s: float):
+        waited = time.monotonic()
+        while True:
+            now = time.monotonic()
+            if now > deadline:
+                raise RunFailed(f"run wall-clock limit {opts.max_wall_s:.0f} s reached waiting for {what}")
+            if now - waited > timeout_s:
+                raise RunFailed(f"no answer for {timeout_s:.0f} s waiting for {what}")
+            try:
+                return q.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
+
+    def body(session) -> int:
+        with session.declare_subscriber(keys.state(run_id), cb("state")), \
+                session.declare_subscriber(keys.truth(run_id), cb("truth")), \
+                session.declare_subscriber(keys.stats(run_id), cb("stats")), \
+                session.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True), \
+                publisher(session, keys.tick(run_id)) as pub_tick, \
+                publisher(session, keys.start(run_id)) as pub_start, \
+                publisher(session, keys.ctl(run_id)) as pub_ctl, \
+                publisher(session, keys.events(run_id)) as pub_events, \
+                session.liveliness().declare_token(keys.alive(run_id, NAME)):
+            rx_pubs: dict = {}
+            try:
+                while not alive >= wanted:
+                    missing = sorted(wanted - alive)
+                    handle(next_item(f"readiness of {missing}", READY_TIMEOUT_S), pub_events, 0)
+                startup_s = time.perf_counter() - started
+                emit(pub_events, "run_start", detail=mode)
+                t_loop = time.perf_counter()
+                if mode == "lockstep":
+                    for k in range(n + 1):
+                        pub_tick.put(encode_tick(k))
+                        while True:
+                            if CHANNEL in lost:
+                                take_over(k, rx_pubs, session)
+                            pending = [vid for vid in vids if k not in states[vid]]
+                            if not pending:
+                                break
+                            handle(next_item(f"the state of tick {k} from {pending}", opts.step_timeout_s),
+                                   pub_events, k)
+                        truths.pop(k - 1, None)
+                else:
+                    t0 = time.time() + START_LEAD_S
+                    t0_holder["t0"] = t0
+                    pub_start.put(encode_start(t0, mode))
+                    end_wait = t0 + time_at(n, dt) + max(2.0, 10 * dt)
+                    while any(n not in states[vid] for vid in vids if vid not in lost):
+                        if time.time() > end_wait:
+                            raise RunFailed("real-time run: the last states did not come in time")
+                        try:
+                            handle(q.get(timeout=POLL_S), pub_events, 0)
+                        except queue.Empty:
+                            pass
+                loop_s = time.perf_counter() - t_loop
+                end = time.monotonic() + FINAL_STATS_TIMEOUT_S
+                while final_stats is None and CHANNEL not in lost and time.monotonic() < end:
+                    try:
+                        handle(q.get(timeout=POLL_S), pub_events, n + 1)
+                    except queue.Empty:
+                        pass
+                while True:  # anything still queued (late events)
+                    try:
+                        handle(q.get_nowait(), pub_events, n + 1)
+                    except queue.Empty:
+                        break
+                emit(pub_events, "run_end", t_s=time_at(n, dt))
+                pub_ctl.put(encode_ctl("stop", "run finished"))
+                return finish(startup_s, loop_s)
+            except RunFailed as exc:
+                pub_ctl.put(encode_ctl("abort", str(exc)[:200]))
+                write_info({"error": str(exc)})
+                raise ProcessExit(1, str(exc)) from None
+            except ProcessExit as exc:
+                pub_ctl.put(encode_ctl("abort", exc.reason[:200]))
+                raise
+            finally:
+                for p in rx_pubs.values():
+                    p.undeclare()
+
+    def take_over(k: int, rx_pubs: dict, session) -> None:
+        """The channel is lost: hand every live vehicle its sensor reading of tick k (no beacons)."""
+        if k in taken:
+            return
+        decode_truths(k)
+        live = [vid for vid in vids if vid not in lost]
+        snap = truths.get(k, {})
+        if not all(vid in snap for vid in live):
+            return  # wait for the truths of k
+        present = [spec for spec in specs if spec.id in snap]
+        for spec in present:
+            if spec.id in lost:
+                continue
+            if spec.id not in rx_pubs:
+                rx_pubs[spec.id] = publisher(session, keys.rx(run_id, spec.id))
+            reading = sense(spec, present, snap, takeover_rngs.get(spec.id))
+            rx_pubs[spec.id].put(encode_rx(Rx(spec.id, k, (), reading)))
+        taken.add(k)
+
+    taken: set[int] = set()
+
+    def clock_offsets(t0: float) -> dict[str, float]:
+        """Per vehicle: max over steps of (its clock when it sent state k) - (our clock when it came).
+
+        A vehicle sends state k at its clock's ``t0 + t_k + lateness + busy``; the difference is its
+        clock offset minus the one-way latency, so the max over steps is the offset less the
+        smallest latency seen (about 0.1-0.3 ms on one host): an estimate from below of |offset|.
+        """
+        out_ = {}
+        for vid in vids:
+            diffs = [t0 + time_at(k, dt) + (m.lateness_s or 0.0) + (m.busy_s or 0.0) - arrivals[vid][k]
+                     for k, m in states[vid].items() if m.by == "vehicle" and k in arrivals[vid]]
+            if diffs:
+                out_[vid] = float(max(diffs))
+        return out_
+
+    def write_info(extra: dict) -> None:
+        write_json_atomic(out / "procs" / "coordinator.json", {
+            "run_id": run_id, "mode": mode, "processes": sorted(wanted),
+            "lost": {who: wall for who, wall in lost.items()},
+            "dropped": {"coordinator": dict(sorted(dropped.items())),
+                        CHANNEL: (final_stats or last_stats or {}).get("dropped", {})},
+            **extra,
+        })
+        with (out / "events.jsonl").open("w", encoding="utf-8") as fh:
+            for e in events:
+                fh.write(json.dumps({"kind": e.kind, "t_s": e.t_s, "wall_unix_s": e.wall_unix_s,
+                                     "subject": e.subject, "detail": e.detail}) + "\n")
+
+    def finish(startup_s: float, loop_s: float) -> int:
+        from testbed.metrics import compute_metrics
+        from testbed.rundir import write_run
+
+        missing = {vid: [k for k in range(n + 1) if k not in states[vid]] for vid in vids}
+        missing = {vid: ks for vid, ks in missing.items() if ks}
+        if missing:
+            what = ", ".join(f"{vid} (from t={time_at(ks[0], dt):.1f} s)" for vid, ks in missing.items())
+            raise RunFailed(f"no states for {what}: a vehicle lost in real time leaves the road, "
+                            f"so this run has no complete trajectories to score")
+        traces = {vid: VehicleTrace() for vid in vids}
+        for k in range(n + 1):
+            snap = {vid: KinState(states[vid][k].position_m, states[vid][k].speed_mps, 0.0) for vid in vids}
+            leaders = true_leaders(specs, snap)
+            for vid in vids:
+                m, tr = states[vid][k], traces[vid]
+                tr.position_m.append(m.position_m)
+                tr.speed_mps.append(m.speed_mps)
+                tr.accel_mps2.append(m.accel_mps2)
+                lead = leaders[vid]
+                tr.leader.append(lead[0])
+                tr.gap_m.append(lead[1])
+                tr.leader_speed_mps.append(lead[2])
+                tr.source.append(m.source)
+                tr.bound.append(m.bound)
+                for key in INTERNAL_KEYS:
+                    tr.internals[key].append(m.internals.get(key, math.nan))
+        stats_msg = final_stats or last_stats
+        errors: dict[tuple[str, str], list[float]] = {}
+        for vid in vids:
+            last = states[vid][n]
+            for sender, xs in (last.latency_errors or {}).items():
+                errors[(sender, vid)] = xs
+        links = {}
+        for item in (stats_msg or {}).get("links", []):
+            st = link_stats_from(item["stats"])
+            key = (item["sender"], item["receiver"])
+            if key in errors and errors[key]:
+                st = LinkStats(**{**st.__dict__, "latency_error_p99_s": float(np.percentile(np.abs(errors[key]), 99))})
+            links[key] = FinishedLink(key[0], key[1], st)
+        wall_s = time.perf_counter() - started
+        timing = {"startup_s": startup_s, "loop_s": loop_s}
+        if mode == "realtime":
+            late = np.array([abs(states[vid][k].lateness_s or 0.0) for vid in vids for k in range(n + 1)
+                             if states[vid][k].by == "vehicle"])
+            busy = np.array([(states[vid][k].lateness_s or 0.0) + (states[vid][k].busy_s or 0.0)
+                             for vid in vids for k in range(n + 1) if states[vid][k].by == "vehicle"])
+            last_start = max(time_at(n, dt) + (states[vid][n].lateness_s or 0.0) for vid in vids)
+            timing.update({
+                # simulated time over the wall time from step 0's slot to the last step's start
+                "realtime_factor": time_at(n, dt) / last_start if last_start > 0 else None,
+                "step_overrun_count": int(np.sum(busy > dt)),
+                "step_jitter_p99_s": float(np.percentile(late, 99)) if late.size else 0.0,
+                "step_jitter_max_s": float(late.max()) if late.size else 0.0,
+            })
+            offsets = clock_offsets(t0_holder["t0"])
+            worst = max((abs(o) for o in offsets.values()), default=0.0)
+            log(NAME, "clock offsets (process clock - coordinator clock - one-way latency): "
+                + ", ".join(f"{vid} {o * 1e3:+.2f} ms" for vid, o in offsets.items()))
+            timing["clock_offset_s"] = offsets
+            if worst > 0.1 * dt:
+                log(NAME, f"WARNING: a clock offset of {worst * 1e3:.1f} ms is not small against the "
+                          f"{dt * 1e3:.0f} ms step: synchronise the hosts' clocks (docs/deploy.md)")
+        else:
+            timing["realtime_factor"] = s.duration_s / loop_s if loop_s > 0 else None
+        times = [time_at(k, dt) for k in range(n + 1)]
+        result = RunResult(s, mode, times, traces, links, wall_s=wall_s, timing=timing, events=events)
+        metrics = compute_metrics(result)
+        for vid, vm in metrics["vehicles"].items():
+            if vm["collided"]:
+                events.append(Event("collision", math.nan if vm["min_gap_m"] is None else _first_collision(
+                    traces[vid], times), time.time(), vid, f"min gap {vm['min_gap_m']} m"))
+        write_run(result, metrics, out)
+        write_info({"timing": {**timing, "wall_s": wall_s}, "final_stats": final_stats is not None,
+                    "ghosts": (stats_msg or {}).get("ghosts", {})})
+        log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
+        return 0
+
+    with opts.open_session() as session:
+        return body(session)
+
+
+def _first_collision(trace: VehicleTrace, times: list[float]) -> float:
+    for t, gap in zip(times, trace.gap_m):
+        if gap < 0:
+            return t
+    return math.nan

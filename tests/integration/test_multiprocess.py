@@ -1,0 +1,323 @@
+"""The multi-process testbed over real Zenoh (127.0.0.1, multicast scouting off), one OS process per vehicle.
+
+* ``--mode lockstep`` gives byte-identical ``trajectories.csv`` and the same ``metrics.json``
+  (apart from ``mode`` and ``timing``) as ``--mode inprocess`` for paper-platoon and lossy-v2x;
+* ``--mode realtime`` runs paper-platoon for 20 s on the wall clock and reports its timing
+  (real-time factor, step overruns, step jitter p99) and the per-link latency error;
+* malformed payloads (random bytes, wrong version, NaN, unknown sender...) injected on the run's
+  ``tx`` and ``state`` keys by a foreign session change nothing and are counted;
+* a vehicle killed with SIGKILL is reported within 100 ms, goes on as a ghost, its follower falls
+  back to its sensor and nothing collides; a killed channel leaves every CAV on its sensor, no
+  collision; the single processes have the same entry shape;
+* no process of a run is left behind (scan of /proc for the run id; tests/conftest.py checks the
+  whole suite).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from testbed import keys  # noqa: E402
+from testbed.engine import run_inprocess  # noqa: E402
+from testbed.lockstep import LockstepError, run_lockstep  # noqa: E402
+from testbed.messages import decode_state  # noqa: E402
+from testbed.metrics import compute_metrics  # noqa: E402
+from testbed.rundir import write_run  # noqa: E402
+from testbed.scenario import load_scenario  # noqa: E402
+from testbed.zenoh_conf import client_config  # noqa: E402
+
+RUN_TIMEOUT_S = 180
+IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
+
+
+def procs_with(text: str) -> list[int]:
+    """Pids of live processes whose command line contains ``text``."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = Path(f"/proc/{entry}/stat").read_text().split(") ", 1)[1][0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z" and int(entry) != os.getpid():
+            found.append(int(entry))
+    return found
+
+
+def pid_of(run_id: str, flag: str) -> int:
+    pids = [pid for pid in procs_with(run_id)
+            if flag in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
+    assert len(pids) == 1, pids
+    return pids[0]
+
+
+def same_run(a: Path, b: Path, mode: str = "lockstep") -> None:
+    assert (a / "trajectories.csv").read_bytes() == (b / "trajectories.csv").read_bytes()
+    ma = json.loads((a / "metrics.json").read_text())
+    mb = json.loads((b / "metrics.json").read_text())
+    assert ma.pop("mode") == "inprocess" and mb.pop("mode") == mode
+    ma.pop("timing"), mb.pop("timing")
+    assert ma == mb
+
+
+def inprocess_run(s, out: Path) -> Path:
+    result = run_inprocess(s)
+    return write_run(result, compute_metrics(result), out)
+
+
+def rows(run: Path) -> list[dict]:
+    with (run / "trajectories.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def info_of(run: Path) -> dict:
+    return json.loads((run / "procs" / "coordinator.json").read_text())
+
+
+def events_of(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("scenario", ["paper-platoon", "lossy-v2x"])
+def test_lockstep_equals_inprocess(tmp_path, scenario):
+    ref = inprocess_run(load_scenario(scenario), tmp_path / "inprocess")
+    out = tmp_path / "lockstep"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", scenario, "--mode", "lockstep",
+                        "--rerun", "none", "--out", str(out)],
+                       capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert p.returncode == 0, p.stderr
+    assert f"{scenario} (lockstep)" in p.stdout
+    same_run(ref, out)
+    info = info_of(out)
+    assert info["dropped"] == {"coordinator": {}, "channel": {}}
+    assert info["lost"] == {} and info["final_stats"] is True
+    launcher = json.loads((out / "procs" / "launcher.json").read_text())
+    assert set(launcher["exit_codes"].values()) == {0}
+    assert procs_with(info["run_id"]) == []
+
+
+def test_realtime_reports_timing_and_latency_error(tmp_path):
+    out = tmp_path / "realtime"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "realtime",
+                        "--duration-s", "20", "--rerun", "none", "--out", str(out)],
+                       capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert p.returncode == 0, p.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "realtime" and m["duration_s"] == 20
+    t = m["timing"]
+    # 200 steps of 0.1 s on the wall clock: about 20 s, whatever the load
+    assert 0.9 < t["realtime_factor"] < 1.05
+    assert 19.5 < t["loop_s"] < 30
+    assert isinstance(t["step_overrun_count"], int) and 0 <= t["step_overrun_count"] <= 201 * 5
+    assert 0.0 <= t["step_jitter_p99_s"] < 0.1
+    links = m["channel"]["links"]
+    assert len(links) == 20
+    for name, link in links.items():
+        assert link["sent"] >= 199, name  # one beacon per step per link (the first may predate the start)
+        assert link["latency_error_p99_s"] is not None and 0.0 <= link["latency_error_p99_s"] < 0.1, name
+    assert m["platoon"]["collisions"] == 0
+    got = rows(out)
+    assert len(got) == 201 * 5
+    assert {r["source"] for r in got if r["vehicle"] != "lead"} <= {"v2x", "sensor", "fused", "free"}
+    assert procs_with(info_of(out)["run_id"]) == []
+
+
+def _bad_beacons(sender: str) -> list[tuple[str, str, bytes]]:
+    good = {"v": 1, "type": "beacon", "sender": sender, "seq": 0, "gen_time_s": 0.0,
+            "position_m": 1.0, "speed_mps": 1.0, "accel_mps2": 0.0, "length_m": 5.0}
+    missing = dict(good)
+    del missing["speed_mps"]
+    other = "cav3" if sender != "cav3" else "cav2"
+    return [
+        ("tx", sender, os.urandom(64)),
+        ("tx", sender, b"\xff\xfe not json"),
+        ("tx", sender, json.dumps({**good, "v": 2}).encode()),
+        ("tx", sender, json.dumps({**good, "type": "truth"}).encode()),
+        ("tx", sender, json.dumps(missing).encode()),
+        ("tx", sender, json.dumps({**good, "position_m": math.nan}).encode()),  # NaN literal
+        ("tx", sender, json.dumps({**good, "speed_mps": math.inf}).encode()),
+        ("tx", sender, json.dumps({**good, "sender": "intruder"}).encode()),  # unknown sender
+        ("tx", "intruder", json.dumps({**good, "sender": "intruder"}).encode()),  # unknown sender, own key
+        ("tx", sender, json.dumps({**good, "sender": other}).encode()),  # key and payload disagree
+    ]
+
+
+def _bad_states(vehicle: str) -> list[tuple[str, str, bytes]]:
+    good = {"v": 1, "type": "state", "vehicle": vehicle, "k": 0, "t_s": 0.0, "position_m": 0.0,
+            "speed_mps": 0.0, "accel_mps2": 0.0, "source": "v2x", "bound": "", "internals": {},
+            "by": "vehicle", "final": False}
+    return [
+        ("state", vehicle, os.urandom(32)),
+        ("state", vehicle, json.dumps({**good, "v": 7}).encode()),
+        ("state", vehicle, json.dumps({**good, "speed_mps": math.nan}).encode()),
+        ("state", vehicle, json.dumps({**good, "vehicle": "intruder"}).encode()),
+        ("state", "intruder", json.dumps({**good, "vehicle": "intruder"}).encode()),
+    ]
+
+
+def test_malformed_payloads_are_dropped_and_counted(tmp_path):
+    s = load_scenario("lossy-v2x", ["duration_s=20"])
+    ref = inprocess_run(s, tmp_path / "inprocess")
+    batch = [item for v in IDS for item in (*_bad_beacons(v), *_bad_states(v))]
+    n_tx = sum(1 for kind, _, _ in batch if kind == "tx")
+    n_state = len(batch) - n_tx
+    sent = {"rounds": 0}
+    stop = threading.Event()
+    threads, sessions = [], []
+
+    def on_ready(run_id: str, endpoint: str) -> None:
+        z = zenoh.open(client_config(endpoint))
+        sessions.append(z)
+        key = {"tx": keys.tx, "state": keys.state}
+
+        def inject_round() -> None:
+            for kind, who, payload in batch:
+                z.put(key[kind](run_id, who), payload)
+            sent["rounds"] += 1
+
+        inject_round()  # before tick 0 (the coordinator waits for our token): every one is counted
+
+        def keep_injecting() -> None:  # and while the ticks run
+            while not stop.is_set():
+                inject_round()
+                stop.wait(0.01)
+
+        th = threading.Thread(target=keep_injecting, daemon=True)
+        th.start()
+        threads.append(th)
+
+    out = tmp_path / "lockstep"
+    try:
+        run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=10)
+        for z in sessions:
+            z.close()
+    same_run(ref, out)
+    info = info_of(out)
+    tx_dropped = info["dropped"]["channel"].get("tx_malformed", 0)
+    state_dropped = info["dropped"]["coordinator"].get("state_malformed", 0)
+    assert n_tx <= tx_dropped <= n_tx * sent["rounds"]
+    assert n_state <= state_dropped <= n_state * sent["rounds"]
+    assert procs_with(info["run_id"]) == []
+
+
+def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict):
+    """An on_ready hook: SIGKILL the process with ``flag`` once ``victim``'s state of ``k_kill`` is seen."""
+    sessions = []
+
+    def on_ready(run_id: str, endpoint: str) -> None:
+        pid = pid_of(run_id, flag)
+        z = zenoh.open(client_config(endpoint))
+        sessions.append(z)
+        killed["run"] = run_id
+
+        def on_state(sample) -> None:
+            m = decode_state(sample.payload.to_bytes(), set(IDS))
+            if m is not None and m.k >= k_kill and "wall" not in killed:
+                killed["wall"] = time.time()
+                killed["k"] = m.k
+                os.kill(pid, signal.SIGKILL)
+
+        killed["sub"] = z.declare_subscriber(keys.state(run_id, victim), on_state)
+
+    return on_ready, sessions
+
+
+def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=60"])
+    killed: dict = {}
+    on_ready, sessions = _kill_at_tick("cav2", 200, "--id cav2", killed)
+    out = tmp_path / "killed-vehicle"
+    try:
+        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        killed.get("sub") and killed["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    assert "wall" in killed
+    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    assert [e["subject"] for e in lost] == ["cav2"]
+    assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1  # reported within 100 ms
+    assert "cav2" in info_of(out)["lost"]
+    assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    got = rows(out)
+    assert len(got) == 601 * 5  # the run went on to the end, cav2 as a ghost
+    t_kill = killed["k"] * s.step_s
+    cav3_after = [r["source"] for r in got if r["vehicle"] == "cav3" and float(r["t_s"]) > t_kill + 1.0]
+    assert cav3_after and set(cav3_after) == {"sensor"}
+    cav3_before = [r["source"] for r in got if r["vehicle"] == "cav3" and 1.0 < float(r["t_s"]) < t_kill]
+    assert set(cav3_before) == {"v2x"}
+    cav2_speed = [float(r["speed_mps"]) for r in got if r["vehicle"] == "cav2"]
+    assert cav2_speed[-1] > 10.0  # the ghost kept driving
+    launcher = json.loads((out / "procs" / "launcher.json").read_text())
+    assert launcher["exit_codes"]["cav2"] == -signal.SIGKILL
+    assert procs_with(killed["run"]) == []
+
+
+def test_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
+    s = load_scenario("paper-platoon")
+    killed: dict = {}
+    on_ready, sessions = _kill_at_tick("cav1", 300, "testbed channel", killed)
+    out = tmp_path / "killed-channel"
+    try:
+        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        killed.get("sub") and killed["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    assert [e["subject"] for e in lost] == ["channel"]
+    assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
+    assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    got = rows(out)
+    assert len(got) == 2001 * 5
+    t_kill = killed["k"] * s.step_s
+    for cav in IDS[1:]:
+        after = {r["source"] for r in got if r["vehicle"] == cav and float(r["t_s"]) > t_kill + 1.0}
+        assert after == {"sensor"}, cav
+    assert procs_with(killed["run"]) == []
+
+
+def test_a_failing_coordinator_fails_the_run_clearly(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=30"])
+    killed: dict = {}
+    on_ready, sessions = _kill_at_tick("cav1", 50, "testbed coordinator", killed)
+    try:
+        with pytest.raises(LockstepError, match="coordinator"):
+            run_lockstep(s, tmp_path / "killed-coordinator", on_ready=on_ready, max_wall_s=60)
+    finally:
+        killed.get("sub") and killed["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    assert procs_with(killed["run"]) == []
+
+
+def test_single_processes_have_one_entry_shape():
+    for cmd in ("vehicle", "channel", "coordinator"):
+        p = subprocess.run([sys.executable, "-m", "testbed", cmd, "--help"], capture_output=True,
+                           text=True, timeout=60)
+        assert p.returncode == 0
+        for flag in ("--run-dir", "--run-id", "--scenario", "--connect", "--listen", "--user", "--password",
+                     "--mode", "--max-wall-s", "--step-timeout-s"):
+            assert flag in p.stdout, (cmd, flag)
+    p = subprocess.run([sys.executable, "-m", "testbed", "vehicle", "--run-dir", "/tmp", "--run-id", "x",
+                        "--id", "cav1", "--connect", "not-an-endpoint"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "not-an-endpoint" in p.stderr
