@@ -1,0 +1,263 @@
+"""A real multi-host run on one machine: Linux network namespaces as hosts (docs/deploy.md).
+
+Four namespaces ``v2xt-<random>-{router,hostA,hostB,ctl}`` stand for four machines on one private
+/24 (10.231.<random>.0/24): a bridge in the router's namespace is the switch, and one veth pair per
+other namespace is its cable. Nothing is created on the host's own interfaces; every link is made
+inside the namespaces (``ip -n NS link add ... peer ... netns OTHER``).
+
+* ``testbed router`` in the router namespace listens on its bridge address only;
+* the vehicles are split across hostA and hostB, the channel and the coordinator run on ctl; every
+  process is a Zenoh client of ``tcp/<router address>:7447``;
+* a lockstep run of ``paper-platoon`` (30 s) equals the ``inprocess`` run exactly: trajectories.csv
+  byte for byte, metrics.json apart from ``mode`` and ``timing``.
+
+Readiness is the router's ``router ready`` line and the coordinator's own wait for every liveliness
+token; every wait is bounded. Teardown (also on failure) kills every process the test started,
+deletes every namespace (which removes their links) and asserts that none is left.
+Needs root and a working ``ip netns``; skipped with the reason otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from testbed.scenario import load_scenario
+
+SCENARIO = "paper-platoon"
+OVERRIDES = ["duration_s=30"]
+PORT = 7447
+READY_TIMEOUT_S = 30.0
+RUN_TIMEOUT_S = 150.0
+EXIT_TIMEOUT_S = 20.0
+MAX_WALL_S = "140"
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    p = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
+    if check and p.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {p.stderr.strip()}")
+    return p
+
+
+def _skip_reason() -> str | None:
+    if sys.platform != "linux":
+        return "network namespaces are Linux only"
+    if os.geteuid() != 0:
+        return "creating network namespaces and veth pairs needs root (CI runs as root)"
+    if shutil.which("ip") is None:
+        return "the `ip` tool (iproute2) is not installed"
+    probe = f"v2xt-probe-{secrets.token_hex(3)}"
+    p = _ip("netns", "add", probe, check=False)
+    if p.returncode != 0:
+        return f"`ip netns add` does not work here: {p.stderr.strip()}"
+    _ip("netns", "del", probe, check=False)
+    return None
+
+
+pytestmark = pytest.mark.skipif(bool(reason := _skip_reason()), reason=reason or "")
+
+
+def procs_with(text: str) -> list[int]:
+    """Pids of live processes whose command line contains ``text``."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = Path(f"/proc/{entry}/stat").read_text().split(") ", 1)[1][0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            found.append(int(entry))
+    return found
+
+
+class Hosts:
+    """Namespaces, links and processes of one test; ``close()`` removes all of them."""
+
+    def __init__(self, tag: str, subnet: str, log_dir: Path) -> None:
+        self.tag = tag  # "v2xt-<4 hex>": every namespace and link name contains its hex part
+        self.token = tag.split("-", 1)[1]
+        self.subnet = subnet  # e.g. "10.231.17"
+        self.log_dir = log_dir
+        self.namespaces: list[str] = []
+        self.links: list[str] = []
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: list = []
+
+    def ns(self, role: str) -> str:
+        return f"{self.tag}-{role}"
+
+    def build(self, roles: list[str]) -> dict[str, str]:
+        """The router namespace (with the bridge) plus one namespace per role; their addresses."""
+        hub = self.ns("router")
+        for name in [hub, *(self.ns(r) for r in roles)]:
+            _ip("netns", "add", name)
+            self.namespaces.append(name)
+            _ip("-n", name, "link", "set", "lo", "up")
+        _ip("-n", hub, "link", "add", "br0", "type", "bridge")
+        _ip("-n", hub, "addr", "add", f"{self.subnet}.1/24", "dev", "br0")
+        _ip("-n", hub, "link", "set", "br0", "up")
+        addrs = {"router": f"{self.subnet}.1"}
+        for i, role in enumerate(roles, start=2):
+            near, far = f"v2x{self.token}s{i}", f"v2x{self.token}h{i}"  # switch side (router ns), host side
+            _ip("-n", hub, "link", "add", near, "type", "veth", "peer", "name", far, "netns", self.ns(role))
+            self.links += [f"{hub}:{near}", f"{self.ns(role)}:{far}"]
+            _ip("-n", hub, "link", "set", near, "master", "br0")
+            _ip("-n", hub, "link", "set", near, "up")
+            _ip("-n", self.ns(role), "addr", "add", f"{self.subnet}.{i}/24", "dev", far)
+            _ip("-n", self.ns(role), "link", "set", far, "up")
+            addrs[role] = f"{self.subnet}.{i}"
+        return addrs
+
+    def start(self, name: str, role: str, argv: list[str], *, pipe_stdout: bool = False) -> subprocess.Popen:
+        log = (self.log_dir / f"{name}.log").open("w", encoding="utf-8")
+        self.logs.append(log)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen(["ip", "netns", "exec", self.ns(role), sys.executable, "-m", "testbed", *argv],
+                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log,
+                             stderr=log, env=env, text=True, start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def log_tail(self, name: str, n: int = 25) -> str:
+        try:
+            lines = (self.log_dir / f"{name}.log").read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join(f"    {line}" for line in lines[-n:]) or "    (empty)"
+
+    def all_logs(self) -> str:
+        return "\n".join(f"--- {name} (rc {p.poll()}):\n{self.log_tail(name)}" for name, p in self.procs.items())
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        end = time.monotonic() + 10
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout=5)
+        for log in self.logs:
+            log.close()
+        for name in reversed(self.namespaces):  # deleting a namespace removes its veth ends
+            _ip("netns", "del", name, check=False)
+
+    def leftovers(self) -> list[str]:
+        """Namespaces, host links or processes of this test that still exist."""
+        left = [f"namespace {ns}" for ns in _ip("netns", "list", check=False).stdout.split()
+                if ns.startswith(self.tag)]
+        left += [f"host link {line.split(':')[1].strip()}" for line in _ip("-o", "link", check=False).stdout
+                 .splitlines() if f"v2x{self.token}" in line]
+        left += [f"process {pid}" for pid in procs_with(self.tag)]
+        return left
+
+
+@pytest.fixture
+def hosts(tmp_path):
+    tag = f"v2xt-{secrets.token_hex(2)}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    h = Hosts(tag, f"10.231.{secrets.randbelow(256)}", logs)
+    try:
+        yield h
+    finally:
+        h.close()
+        left = h.leftovers()
+        assert not left, f"left behind: {left}"
+
+
+def read_lines(stream, sink: queue.Queue) -> None:
+    for line in stream:
+        sink.put(line)
+    sink.put(None)
+
+
+def wait_for_line(lines: queue.Queue, needle: str, timeout_s: float, proc: subprocess.Popen) -> str:
+    end = time.monotonic() + timeout_s
+    seen = []
+    while time.monotonic() < end:
+        try:
+            line = lines.get(timeout=0.2)
+        except queue.Empty:
+            if proc.poll() is not None:
+                break
+            continue
+        if line is None:
+            break
+        seen.append(line.rstrip())
+        if needle in line:
+            return line.strip()
+    raise AssertionError(f"no {needle!r} line within {timeout_s:.0f} s (rc {proc.poll()}); stdout:\n"
+                         + "\n".join(seen[-20:]))
+
+
+def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
+    run_id = f"netns-{hosts.tag}"
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    vids = [v.id for v in load_scenario(SCENARIO, OVERRIDES).vehicles]
+    split = {"hostA": vids[: (len(vids) + 1) // 2], "hostB": vids[(len(vids) + 1) // 2:]}
+
+    ref = tmp_path / "inprocess"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", SCENARIO, "--mode", "inprocess", "--rerun",
+                        "none", *sets, "--out", str(ref)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+
+    out = tmp_path / "lockstep"
+    # teardown (every process, namespace and link) is the ``hosts`` fixture's, also on failure
+    addrs = hosts.build(["hostA", "hostB", "ctl"])
+    router_ep = f"tcp/{addrs['router']}:{PORT}"
+    router = hosts.start("router", "router", ["router", "--listen", router_ep], pipe_stdout=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=read_lines, args=(router.stdout, lines), daemon=True).start()
+    ready = wait_for_line(lines, "router ready", READY_TIMEOUT_S, router)
+    assert addrs["router"] in ready
+
+    common = ["--scenario", SCENARIO, *sets, "--run-dir", str(out), "--run-id", run_id,
+              "--connect", router_ep, "--max-wall-s", MAX_WALL_S]
+    coordinator = hosts.start("coordinator", "ctl", ["coordinator", *common, "--mode", "lockstep"])
+    hosts.start("channel", "ctl", ["channel", *common])
+    for host, ids in split.items():
+        for vid in ids:
+            hosts.start(vid, host, ["vehicle", *common, "--id", vid])
+    try:
+        rc = coordinator.wait(timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the coordinator did not finish within {RUN_TIMEOUT_S:.0f} s:\n{hosts.all_logs()}")
+    assert rc == 0, f"coordinator exited {rc}:\n{hosts.all_logs()}"
+    for name, proc in hosts.procs.items():
+        if name == "router":
+            continue
+        try:
+            assert proc.wait(timeout=EXIT_TIMEOUT_S) == 0, f"{name} failed:\n{hosts.all_logs()}"
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{name} did not exit after the run was stopped:\n{hosts.all_logs()}")
+
+    assert (ref / "trajectories.csv").read_bytes() == (out / "trajectories.csv").read_bytes()
+    m_ref = json.loads((ref / "metrics.json").read_text(encoding="utf-8"))
+    m_out = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert (m_ref.pop("mode"), m_out.pop("mode")) == ("inprocess", "lockstep")
+    m_ref.pop("timing"), m_out.pop("timing")
+    assert m_ref == m_out
