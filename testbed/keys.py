@@ -17,6 +17,7 @@
 * ``channel/stats``: the channel's per-link statistics (periodically and a final one);
 * ``start``: the coordinator's start message (real time: the wall-clock origin of step 0);
 * ``events``: run events (process lost, collisions, takeovers);
+* ``summary``: the coordinator's final metrics (``metrics.json``), once, before its stop;
 * ``ctl``: run control (abort, stop).
 """
 
@@ -89,6 +90,10 @@ def start(run: str) -> str:
 
 def events(run: str) -> str:
     return f"{run_prefix(run)}/events"
+
+
+def summary(run: str) -> str:
+    return f"{run_prefix(run)}/summary"
 
 
 def everything(run: str) -> str:

@@ -405,3 +405,18 @@ def encode_sensor(vehicle: str, k: int, reading: SensorReading) -> bytes:
 def decode_sensor(payload) -> tuple[str, int, SensorReading] | None:
     return _decode(payload, "sensor", lambda obj: (_str(obj, "vehicle"), _int(obj, "k"),
                                                     _reading_from(obj.get("sensor"))))
+
+
+def encode_summary(run_id: str, metrics: dict) -> bytes:
+    """The coordinator's final metrics of a run (the content of ``metrics.json``)."""
+    return _dump({"v": VERSION, "type": "summary", "run_id": run_id, "metrics": metrics})
+
+
+def decode_summary(payload) -> dict | None:
+    def build(obj: dict) -> dict:
+        if not isinstance(obj.get("metrics"), dict):
+            raise _Bad("metrics")
+        _str(obj, "run_id")
+        return obj["metrics"]
+
+    return _decode(payload, "summary", build)

@@ -13,7 +13,8 @@
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
    ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
    with ``true_leaders``), writes ``metrics.json``, ``trajectories.csv``, ``events.jsonl`` and
-   ``procs/coordinator.json`` (dropped messages, lost processes, timing), publishes ``ctl`` stop.
+   ``procs/coordinator.json`` (dropped messages, lost processes, timing, clock offsets), publishes
+   the metrics on ``summary`` (the recorder keeps them), then ``ctl`` stop.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
 from testbed.messages import (Event, Rx, decode_stats, decode_state, decode_truth, encode_ctl, encode_event,
-                              encode_rx, encode_start, encode_tick)
+                              encode_rx, encode_start, encode_summary, encode_tick)
 from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
@@ -242,8 +243,11 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     except queue.Empty:
                         break
                 emit(pub_events, "run_end", t_s=time_at(n, dt))
+                metrics = finish(startup_s, loop_s)
+                with publisher(session, keys.summary(run_id)) as pub_summary:
+                    pub_summary.put(encode_summary(run_id, metrics))
                 pub_ctl.put(encode_ctl("stop", "run finished"))
-                return finish(startup_s, loop_s)
+                return 0
             except RunFailed as exc:
                 pub_ctl.put(encode_ctl("abort", str(exc)[:200]))
                 write_info({"error": str(exc)})
@@ -380,7 +384,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         write_info({"timing": {**timing, "wall_s": wall_s}, "final_stats": final_stats is not None,
                     "ghosts": (stats_msg or {}).get("ghosts", {})})
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
-        return 0
+        return metrics
 
     with opts.open_session() as session:
         return body(session)
