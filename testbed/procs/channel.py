@@ -143,7 +143,7 @@ def main(opts: ProcOptions) -> int:
                     dropped["tx_stale_or_duplicate"] += 1
                 else:
                     beacons.setdefault(b.seq, {})[b.sender] = b
-            else:
+            elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
                 dropped[f"{kind}_unexpected"] += 1
 
         def lose(vid: str) -> None:

@@ -2,8 +2,10 @@
 
 1. Writes the resolved ``scenario.yaml`` into the run directory; waits (liveliness tokens, no
    sleeps) until the channel, every vehicle of the scenario and every ``--expect`` name are up.
-2. lockstep: per tick k publishes ``tick`` k and waits for the ``state`` of k of every vehicle (a
-   vehicle's own, or its ghost's from the channel once its process is lost).
+2. lockstep: publishes ``start``; the tick barrier is then the channel's (it hands out tick k only
+   once it holds every vehicle's truth of k, and a vehicle steps to k+1 only on its ``rx`` of k),
+   so a tick costs two hops, not three; the coordinator follows the ``state`` of k of every
+   vehicle (its own, or its ghost's from the channel once its process is lost), with a timeout.
    realtime: publishes ``start`` with the wall-clock origin t0 (a short lead ahead), then collects
    the states as the vehicles step on their own clocks.
 3. Watches every process's liveliness token: a lost process is reported at once (an event on
@@ -34,7 +36,7 @@ from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
 from testbed.messages import (Event, Rx, decode_stats, decode_state, decode_truth, encode_ctl, encode_event,
-                              encode_rx, encode_start, encode_summary, encode_tick)
+                              encode_rx, encode_start, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
@@ -193,7 +195,6 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 session.declare_subscriber(keys.truth(run_id), cb("truth")), \
                 session.declare_subscriber(keys.stats(run_id), cb("stats")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True), \
-                publisher(session, keys.tick(run_id)) as pub_tick, \
                 publisher(session, keys.start(run_id)) as pub_start, \
                 publisher(session, keys.ctl(run_id)) as pub_ctl, \
                 publisher(session, keys.events(run_id)) as pub_events, \
@@ -207,8 +208,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 emit(pub_events, "run_start", detail=mode)
                 t_loop = time.perf_counter()
                 if mode == "lockstep":
+                    pub_start.put(encode_start(time.time(), mode))
                     for k in range(n + 1):
-                        pub_tick.put(encode_tick(k))
                         while True:
                             if CHANNEL in lost:
                                 take_over(k, rx_pubs, session)

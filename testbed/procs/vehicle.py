@@ -5,8 +5,9 @@ hands it. Per step k (the phases of testbed/engine.py) it publishes its true sta
 ``truth/<id>`` and, if connected, its beacon on ``tx/<id>``, then decides on what it got for k
 with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>``.
 
-* lockstep: step k starts on the coordinator's ``tick`` k; the channel's ``rx/<id>`` message of k
-  (delivered beacons + sensor reading) is awaited; ``state`` k is the acknowledgement.
+* lockstep: after the coordinator's ``start``, step k's truth and beacon go out as soon as step
+  k-1 is done; the channel's ``rx/<id>`` message of k (delivered beacons + sensor reading, sent
+  once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier.
 * realtime: step k starts at the wall-clock slot ``t0 + k * step_s`` of the coordinator's ``start``
   message; beacons arrive one by one on ``rx/<id>`` at their due time and are stored as they come;
   the sensor reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this
@@ -23,7 +24,7 @@ import time
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, VehicleTrace, record
 from testbed.messages import (State, Truth, decode_ctl, decode_delivery, decode_rx, decode_sensor, decode_start,
-                              decode_tick, encode_beacon, encode_state, encode_truth)
+                              encode_beacon, encode_state, encode_truth)
 from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
 from testbed.scenario import time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
@@ -67,7 +68,7 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
             raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
 
     def wait_for(kind: str, k: int):
-        """Lockstep: the message of ``kind`` ('tick' or 'rx') for tick k; anything else is sorted or dropped."""
+        """Lockstep: the ``start`` (k = 0) or the ``rx`` of tick k; anything else is sorted or dropped."""
         nonlocal dropped
         if (kind, k) in early:
             return early.pop((kind, k))
@@ -76,8 +77,10 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
             if got_kind == "ctl":
                 on_ctl(payload)
                 continue
-            if got_kind == "tick":
-                msg = got_k = decode_tick(payload)
+            if got_kind == "start":
+                msg, got_k = decode_start(payload), 0
+                if msg is None:
+                    got_k = None
             elif got_kind == "rx":
                 msg = decode_rx(payload, senders)
                 if msg is not None and msg.receiver != vehicle_id:
@@ -101,8 +104,8 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
     def lockstep(pub_truth, pub_tx, pub_state) -> int:
         nonlocal state
         store: dict = {}
-        for k in range(n + 1):
-            wait_for("tick", k)
+        wait_for("start", 0)
+        for k in range(n + 1):  # the channel's rx of k is the barrier: no tick message per step
             t = time_at(k, dt)
             pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
             if spec.connected:
@@ -198,7 +201,6 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
 
     def body() -> int:
         with opts.open_session() as session, \
-                session.declare_subscriber(keys.tick(opts.run_id), inbox.feeder("tick")), \
                 session.declare_subscriber(keys.start(opts.run_id), inbox.feeder("start")), \
                 session.declare_subscriber(keys.rx(opts.run_id, vehicle_id), inbox.feeder("rx")), \
                 session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), inbox.feeder("sensor")), \
