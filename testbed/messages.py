@@ -255,6 +255,7 @@ class State:
     busy_s: float | None = None
     final: bool = False
     latency_errors: dict | None = None
+    speed_next_mps: float | None = None  # the decision v(t_k + dt) itself (the next state follows exactly)
 
 
 STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
@@ -270,6 +271,8 @@ def encode_state(m: State) -> bytes:
         obj["lateness_s"] = float(m.lateness_s)
     if m.busy_s is not None:
         obj["busy_s"] = float(m.busy_s)
+    if m.speed_next_mps is not None:
+        obj["speed_next_mps"] = float(m.speed_next_mps)
     if m.latency_errors is not None:
         obj["latency_errors"] = {s: [float(x) for x in xs] for s, xs in m.latency_errors.items()}
     return _dump(obj)
@@ -300,6 +303,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
             None if obj.get("lateness_s") is None else _float(obj, "lateness_s"),
             None if obj.get("busy_s") is None else _float(obj, "busy_s"),
             final, errors,
+            None if obj.get("speed_next_mps") is None else _float(obj, "speed_next_mps"),
         )
 
     return _decode(payload, "state", build)

@@ -51,6 +51,9 @@ NAME = "channel"
 STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
 HOP_EWMA = 0.05
+# A token can be reported gone before the last messages its process sent are taken from the inbox
+# (different callback threads): wait this long before the vehicle is stepped as a ghost.
+GONE_GRACE_S = 0.05
 
 
 def stats_dict(link) -> dict:
@@ -81,6 +84,7 @@ def main(opts: ProcOptions) -> int:
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
     lost: set[str] = set()
+    gone: dict[str, float] = {}  # token gone, grace running: {id: wall time}
     ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k"}
     state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
     readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
@@ -123,7 +127,7 @@ def main(opts: ProcOptions) -> int:
                 on_ctl(payload)
             elif kind == "gone":
                 if key_last in names and key_last not in lost:
-                    lose(key_last)
+                    gone.setdefault(key_last, time.time())  # lost for good after GONE_GRACE_S
             elif kind == "state":
                 if key_last in names:  # decoded only if the vehicle is lost
                     state_history.setdefault(key_last, deque(maxlen=4)).append(payload)
@@ -160,7 +164,7 @@ def main(opts: ProcOptions) -> int:
             else:
                 from_k = last.k + 1
                 prev = KinState(last.position_m, last.speed_mps, 0.0)
-                st = integrate(prev, last.speed_mps + last.accel_mps2 * dt, dt, s.integration)
+                st = integrate(prev, last.speed_next_mps, dt, s.integration)
             ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k}
             log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
             if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
@@ -175,20 +179,30 @@ def main(opts: ProcOptions) -> int:
             internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
             pub_state[vid].put(encode_state(State(vid, k, t, st.position_m, st.speed_mps, accel, decision.leader.source,
                                              decision.internals.get("bound", ""), internals, by="ghost",
-                                             final=k == n)))
+                                             final=k == n, speed_next_mps=decision.speed_next_mps)))
             if k < n:
                 g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration)
 
         for k in range(n + 1):
             t = time_at(k, dt)
             while True:
+                for vid, at in list(gone.items()):
+                    if time.time() >= at + GONE_GRACE_S:
+                        del gone[vid]
+                        lose(vid)
                 live = [vid for vid in ids if vid not in lost]
                 have_t = truths.get(k, {})
                 have_b = beacons.get(k, {})
                 if all(vid in have_t for vid in live) and all(
                         vid in have_b for vid in connected if vid not in lost):
                     break
-                kind, item = inbox.get(f"truth and tx of tick {k}")
+                if gone:  # a vehicle's token went: wait out the grace for its last messages in flight
+                    item = inbox.get_until(min(gone.values()) + GONE_GRACE_S, f"truth and tx of tick {k}")
+                    if item is None:
+                        continue
+                    kind, item = item
+                else:
+                    kind, item = inbox.get(f"truth and tx of tick {k}")
                 take(kind, item[0], item[1], k)
             got_truth = truths.pop(k, {})
             got_tx = beacons.pop(k, {})

@@ -24,8 +24,9 @@ from __future__ import annotations
 import json
 import math
 import queue
+import signal
 import time
-from collections import Counter, deque
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +36,12 @@ from channel.link import LinkStats
 from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
-from testbed.messages import (Event, Rx, decode_stats, decode_state, decode_truth, encode_ctl, encode_event,
+from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                               encode_rx, encode_start, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
-from vehicles.kinematics import KinState
+from vehicles.kinematics import KinState, integrate
 
 NAME = "coordinator"
 READY_TIMEOUT_S = 60.0
@@ -91,9 +92,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     deadline = time.monotonic() + opts.max_wall_s
     dropped: Counter = Counter()
     states: dict[str, dict[int, object]] = {vid: {} for vid in vids}
-    truths: dict[int, dict[str, KinState]] = {}
     arrivals: dict[str, dict[int, float]] = {vid: {} for vid in vids}  # wall time each state came in
-    recent_truths: deque = deque(maxlen=4 * len(vids) + 8)  # raw, until the channel is lost
     final_stats: dict | None = None
     last_stats: dict | None = None
     lost: dict[str, float] = {}
@@ -124,6 +123,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     def handle(item, pub_events, k_now: int) -> None:
         nonlocal final_stats, last_stats
         kind, who, payload, wall = item
+        if kind == "signal":
+            raise ProcessExit(0, f"stopped by signal {who}")
         if kind == "state":
             m = decode_state(payload, names)
             if m is None or m.vehicle != who:
@@ -133,10 +134,6 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             else:
                 states[m.vehicle][m.k] = m
                 arrivals[m.vehicle][m.k] = wall
-        elif kind == "truth":
-            recent_truths.append((who, payload))  # raw: decoded only to take over from a lost channel
-            if CHANNEL in lost:
-                decode_truths(k_now)
         elif kind == "stats":
             m = decode_stats(payload)
             if m is None:
@@ -160,14 +157,17 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                           f"after its token went); {what}")
                 emit(pub_events, "process_lost", who, what, wall=wall)
 
-    def decode_truths(k_now: int) -> None:
-        while recent_truths:
-            who, raw = recent_truths.popleft()
-            m = decode_truth(raw, names)
-            if m is None or m.vehicle != who:
-                dropped["truth_malformed"] += 1
-            elif m.k >= k_now:
-                truths.setdefault(m.k, {})[m.vehicle] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
+    def truths_at(k: int) -> dict[str, KinState] | None:
+        """Every vehicle's true state at t_k, from its state of k-1 (exactly what it integrated)."""
+        if k == 0:
+            return {v.id: KinState(v.initial_position_m, v.initial_speed_mps, 0.0) for v in specs}
+        snap = {}
+        for vid in vids:
+            m = states[vid].get(k - 1)
+            if m is None or m.speed_next_mps is None:
+                return None
+            snap[vid] = integrate(KinState(m.position_m, m.speed_mps, 0.0), m.speed_next_mps, dt, s.integration)
+        return snap
 
     def _finished(who: str) -> bool:
         if who in names:
@@ -192,7 +192,6 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
 
     def body(session) -> int:
         with session.declare_subscriber(keys.state(run_id), cb("state")), \
-                session.declare_subscriber(keys.truth(run_id), cb("truth")), \
                 session.declare_subscriber(keys.stats(run_id), cb("stats")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True), \
                 publisher(session, keys.start(run_id)) as pub_start, \
@@ -218,7 +217,6 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                 break
                             handle(next_item(f"the state of tick {k} from {pending}", opts.step_timeout_s),
                                    pub_events, k)
-                        truths.pop(k - 1, None)
                 else:
                     t0 = time.time() + START_LEAD_S
                     t0_holder["t0"] = t0
@@ -254,7 +252,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 write_info({"error": str(exc)})
                 raise ProcessExit(1, str(exc)) from None
             except ProcessExit as exc:
-                pub_ctl.put(encode_ctl("abort", exc.reason[:200]))
+                # a signal is a clean stop for everyone; anything else aborts the run
+                pub_ctl.put(encode_ctl("stop" if exc.code == 0 else "abort", exc.reason[:200]))
+                write_info({"stopped": exc.reason})
                 raise
             finally:
                 for p in rx_pubs.values():
@@ -264,11 +264,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         """The channel is lost: hand every live vehicle its sensor reading of tick k (no beacons)."""
         if k in taken:
             return
-        decode_truths(k)
-        live = [vid for vid in vids if vid not in lost]
-        snap = truths.get(k, {})
-        if not all(vid in snap for vid in live):
-            return  # wait for the truths of k
+        snap = truths_at(k)
+        if snap is None:
+            return  # wait for the states of k-1
         present = [spec for spec in specs if spec.id in snap]
         for spec in present:
             if spec.id in lost:
@@ -387,6 +385,11 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
         return metrics
 
+    def on_signal(signum, _frame) -> None:
+        q.put(("signal", str(signum), b"", time.time()))
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
     with opts.open_session() as session:
         return body(session)
 

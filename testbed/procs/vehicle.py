@@ -115,7 +115,8 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 store = newest_beacons(store, rx.beacons)
             decision = decide(spec, state, t, dt, rx.reading, store)
             record(trace, state, decision, NO_LEADER, dt)
-            pub_state.put(encode_state(state_of(vehicle_id, k, t, trace, final=k == n)))
+            pub_state.put(encode_state(state_of(vehicle_id, k, t, trace, final=k == n,
+                                                speed_next_mps=decision.speed_next_mps)))
             if k < n:
                 state = integrate(state, decision.speed_next_mps, dt, s.integration)
         log(name, f"done: {n + 1} steps, {dropped} messages dropped")
@@ -191,7 +192,7 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
             final = k == n
             pub_state.put(encode_state(state_of(
                 vehicle_id, k, t, trace, lateness_s=began - slot, busy_s=time.time() - began, final=final,
-                latency_errors=errors if final else None)))
+                latency_errors=errors if final else None, speed_next_mps=decision.speed_next_mps)))
             if k < n:
                 state = integrate(state, decision.speed_next_mps, dt, s.integration)
         log(name, f"done: {n + 1} real-time steps, {dropped} messages dropped, "

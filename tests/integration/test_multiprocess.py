@@ -321,3 +321,68 @@ def test_single_processes_have_one_entry_shape():
     p = subprocess.run([sys.executable, "-m", "testbed", "vehicle", "--run-dir", "/tmp", "--run-id", "x",
                         "--id", "cav1", "--connect", "not-an-endpoint"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "not-an-endpoint" in p.stderr
+
+
+def _start_router(port: int) -> subprocess.Popen:
+    router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                               "--max-wall-s", "300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = router.stdout.readline()  # the readiness line: blocks until it listens (or it died)
+    assert line.startswith(f"router ready on tcp/127.0.0.1:{port}"), (line, router.stderr.read())
+    return router
+
+
+def test_run_joins_an_existing_router_with_connect(tmp_path):
+    from testbed.zenoh_conf import free_port
+
+    port = free_port()
+    router = _start_router(port)
+    try:
+        ref = inprocess_run(load_scenario("lossy-v2x", ["duration_s=20"]), tmp_path / "inprocess")
+        out = tmp_path / "connected"
+        p = subprocess.run([sys.executable, "-m", "testbed", "run", "lossy-v2x", "--mode", "lockstep",
+                            "--duration-s", "20", "--connect", f"tcp/127.0.0.1:{port}", "--rerun", "none",
+                            "--out", str(out)], capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        assert p.returncode == 0, p.stderr
+        same_run(ref, out)
+        assert router.poll() is None  # the router is not the run's: it is still up
+    finally:
+        router.send_signal(signal.SIGTERM)
+        assert router.wait(timeout=30) == 0  # a clean stop
+        router.stdout.close()
+        router.stderr.close()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
+    from testbed.zenoh_conf import free_port
+
+    port = free_port()
+    router = _start_router(port)
+    out = tmp_path / "stopped"
+    ticking = threading.Event()
+    z = zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
+    sub = z.declare_subscriber("v2x/*/state/cav4", lambda sample: ticking.set())  # readiness: states flow
+    run = subprocess.Popen([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "lockstep",
+                            "--connect", f"tcp/127.0.0.1:{port}", "--rerun", "none", "--out", str(out)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert ticking.wait(timeout=60), "the run never started"
+        run.send_signal(sig)
+        stdout, stderr = run.communicate(timeout=60)
+    finally:
+        sub.undeclare()
+        z.close()
+        if run.poll() is None:
+            run.kill()
+            run.communicate()
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=30)
+        router.stdout.close()
+        router.stderr.close()
+    assert run.returncode == 0, stderr
+    assert "stopped by a signal" in stderr
+    assert not (out / "metrics.json").exists()  # it did not finish: no metrics pretend it did
+    codes = json.loads((out / "procs" / "launcher.json").read_text())["exit_codes"]
+    assert set(codes) == {"coordinator", "channel", *IDS}
+    assert set(codes.values()) == {0}, codes  # each child stopped cleanly on SIGTERM
+    assert procs_with(str(out)) == []
