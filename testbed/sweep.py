@@ -1,0 +1,1176 @@
+"""Sweeps: a base scenario x a grid of overrides x seeds; resumable; results.csv, summary.json, report.md.
+
+``testbed sweep SWEEP.yaml`` (docs/sweeps.md) expands the sweep into *cells* (one combination of
+override values) and *runs* (a cell on one seed), runs them in chunks of cells on the local cores
+(``concurrent.futures`` with spawned processes) or on a Dask cluster, with the batch engine by
+default (``testbed.batch``: the replicas of a chunk are stepped together as arrays), and writes
+
+* ``cells/<cell>.json``: the finished runs of one cell, written atomically as soon as its chunk is
+  done; a re-run of the same sweep into the same folder skips every cell found there;
+* ``results.csv``: one row per run: the cell, its labels, the seed and the metrics of
+  ``metrics.json`` flattened (``timing`` and ``mode`` left out, so the file is the same whatever
+  executor or engine produced it);
+* ``summary.json``: per cell, the collision rate with its Wilson 95 % interval, min-gap quantiles,
+  speed-error l1/l2 mean and spread, max jerk and the share of time on sensor fallback;
+* ``report.md`` with heatmaps and line plots (PNG files beside it) and a generated text of findings.
+
+Exit status: 0 ok, 1 failed or interrupted (re-run to resume), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import hashlib
+import io
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from importlib import resources
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from testbed.scenario import (
+    LINK_FIELDS,
+    Scenario,
+    ScenarioError,
+    apply_override,
+    read_raw,
+    scenario_from_raw,
+    vehicle_specs,
+)
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+ENGINES = ("batch", "inprocess")
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
+MIN_GAP_QUANTILES = (("min", 0.0), ("p05", 5.0), ("p50", 50.0), ("p95", 95.0), ("max", 100.0))
+DIM_NAME = r"^[A-Za-z][A-Za-z0-9_.*-]{0,63}$"
+
+
+class SweepError(Exception):
+    """A sweep that cannot run; ``problems`` are 'entry: what is wrong' lines."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("\n".join(problems))
+        self.problems = problems
+
+
+# ---------------------------------------------------------------- the sweep file
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class GridEntry(_Strict):
+    """One axis of the cartesian grid: a scenario field by dotted path and its values."""
+
+    path: Annotated[str, Field(min_length=1)]
+    values: Annotated[list[Any], Field(min_length=1)]
+    name: Annotated[str, Field(pattern=DIM_NAME)] | None = None
+
+
+class HeatmapSpec(_Strict):
+    x: str
+    y: str
+    metrics: Annotated[list[str], Field(min_length=1)] = ["collision_rate", "speed_error_l1"]
+
+
+class LineSpec(_Strict):
+    x: str
+    hue: str | None = None
+    metrics: Annotated[list[str], Field(min_length=1)] = ["collision_rate", "speed_error_l1",
+                                                         "min_gap_m", "sensor_fallback_share"]
+
+
+class ReportSpec(_Strict):
+    heatmap: HeatmapSpec | None = None
+    line: LineSpec | None = None
+    compare: str | None = None  # the dimension whose values the findings compare (e.g. controller)
+
+
+class SweepSpec(_Strict):
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+    description: str = ""
+    scenario: Annotated[str, Field(min_length=1)]  # a built-in name or a path (relative to the sweep)
+    set: dict[str, Any] = {}  # overrides applied to every cell
+    grid: list[GridEntry] = []
+    cases: list[Annotated[dict[str, Any], Field(min_length=1)]] = Field(default=[], alias="list")
+    penetration: list[Annotated[float, Field(ge=0.0, le=1.0)]] | None = None
+    seeds: Any = 1  # a count N (seeds 0..N-1) or a list of seeds; checked by _check_seeds
+    infeasible: Literal["error", "skip"] = "error"
+    report: ReportSpec = ReportSpec()
+
+    @field_validator("seeds")
+    @classmethod
+    def _check_seeds(cls, v):
+        def is_int(x):
+            return isinstance(x, int) and not isinstance(x, bool)
+
+        if is_int(v):
+            if not 1 <= v <= 1_000_000:
+                raise ValueError(f"a count of seeds must be in 1..1000000 (got {v})")
+            return v
+        if not isinstance(v, list) or not v:
+            raise ValueError(f"give a count of seeds or a non-empty list of seeds (got {v!r})")
+        bad = [x for x in v if not is_int(x) or not 0 <= x <= 2**63 - 1]
+        if bad:
+            raise ValueError(f"seeds must be integers in 0..2**63-1 (got {bad[0]!r})")
+        if len(set(v)) != len(v):
+            raise ValueError(f"listed twice: {sorted({x for x in v if v.count(x) > 1})}")
+        return v
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
+
+
+def builtin_sweeps() -> list[str]:
+    root = resources.files("scenarios").joinpath("sweeps")
+    try:
+        return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for item in loc:
+        if isinstance(item, int):
+            out += f"[{item}]"
+        else:
+            out += ("." if out else "") + str(item)
+    return (out or "sweep").replace("cases", "list")
+
+
+def _normalise_grid(raw: dict) -> None:
+    """``{PATH: [values]}`` grid entries are short for ``{path: PATH, values: [values]}``."""
+    grid = raw.get("grid")
+    if isinstance(grid, list):
+        for i, entry in enumerate(grid):
+            if isinstance(entry, dict) and len(entry) == 1 and not set(entry) & {"path", "values", "name"}:
+                (path, values), = entry.items()
+                grid[i] = {"path": path, "values": values}
+
+
+def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
+    """The validated sweep spec of a file or a built-in sweep name, and the file's folder."""
+    path = Path(source)
+    if path.is_file():
+        text, folder = path.read_text(encoding="utf-8"), path.resolve().parent
+    elif source in builtin_sweeps():
+        text = resources.files("scenarios").joinpath("sweeps", f"{source}.yaml").read_text("utf-8")
+        folder = None
+    else:
+        raise SweepError([(f"sweep: {source!r} is neither a file nor a built-in sweep "
+                           f"(built-ins: {', '.join(builtin_sweeps()) or 'none'})")])
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise SweepError([f"sweep: not valid YAML: {exc}"]) from None
+    if not isinstance(raw, dict):
+        raise SweepError(["sweep: the top level must be a mapping of fields"])
+    _normalise_grid(raw)
+    try:
+        spec = SweepSpec.model_validate(raw)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            msg = "unknown field (not allowed here)" if err["type"] == "extra_forbidden" else err["msg"]
+            msg = msg.removeprefix("Value error, ")
+            if ("input" in err and not isinstance(err["input"], (dict, list)) and err["type"] != "extra_forbidden"
+                    and err["type"] != "value_error"):
+                msg = f"{msg} (got {err['input']!r})"
+            loc = tuple(x for x in err["loc"] if x not in ("int", "list[int]", "list[constrained-int]"))
+            problems.append(f"{_loc(loc)}: {msg}")
+        raise SweepError(sorted(set(problems), key=problems.index)) from None
+    if not spec.grid and not spec.cases:
+        raise SweepError(["grid: empty: give at least one grid entry (or a non-empty list)"])
+    return spec, folder
+
+
+# ---------------------------------------------------------------- expansion into cells
+@dataclass(frozen=True)
+class Entry:
+    """Where an override comes from, for error messages: 'grid[2]', 'list[0]', 'set', 'penetration'."""
+
+    where: str
+    path: str
+    index: int | None = None  # the value's index in its entry
+
+
+@dataclass
+class Cell:
+    labels: dict[str, Any]
+    overrides: list[tuple[Entry, Any]]
+    raw: dict | None = None
+    scenario: Scenario | None = None
+    problems: list[str] = field(default_factory=list)
+    cell_id: str = ""
+    folder: str | None = None  # the base scenario's folder (relative files)
+    seeds: list[int] = field(default_factory=list)
+
+
+def _dims(spec: SweepSpec) -> list[tuple[str, list[tuple[list[tuple[Entry, Any]], Any]]]]:
+    """The sweep's dimensions: (name, [(overrides of that choice, label value)])."""
+    dims = []
+    used: set[str] = set()
+    for i, g in enumerate(spec.grid):
+        name = g.name or g.path
+        if name in used:
+            raise SweepError([f"grid[{i}].name: dimension {name!r} is used twice (give a distinct name)"])
+        used.add(name)
+        dims.append((name, [([(Entry(f"grid[{i}]", g.path, j), v)], v) for j, v in enumerate(g.values)]))
+    if spec.cases:
+        dims.append(("case", [([(Entry(f"list[{i}]", p, 0), v) for p, v in case.items()], i)
+                              for i, case in enumerate(spec.cases)]))
+    if spec.penetration is not None:
+        dims.append(("penetration", [([(Entry("penetration", "penetration", j), p)], p)
+                                     for j, p in enumerate(spec.penetration)]))
+    return dims
+
+
+def _value_text(value: Any) -> str:
+    """A YAML text that ``apply_override``'s parser reads back as ``value``."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**9, allow_unicode=True).strip()
+    if text.endswith("\n..."):
+        text = text[:-4].strip()
+    elif text.endswith("..."):
+        text = text[:-3].strip()
+    return text
+
+
+def _apply(raw: dict, entry: Entry, value: Any, notes: list[str]) -> dict:
+    if entry.path == "penetration":
+        return _set_penetration(raw, value)
+    text = _value_text(value)
+    if yaml.safe_load(text) != value:
+        raise ScenarioError([f"{entry.path}: value {value!r} cannot be written as an override"])
+    return apply_override(raw, f"{entry.path}={text}", notes)
+
+
+def _set_penetration(raw: dict, share: float) -> dict:
+    """Connect the first round(share x n) CAVs (in the order listed), disconnect the others."""
+    out = copy.deepcopy(raw)
+    cavs = [v for v in out.get("vehicles", []) if isinstance(v, dict) and v.get("role") == "cav"]
+    keep = math.floor(share * len(cavs) + 0.5)
+    for i, v in enumerate(cavs):
+        v["connected"] = i < keep
+    return out
+
+
+def _norm_path(path: str) -> list[str]:
+    parts = path.split(".")
+    if len(parts) > 1 and parts[0] == "channel" and parts[1] in LINK_FIELDS:
+        parts.insert(1, "default")
+    return parts
+
+
+def _related(entry_path: str, problem: str, ids: list[str]) -> bool:
+    """Does a scenario problem ('a.b.c: message') concern the field an entry sets?"""
+    loc = problem.split(":", 1)[0].strip().split(" ")[0]
+    a, b = _norm_path(entry_path), _norm_path(loc)
+    if entry_path == "penetration":
+        return b[:1] == ["vehicles"] and len(b) > 2 and b[2] in ("connected", "v2x")
+    n = min(len(a), len(b))
+    for x, y in zip(a[:n], b[:n]):
+        if x != y and not (x == "*" and y in ids) and not (y == "*" and x in ids):
+            return False
+    return True
+
+
+def _path_problem(problem: str) -> bool:
+    return ("unknown field" in problem or "no item with id" in problem or "cannot descend" in problem
+            or "parent is not a mapping" in problem or "empty component" in problem)
+
+
+def expand(spec: SweepSpec, folder: Path | None) -> tuple[list[Cell], list[Cell], list[str], str]:
+    """Every cell validated: (runnable cells, skipped infeasible cells, notes, base scenario name).
+
+    Raises SweepError naming the entry for an unknown path, a bad value or (with
+    ``infeasible: error``) an infeasible combination."""
+    source = spec.scenario
+    if folder is not None and (folder / source).is_file():
+        source = str(folder / source)
+    try:
+        base_raw, base_folder = read_raw(source)
+    except ScenarioError as exc:
+        raise SweepError([f"scenario: {p}" for p in exc.problems]) from None
+    base_name = str(base_raw.get("name", source))
+    ids = [str(v.get("id")) for v in base_raw.get("vehicles", []) if isinstance(v, dict)]
+    set_entries = [(Entry("set", p, None), v) for p, v in spec.set.items()]
+    dims = _dims(spec)
+    notes: list[str] = []
+    cells: list[Cell] = []
+    for combo in itertools.product(*(choices for _, choices in dims)):
+        labels = {name: label for (name, _), (_, label) in zip(dims, combo)}
+        overrides = set_entries + [o for choice, _ in combo for o in choice]
+        cell = Cell(labels, overrides)
+        raw = base_raw
+        try:
+            for entry, value in overrides:
+                raw = _apply(raw, entry, value, notes)
+            cell.raw = raw
+            cell.scenario = scenario_from_raw(raw, base_folder)
+        except ScenarioError as exc:
+            cell.problems = exc.problems
+        cells.append(cell)
+    _check_cells(spec, cells, dims, ids, base_name)
+    ok = [c for c in cells if not c.problems]
+    skipped = [c for c in cells if c.problems]
+    for c in ok:
+        c.cell_id = cell_id(c.scenario, spec.seed_list)
+        c.folder = str(base_folder) if base_folder is not None else None
+        c.seeds = spec.seed_list
+    return ok, skipped, sorted(set(notes), key=notes.index), base_name
+
+
+def _check_cells(spec, cells: list[Cell], dims, ids: list[str], base_name: str) -> None:
+    """Turn cell problems into errors naming the entry; what is left is an infeasible combination."""
+    errors: list[str] = []
+    everywhere = set.intersection(*(set(c.problems) for c in cells)) if cells else set()
+    for problem in sorted(everywhere):
+        if _path_problem(problem):
+            continue
+        related = [(e, v) for e, v in cells[0].overrides if _related(e.path, problem, ids)]
+        if not related:
+            errors.append(f"scenario {base_name} with set: {problem} (in every cell)")
+            continue
+        e, v = related[-1]
+        if e.where == "set":
+            errors.append(f"set.{e.path}: {v!r}: {problem}")
+        elif e.where.startswith("list"):
+            errors.append(f"{e.where}.{e.path}: {v!r}: {problem}")
+        else:
+            errors.append(f"{e.where}.values[{e.index}]: {v!r}: {problem}")
+    failing_values: dict[tuple[str, int], list[bool]] = {}
+    for c in cells:
+        for e, _ in c.overrides:
+            if e.index is not None:
+                hit = any(_related(e.path, p, ids) for p in c.problems if p not in everywhere)
+                failing_values.setdefault((e.where, e.index), []).append(hit)
+    always = {key for key, fails in failing_values.items() if all(fails)}
+    for c in cells:
+        for problem in c.problems:
+            if problem in everywhere and not _path_problem(problem):
+                continue
+            related = [(e, v) for e, v in c.overrides if _related(e.path, problem, ids)]
+            if _path_problem(problem):
+                where = related[-1][0] if related else None
+                if where is not None:
+                    errors.append(f"{where.where}.path: no field {where.path!r} in scenario {base_name} "
+                                  f"({problem})" if where.where.startswith("grid")
+                                  else f"{where.where}.{where.path}: no such field in scenario "
+                                       f"{base_name} ({problem})")
+                else:
+                    errors.append(f"cell {_label_text(c.labels)}: {problem}")
+                continue
+            bad = [(e, v) for e, v in related if (e.where, e.index) in always]
+            for e, v in bad[-1:]:
+                if e.where.startswith("list"):
+                    errors.append(f"{e.where}.{e.path}: {v!r}: {problem}")
+                else:
+                    errors.append(f"{e.where}.values[{e.index}]: {v!r}: {problem}")
+            if not bad and spec.infeasible == "error":
+                errors.append(f"cell {_label_text(c.labels)}: infeasible combination: {problem} "
+                              "(set 'infeasible: skip' to leave such cells out)")
+    if errors:
+        raise SweepError(sorted(set(errors), key=errors.index))
+
+
+def _label_text(labels: dict) -> str:
+    return "{" + ", ".join(f"{k}={v}" for k, v in labels.items()) + "}"
+
+
+def cell_id(s: Scenario, seeds: list[int]) -> str:
+    """A stable id of a cell: its fully resolved scenario (seed aside) and its seeds."""
+    data = s.model_dump(mode="json")
+    data.pop("seed", None)
+    text = json.dumps({"scenario": data, "seeds": seeds}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------- running (in the workers)
+def flatten(metrics: dict, prefix: str = "") -> dict[str, Any]:
+    """metrics.json as one flat row: nested keys joined by '.', lists and histograms as JSON text."""
+    out: dict[str, Any] = {}
+    for key, value in metrics.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and key != "burst_hist":
+            out.update(flatten(value, name + "."))
+        elif isinstance(value, (list, dict)):
+            out[name] = json.dumps(value, separators=(",", ":"))
+        else:
+            out[name] = value
+    return out
+
+
+def sensor_fallback_share(s: Scenario, metrics: dict) -> float | None:
+    """Share of the decision time of the platoon's V2X-equipped vehicles spent on the sensor."""
+    specs = {v.id: v for v in vehicle_specs(s)}
+    vids = [v for v in s.platoon if specs[v].v2x is not None and specs[v].role != "scripted"]
+    total = sum(sum(metrics["vehicles"][v]["time_by_source_s"].values()) for v in vids)
+    sensor = sum(metrics["vehicles"][v]["time_by_source_s"]["sensor"] for v in vids)
+    return sensor / total if total > 0 else None
+
+
+def run_chunk(cells: list[dict], engine: str) -> list[dict]:
+    """Run the cells of one chunk (every seed of each); returns {cell_id, rows} per cell.
+
+    This is what a worker process (or a Dask worker) runs: pure computation, no file I/O."""
+    from testbed.batch import run_batch
+    from testbed.engine import run_inprocess
+    from testbed.metrics import compute_metrics
+
+    scenarios, owners = [], []
+    for i, c in enumerate(cells):
+        folder = Path(c["folder"]) if c["folder"] else None
+        base = scenario_from_raw(c["raw"], folder)
+        for seed in c["seeds"]:
+            scenarios.append(base.model_copy(update={"seed": seed}))
+            owners.append(i)
+    if engine == "batch":
+        results = run_batch(scenarios, record_internals=False, lists=False)
+    else:
+        results = [run_inprocess(s) for s in scenarios]
+    out = [{"cell_id": c["cell_id"], "rows": []} for c in cells]
+    for s, res, i in zip(scenarios, results, owners):
+        metrics = compute_metrics(res)
+        row = {"seed": s.seed, **flatten({k: v for k, v in metrics.items() if k not in ("mode", "timing")})}
+        row["sensor_fallback_share"] = sensor_fallback_share(s, metrics)
+        out[i]["rows"].append(row)
+    return out
+
+
+def chunks(cells: list[Cell], runs_per_chunk: int) -> list[list[Cell]]:
+    """Cells grouped by layout (so a chunk is one array batch), then cut into chunks."""
+    from testbed.batch import layout_key
+
+    groups: dict[tuple, list[Cell]] = {}
+    for c in cells:
+        groups.setdefault(layout_key(c.scenario), []).append(c)
+    out = []
+    for group in groups.values():
+        part: list[Cell] = []
+        runs = 0
+        for c in group:
+            part.append(c)
+            runs += len(c.seeds)
+            if runs >= runs_per_chunk:
+                out.append(part)
+                part, runs = [], 0
+        if part:
+            out.append(part)
+    return out
+
+
+def _payload(cells: list[Cell]) -> list[dict]:
+    return [{"cell_id": c.cell_id, "raw": c.raw, "folder": c.folder, "seeds": c.seeds} for c in cells]
+
+
+# ---------------------------------------------------------------- executors
+class LocalExecutor:
+    """Chunks over spawned processes (``jobs`` of them); ``jobs=1`` runs them in this process."""
+
+    def __init__(self, jobs: int) -> None:
+        self.jobs = jobs
+
+    def run(self, work: list[list[dict]], engine: str, done) -> None:
+        if self.jobs <= 1 or len(work) <= 1:
+            for payload in work:
+                done(run_chunk(payload, engine))
+            return
+        pool = ProcessPoolExecutor(max_workers=min(self.jobs, len(work)), mp_context=get_context("spawn"))
+        try:
+            pending = {pool.submit(run_chunk, payload, engine) for payload in work}
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    done(fut.result())
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+class DaskExecutor:
+    """Chunks on a Dask distributed cluster: an existing scheduler, or a local one on 127.0.0.1."""
+
+    def __init__(self, address: str | None = None, local_workers: int | None = None) -> None:
+        self.address, self.local_workers = address, local_workers
+
+    def run(self, work: list[list[dict]], engine: str, done) -> None:
+        try:
+            from distributed import Client, LocalCluster, as_completed
+        except ImportError:
+            raise SweepError(["--dask: needs the dask extra: pip install -e '.[dask]'"]) from None
+        cluster = None
+        if self.local_workers is not None:
+            # every listener on loopback: the scheduler's HTTP routes (it opens them even with the
+            # dashboard off) on a free port, no dashboard, workers and nannies on 127.0.0.1
+            cluster = LocalCluster(n_workers=self.local_workers, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None, worker_dashboard_address=None,
+                                   scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"})
+        try:
+            with Client(cluster if cluster is not None else self.address) as client:
+                futures = [client.submit(run_chunk, payload, engine, pure=False) for payload in work]
+                try:
+                    for fut in as_completed(futures):
+                        done(fut.result())
+                finally:
+                    client.cancel(futures)
+        finally:
+            if cluster is not None:
+                cluster.close()
+
+
+# ---------------------------------------------------------------- results on disk
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _load_cell(path: Path, c: Cell) -> list[dict] | None:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if data.get("cell_id") != c.cell_id or [r.get("seed") for r in data.get("rows", [])] != c.seeds:
+        return None
+    return data["rows"]
+
+
+def _csv_text(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], dims: list[str], path: Path):
+    columns: dict[str, None] = {}
+    for c in cells:
+        for row in rows_by_cell[c.cell_id]:
+            for key in row:
+                if key != "seed":
+                    columns.setdefault(key, None)
+    header = ["cell", *dims, "seed", *columns]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for c in cells:
+        labels = [_csv_text(c.labels[d]) for d in dims]
+        for row in rows_by_cell[c.cell_id]:
+            w.writerow([c.cell_id, *labels, row["seed"], *(_csv_text(row.get(k)) for k in columns)])
+    _write_atomic(path, buf.getvalue())
+
+
+# ---------------------------------------------------------------- summary statistics
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _mean_std(values: list[float]) -> dict[str, float | None]:
+    vals = np.asarray([v for v in values if v is not None], dtype=float)
+    if vals.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    std = float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+    return {"mean": float(vals.mean()), "std": std, "n": int(vals.size)}
+
+
+def cell_summary(c: Cell, rows: list[dict]) -> dict:
+    n = len(rows)
+    collided = sum(1 for r in rows if (r.get("platoon.collisions") or 0) > 0)
+    gaps = np.asarray([r["platoon.min_gap_m"] for r in rows if r.get("platoon.min_gap_m") is not None])
+    quant = ({k: float(np.percentile(gaps, q)) for k, q in MIN_GAP_QUANTILES} if gaps.size
+             else {k: None for k, _ in MIN_GAP_QUANTILES})
+    jerk = [r.get("platoon.max_abs_jerk_mps3") for r in rows]
+    jerk = [j for j in jerk if j is not None]
+    stable = [r.get("platoon.string_stability.stable") for r in rows]
+    return {
+        "cell": c.cell_id,
+        "labels": c.labels,
+        "overrides": {e.path: v for e, v in c.overrides},
+        "runs": n,
+        "collision_rate": {"value": collided / n if n else None, "ci95": list(wilson_interval(collided, n)),
+                           "collided_runs": collided},
+        "min_gap_m": {**quant, **_mean_std(gaps.tolist())},
+        "speed_error_l1": _mean_std([r.get("platoon.speed_error_l1") for r in rows]),
+        "speed_error_l2": _mean_std([r.get("platoon.speed_error_l2") for r in rows]),
+        "gap_error_l1": _mean_std([r.get("platoon.gap_error_l1") for r in rows]),
+        "max_abs_jerk_mps3": {"max": max(jerk) if jerk else None, **_mean_std(jerk)},
+        "sensor_fallback_share": _mean_std([r.get("sensor_fallback_share") for r in rows]),
+        "string_stable_rate": (sum(1 for s in stable if s) / n) if n else None,
+    }
+
+
+# ---------------------------------------------------------------- the command
+@dataclass
+class SweepOutcome:
+    status: int
+    out: Path
+    computed_cells: int = 0
+    wall_s: float = 0.0
+
+
+def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, engine: str = "batch",
+              executor=None, quiet: bool = False, runs_per_chunk: int | None = None) -> SweepOutcome:
+    """Validate, expand, run what is not done yet, write the outputs. SweepError on bad input."""
+    started = time.perf_counter()
+    if engine not in ENGINES:
+        raise SweepError([f"--engine: {engine!r}: allowed {', '.join(ENGINES)}"])
+    spec, folder = read_sweep(source)
+    cells, skipped, notes, base_name = expand(spec, folder)
+    problems = _check_report(spec, [dim for dim, _ in _dims(spec)])
+    if problems:
+        raise SweepError(problems)
+    seeds = spec.seed_list
+    out = Path(out) if out is not None else Path("runs") / f"sweep-{spec.name}"
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    log = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))
+    for note in notes:
+        log(f"note: {note}")
+    rows_by_cell: dict[str, list[dict]] = {}
+    for c in cells:
+        rows = _load_cell(out / "cells" / f"{c.cell_id}.json", c)
+        if rows is not None:
+            rows_by_cell[c.cell_id] = rows
+    todo = [c for c in cells if c.cell_id not in rows_by_cell]
+    jobs = jobs or os.cpu_count() or 1
+    total_runs = len(cells) * len(seeds)
+    todo_runs = len(todo) * len(seeds)
+    log(f"sweep {spec.name}: {len(cells)} cells x {len(seeds)} seeds = {total_runs} runs on {base_name}"
+        + (f"; {len(skipped)} infeasible cells skipped" if skipped else "")
+        + (f"; {len(cells) - len(todo)} cells already done" if len(todo) < len(cells) else ""))
+    if runs_per_chunk is None:
+        runs_per_chunk = max(len(seeds), min(256, math.ceil(todo_runs / max(1, 4 * jobs))))
+    work_cells = chunks(todo, runs_per_chunk)
+    by_id = {c.cell_id: c for c in cells}
+    computed = 0
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_runs, initial=total_runs - todo_runs, unit="run", file=sys.stderr,
+               disable=quiet, mininterval=0.5, dynamic_ncols=True, desc=spec.name)
+
+    def done(results: list[dict]) -> None:
+        nonlocal computed
+        for res in results:
+            c = by_id[res["cell_id"]]
+            _write_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
+                {"cell_id": c.cell_id, "labels": c.labels, "seeds": seeds, "rows": res["rows"]},
+                allow_nan=False))
+            rows_by_cell[c.cell_id] = res["rows"]
+            computed += 1
+            bar.update(len(res["rows"]))
+
+    executor = executor or LocalExecutor(jobs)
+    status = EXIT_OK
+    try:
+        executor.run([_payload(w) for w in work_cells], engine, done)
+    except KeyboardInterrupt:
+        bar.close()
+        log(f"sweep {spec.name}: interrupted; {len(rows_by_cell)} of {len(cells)} cells are done "
+            f"(in {out / 'cells'}); run the same command again to resume")
+        return SweepOutcome(EXIT_FAILED, out, computed, time.perf_counter() - started)
+    except SweepError:
+        bar.close()
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failed chunk: keep what is done, say what failed
+        bar.close()
+        log(f"sweep {spec.name}: a chunk failed: {type(exc).__name__}: {exc}; "
+            f"{len(rows_by_cell)} of {len(cells)} cells are done; fix and re-run to resume")
+        return SweepOutcome(EXIT_FAILED, out, computed, time.perf_counter() - started)
+    bar.close()
+    dims = list(cells[0].labels) if cells else []
+    write_results_csv(cells, rows_by_cell, dims, out / "results.csv")
+    summaries = [cell_summary(c, rows_by_cell[c.cell_id]) for c in cells]
+    run_s = time.perf_counter() - started
+    summary = {
+        "sweep": spec.name, "scenario": base_name, "engine": engine, "seeds": seeds,
+        "dims": {d: _dim_values(cells, skipped, d) for d in dims},
+        "runs": total_runs, "cells": summaries,
+        "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
+        "definitions": DEFINITIONS,
+    }
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    write_report(spec, summary, out, run_s=run_s, computed_cells=computed)
+    wall = time.perf_counter() - started
+    log(f"sweep {spec.name}: {total_runs} runs ({computed} cells computed now) in {wall:.1f} s; "
+        f"results in {out}")
+    return SweepOutcome(status, out, computed, wall)
+
+
+DEFINITIONS = {
+    "collision_rate": "share of runs with at least one platoon collision (platoon.collisions > 0); "
+                      "ci95: Wilson score interval",
+    "min_gap_m": "quantiles (numpy linear) and mean/std over runs of platoon.min_gap_m",
+    "speed_error_l1": "mean and sample std (ddof=1) over runs of platoon.speed_error_l1 (eq. 33)",
+    "speed_error_l2": "mean and sample std over runs of platoon.speed_error_l2 (eq. 34)",
+    "max_abs_jerk_mps3": "max, mean and std over runs of platoon.max_abs_jerk_mps3",
+    "sensor_fallback_share": "per run: sensor time / decision time summed over the platoon's "
+                             "V2X-equipped vehicles; mean and std over runs",
+    "string_stable_rate": "share of runs with platoon.string_stability.stable",
+}
+
+
+def _dim_values(cells: list[Cell], skipped: list[Cell], dim: str) -> list:
+    seen: list = []
+    for c in cells + skipped:
+        if c.labels[dim] not in seen:
+            seen.append(c.labels[dim])
+    return seen
+
+
+# ---------------------------------------------------------------- report: plots and findings
+@dataclass(frozen=True)
+class PlotMetric:
+    label: str
+    lower_is_better: bool
+
+
+PLOT_METRICS = {
+    "collision_rate": PlotMetric("collision rate", True),
+    "speed_error_l1": PlotMetric("speed error l1 (m/s)", True),
+    "speed_error_l2": PlotMetric("speed error l2 (m/s)", True),
+    "gap_error_l1": PlotMetric("gap error l1 (m)", True),
+    "min_gap_m": PlotMetric("min gap (m)", False),
+    "max_abs_jerk_mps3": PlotMetric("max |jerk| (m/s3)", True),
+    "sensor_fallback_share": PlotMetric("share of time on sensor fallback", True),
+    "string_stable_rate": PlotMetric("string-stable share of runs", False),
+}
+FINDINGS_METRICS = ("collision_rate", "speed_error_l1", "min_gap_m", "max_abs_jerk_mps3",
+                    "sensor_fallback_share")
+
+
+def metric_value(cs: dict, name: str) -> tuple[float | None, float | None, float | None]:
+    """(value, 95 % low, 95 % high) of one cell summary: Wilson for rates, mean +- z s/sqrt(n)."""
+    if name == "collision_rate":
+        c = cs["collision_rate"]
+        return c["value"], c["ci95"][0], c["ci95"][1]
+    if name == "string_stable_rate":
+        v, n = cs["string_stable_rate"], cs["runs"]
+        if v is None:
+            return None, None, None
+        lo, hi = wilson_interval(round(v * n), n)
+        return v, lo, hi
+    m = cs[name]
+    if m.get("mean") is None:
+        return None, None, None
+    half = Z95 * m["std"] / math.sqrt(m["n"]) if m["n"] > 1 else 0.0
+    return m["mean"], m["mean"] - half, m["mean"] + half
+
+
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return "n/a"
+    if x == 0:
+        return "0"
+    if abs(x) >= 100:
+        return f"{x:.0f}"
+    if abs(x) >= 1:
+        return f"{x:.2f}"
+    return f"{x:.3g}"
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def report_layout(spec: SweepSpec, dims: dict[str, list]) -> tuple[str | None, HeatmapSpec | None, LineSpec | None]:
+    """The compared dimension, the heatmap and the line plot: the sweep's own, else chosen."""
+    r = spec.report
+    compare = r.compare
+    if compare is None:
+        paths = {(g.name or g.path): g.path for g in spec.grid}
+        compare = next((d for d in dims if paths.get(d, "").endswith("controller.model")), None)
+    numeric = [d for d, vals in dims.items() if len(vals) > 1 and all(_is_number(v) for v in vals)]
+    heat = r.heatmap
+    if heat is None and len(numeric) >= 2:
+        heat = HeatmapSpec(x=numeric[1], y=numeric[0])
+    line = r.line
+    if line is None and numeric:
+        line = LineSpec(x=numeric[0], hue=compare if compare != numeric[0] else None)
+    return compare, heat, line
+
+
+def _check_report(spec: SweepSpec, dims: list[str]) -> list[str]:
+    problems = []
+    r = spec.report
+    for where, names in (("report.heatmap", [r.heatmap.x, r.heatmap.y] if r.heatmap else []),
+                         ("report.line", [r.line.x] + ([r.line.hue] if r.line and r.line.hue else [])
+                          if r.line else []),
+                         ("report.compare", [r.compare] if r.compare else [])):
+        for name in names:
+            if name not in dims:
+                problems.append(f"{where}: no dimension {name!r} (dimensions: {', '.join(dims)})")
+    for where, spec_part in (("report.heatmap.metrics", r.heatmap), ("report.line.metrics", r.line)):
+        for m in (spec_part.metrics if spec_part else []):
+            if m not in PLOT_METRICS:
+                problems.append(f"{where}: unknown metric {m!r} (allowed: {', '.join(PLOT_METRICS)})")
+    return problems
+
+
+def _facets(dims: dict[str, list], used: list[str], max_files: int = 8):
+    """(row dim, col dim, [fixed labels of each file]) for the dims not in ``used``."""
+    rest = [d for d in dims if d not in used and len(dims[d]) > 0]
+    row = rest[0] if rest else None
+    col = rest[1] if len(rest) > 1 else None
+    extra = rest[2:]
+    files = [dict(zip(extra, combo)) for combo in itertools.product(*(dims[d] for d in extra))]
+    return row, col, files[:max_files]
+
+
+def _lookup(summaries: list[dict]) -> dict[tuple, dict]:
+    return {tuple(sorted((k, json.dumps(v)) for k, v in cs["labels"].items())): cs for cs in summaries}
+
+
+def _find(table, labels: dict) -> dict | None:
+    return table.get(tuple(sorted((k, json.dumps(v)) for k, v in labels.items())))
+
+
+def _plot_heatmaps(heat: HeatmapSpec, dims, summaries, out: Path, plt) -> list[str]:
+    table = _lookup(summaries)
+    row, col, files = _facets(dims, [heat.x, heat.y])
+    rows_v = dims[row] if row else [None]
+    cols_v = dims[col] if col else [None]
+    names = []
+    for metric in heat.metrics:
+        for fixed in files:
+            fig, axes = plt.subplots(len(rows_v), len(cols_v), squeeze=False,
+                                     figsize=(3.4 * len(cols_v) + 1.2, 2.9 * len(rows_v) + 0.6))
+            grids = []
+            for i, rv in enumerate(rows_v):
+                for j, cv in enumerate(cols_v):
+                    m = np.full((len(dims[heat.y]), len(dims[heat.x])), np.nan)
+                    for a, yv in enumerate(dims[heat.y]):
+                        for b, xv in enumerate(dims[heat.x]):
+                            labels = {**fixed, heat.x: xv, heat.y: yv}
+                            if row:
+                                labels[row] = rv
+                            if col:
+                                labels[col] = cv
+                            cs = _find(table, labels)
+                            v = metric_value(cs, metric)[0] if cs else None
+                            m[a, b] = np.nan if v is None else v
+                    grids.append((i, j, rv, cv, m))
+            finite = np.concatenate([g[4][np.isfinite(g[4])] for g in grids] + [np.zeros(0)])
+            vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+            if vmax <= vmin:
+                vmax = vmin + (1.0 if vmin == 0 else abs(vmin) * 0.01)
+            for i, j, rv, cv, m in grids:
+                ax = axes[i][j]
+                im = ax.imshow(m, origin="lower", aspect="auto", vmin=vmin, vmax=vmax, cmap="viridis")
+                ax.set_xticks(range(len(dims[heat.x])), [str(v) for v in dims[heat.x]])
+                ax.set_yticks(range(len(dims[heat.y])), [str(v) for v in dims[heat.y]])
+                ax.set_xlabel(heat.x)
+                ax.set_ylabel(heat.y)
+                title = ", ".join(f"{d}={v}" for d, v in ((row, rv), (col, cv)) if d)
+                ax.set_title(title or metric, fontsize=9)
+                for a in range(m.shape[0]):
+                    for b in range(m.shape[1]):
+                        if np.isfinite(m[a, b]):
+                            light = (m[a, b] - vmin) / (vmax - vmin) > 0.6
+                            ax.text(b, a, _fmt(float(m[a, b])), ha="center", va="center", fontsize=7,
+                                    color="black" if light else "white")
+                        else:
+                            ax.text(b, a, "skipped", ha="center", va="center", fontsize=6, color="grey")
+            fig.colorbar(im, ax=axes, shrink=0.8, label=PLOT_METRICS[metric].label)
+            suffix = "".join(f"_{k}-{v}" for k, v in fixed.items())
+            fig.suptitle(f"{PLOT_METRICS[metric].label}" + (f" ({_label_text(fixed)})" if fixed else ""))
+            name = _safe_name(f"heatmap_{metric}{suffix}.png")
+            fig.savefig(out / name, dpi=90)
+            plt.close(fig)
+            names.append(name)
+    return names
+
+
+def _safe_name(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in name)
+
+
+def _plot_lines(line: LineSpec, dims, summaries, out: Path, plt) -> list[str]:
+    table = _lookup(summaries)
+    used = [line.x] + ([line.hue] if line.hue else [])
+    row, col, files = _facets(dims, used)
+    rows_v = dims[row] if row else [None]
+    cols_v = dims[col] if col else [None]
+    hues = dims[line.hue] if line.hue else [None]
+    xs = dims[line.x]
+    names = []
+    for metric in line.metrics:
+        for fixed in files:
+            fig, axes = plt.subplots(len(rows_v), len(cols_v), squeeze=False, sharex=True, sharey=True,
+                                     figsize=(3.4 * len(cols_v) + 0.8, 2.6 * len(rows_v) + 0.8))
+            for i, rv in enumerate(rows_v):
+                for j, cv in enumerate(cols_v):
+                    ax = axes[i][j]
+                    for h in hues:
+                        pts = []
+                        for xv in xs:
+                            labels = {**fixed, line.x: xv}
+                            for d, v in ((line.hue, h), (row, rv), (col, cv)):
+                                if d:
+                                    labels[d] = v
+                            cs = _find(table, labels)
+                            val = metric_value(cs, metric) if cs else (None, None, None)
+                            if val[0] is not None:
+                                pts.append((float(xv), *val))
+                        if not pts:
+                            continue
+                        pts.sort()
+                        x, v, lo, hi = (np.array(a, dtype=float) for a in zip(*pts))
+                        ax.plot(x, v, marker="o", ms=3, label=str(h) if h is not None else metric)
+                        ax.fill_between(x, lo, hi, alpha=0.25)
+                    title = ", ".join(f"{d}={v}" for d, v in ((row, rv), (col, cv)) if d)
+                    ax.set_title(title, fontsize=9)
+                    ax.grid(alpha=0.3)
+                    if i == len(rows_v) - 1:
+                        ax.set_xlabel(line.x)
+                    if j == 0:
+                        ax.set_ylabel(PLOT_METRICS[metric].label, fontsize=8)
+            handles, labels_ = axes[0][0].get_legend_handles_labels()
+            if handles:
+                fig.legend(handles, labels_, loc="upper right", title=line.hue)
+            fig.suptitle(f"{PLOT_METRICS[metric].label}: mean with 95 % band"
+                         + (f" ({_label_text(fixed)})" if fixed else ""))
+            suffix = "".join(f"_{k}-{v}" for k, v in fixed.items())
+            name = _safe_name(f"line_{metric}_vs_{line.x}{suffix}.png")
+            fig.savefig(out / name, dpi=90)
+            plt.close(fig)
+            names.append(name)
+    return names
+
+
+def _pairs(summaries: list[dict], compare: str, a: Any, b: Any):
+    """Cells of ``a`` and ``b`` that agree on every other dimension."""
+    table = _lookup(summaries)
+    for cs in summaries:
+        if cs["labels"].get(compare) != a:
+            continue
+        other = _find(table, {**cs["labels"], compare: b})
+        if other is not None:
+            yield cs, other
+
+
+def _others(labels: dict, compare: str) -> str:
+    return ", ".join(f"{k}={v}" for k, v in labels.items() if k != compare)
+
+
+def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
+             skipped: list[dict]) -> list[str]:
+    """Short generated text: what the numbers show, whichever way they point."""
+    lines: list[str] = []
+    runs = sum(cs["runs"] for cs in summaries)
+    collided = sum(cs["collision_rate"]["collided_runs"] for cs in summaries)
+    lines.append(f"{runs} runs in {len(summaries)} cells; {collided} runs had a platoon collision"
+                 + (f"; {len(skipped)} cells were skipped as infeasible "
+                    f"(e.g. {_label_text(skipped[0]['labels'])}: {skipped[0]['problems'][0]})"
+                    if skipped else "") + ".")
+    if compare and len(dims.get(compare, [])) >= 2:
+        a = dims[compare][0]
+        for b in dims[compare][1:]:
+            lines.extend(_compare_text(summaries, compare, a, b))
+    numeric = [d for d, vals in dims.items() if len(vals) > 1 and all(_is_number(v) for v in vals)]
+    groups = dims.get(compare, [None]) if compare else [None]
+    for d in numeric:
+        for metric in ("speed_error_l1", "collision_rate", "min_gap_m", "max_abs_jerk_mps3", "sensor_fallback_share"):
+            parts = []
+            for g in groups:
+                means = []
+                for v in (dims[d][0], dims[d][-1]):
+                    vals = [metric_value(cs, metric)[0] for cs in summaries if cs["labels"][d] == v
+                            and (g is None or cs["labels"][compare] == g)]
+                    vals = [x for x in vals if x is not None]
+                    means.append(float(np.mean(vals)) if vals else None)
+                if None not in means:
+                    parts.append(f"{g + ' ' if isinstance(g, str) else ''}{_fmt(means[0])} -> {_fmt(means[1])}")
+            if parts:
+                lines.append(f"{PLOT_METRICS[metric].label} from {d}={dims[d][0]} to {d}={dims[d][-1]} "
+                             f"(mean over the other dimensions): " + "; ".join(parts) + ".")
+    lines.extend(_identical_text(summaries, dims))
+    worst = max(summaries, key=lambda cs: (metric_value(cs, "sensor_fallback_share")[0] or 0.0), default=None)
+    if worst is not None and (metric_value(worst, "sensor_fallback_share")[0] or 0) > 0:
+        lines.append(f"The largest share of time on sensor fallback, "
+                     f"{_fmt(metric_value(worst, 'sensor_fallback_share')[0])}, is at "
+                     f"{_label_text(worst['labels'])}.")
+    return lines
+
+
+def _identical_text(summaries: list[dict], dims: dict[str, list]) -> list[str]:
+    """Values of a dimension that change nothing: every paired cell has the same statistics."""
+    out = []
+    keys = ("collision_rate", "min_gap_m", "speed_error_l1", "speed_error_l2", "max_abs_jerk_mps3",
+            "sensor_fallback_share")
+    for d, values in dims.items():
+        for a, b in itertools.pairwise(values):
+            pairs = list(_pairs(summaries, d, a, b))
+            if pairs and all(all(ca[k] == cb[k] for k in keys) for ca, cb in pairs):
+                out.append(f"{d}={a} and {d}={b} give identical results in all {len(pairs)} paired cells "
+                           "(the cells that exist for both values).")
+    return out
+
+
+def _compare_text(summaries, compare, a, b) -> list[str]:
+    out = []
+    pairs = list(_pairs(summaries, compare, a, b))
+    if not pairs:
+        return [f"No cells of {compare}={a} and {compare}={b} can be paired."]
+    for metric in FINDINGS_METRICS:
+        pm = PLOT_METRICS[metric]
+        a_better, b_better, equal, a_sig, b_sig = [], [], 0, 0, 0
+        for ca, cb in pairs:
+            va, la, ha = metric_value(ca, metric)
+            vb, lb, hb = metric_value(cb, metric)
+            if va is None or vb is None:
+                continue
+            if va == vb:
+                equal += 1
+                continue
+            a_wins = (va < vb) == pm.lower_is_better
+            disjoint = ha < lb or hb < la
+            (a_better if a_wins else b_better).append((ca, cb, va, vb))
+            if disjoint:
+                if a_wins:
+                    a_sig += 1
+                else:
+                    b_sig += 1
+        n = len(a_better) + len(b_better) + equal
+        if n == 0:
+            continue
+        direction = "lower" if pm.lower_is_better else "higher"
+        text = (f"**{pm.label}** ({direction} is better): {a} is better in {len(a_better)} of {n} paired "
+                f"cells ({a_sig} with disjoint 95 % intervals), {b} in {len(b_better)} ({b_sig} disjoint)"
+                + (f", equal in {equal}" if equal else "") + ".")
+        if b_better:
+            ca, cb, va, vb = max(b_better, key=lambda t: abs(t[2] - t[3]))
+            text += (f" {a} is NOT better in {len(b_better)} cells; the widest gap is at "
+                     f"{_others(ca['labels'], compare)}: {_fmt(va)} vs {_fmt(vb)}.")
+        mean_a = np.mean([metric_value(ca, metric)[0] for ca, _ in pairs
+                          if metric_value(ca, metric)[0] is not None] or [np.nan])
+        mean_b = np.mean([metric_value(cb, metric)[0] for _, cb in pairs
+                          if metric_value(cb, metric)[0] is not None] or [np.nan])
+        text += f" Mean over the paired cells: {a} {_fmt(float(mean_a))}, {b} {_fmt(float(mean_b))}."
+        out.append(text)
+    return out
+
+
+def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, computed_cells: int) -> None:
+    """report.md and its PNG files (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dims, summaries = summary["dims"], summary["cells"]
+    compare, heat, line = report_layout(spec, dims)
+    for old in out.glob("*.png"):
+        old.unlink()
+    heat_png = _plot_heatmaps(heat, dims, summaries, out, plt) if heat and summaries else []
+    line_png = _plot_lines(line, dims, summaries, out, plt) if line and summaries else []
+    text = [f"# Sweep `{spec.name}`", ""]
+    if spec.description:
+        text += [spec.description.strip(), ""]
+    text += [(f"Base scenario `{summary['scenario']}`, engine `{summary['engine']}`, "
+              f"{summary['runs']} runs ({len(summaries)} cells x {len(summary['seeds'])} seeds); "
+              f"{computed_cells} cells computed in this invocation, {run_s:.1f} s before the report."),
+             "", "Dimensions: " + "; ".join(f"`{d}` = {', '.join(str(v) for v in vals)}"
+                                           for d, vals in dims.items()) + ".", "",
+             "## Findings", ""]
+    text += [f"- {line_}" for line_ in findings(summaries, dims, compare, summary["skipped"])]
+    if heat_png:
+        text += ["", "## Heatmaps", "", (f"`{heat.y}` (rows) x `{heat.x}` (columns); the colour scale is "
+                                         "shared by the panels of one figure."), ""]
+        text += [f"![{name}]({name})" for name in heat_png]
+    if line_png:
+        text += ["", "## Line plots", "", ("Mean per cell with its 95 % band (Wilson for rates, "
+                                           "mean +- 1.96 s / sqrt(n) otherwise)."), ""]
+        text += [f"![{name}]({name})" for name in line_png]
+    text += ["", "## Cells", "",
+             "| " + " | ".join(dims) + " | collision rate [95 %] | speed error l1 mean (std) "
+             "| min gap p05 / p50 (m) | max jerk (m/s3) | sensor share |",
+             "|" + "---|" * (len(dims) + 5)]
+    for cs in summaries:
+        cr = cs["collision_rate"]
+        se = cs["speed_error_l1"]
+        mg = cs["min_gap_m"]
+        text.append("| " + " | ".join(str(cs["labels"][d]) for d in dims)
+                    + f" | {_fmt(cr['value'])} [{_fmt(cr['ci95'][0])}, {_fmt(cr['ci95'][1])}]"
+                    + f" | {_fmt(se['mean'])} ({_fmt(se['std'])}) | {_fmt(mg['p05'])} / {_fmt(mg['p50'])}"
+                    + f" | {_fmt(cs['max_abs_jerk_mps3']['max'])} | {_fmt(cs['sensor_fallback_share']['mean'])} |")
+    if summary["skipped"]:
+        text += ["", "## Skipped (infeasible) cells", ""]
+        text += [f"- {_label_text(c['labels'])}: {'; '.join(c['problems'])}" for c in summary["skipped"]]
+    text += ["", "Definitions: " + "; ".join(f"`{k}`: {v}" for k, v in DEFINITIONS.items()) + ".", ""]
+    _write_atomic(out / "report.md", "\n".join(text))
+
+
+# ---------------------------------------------------------------- command line
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``testbed sweep`` on an argparse subparsers object."""
+    p = subparsers.add_parser("sweep", help="run a grid of scenarios (overrides x seeds), resumable",
+                              description="Run a sweep: a base scenario x a grid of overrides x seeds "
+                                          "(docs/sweeps.md). A re-run into the same --out skips "
+                                          "finished cells.")
+    p.add_argument("sweep", help="a sweep file or a built-in sweep name (e.g. comm-reliability)")
+    p.add_argument("--out", type=Path, help="output folder (default runs/sweep-<name>)")
+    p.add_argument("--jobs", type=int, help="local worker processes (default: the number of cores)")
+    p.add_argument("--engine", choices=ENGINES, default="batch",
+                   help="batch (default: replicas stepped together as arrays) or inprocess")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--dask", metavar="SCHEDULER_ADDRESS", help="run on this Dask scheduler")
+    where.add_argument("--dask-local", type=int, metavar="N",
+                       help="start a local Dask cluster of N workers on 127.0.0.1 and run on it")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or notes")
+    p.set_defaults(handler=cmd_sweep)
+    return p
+
+
+def cmd_sweep(args) -> int:
+    if args.jobs is not None and args.jobs < 1:
+        print(f"testbed sweep: --jobs must be >= 1, got {args.jobs}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.dask_local is not None and args.dask_local < 1:
+        print(f"testbed sweep: --dask-local must be >= 1, got {args.dask_local}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    executor = None
+    if args.dask is not None or args.dask_local is not None:
+        executor = DaskExecutor(args.dask, args.dask_local)
+    try:
+        outcome = run_sweep(args.sweep, args.out, jobs=args.jobs, engine=args.engine,
+                            executor=executor, quiet=args.quiet)
+    except SweepError as exc:
+        print("sweep error:", file=sys.stderr)
+        for problem in exc.problems:
+            print(f"  {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return outcome.status
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="testbed")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
+    return args.handler(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
