@@ -59,6 +59,39 @@ def procs_with(text: str) -> list[int]:
     return found
 
 
+def listening_addresses(pids: list[int]) -> set[str]:
+    """'ip:port' of every TCP/UDP socket in LISTEN (or unconnected UDP) state owned by ``pids``."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                try:
+                    target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                except OSError:
+                    continue
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+        except OSError:
+            continue
+    found = set()
+    for table, listen_state in (("tcp", "0A"), ("tcp6", "0A"), ("udp", "07"), ("udp6", "07")):
+        try:
+            lines = Path(f"/proc/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            local, state, inode = fields[1], fields[3], fields[9]
+            if inode in inodes and state == listen_state:
+                addr_hex, port_hex = local.split(":")
+                if len(addr_hex) == 8:
+                    addr = ".".join(str(int(addr_hex[i:i + 2], 16)) for i in (6, 4, 2, 0))
+                else:
+                    addr = "::1" if addr_hex == "00000000000000000000000001000000" else addr_hex
+                found.add(f"{addr}:{int(port_hex, 16)}")
+    return found
+
+
 def pid_of(run_id: str, flag: str) -> int:
     pids = [pid for pid in procs_with(run_id)
             if flag in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
@@ -177,6 +210,7 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
     n_tx = sum(1 for kind, _, _ in batch if kind == "tx")
     n_state = len(batch) - n_tx
     sent = {"rounds": 0}
+    listening: dict = {}
     stop = threading.Event()
     threads, sessions = [], []
 
@@ -184,6 +218,8 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
         z = zenoh.open(client_config(endpoint))
         sessions.append(z)
         key = {"tx": keys.tx, "state": keys.state}
+        # every process of the run (and this one, which hosts the router) listens on loopback only
+        listening["addresses"] = listening_addresses([os.getpid(), *procs_with(run_id)])
 
         def inject_round() -> None:
             for kind, who, payload in batch:
@@ -216,6 +252,8 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
     state_dropped = info["dropped"]["coordinator"].get("state_malformed", 0)
     assert n_tx <= tx_dropped <= n_tx * sent["rounds"]
     assert n_state <= state_dropped <= n_state * sent["rounds"]
+    assert listening["addresses"], "the run's router must be listening"
+    assert all(a.startswith("127.0.0.1:") for a in listening["addresses"]), listening["addresses"]
     assert procs_with(info["run_id"]) == []
 
 
