@@ -369,21 +369,36 @@ def decode_event(payload) -> Event | None:
 
 @dataclass(frozen=True, slots=True)
 class Delivery:
-    """One beacon the channel hands ``receiver`` at its due time (real time), with its drawn latency."""
+    """The beacons the channel hands ``receiver`` at one due time (real time), each with its drawn latency.
+
+    One message per receiver per wake-up, not one per beacon: with N vehicles a step has N (N - 1)
+    beacons but only N receivers, which is what keeps the relay on time.
+    """
 
     receiver: str
-    beacon: Beacon
-    drawn_latency_s: float
+    beacons: tuple[Beacon, ...]
+    drawn_latency_s: tuple[float, ...]
 
 
 def encode_delivery(m: Delivery) -> bytes:
-    return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver, "beacon": _beacon_dict(m.beacon),
-                  "drawn_latency_s": float(m.drawn_latency_s)})
+    return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver,
+                  "beacons": [_beacon_dict(b) for b in m.beacons],
+                  "drawn_latency_s": [float(x) for x in m.drawn_latency_s]})
 
 
 def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
-    return _decode(payload, "delivery", lambda obj: Delivery(
-        _str(obj, "receiver"), _beacon_from(obj.get("beacon"), senders), _float(obj, "drawn_latency_s")))
+    def build(obj: dict) -> Delivery:
+        beacons, drawn = obj.get("beacons"), obj.get("drawn_latency_s")
+        if not isinstance(beacons, list) or not isinstance(drawn, list) or len(beacons) != len(drawn):
+            raise _Bad("beacons/drawn_latency_s")
+        lat = []
+        for x in drawn:
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                raise _Bad("drawn_latency_s")
+            lat.append(float(x))
+        return Delivery(_str(obj, "receiver"), tuple(_beacon_from(b, senders) for b in beacons), tuple(lat))
+
+    return _decode(payload, "delivery", build)
 
 
 def _reading_dict(r: SensorReading) -> dict:

@@ -242,7 +242,6 @@ def main(opts: ProcOptions) -> int:
         latest: dict[str, tuple[int, KinState]] = {}
         sensor_k = 0  # the next step whose sensor readings are due
         hop_s = 0.0  # one-hop transport latency, measured on the beacons that come in
-        boxes = {}
 
         def take(kind: str, key_last: str, payload: bytes, arrived: float) -> None:
             nonlocal t0, hop_s
@@ -279,10 +278,9 @@ def main(opts: ProcOptions) -> int:
                     # the receiver's newest truth (none yet at the very start: distance 0)
                     distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
                     box = [b, None]
-                    due = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
-                    if due is not None:
-                        box[1] = due - b.gen_time_s
-                        boxes[id(box)] = box
+                    due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
+                    if due_s is not None:
+                        box[1] = due_s - b.gen_time_s
             elif kind == "state":
                 pass  # recorded by the coordinator
             else:
@@ -307,12 +305,14 @@ def main(opts: ProcOptions) -> int:
             else:
                 sleep_until(min(next_due, wake))
             now_sim = time.time() - t0 + hop_s
+            due: dict[str, list] = {}
             for (a, b), link in links.items():
                 if link.pending and link.next_due_s() <= now_sim:
-                    for box in link.pop_due(now_sim):
-                        boxes.pop(id(box), None)
-                        if b not in lost:
-                            pubs[b].put(encode_delivery(Delivery(b, box[0], box[1])))
+                    due.setdefault(b, []).extend(link.pop_due(now_sim))
+            for b, got in due.items():  # one message per receiver
+                if b not in lost:
+                    pubs[b].put(encode_delivery(Delivery(b, tuple(box[0] for box in got),
+                                                         tuple(box[1] for box in got))))
             all_in = all(latest.get(vid, (-1,))[0] >= sensor_k for vid in ids if vid not in lost)
             if sensor_k <= n and (all_in or time.time() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
                 states = {vid: st for vid, (_, st) in latest.items()}

@@ -142,10 +142,11 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 if m is None or m.receiver != vehicle_id:
                     dropped += 1
                     return
-                store.update(newest_beacons(store, (m.beacon,)))
+                store.update(newest_beacons(store, m.beacons))
                 if t0 is not None:
-                    applied = arrived - (t0 + m.beacon.gen_time_s)
-                    errors.setdefault(m.beacon.sender, []).append(applied - m.drawn_latency_s)
+                    for beacon, drawn in zip(m.beacons, m.drawn_latency_s):
+                        applied = arrived - (t0 + beacon.gen_time_s)
+                        errors.setdefault(beacon.sender, []).append(applied - drawn)
             elif kind == "sensor":
                 m = decode_sensor(payload)
                 if m is None or m[0] != vehicle_id:
