@@ -165,7 +165,7 @@ def run_main(name: str, body) -> int:
     return code
 
 
-def sleep_until(wall_unix_s: float, spin_s: float = 0.0008) -> None:
+def sleep_until(wall_unix_s: float, spin_s: float = 0.0002) -> None:
     """Sleep until the wall clock reads ``wall_unix_s``: ``time.sleep`` then a short spin (sub-ms).
 
     The spin yields the GIL at every turn (``sleep(0)``): a bare busy loop would hold it for the

@@ -10,8 +10,10 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
   scenario order, receivers in link order, ``pop_due(t_k)`` per receiver, ``sense`` per vehicle) and
   publishes one ``rx/<id>`` message per vehicle: bit-identical to ``inprocess``.
 * realtime: beacons are fed to their links as they come (generation time = the beacon's t_k) and
-  each is published on ``rx/<receiver>`` at wall time ``t0 + delivery time``, early by the measured
-  one-hop transport latency so the applied latency matches the drawn one; the sensor readings of
+  the beacons due are published on ``rx/<receiver>`` (one message per receiver) at wall time
+  ``t0 + delivery time`` (a heap of due times across links), early by the one-hop
+  transport latency (the smallest inbound hop of the last beacons) so the applied latency matches
+  the drawn one; the sensor readings of
   step k are published on ``sensor/<id>`` once every vehicle's truth of k is in (or a quarter step
   after the slot, with the newest truths it has).
 
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import heapq
 from collections import Counter, deque
 
 import zenoh
@@ -42,6 +45,7 @@ from testbed.messages import (Delivery, Rx, State, decode_beacon, decode_ctl, de
                               encode_stats)
 from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
 from testbed.scenario import time_at, vehicle_specs
+from channel.link import DUE_EPS_S
 from channel.seeding import rng_for
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING
@@ -50,7 +54,7 @@ from vehicles.vehicle import decide
 NAME = "channel"
 STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
-HOP_EWMA = 0.05
+HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
 # A token can be reported gone before the last messages its process sent are taken from the inbox
 # (different callback threads): wait this long before the vehicle is stepped as a ghost.
 GONE_GRACE_S = 0.05
@@ -89,6 +93,7 @@ def main(opts: ProcOptions) -> int:
     state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
     readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
     stats_every = max(1, round(STATS_EVERY_S / dt))
+    link_order = {key: i for i, key in enumerate(links)}
 
     def stats_payload(k: int, final: bool) -> bytes:
         return encode_stats([{"sender": a, "receiver": b, "stats": stats_dict(link)} for (a, b), link in links.items()],
@@ -241,7 +246,9 @@ def main(opts: ProcOptions) -> int:
         t0 = None
         latest: dict[str, tuple[int, KinState]] = {}
         sensor_k = 0  # the next step whose sensor readings are due
-        hop_s = 0.0  # one-hop transport latency, measured on the beacons that come in
+        hop_s = 0.0  # one-hop transport latency: the lower envelope of the beacons' inbound hops
+        hops: deque = deque(maxlen=HOP_WINDOW)
+        due_heap: list[tuple[float, tuple[str, str]]] = []  # (delivery time, link) of every pending packet
 
         def take(kind: str, key_last: str, payload: bytes, arrived: float) -> None:
             nonlocal t0, hop_s
@@ -271,7 +278,10 @@ def main(opts: ProcOptions) -> int:
                 if b is None or b.sender != key_last or b.sender not in connected or t0 is None:
                     dropped["tx_malformed"] += 1
                     return
-                hop_s += HOP_EWMA * ((arrived - (t0 + b.gen_time_s)) - hop_s)
+                # the smallest recent inbound hop is the transport alone (no sender lateness, no
+                # queueing here): the outbound hop to the receiver costs about as much
+                hops.append(max(0.0, arrived - (t0 + b.gen_time_s)))
+                hop_s = min(hops)
                 for (_, rxid), link in outbound[b.sender]:
                     if rxid in lost:
                         continue
@@ -281,6 +291,7 @@ def main(opts: ProcOptions) -> int:
                     due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
                     if due_s is not None:
                         box[1] = due_s - b.gen_time_s
+                        heapq.heappush(due_heap, (due_s, (b.sender, rxid)))
             elif kind == "state":
                 pass  # recorded by the coordinator
             else:
@@ -295,8 +306,7 @@ def main(opts: ProcOptions) -> int:
             now = time.time()
             if now >= end:
                 break
-            dues = [link.next_due_s() for link in links.values() if link.pending]
-            next_due = t0 + min(dues) - hop_s if dues else end
+            next_due = t0 + due_heap[0][0] - hop_s if due_heap else end
             sensor_deadline = t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
             wake = min(next_due, sensor_deadline, end)
             item = inbox.get_until(wake - 0.001, "channel input")
@@ -306,9 +316,11 @@ def main(opts: ProcOptions) -> int:
                 sleep_until(min(next_due, wake))
             now_sim = time.time() - t0 + hop_s
             due: dict[str, list] = {}
-            for (a, b), link in links.items():
-                if link.pending and link.next_due_s() <= now_sim:
-                    due.setdefault(b, []).extend(link.pop_due(now_sim))
+            ready = set()
+            while due_heap and due_heap[0][0] <= now_sim + DUE_EPS_S:
+                ready.add(heapq.heappop(due_heap)[1])
+            for key in sorted(ready, key=link_order.__getitem__):  # the links' own order
+                due.setdefault(key[1], []).extend(links[key].pop_due(now_sim))
             for b, got in due.items():  # one message per receiver
                 if b not in lost:
                     pubs[b].put(encode_delivery(Delivery(b, tuple(box[0] for box in got),

@@ -130,6 +130,7 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
         readings: dict[int, object] = {}
         t0 = None
         missed_sensor = 0
+        lates: list[float] = []
 
         def take(item) -> None:
             """Sort one inbox item (real time)."""
@@ -173,6 +174,7 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 take(item)
             sleep_until(slot)
             began = time.time()
+            lates.append(began - slot)
             t = time_at(k, dt)
             pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
             if spec.connected:
@@ -197,7 +199,8 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
             if k < n:
                 state = integrate(state, decision.speed_next_mps, dt, s.integration)
         log(name, f"done: {n + 1} real-time steps, {dropped} messages dropped, "
-                  f"{missed_sensor} sensor readings late or missing")
+                  f"{missed_sensor} sensor readings late or missing; step lateness p50 "
+                  f"{sorted(lates)[len(lates) // 2] * 1e3:.3f} ms, max {max(lates) * 1e3:.3f} ms")
         inbox.wait_stop(decode_ctl)
         return 0
 
