@@ -1,0 +1,72 @@
+"""Benchmark 4, scale: the largest N that runs in real time at 10 Hz, and RSS per vehicle process.
+
+The real-time single lane of ``bench.realtime`` (scripted lead + N - 1 IADM CAVs, ideal V2X) is run
+for N up a ladder; a run passes when it completes with step overruns (a step that ends more than
+one step after its slot: ``timing.step_overrun_count``) under 0.1 % of all vehicle-steps. The
+ladder stops at the first N that fails; the figure is the largest N that passed. Peak VmRSS of every
+process of each run is sampled from /proc while it runs.
+
+Jitter and latency error are reported per N for context; they are not the pass criterion here
+(``bench.realtime`` judges them).
+"""
+
+from __future__ import annotations
+
+from bench.common import goal
+from bench.realtime import run_realtime
+
+NAME = "scale"
+FULL = {"ns": (10, 25, 50, 75, 100, 150), "duration_s": 20.0}
+QUICK = {"ns": (10, 25), "duration_s": 5.0}
+MAX_OVERRUN_FRACTION = 1e-3
+CHANNEL_ON_TIME_S = 1e-3  # a second figure: the largest N whose channel also kept its latency within 1 ms
+
+
+def run(*, quick: bool, log=print) -> dict:
+    cfg = QUICK if quick else FULL
+    rows, largest, largest_on_time = [], None, None
+    for n in cfg["ns"]:
+        r = run_realtime(n, cfg["duration_s"])
+        r["passed"] = bool(r["ok"] and r["step_overrun_fraction"] is not None
+                           and r["step_overrun_fraction"] < MAX_OVERRUN_FRACTION)
+        err = r.get("latency_error_p99_s_worst_link")
+        r["channel_on_time"] = bool(r["passed"] and err is not None and err < CHANNEL_ON_TIME_S)
+        if r["channel_on_time"] and largest_on_time == (rows[-1]["n"] if rows else None):
+            largest_on_time = n
+        rss = r["rss"]["vehicle_rss_mib_median"]
+        log(f"  scale N={n}: {'pass' if r['passed'] else 'FAIL'}"
+            + (f", overruns {r['step_overrun_count']} of {r['steps']}" if r["ok"] else f" ({r['error'][:120]})")
+            + f", vehicle RSS {rss} MiB")
+        rows.append(r)
+        if not r["passed"]:
+            break
+        largest = n
+    rss_values = [r["rss"]["vehicle_rss_mib_median"] for r in rows if r["rss"]["vehicle_rss_mib_median"]]
+    goals = {"scale_n": goal("100 vehicles in real time at 10 Hz with < 0.1 % step overruns",
+                             "largest N passed", 100, higher_is_better=True, value=largest)}
+    return {"figures": {"config": cfg, "runs": rows, "largest_n": largest,
+                        "largest_n_channel_on_time": largest_on_time,
+                        "ladder_top_passed": largest == cfg["ns"][-1],
+                        "vehicle_rss_mib": max(rss_values) if rss_values else None},
+            "goals": goals, "notes": [] if largest != cfg["ns"][-1] else
+            [f"every N of the ladder passed: the limit is above {largest}"]}
+
+
+def table(result: dict) -> list[tuple[str, str]]:
+    f = result["figures"]
+    top = f["largest_n"]
+    out = [("largest N in real time (< 0.1 % overruns)",
+            "none" if top is None else (f">= {top}" if f["ladder_top_passed"] else str(top))),
+           ("largest N also with the channel's latency error p99 < 1 ms",
+            "none" if f.get("largest_n_channel_on_time") is None else str(f["largest_n_channel_on_time"])),
+           ("RSS per vehicle process (median of peaks)",
+            "n/a" if f["vehicle_rss_mib"] is None else f"{f['vehicle_rss_mib']:.0f} MiB")]
+    for r in f["runs"]:
+        if r["ok"]:
+            out.append((f"scale N={r['n']}: overruns / jitter p99 / latency error p99 (worst link)",
+                        f"{r['step_overrun_count']} of {r['steps']} / {1e3 * r['step_jitter_p99_s']:.2f} ms / "
+                        + ("n/a" if r["latency_error_p99_s_worst_link"] is None
+                           else f"{1e3 * r['latency_error_p99_s_worst_link']:.1f} ms")))
+        else:
+            out.append((f"scale N={r['n']}", "failed: " + r["error"][:80]))
+    return out
