@@ -1,7 +1,7 @@
 """The payloads of the multi-process runners: versioned JSON, floats lossless, strict decoding.
 
 Every payload is a JSON object ``{"v": 1, "type": ..., ...}``. Floats are written with
-``json.dumps`` (Python's shortest round-trip repr), so a float decodes to the very same double;
+orjson (the shortest round-trip repr, as ``json.dumps``), so a float decodes to the very same double;
 a decoded float must be finite (NaN, inf and the JSON extensions ``NaN``/``Infinity`` are refused).
 
 ``decode_*`` never raises: anything malformed (bad bytes or JSON, wrong version or type, missing or
@@ -11,10 +11,11 @@ the message as dropped.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Container
 from dataclasses import dataclass
+
+import orjson
 
 from vehicles.perception import NO_READING, Beacon, SensorReading
 
@@ -22,16 +23,22 @@ VERSION = 1
 
 
 def _dump(obj: dict) -> bytes:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode("utf-8")
+    """Compact JSON. orjson writes the shortest round-trip repr of a float, like ``json.dumps``,
+    ten times faster; it would write NaN/inf as null, so every float an encoder writes goes
+    through ``_f``, which refuses them."""
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
-def _refuse_constant(name: str):
-    raise ValueError(name)
+def _f(x) -> float:
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"refusing to encode a non-finite float ({x})")
+    return x
 
 
 def _load(payload, type_: str) -> dict | None:
-    try:
-        obj = json.loads(bytes(payload).decode("utf-8"), parse_constant=_refuse_constant)
+    try:  # orjson refuses NaN, Infinity and invalid UTF-8, as the decoders must
+        obj = orjson.loads(bytes(payload))
     except Exception:
         return None
     if not isinstance(obj, dict) or obj.get("v") != VERSION or obj.get("type") != type_:
@@ -84,9 +91,9 @@ def _str(obj: dict, key: str) -> str:
 
 def _beacon_dict(b: Beacon) -> dict:
     return {
-        "sender": b.sender, "seq": int(b.seq), "gen_time_s": float(b.gen_time_s),
-        "position_m": float(b.position_m), "speed_mps": float(b.speed_mps),
-        "accel_mps2": float(b.accel_mps2), "length_m": float(b.length_m),
+        "sender": b.sender, "seq": int(b.seq), "gen_time_s": _f(b.gen_time_s),
+        "position_m": _f(b.position_m), "speed_mps": _f(b.speed_mps),
+        "accel_mps2": _f(b.accel_mps2), "length_m": _f(b.length_m),
     }
 
 
@@ -125,8 +132,8 @@ class Truth:
 
 def encode_truth(m: Truth) -> bytes:
     return _dump({"v": VERSION, "type": "truth", "vehicle": m.vehicle, "k": int(m.k),
-                  "position_m": float(m.position_m), "speed_mps": float(m.speed_mps),
-                  "accel_mps2": float(m.accel_mps2)})
+                  "position_m": _f(m.position_m), "speed_mps": _f(m.speed_mps),
+                  "accel_mps2": _f(m.accel_mps2)})
 
 
 def decode_truth(payload, vehicles: Container[str]) -> Truth | None:
@@ -262,19 +269,19 @@ STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
 
 
 def encode_state(m: State) -> bytes:
-    obj = {"v": VERSION, "type": "state", "vehicle": m.vehicle, "k": int(m.k), "t_s": float(m.t_s),
-           "position_m": float(m.position_m), "speed_mps": float(m.speed_mps),
-           "accel_mps2": float(m.accel_mps2), "source": m.source, "bound": m.bound,
+    obj = {"v": VERSION, "type": "state", "vehicle": m.vehicle, "k": int(m.k), "t_s": _f(m.t_s),
+           "position_m": _f(m.position_m), "speed_mps": _f(m.speed_mps),
+           "accel_mps2": _f(m.accel_mps2), "source": m.source, "bound": m.bound,
            "internals": {key: _nan_to_none(x) for key, x in m.internals.items()}, "by": m.by,
            "final": bool(m.final)}
     if m.lateness_s is not None:
-        obj["lateness_s"] = float(m.lateness_s)
+        obj["lateness_s"] = _f(m.lateness_s)
     if m.busy_s is not None:
-        obj["busy_s"] = float(m.busy_s)
+        obj["busy_s"] = _f(m.busy_s)
     if m.speed_next_mps is not None:
-        obj["speed_next_mps"] = float(m.speed_next_mps)
+        obj["speed_next_mps"] = _f(m.speed_next_mps)
     if m.latency_errors is not None:
-        obj["latency_errors"] = {s: [float(x) for x in xs] for s, xs in m.latency_errors.items()}
+        obj["latency_errors"] = {s: [_f(x) for x in xs] for s, xs in m.latency_errors.items()}
     return _dump(obj)
 
 
@@ -350,8 +357,8 @@ class Event:
 
 
 def encode_event(e: Event) -> bytes:
-    return _dump({"v": VERSION, "type": "event", "kind": e.kind, "t_s": float(e.t_s),
-                  "wall_unix_s": float(e.wall_unix_s), "subject": e.subject, "detail": e.detail})
+    return _dump({"v": VERSION, "type": "event", "kind": e.kind, "t_s": _f(e.t_s),
+                  "wall_unix_s": _f(e.wall_unix_s), "subject": e.subject, "detail": e.detail})
 
 
 def decode_event(payload) -> Event | None:
@@ -383,7 +390,7 @@ class Delivery:
 def encode_delivery(m: Delivery) -> bytes:
     return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver,
                   "beacons": [_beacon_dict(b) for b in m.beacons],
-                  "drawn_latency_s": [float(x) for x in m.drawn_latency_s]})
+                  "drawn_latency_s": [_f(x) for x in m.drawn_latency_s]})
 
 
 def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
@@ -402,7 +409,7 @@ def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
 
 
 def _reading_dict(r: SensorReading) -> dict:
-    return ({"detected": True, "gap_m": float(r.gap_m), "speed_mps": float(r.speed_mps)}
+    return ({"detected": True, "gap_m": _f(r.gap_m), "speed_mps": _f(r.speed_mps)}
             if r.detected else {"detected": False})
 
 
