@@ -11,12 +11,8 @@ from testbed.scenario import ScenarioError, load_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 MODES = ("inprocess", "lockstep", "realtime")
-NOT_BUILT = {
-    "sweep": "issue #7 (sweeps)",
-    "report": "issue #5 (recording)",
-    "replay": "issue #5 (recording)",
-    "recorder": "issue #5 (recording)",
-}
+NOT_BUILT: dict[str, str] = {}  # commands announced but not built yet (none at present)
+RERUN_HELP = "none|save|spawn|connect URL|serve"
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -39,15 +35,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external", action="append", default=[], metavar="VEHICLE_ID",
                      help="lockstep/realtime: do not start this vehicle's process; another program or "
                           "host plays it (repeatable)")
-    run.add_argument("--rerun", nargs="+", default=["save"], metavar="none|save|spawn|connect URL|serve")
+    run.add_argument("--rerun", nargs="+", default=["save"], metavar=RERUN_HELP,
+                     help="Rerun: save run.rrd (default), spawn a viewer, connect URL, serve the web viewer "
+                          "on 127.0.0.1, or none (run.mcap is written in every case; docs/recording.md)")
     val = sub.add_parser("validate", help="check a scenario without running it")
     _scenario_args(val)
     paper = sub.add_parser("paper", help="reproduce the paper's case study and check its claims")
     paper.add_argument("--out", type=Path, default=Path("runs/paper"))
     _process_parsers(sub)
+    rep = sub.add_parser("report", help="metrics of a finished run (a run directory or an .mcap)")
+    rep.add_argument("run", type=Path, help="a run directory or a run.mcap")
+    rep.add_argument("--json", action="store_true", help="print the metrics.json")
+    rpl = sub.add_parser("replay", help="replay a recording (.mcap) into the Rerun viewer")
+    rpl.add_argument("mcap", type=Path, help="a run.mcap")
+    how = rpl.add_mutually_exclusive_group()
+    how.add_argument("--save", type=Path, metavar="OUT.rrd", help="write a Rerun recording (default: RUN-replay.rrd)")
+    how.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
+    how.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     from testbed.compose import add_parser as add_compose_parser
+    from testbed.sweep import add_parser as add_sweep_parser
 
     add_compose_parser(sub)
+    add_sweep_parser(sub)
     for name, where in NOT_BUILT.items():
         sp = sub.add_parser(name, help=f"not built yet: {where}")
         sp.add_argument("rest", nargs=argparse.REMAINDER)
@@ -60,6 +69,7 @@ def _process_parsers(sub) -> None:
         "vehicle": "one vehicle process of a multi-process run",
         "channel": "the channel (radio + sensor emulation) process of a multi-process run",
         "coordinator": "start/stop, lockstep ticks, liveliness watch and the run directory of a multi-process run",
+        "recorder": "records a multi-process run into run.mcap and Rerun (docs/recording.md)",
     }
     for name, help_ in helps.items():
         sp = sub.add_parser(name, help=help_)
@@ -69,6 +79,9 @@ def _process_parsers(sub) -> None:
         if name == "coordinator":
             sp.add_argument("--expect", action="append", default=[], metavar="NAME",
                             help="also wait for this process's liveliness token before starting (repeatable)")
+        if name == "recorder":
+            sp.add_argument("--rerun", nargs="+", default=["save"], metavar=RERUN_HELP,
+                            help="Rerun target besides run.mcap (default save: RUN_DIR/run.rrd)")
     rt = sub.add_parser("router", help="a standalone Zenoh router (for compose and multi-host runs)")
     rt.add_argument("--listen", action="append", default=[], metavar="EP",
                     help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
@@ -128,9 +141,19 @@ def cmd_process(args) -> int:
         from testbed.procs.channel import main as channel_main
 
         return channel_main(opts)
+    if args.command == "recorder":
+        from testbed.procs.recorder import main as recorder_main
+
+        return recorder_main(opts, args.rerun)
     from testbed.procs.coordinator import main as coordinator_main
 
     return coordinator_main(opts, tuple(args.expect))
+
+
+def _cmd_sweep(args) -> int:
+    from testbed.sweep import cmd_sweep
+
+    return cmd_sweep(args)
 
 
 def _cmd_compose(args) -> int:
@@ -167,43 +190,120 @@ def cmd_validate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from testbed.engine import run_inprocess
-    from testbed.metrics import compute_metrics
-    from testbed.rundir import default_out, write_run
+    from testbed.record.viewer import RerunTarget, WebViewer, parse_rerun, resolve, wait_for_interrupt
 
-    if args.rerun[0] not in ("none", "save", "spawn", "connect", "serve"):
-        print(f"testbed run: --rerun {args.rerun[0]!r}: allowed none, save, spawn, connect URL, serve",
-              file=sys.stderr)
+    try:
+        target = parse_rerun(args.rerun)
+    except ValueError as exc:
+        print(f"testbed run: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if args.rerun[0] != "none":
-        print(f"note: --rerun {args.rerun[0]} is not built yet (issue #5); running without Rerun",
-              file=sys.stderr)
     s = _load(args)
+    notes: list[str] = []
+    target = resolve(target, notes)
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    from testbed.rundir import default_out
+
     out = args.out or default_out(s.name)
+    viewer = None
+    if target.mode == "serve":
+        viewer = WebViewer()
+        print(f"Rerun web viewer (127.0.0.1 only): {viewer.url}", flush=True)
+        target = RerunTarget("connect", viewer.grpc_url)
+    try:
+        code = _run(args, s, out, target)
+        if viewer is not None and code == EXIT_OK:
+            wait_for_interrupt(f"the run is over; the web viewer stays at {viewer.url}")
+        return code
+    finally:
+        if viewer is not None:
+            viewer.close()
+
+
+def _run(args, s, out: Path, target) -> int:
     if args.mode in ("lockstep", "realtime"):
         from testbed.lockstep import LockstepError, run_multiprocess
 
         try:
             metrics = run_multiprocess(s, out, mode=args.mode, connect=args.connect,
-                                       external=tuple(args.external))
+                                       external=tuple(args.external), rerun=target.argv())
         except LockstepError as exc:
             print(f"testbed run: {args.mode} run failed: {exc}", file=sys.stderr)
             return EXIT_FAILED
-        except KeyboardInterrupt:
-            print(f"testbed run: {args.mode} run interrupted; every process was stopped", file=sys.stderr)
-            return EXIT_FAILED
+        except KeyboardInterrupt:  # SIGINT / SIGTERM: a clean stop (every child stopped and reaped)
+            print(f"testbed run: {args.mode} run stopped by a signal; every process was stopped "
+                  f"(exit codes in {out / 'procs' / 'launcher.json'})", file=sys.stderr)
+            return EXIT_OK
         wall_s = metrics["timing"]["wall_s"]
     else:
-        result = run_inprocess(s)
-        metrics = compute_metrics(result)
-        out = write_run(result, metrics, out)
-        wall_s = result.wall_s
+        metrics, wall_s = run_recorded_inprocess(s, Path(out), target)
     p = metrics["platoon"]
     print(f"{s.name} ({args.mode}): {s.n_steps} steps in {wall_s:.2f} s; "
           f"speed error l1 {p['speed_error_l1']:.1f} l2 {p['speed_error_l2']:.2f}; "
           f"min gap {p['min_gap_m'] if p['min_gap_m'] is None else round(p['min_gap_m'], 3)} m; "
           f"collisions {p['collisions']}")
     print(f"run directory: {out}")
+    return EXIT_OK
+
+
+def run_recorded_inprocess(s, out: Path, target) -> tuple[dict, float]:
+    """``inprocess`` with its recording: run.mcap always, Rerun per ``target``; the run directory."""
+    from testbed.engine import run_inprocess
+    from testbed.metrics import compute_metrics
+    from testbed.record.recording import InprocessObserver, Recording
+    from testbed.rundir import write_run
+
+    run_id = "".join(c if c.isalnum() or c in "-_." else "-" for c in out.name) or "run"
+    rec = Recording(s, out, run_id, "inprocess", target)
+    try:
+        observer = InprocessObserver(rec, s, run_id)
+        result = run_inprocess(s, observer=observer)
+        metrics = compute_metrics(result)
+        observer.finish(metrics)
+    finally:
+        rec.close()
+    write_run(result, metrics, out)
+    return metrics, result.wall_s
+
+
+def cmd_report(args) -> int:
+    import json
+
+    from testbed.record.report import ReportError, report, summary_lines
+
+    try:
+        rep = report(args.run)
+    except ReportError as exc:
+        print(f"testbed report: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for note in rep.notes:
+        print(f"note: {note}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(rep.metrics, indent=2, allow_nan=False))
+    else:
+        print("\n".join(summary_lines(rep.metrics)))
+    return EXIT_FAILED if rep.equal_to_summary is False else EXIT_OK
+
+
+def cmd_replay(args) -> int:
+    from testbed.record.replay import replay
+    from testbed.record.report import ReportError
+
+    if not args.mcap.is_file():
+        print(f"testbed replay: {args.mcap}: no such file", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    notes: list[str] = []
+    try:
+        out = replay(args.mcap, save=args.save, spawn=args.spawn, serve=args.serve, notes=notes)
+    except (ReportError, RuntimeError) as exc:
+        for note in notes:
+            print(f"note: {note}", file=sys.stderr)
+        print(f"testbed replay: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT if isinstance(exc, ReportError) else EXIT_FAILED
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    if not args.serve:
+        print(f"replayed {args.mcap} -> {out}")
     return EXIT_OK
 
 
@@ -220,8 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"testbed {args.command}: not built yet ({NOT_BUILT[args.command]})", file=sys.stderr)
         return EXIT_BAD_INPUT
     handler = {"run": cmd_run, "validate": cmd_validate, "paper": cmd_paper, "vehicle": cmd_process,
-               "channel": cmd_process, "coordinator": cmd_process, "router": cmd_router,
-               "compose": _cmd_compose}[args.command]
+               "channel": cmd_process, "coordinator": cmd_process, "recorder": cmd_process, "router": cmd_router,
+               "compose": _cmd_compose, "sweep": _cmd_sweep, "report": cmd_report, "replay": cmd_replay}[args.command]
     try:
         return handler(args)
     except ScenarioError as exc:

@@ -81,7 +81,30 @@ def make_links(s: Scenario, specs: list[VehicleSpec]) -> dict[tuple[str, str], L
     }
 
 
-def run_inprocess(s: Scenario) -> RunResult:
+@dataclass(frozen=True)
+class StepView:
+    """What step k did, for an observer (the recorder): read only, after the decisions are recorded.
+
+    ``states``: the true states at t_k; ``sent``: the beacons broadcast at t_k in sending order;
+    ``delivered``: per receiver, the beacons its links handed over at t_k; ``readings``: each
+    vehicle's sensor reading; ``decisions`` each vehicle's ``Decision``; ``traces`` (last entry =
+    step k) and ``links`` as the engine holds them.
+    """
+
+    k: int
+    t_s: float
+    states: dict[str, KinState]
+    sent: list[Beacon]
+    delivered: dict[str, list[Beacon]]
+    readings: dict
+    decisions: dict
+    traces: dict[str, VehicleTrace]
+    links: dict[tuple[str, str], Link]
+
+
+def run_inprocess(s: Scenario, observer=None) -> RunResult:
+    """Run ``s`` in this process. ``observer(StepView)``, if given, is called once per step after
+    the decisions are recorded (it only reads: the numbers are the same with or without it)."""
     started = time.perf_counter()
     specs = vehicle_specs(s)
     dt = s.step_s
@@ -97,25 +120,30 @@ def run_inprocess(s: Scenario) -> RunResult:
     for k in range(n + 1):
         t = time_at(k, dt)
         times.append(t)
+        sent: list[Beacon] = []
         for spec in specs:  # 1. tx
             if spec.connected:
                 beacon = beacon_of(spec, states[spec.id], k, t)
+                sent.append(beacon)
                 for (_, rx), link in outbound[spec.id]:
                     distance = abs(states[rx].position_m - beacon.position_m)
                     link.send(beacon, gen_time_s=t, distance_m=distance)
+        delivered: dict[str, list[Beacon]] = {}
         for spec in specs:  # 2. deliver
             got = [b for _, link in inbound[spec.id] for b in link.pop_due(t)]
+            delivered[spec.id] = got
             if got:
                 stores[spec.id] = newest_beacons(stores[spec.id], got)
         leaders = true_leaders(specs, states)
         decisions = {}
+        readings = {}
         for spec in specs:  # 3. sense, 4. decide on the same snapshot
-            decisions[spec.id] = decide(
-                spec, states[spec.id], t, dt, sense(spec, specs, states, rngs.get(spec.id)),
-                stores[spec.id],
-            )
+            readings[spec.id] = sense(spec, specs, states, rngs.get(spec.id))
+            decisions[spec.id] = decide(spec, states[spec.id], t, dt, readings[spec.id], stores[spec.id])
         for spec in specs:
             record(traces[spec.id], states[spec.id], decisions[spec.id], leaders[spec.id], dt)
+        if observer is not None:
+            observer(StepView(k, t, states, sent, delivered, readings, decisions, traces, links))
         if k < n:  # 5. integrate
             states = {
                 spec.id: integrate(states[spec.id], decisions[spec.id].speed_next_mps, dt, s.integration)

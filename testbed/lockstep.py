@@ -5,17 +5,21 @@
 1. writes the resolved ``scenario.yaml`` into ``out`` (every process rebuilds the run from it);
 2. hosts the run's Zenoh router in this process on ``tcp/127.0.0.1:<free port>`` (multicast and
    gossip scouting off), or, with ``connect=EP``, joins an existing router as a client instead;
-3. starts ``testbed coordinator``, ``testbed channel`` and one ``testbed vehicle --id <id>`` per
-   vehicle with ``subprocess.Popen`` (never ``fork`` after ``zenoh.open``), logs in
+3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
+   MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>``
+   per vehicle with ``subprocess.Popen`` (never ``fork`` after ``zenoh.open``), logs in
    ``out/procs/<name>.log``;
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
-5. waits for every other child to exit, writes ``procs/launcher.json`` (run id, exit codes) and, on
+5. waits for every other child to exit (the recorder, which may still be draining its backlog, up
+   to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started.
 
 The run's outcome is the coordinator's: a vehicle that was killed and went on as a ghost does not
-fail the run (its exit status is in ``launcher.json``); a coordinator that fails fails the run.
+fail the run (its exit status is in ``launcher.json``), nor does a killed recorder (its truncated
+run.mcap is read through the recovery path); a coordinator that fails fails the run, and so does a
+recorder that refuses its arguments (exit 2).
 """
 
 from __future__ import annotations
@@ -37,12 +41,14 @@ from testbed import keys
 from testbed.procs import write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.procs.coordinator import NAME as COORDINATOR
+from testbed.procs.recorder import NAME as RECORDER
 from testbed.scenario import Scenario, dump_yaml, vehicle_specs
 from testbed.zenoh_conf import client_config, endpoint, free_port, router_config
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 20.0
 EXIT_TIMEOUT_S = 10.0
+RECORDER_EXIT_TIMEOUT_S = 60.0
 POLL_S = 0.1
 LAUNCHER = "launcher"
 
@@ -74,8 +80,12 @@ def run_lockstep(s: Scenario, out: Path, **kw) -> dict:
 
 def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: str | None = None,
                      connect: str | None = None, max_wall_s: float | None = None,
-                     step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = ()) -> dict:
+                     step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = (),
+                     rerun: list[str] | tuple[str, ...] = ("none",)) -> dict:
     """Run ``s`` across processes; returns the run's ``metrics.json`` (the coordinator wrote it).
+
+    ``rerun``: the recorder's ``--rerun`` words (``none``: run.mcap only; ``save``: also run.rrd;
+    ``connect URL``: also stream to that viewer).
 
     ``external``: vehicles of the scenario not to start here (another program, a real vehicle or a
     ``testbed vehicle`` on another host plays them); the coordinator waits for them like any other.
@@ -93,7 +103,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     unknown = sorted(set(external) - set(vids))
     if unknown:
         raise LockstepError(f"--external {', '.join(unknown)}: not a vehicle of {s.name} (have: {', '.join(vids)})")
-    names = [COORDINATOR, CHANNEL, *vids]
+    names = [COORDINATOR, CHANNEL, RECORDER, *vids]
     events: queue.Queue = queue.Queue()
 
     def on_alive(sample: zenoh.Sample) -> None:
@@ -117,9 +127,10 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             child_wall = f"{max_wall_s + 30.0:.1f}"
             common = ["--run-dir", str(out), "--run-id", run_id, "--connect", ep, "--mode", mode,
                       "--max-wall-s", child_wall, "--step-timeout-s", f"{step_timeout_s:g}"]
-            argvs = {COORDINATOR: [sys.executable, "-m", "testbed", "coordinator", *common,
+            argvs = {COORDINATOR: [sys.executable, "-m", "testbed", "coordinator", *common, "--expect", RECORDER,
                                    *(["--expect", LAUNCHER] if on_ready is not None else [])],
-                     CHANNEL: [sys.executable, "-m", "testbed", "channel", *common]}
+                     CHANNEL: [sys.executable, "-m", "testbed", "channel", *common],
+                     RECORDER: [sys.executable, "-m", "testbed", "recorder", *common, "--rerun", *rerun]}
             for vid in (v for v in vids if v not in external):
                 argvs[vid] = [sys.executable, "-m", "testbed", "vehicle", *common, "--id", vid]
             env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -164,8 +175,9 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             exit_deadline = time.monotonic() + EXIT_TIMEOUT_S
             codes = {}
             for name, p in children.items():
+                extra = RECORDER_EXIT_TIMEOUT_S - EXIT_TIMEOUT_S if name == RECORDER else 0.0
                 try:
-                    codes[name] = p.wait(timeout=max(0.1, exit_deadline - time.monotonic()))
+                    codes[name] = p.wait(timeout=max(0.1, exit_deadline + extra - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     codes[name] = None
             info["exit_codes"] = codes
@@ -176,7 +188,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             if stuck:
                 raise LockstepError(f"processes did not exit after the run: {stuck}")
     finally:
-        _reap(children)
+        reaped = _reap(children)
+        info.setdefault("exit_codes", reaped)
         for fh in logs:
             fh.close()
         if old_term is not None:
@@ -186,14 +199,17 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
 
 def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fatal_only: bool = False) -> bool:
-    """Raise if the coordinator or the channel failed; True once the coordinator exited."""
-    for name in (COORDINATOR, CHANNEL):
+    """Raise if the coordinator or the channel failed, or the recorder refused its arguments;
+    True once the coordinator exited."""
+    for name in (COORDINATOR, CHANNEL, RECORDER):
         p = children.get(name)
         rc = None if p is None else p.poll()
         if rc is None or (rc == 0):
             continue
         if name == CHANNEL and fatal_only:
             continue  # a lost channel is the coordinator's to handle
+        if name == RECORDER and rc != 2:
+            continue  # a killed recorder leaves a truncated run.mcap; the run goes on
         raise LockstepError(f"process {name} exited with status {rc}; its log "
                             f"({procs_dir / (name + '.log')}):\n{_tail(procs_dir / (name + '.log'))}")
     return children[COORDINATOR].poll() is not None
@@ -210,7 +226,8 @@ def _open_router() -> tuple[zenoh.Session, str]:
     raise LockstepError(f"cannot open the run's Zenoh router on 127.0.0.1: {last}")
 
 
-def _reap(children: dict[str, subprocess.Popen]) -> None:
+def _reap(children: dict[str, subprocess.Popen]) -> dict[str, int | None]:
+    """Terminate (SIGTERM: each stops cleanly) what still runs, kill what will not stop; exit codes."""
     for p in children.values():
         if p.poll() is None:
             p.terminate()
@@ -221,3 +238,4 @@ def _reap(children: dict[str, subprocess.Popen]) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(timeout=5)
+    return {name: p.returncode for name, p in children.items()}

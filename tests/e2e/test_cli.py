@@ -282,15 +282,9 @@ def test_run_bad_rerun_value_exits_2(tmp_path, capsys):
     assert "allowed none, save, spawn, connect URL, serve" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["sweep", "report", "replay", "recorder"])
-def test_commands_not_built_exit_2(capsys, command):
-    assert main([command, "x"]) == 2
-    assert f"testbed {command}: not built yet" in capsys.readouterr().err
-
-
-def test_sweep_subprocess_exits_2(tmp_path):
-    p = cli("sweep", "x", cwd=tmp_path)
-    assert p.returncode == 2 and "not built yet" in p.stderr
+def test_sweep_command_is_wired_and_refuses_a_missing_sweep(tmp_path):
+    p = cli("sweep", "no-such-sweep", "--out", str(tmp_path / "s"), cwd=tmp_path)
+    assert p.returncode == 2 and "no-such-sweep" in p.stderr
 
 
 def test_unknown_mode_is_a_usage_error(capsys):

@@ -188,7 +188,6 @@ def test_bad_input_exits_2_with_a_clear_message(capsys, argv, message):
     assert message in err.err and err.out == ""
 
 
-@pytest.mark.xfail(reason="testbed recorder is issue #5 (recording): not built yet", strict=True)
 def test_every_service_command_parses_with_the_testbed_cli():
     """The compose file is generated against the process command-line contract: each command must
     parse with ``testbed``'s own parser, as a built command (not a 'not built yet' placeholder)."""

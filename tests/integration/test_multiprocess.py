@@ -421,6 +421,6 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     assert "stopped by a signal" in stderr
     assert not (out / "metrics.json").exists()  # it did not finish: no metrics pretend it did
     codes = json.loads((out / "procs" / "launcher.json").read_text())["exit_codes"]
-    assert set(codes) == {"coordinator", "channel", *IDS}
+    assert set(codes) == {"coordinator", "channel", "recorder", *IDS}
     assert set(codes.values()) == {0}, codes  # each child stopped cleanly on SIGTERM
     assert procs_with(str(out)) == []

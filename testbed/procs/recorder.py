@@ -1,0 +1,128 @@
+"""``testbed recorder``: records a whole multi-process run into ``run.mcap`` and Rerun.
+
+It subscribes to ``v2x/<run>/**`` with a callback that only enqueues the key and the payload
+bytes (the publishers never wait on it), and writes MCAP and Rerun from its main thread at a lower
+scheduling priority (``NICE``), so it never takes CPU from the vehicles when the cores are busy.
+Its liveliness token ``alive/recorder`` is declared only after its subscriber, and the coordinator
+(``--expect recorder``) waits for it before tick 0, so nothing of the run is missed.
+
+It finishes on the coordinator's ``ctl`` or when the coordinator's liveliness token goes (after
+draining what is still in flight: at most ``DRAIN_S``), on SIGINT/SIGTERM, or at ``--max-wall-s``: on every path it closes the MCAP file
+(summary section) and the Rerun sinks, writes ``procs/recorder.json`` (messages per topic, dropped
+payloads, backlog) and exits 0 (1 only for a wall-clock limit or a lost launcher). With
+``--rerun serve`` it keeps the web viewer up after the run until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import zenoh
+
+from testbed import keys
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main, write_json_atomic
+
+NAME = "recorder"
+COORDINATOR = "coordinator"  # testbed.procs.coordinator.NAME (not imported: it pulls in the whole runner)
+NICE = 10
+DRAIN_S = 2.0  # after ctl: keep taking what is still in flight until quiet for QUIET_S, at most this long
+QUIET_S = 0.2
+POLL_S = 0.25
+
+
+def main(opts: ProcOptions, rerun_words: list[str]) -> int:
+    from testbed.record.viewer import parse_rerun
+
+    try:
+        target = parse_rerun(rerun_words)
+    except ValueError as exc:
+        log(NAME, str(exc))
+        return 2
+    return run_main(NAME, lambda: record(opts, target))
+
+
+def record(opts: ProcOptions, target) -> int:
+    from testbed.record.recording import Recording
+    from testbed.record.topics import bus_kind
+    from testbed.record.viewer import RerunTarget, WebViewer, resolve, wait_for_interrupt
+
+    started = time.perf_counter()
+    s = opts.load_scenario()
+    run_dir = Path(opts.run_dir)
+    (run_dir / "procs").mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    target = resolve(target, notes)
+    for note in notes:
+        log(NAME, f"note: {note}")
+    try:
+        os.nice(NICE)
+    except OSError:
+        pass
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
+    inbox.install_signals()
+    q = inbox.q
+    run_id = opts.run_id
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        q.put(("bus", (str(sample.key_expr), sample.payload.to_bytes())))
+
+    def on_coordinator(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            q.put(("coordinator_gone", None))
+
+    viewer = None
+    if target.mode == "serve":
+        viewer = WebViewer(log=run_dir / "procs" / "rerun-viewer.log")
+        print(f"[{NAME}] Rerun web viewer: {viewer.url}", flush=True)
+        target = RerunTarget("connect", viewer.grpc_url)
+    info: dict = {"run_id": run_id, "mode": opts.mode, "rerun": target.mode}
+    backlog_max = 0
+    rec = Recording(s, run_dir, run_id, opts.mode, target)
+    try:
+        with opts.open_session() as session, session.declare_subscriber(keys.everything(run_id), on_sample), \
+                session.liveliness().declare_subscriber(keys.alive(run_id, COORDINATOR), on_coordinator), \
+                session.liveliness().declare_token(keys.alive(run_id, NAME)):
+            ctl_at = None
+            last_item = time.monotonic()
+            while True:
+                now = time.monotonic()
+                if ctl_at is not None and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S):
+                    break
+                item = inbox.get_until(time.time() + (QUIET_S / 2 if ctl_at is not None else POLL_S),
+                                       "the run's messages")
+                if item is None:
+                    continue
+                last_item = time.monotonic()
+                if item[0] == "coordinator_gone":
+                    if ctl_at is None:
+                        log(NAME, "the coordinator is gone: closing the recording")
+                        ctl_at = last_item
+                        info["finished"] = "coordinator gone"
+                    continue
+                backlog_max = max(backlog_max, q.qsize())
+                key, payload = item[1]
+                kind, who = bus_kind(key, run_id)
+                rec.bus(kind, who, payload)
+                if kind == "ctl" and ctl_at is None:
+                    ctl_at = time.monotonic()
+                    info["finished"] = "ctl"
+    except ProcessExit as exc:
+        info["finished"] = exc.reason
+        if exc.code != 0:
+            raise
+    finally:
+        rec.close()
+        info.update({"messages": dict(sorted(rec.mcap.counts.items())), "dropped": dict(rec.dropped),
+                     "backlog_max": backlog_max, "wall_s": time.perf_counter() - started})
+        write_json_atomic(run_dir / "procs" / "recorder.json", info)
+        log(NAME, f"done: {sum(rec.mcap.counts.values())} messages on {len(rec.mcap.counts)} topics, "
+                  f"dropped {dict(rec.dropped) or 'none'}, backlog max {backlog_max}")
+        if viewer is not None:
+            try:
+                if info.get("finished") in ("ctl", "coordinator gone"):
+                    wait_for_interrupt(f"[{NAME}] the run is over; the web viewer stays at {viewer.url}")
+            finally:
+                viewer.close()
+    return 0

@@ -1,0 +1,135 @@
+"""One pipeline from a run's bus payloads to ``run.mcap`` and Rerun, for every mode.
+
+``Recording.bus(kind, who, payload)`` takes a message as it travels on ``v2x/<run>/<kind>/<who>``:
+the recorder process feeds it from its Zenoh subscription; ``InprocessObserver`` feeds it the very
+payloads the processes would have published, built from what ``run_inprocess`` did each step. So an
+in-process run and a lockstep run of the same scenario record the same topics and, for the per-step
+topics, the same bytes. Each record goes to the MCAP file, to the Rerun sink (if any), and through
+the ``EventDeriver``, whose events go the same way.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from testbed.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
+                              encode_stats, encode_summary, encode_truth)
+from testbed.record.derive import EventDeriver
+from testbed.record.mcap_io import McapWriter
+from testbed.record.topics import NS, Record, from_bus, scenario_record
+from testbed.record.viewer import RerunTarget
+from testbed.scenario import time_at
+
+_STATE_HAS_SPEED_NEXT = "speed_next_mps" in State.__dataclass_fields__  # as the vehicle process sends it
+STATS_EVERY_S = 5.0  # as the channel process (testbed/procs/channel.py)
+MCAP_NAME, RRD_NAME = "run.mcap", "run.rrd"
+
+
+class Recording:
+    """``run_dir/run.mcap`` always; Rerun per ``target`` (``run_dir/run.rrd`` unless ``none``)."""
+
+    def __init__(self, scenario, run_dir: Path, run_id: str, mode: str, target: RerunTarget = RerunTarget("none"),
+                 *, mcap_path: Path | None = None) -> None:
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.dt = scenario.step_s
+        self.mcap = McapWriter(mcap_path or run_dir / MCAP_NAME)
+        self.deriver = EventDeriver(scenario)
+        self.dropped: Counter = Counter()
+        self.last_t_s = 0.0
+        self.sink = None
+        if target.mode != "none":
+            from testbed.record.rerun_sink import RerunSink, recording
+            from testbed.record.viewer import attach
+
+            rec = recording(run_id)
+            attach(rec, target, run_dir / RRD_NAME)
+            self.sink = RerunSink(rec, scenario)
+        self.put(scenario_record(scenario, run_id, mode))
+
+    def put(self, r: Record) -> None:
+        self.mcap.write(r)
+        self.last_t_s = max(self.last_t_s, r.t_ns / NS)
+        if self.sink is not None:
+            self.sink.consume(r)
+        for e in self.deriver.consume(r):
+            self.mcap.write(e)
+            if self.sink is not None:
+                self.sink.consume(e)
+
+    def bus(self, kind: str, who: str, payload: bytes) -> None:
+        try:
+            records = from_bus(kind, who, payload, self.dt, self.last_t_s)
+        except (ValueError, KeyError, TypeError, AttributeError):
+            self.dropped[f"{kind}_malformed"] += 1
+            return
+        for r in records:
+            self.put(r)
+        self.mcap.maybe_flush()
+
+    def close(self) -> None:
+        try:
+            if self.sink is not None:
+                self.sink.close()
+        finally:
+            self.mcap.close()
+
+
+def _stats_dict(link) -> dict:
+    import dataclasses
+
+    d = dataclasses.asdict(link.stats())
+    d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
+    return d
+
+
+class InprocessObserver:
+    """``run_inprocess(s, observer=...)``: records each step as the processes would have published it."""
+
+    def __init__(self, recording: Recording, scenario, run_id: str) -> None:
+        self.r = recording
+        self.s = scenario
+        self.run_id = run_id
+        self.n = scenario.n_steps
+        self.stats_every = max(1, round(STATS_EVERY_S / scenario.step_s))
+        self.links = None
+        self.r.bus("events", "", encode_event(Event("run_start", 0.0, _now(), "", "inprocess")))
+
+    def _stats(self, k: int, final: bool) -> bytes:
+        return encode_stats([{"sender": a, "receiver": b, "stats": _stats_dict(link)}
+                             for (a, b), link in self.links.items()], {}, k=k, final=final, extra={"ghosts": {}})
+
+    def __call__(self, step) -> None:
+        """``step``: a ``testbed.engine.StepView`` of the step just decided."""
+        bus, k, t = self.r.bus, step.k, step.t_s
+        self.links = step.links
+        for vid, st in step.states.items():
+            bus("truth", vid, encode_truth(Truth(vid, k, st.position_m, st.speed_mps, st.accel_mps2)))
+        for b in step.sent:
+            bus("tx", b.sender, encode_beacon(b))
+        for vid in step.states:
+            bus("rx", vid, encode_rx(Rx(vid, k, tuple(step.delivered.get(vid, ())), step.readings[vid])))
+        for vid, tr in step.traces.items():
+            extra = {"speed_next_mps": step.decisions[vid].speed_next_mps} if _STATE_HAS_SPEED_NEXT else {}
+            bus("state", vid, encode_state(State(
+                vid, k, t, tr.position_m[-1], tr.speed_mps[-1], tr.accel_mps2[-1], tr.source[-1], tr.bound[-1],
+                {key: xs[-1] for key, xs in tr.internals.items()}, final=k == self.n, **extra)))
+        if k % self.stats_every == 0 and k < self.n:
+            bus("channel", "stats", self._stats(k, final=False))
+
+    def finish(self, metrics: dict) -> None:
+        """After the run: the final stats, ``run_end``, the summary (metrics.json) and the stop."""
+        from testbed.messages import encode_ctl
+
+        if self.links is not None:
+            self.r.bus("channel", "stats", self._stats(self.n, final=True))
+        self.r.bus("events", "", encode_event(Event("run_end", time_at(self.n, self.s.step_s), _now())))
+        self.r.bus("summary", "", encode_summary(self.run_id, metrics))
+        self.r.bus("ctl", "", encode_ctl("stop", "run finished"))
+
+
+def _now() -> float:
+    import time
+
+    return time.time()

@@ -1,0 +1,197 @@
+"""The MCAP topics of a run, their JSON Schemas, and how one bus message becomes MCAP records.
+
+Topics (one MCAP channel each; message encoding ``json``, schema encoding ``jsonschema``):
+
+| topic | schema | one message per | from bus key |
+|---|---|---|---|
+| ``/run/scenario`` | ``v2x.Scenario`` | run (t = 0) | the recorder's resolved scenario |
+| ``/run/start`` | ``v2x.Start`` | run (real time: the wall-clock origin) | ``start`` |
+| ``/truth/<id>`` | ``v2x.Truth`` | step, sequence = k | ``truth/<id>`` |
+| ``/tx/<id>`` | ``v2x.Beacon`` | beacon sent, sequence = seq = k | ``tx/<id>`` |
+| ``/rx/<receiver>/<sender>`` | ``v2x.LinkRx`` | beacon delivered on that link | ``rx/<receiver>`` |
+| ``/sensor/<id>`` | ``v2x.Sensor`` | step, sequence = k | ``rx/<id>`` (lockstep) or ``sensor/<id>`` |
+| ``/state/<id>`` | ``v2x.State`` | step, sequence = k (controller internals) | ``state/<id>`` |
+| ``/channel/stats`` | ``v2x.ChannelStats`` | 5 s of simulated time, and a final one | ``channel/stats`` |
+| ``/events`` | ``v2x.Event`` | event (published, or derived by the recorder) | ``events`` |
+| ``/run/summary`` | ``v2x.Summary`` | run (the metrics.json) | ``summary`` |
+| ``/run/ctl`` | ``v2x.Ctl`` | stop / abort | ``ctl`` |
+
+Log time and publish time are both the simulation time of the message in nanoseconds (t_k for a
+step, the generation time for a beacon sent, the delivery time for a beacon delivered). Except for
+``/rx`` (split per link), ``/sensor`` from a lockstep ``rx`` and ``/run/scenario``, a record's data
+is the bus payload byte for byte.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+from testbed.messages import VERSION
+
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class Record:
+    """One MCAP message: topic, schema name, simulation time (ns), sequence and JSON bytes.
+
+    ``parsed`` may hold ``data`` already decoded (a cache for the consumers, never written)."""
+
+    topic: str
+    schema: str
+    t_ns: int
+    data: bytes
+    sequence: int = 0
+    parsed: dict | None = field(default=None, compare=False, repr=False)
+
+    def obj(self) -> dict:
+        return self.parsed if self.parsed is not None else json.loads(self.data)
+
+
+def ns(t_s: float) -> int:
+    """Simulation seconds as MCAP nanoseconds (non-finite or negative: 0)."""
+    return int(round(t_s * NS)) if math.isfinite(t_s) and t_s > 0 else 0
+
+
+_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
+
+
+def dump(obj: dict) -> bytes:
+    """Compact JSON, as ``testbed.messages`` writes it (floats round-trip exactly; NaN refused)."""
+    return _ENCODER.encode(obj).encode("utf-8")
+
+
+# ------------------------------------------------------------------ JSON Schemas
+_NUM = {"type": "number"}
+_OPT_NUM = {"type": ["number", "null"]}
+_INT = {"type": "integer", "minimum": 0}
+_STR = {"type": "string"}
+_HEAD = {"v": {"const": VERSION}, "type": _STR}
+
+
+def _obj(title: str, props: dict, required: list[str] | None = None, extra: bool = False) -> dict:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
+            "properties": {**_HEAD, **props}, "required": ["v", "type", *(required or list(props))],
+            "additionalProperties": extra}
+
+
+_BEACON = {"sender": _STR, "seq": _INT, "gen_time_s": _NUM, "position_m": _NUM, "speed_mps": _NUM,
+           "accel_mps2": _NUM, "length_m": _NUM}
+_BEACON_OBJ = {"type": "object", "properties": _BEACON, "required": list(_BEACON)}
+_READING = {"type": "object", "properties": {"detected": {"type": "boolean"}, "gap_m": _NUM, "speed_mps": _NUM},
+            "required": ["detected"]}
+_LINKS = {"type": "array", "items": {"type": "object", "properties": {
+    "sender": _STR, "receiver": _STR, "stats": {"type": "object"}}}}
+
+SCHEMAS: dict[str, dict] = {
+    "v2x.Scenario": _obj("scenario", {"name": _STR, "run_id": _STR, "mode": _STR, "step_s": _NUM,
+                                      "n_steps": _INT, "yaml": _STR}),
+    "v2x.Start": _obj("start", {"t0_unix_s": _NUM, "mode": _STR}),
+    "v2x.Truth": _obj("true state at t_k", {"vehicle": _STR, "k": _INT, "position_m": _NUM,
+                                             "speed_mps": _NUM, "accel_mps2": _NUM}),
+    "v2x.Beacon": _obj("V2X beacon sent", _BEACON),
+    "v2x.LinkRx": _obj("beacon delivered on one link", {
+        "receiver": _STR, "sender": _STR, "k": {"type": ["integer", "null"]}, "t_s": _NUM, "order": _INT,
+        "latency_s": _NUM, "beacon": _BEACON_OBJ}),
+    "v2x.Sensor": _obj("sensor reading", {"vehicle": _STR, "k": _INT, "sensor": _READING}),
+    "v2x.State": _obj("vehicle state, decision and controller internals", {
+        "vehicle": _STR, "k": _INT, "t_s": _NUM, "position_m": _NUM, "speed_mps": _NUM, "accel_mps2": _NUM,
+        "source": {"enum": ["v2x", "sensor", "fused", "free", "script"]},
+        "bound": {"type": "string", "description": "which term of eq. 11 bound: acc, free, dec, ..."},
+        "internals": {"type": "object", "additionalProperties": _OPT_NUM,
+                      "description": "s_fgap_m, s_safe_m, s_net_m, fspeed_mps, v_acc_mps, v_dec_mps, "
+                                     "a_comf_mps2, b_comf_mps2 (null: not defined)"},
+        "by": {"enum": ["vehicle", "ghost"]}, "final": {"type": "boolean"}, "lateness_s": _NUM, "busy_s": _NUM,
+        "speed_next_mps": _NUM, "latency_errors": {"type": "object"}},
+        required=["vehicle", "k", "t_s", "position_m", "speed_mps", "accel_mps2", "source", "bound",
+                  "internals", "by", "final"], extra=True),
+    "v2x.ChannelStats": _obj("per-link channel statistics", {
+        "k": _INT, "final": {"type": "boolean"}, "links": _LINKS, "dropped": {"type": "object"}},
+        extra=True),
+    "v2x.Event": _obj("run event", {"kind": _STR, "t_s": _NUM, "wall_unix_s": _NUM, "subject": _STR,
+                                    "detail": _STR}),
+    "v2x.Summary": _obj("the run's metrics.json", {"run_id": _STR, "metrics": {"type": "object"}}),
+    "v2x.Ctl": _obj("run control", {"cmd": _STR, "reason": _STR}),
+}
+
+
+def schema_bytes(name: str) -> bytes:
+    return json.dumps(SCHEMAS[name], sort_keys=True).encode("utf-8")
+
+
+# ------------------------------------------------------------------ bus message -> records
+def scenario_record(s, run_id: str, mode: str) -> Record:
+    from testbed.scenario import dump_yaml
+
+    return Record("/run/scenario", "v2x.Scenario", 0, dump({
+        "v": VERSION, "type": "scenario", "name": s.name, "run_id": run_id, "mode": mode,
+        "step_s": s.step_s, "n_steps": s.n_steps, "yaml": dump_yaml(s)}))
+
+
+def _rx_records(obj: dict, dt: float) -> list[Record]:
+    """A lockstep ``rx`` (beacons + sensor reading of tick k): one record per link, one sensor record."""
+    receiver, k = obj["receiver"], obj["k"]
+    t = k * dt
+    out = []
+    for i, b in enumerate(obj["beacons"]):
+        m = {"v": VERSION, "type": "link_rx", "receiver": receiver, "sender": b["sender"], "k": k, "t_s": t,
+             "order": i, "latency_s": t - b["gen_time_s"], "beacon": b}
+        out.append(Record(f"/rx/{receiver}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m))
+    m = {"v": VERSION, "type": "sensor", "vehicle": receiver, "k": k, "sensor": obj["sensor"]}
+    out.append(Record(f"/sensor/{receiver}", "v2x.Sensor", ns(t), dump(m), k, m))
+    return out
+
+
+def _delivery_record(obj: dict) -> Record:
+    """A real-time ``delivery`` (one beacon at its due time, with its drawn latency)."""
+    b = obj["beacon"]
+    t = b["gen_time_s"] + obj["drawn_latency_s"]
+    m = {"v": VERSION, "type": "link_rx", "receiver": obj["receiver"], "sender": b["sender"], "k": None,
+         "t_s": t, "order": 0, "latency_s": obj["drawn_latency_s"], "beacon": b}
+    return Record(f"/rx/{obj['receiver']}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m)
+
+
+def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0) -> list[Record]:
+    """The records of one bus message (``kind`` the key's kind, ``who`` its last chunk).
+
+    Raises ``ValueError`` (or ``KeyError``/``TypeError``) for a payload that is not what its key says;
+    the caller counts and drops it.
+    """
+    obj = json.loads(payload)
+    if not isinstance(obj, dict) or obj.get("v") != VERSION:
+        raise ValueError("not a versioned payload")
+    typ = obj.get("type")
+    if kind == "truth" and typ == "truth" and obj["vehicle"] == who:
+        return [Record(f"/truth/{who}", "v2x.Truth", ns(obj["k"] * dt), payload, obj["k"], obj)]
+    if kind == "tx" and typ == "beacon" and obj["sender"] == who:
+        return [Record(f"/tx/{who}", "v2x.Beacon", ns(obj["gen_time_s"]), payload, obj["seq"], obj)]
+    if kind == "rx" and typ == "rx" and obj["receiver"] == who:
+        return _rx_records(obj, dt)
+    if kind == "rx" and typ == "delivery" and obj["receiver"] == who:
+        return [_delivery_record(obj)]
+    if kind == "sensor" and typ == "sensor" and obj["vehicle"] == who:
+        return [Record(f"/sensor/{who}", "v2x.Sensor", ns(obj["k"] * dt), payload, obj["k"], obj)]
+    if kind == "state" and typ == "state" and obj["vehicle"] == who:
+        return [Record(f"/state/{who}", "v2x.State", ns(obj["t_s"]), payload, obj["k"], obj)]
+    if kind == "channel" and typ == "stats":
+        return [Record("/channel/stats", "v2x.ChannelStats", ns(obj["k"] * dt), payload, obj["k"], obj)]
+    if kind == "events" and typ == "event":
+        return [Record("/events", "v2x.Event", ns(obj["t_s"]), payload, 0, obj)]
+    if kind == "summary" and typ == "summary":
+        return [Record("/run/summary", "v2x.Summary", ns(last_t_s), payload, 0, obj)]
+    if kind == "start" and typ == "start":
+        return [Record("/run/start", "v2x.Start", 0, payload, 0, obj)]
+    if kind == "ctl" and typ == "ctl":
+        return [Record("/run/ctl", "v2x.Ctl", ns(last_t_s), payload, 0, obj)]
+    if kind in ("tick", "done"):
+        return []  # implied by the per-step messages (k)
+    raise ValueError(f"unexpected {typ!r} on {kind}/{who}")
+
+
+def bus_kind(key: str, run_id: str) -> tuple[str, str]:
+    """``v2x/<run>/<kind>[/<who>]`` -> (kind, who)."""
+    rest = str(key).split("/", 2)[2] if str(key).count("/") >= 2 else ""
+    kind, _, who = rest.partition("/")
+    return kind, who
