@@ -359,6 +359,14 @@ class Link:
         """Number of delivered packets not yet popped."""
         return len(self._pending)
 
+    def counts(self) -> dict[str, Any]:
+        """The counters of ``stats()`` without its summaries: O(1), for frequent progress reports."""
+        return {
+            "sent": self._sent, "delivered": self._delivered, "lost_range": self._lost_range,
+            "lost_outage": self._lost_outage, "lost_loss": self._lost_loss,
+            "pdr": (self._delivered / self._sent) if self._sent else None,
+        }
+
     def stats(self) -> LinkStats:
         """A snapshot of the counters and summaries (see ``LinkStats``)."""
         hist = dict(self._burst_hist)

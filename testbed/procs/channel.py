@@ -25,8 +25,8 @@ beacons and fall back to their sensors. In real time a lost vehicle is taken off
 
 Anything on its inputs that does not decode (bad bytes/JSON, wrong version or type, missing field,
 NaN/inf, unknown sender, key and payload naming different vehicles, a stale or duplicate tick) is
-dropped and counted by reason. It publishes its link stats on ``channel/stats`` every
-``STATS_EVERY_S`` of simulated time and a final one after the last step, then exits 0.
+dropped and counted by reason. It publishes its link counters on ``channel/stats`` every
+``STATS_EVERY_S`` of simulated time and the full link stats after the last step, then exits 0.
 """
 
 from __future__ import annotations
@@ -96,7 +96,11 @@ def main(opts: ProcOptions) -> int:
     link_order = {key: i for i, key in enumerate(links)}
 
     def stats_payload(k: int, final: bool) -> bytes:
-        return encode_stats([{"sender": a, "receiver": b, "stats": stats_dict(link)} for (a, b), link in links.items()],
+        """The final stats in full (``LinkStats``); the periodic ones carry only the O(1) counters
+        (``Link.counts()``: sent, delivered, losses by reason, PDR), since the latency quantiles
+        over a whole run cost far too much to recompute every few seconds."""
+        stat = stats_dict if final else (lambda link: link.counts())
+        return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)} for (a, b), link in links.items()],
                             dict(sorted(dropped.items())), k=k, final=final,
                             extra={"ghosts": {vid: g["from_k"] for vid, g in ghosts.items()}})
 
@@ -349,12 +353,14 @@ def main(opts: ProcOptions) -> int:
         with opts.open_session() as session, \
                 session.declare_subscriber(keys.truth(run_id), feeder("truth")), \
                 session.declare_subscriber(keys.tx(run_id), feeder("tx")), \
-                session.declare_subscriber(keys.state(run_id), feeder("state")), \
                 session.declare_subscriber(keys.start(run_id), feeder("start")), \
                 session.declare_subscriber(keys.ctl(run_id), feeder("ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), on_alive), \
                 publisher(session, keys.stats(run_id)) as pub_stats, \
                 session.liveliness().declare_token(keys.alive(run_id, NAME)):
+            # the vehicles' states only matter to step a lost vehicle as a ghost (lockstep)
+            state_sub = (session.declare_subscriber(keys.state(run_id), feeder("state"))
+                         if opts.mode != "realtime" else None)
             pubs = {vid: publisher(session, keys.rx(run_id, vid)) for vid in ids}
             pub_state = {vid: publisher(session, keys.state(run_id, vid)) for vid in ids}
             session_sensor.update({vid: publisher(session, keys.sensor(run_id, vid)) for vid in ids})
@@ -365,5 +371,7 @@ def main(opts: ProcOptions) -> int:
             finally:
                 for p in (*pubs.values(), *pub_state.values(), *session_sensor.values()):
                     p.undeclare()
+                if state_sub is not None:
+                    state_sub.undeclare()
 
     return run_main(NAME, body)

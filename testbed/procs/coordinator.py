@@ -65,8 +65,16 @@ class FinishedLink:
 
 
 def link_stats_from(d: dict) -> LinkStats:
+    """A ``LinkStats`` from the channel's stats: the final full ones, or (a lost channel) the last
+    periodic counters, whose summaries are then unknown (None / empty)."""
     st = dict(d)
-    st["burst_hist"] = {int(k): int(v) for k, v in st["burst_hist"]}
+    st["burst_hist"] = {int(k): int(v) for k, v in st.get("burst_hist", [])}
+    none = {"mean": None, "p50": None, "p99": None, "max": None}
+    st.setdefault("mean_burst_len", None)
+    st.setdefault("max_burst_len", 0)
+    st.setdefault("latency_s", dict(none))
+    st.setdefault("latency_drawn_s", dict(none))
+    st.setdefault("aoi_s", {"mean": None, "p99": None, "max": None})
     return LinkStats(**st)
 
 

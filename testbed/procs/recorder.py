@@ -56,10 +56,6 @@ def record(opts: ProcOptions, target) -> int:
     target = resolve(target, notes)
     for note in notes:
         log(NAME, f"note: {note}")
-    try:
-        os.nice(NICE)
-    except OSError:
-        pass
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
     q = inbox.q
@@ -84,6 +80,14 @@ def record(opts: ProcOptions, target) -> int:
         with opts.open_session() as session, session.declare_subscriber(keys.everything(run_id), on_sample), \
                 session.liveliness().declare_subscriber(keys.alive(run_id, COORDINATOR), on_coordinator), \
                 session.liveliness().declare_token(keys.alive(run_id, NAME)):
+            # Lower the priority of this (the writing) thread only, after the session is open: Zenoh's
+            # I/O threads, which only enqueue bytes, keep the normal priority and drain the sockets
+            # at once, so a busy recorder never back-pressures the publishers (congestion control
+            # BLOCK) through the router. Linux nice values are per thread.
+            try:
+                os.nice(NICE)
+            except OSError:
+                pass
             ctl_at = None
             last_item = time.monotonic()
             while True:

@@ -359,3 +359,18 @@ def test_link_rejects_non_model():
         Link({"range_m": 10}, seed=0, sender="a", receiver="b")  # type: ignore[arg-type]
     with pytest.raises(ValueError):
         Link(LinkModel(), seed=-1, sender="a", receiver="b")
+
+
+def test_counts_are_the_counters_of_stats():
+    model = LinkModel(range_m=50.0, pdr=PdrConstant(value=0.7), outages_s=((1.0, 2.0),))
+    link = Link(model, seed=3, sender="a", receiver="b")
+    for k in range(400):
+        link.send(k, gen_time_s=k * 0.01, distance_m=60.0 if k % 50 == 0 else 10.0)
+        link.pop_due(k * 0.01)
+        if k % 97 == 0:
+            st = link.stats()
+            got = link.counts()
+            assert got == {"sent": st.sent, "delivered": st.delivered, "lost_range": st.lost_range,
+                           "lost_outage": st.lost_outage, "lost_loss": st.lost_loss, "pdr": st.pdr}
+    got = link.counts()
+    assert got["sent"] == 400 and got["lost_range"] == 8 and got["lost_outage"] > 0 and 0.5 < got["pdr"] < 0.8
