@@ -23,6 +23,9 @@ from testbed.batch import (
     SOURCE_NAMES,
     IADMArrays,
     IDMArrays,
+    Labels,
+    _summaries,
+    _tanh_formula,
     fuse_arrays,
     iadm_step_arrays,
     idm_step_arrays,
@@ -30,8 +33,10 @@ from testbed.batch import (
     layout_key,
     pow_exact,
     run_batch,
+    sense_arrays,
     summary_exact,
     tanh_exact,
+    tanh_formula_is_exact,
 )
 from testbed.engine import run_inprocess
 from testbed.metrics import compute_metrics
@@ -45,6 +50,7 @@ from vehicles.perception import (
     V2XEstimate,
     V2XParams,
     fuse,
+    sense_leader,
 )
 
 REL = 1e-9
@@ -116,6 +122,106 @@ def test_numpy_tanh_is_not_exact_here_so_the_twin_is_needed():
     if np.array_equal(np.tanh(x), [math.tanh(v) for v in x]):
         pytest.skip("numpy's tanh equals math.tanh on this machine")
     assert not np.array_equal(tanh_exact(x), np.tanh(x))
+
+
+def test_tanh_formula_is_bit_exact_on_random_inputs():
+    # the vectorised tanh (the C library's formula on numpy's expm1) against math.tanh, every branch
+    if not tanh_formula_is_exact():
+        pytest.skip("numpy's expm1 is not the C library's here: tanh_exact uses math.tanh")
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.standard_normal(200000) * 4, rng.uniform(-30, 30, 100000),
+                        np.exp(rng.uniform(-80, 3.2, 100000)) * rng.choice([-1.0, 1.0], 100000),
+                        rng.random(50000) * 1e-6, [0.0, -0.0, 1.0, -1.0, 22.0, 2.0**-55, math.inf]])
+    want = np.array([math.tanh(v) for v in x.tolist()])
+    assert np.array_equal(_tanh_formula(x), want)
+    assert np.array_equal(tanh_exact(x), want)
+    assert np.isnan(tanh_exact(np.array([math.nan])))[0]
+
+
+def _scalar_sense(pos, spd, length, c):
+    others = [(pos[o], spd[o], length[o]) for o in range(len(pos)) if o != c]
+    reading = sense_leader(pos[c], others, SensorParams(range_m=10_000), None)
+    return reading
+
+
+def _layouts(seed):
+    """Random rows: shuffled columns, equal and unequal lengths, equal positions, gaps that tie."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(60):
+        V = int(rng.integers(1, 12))
+        pos = rng.uniform(-50, 400, V)
+        kind = rng.integers(0, 6)
+        if kind == 1:  # equal positions
+            pos[rng.integers(V, size=max(1, V // 2))] = pos[0]
+        elif kind == 2:  # evenly spaced, large offset: neighbours' gaps round alike
+            pos = 1e6 + np.arange(V) * 20.0 + rng.integers(0, 2, V) * 1e-10
+        elif kind == 3:  # ties of a = position - length between different vehicles
+            pos = np.round(rng.uniform(0, 60, V))
+        length = np.full(V, 5.0) if rng.random() < 0.5 else np.round(rng.uniform(3, 15, V))
+        if kind == 3:
+            length = np.round(rng.uniform(3, 8, V))
+        if kind == 4:  # nearly equal a
+            pos = 100 + np.arange(V) * 7.0
+            length = pos - 90 + rng.integers(-1, 2, V) * 1e-13
+        rng.shuffle(pos)
+        rows.append((pos, rng.uniform(0, 30, V), length))
+    return rows
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_sense_arrays_picks_the_scalar_sensor_leader(seed):
+    for pos, spd, length in _layouts(seed):
+        V = len(pos)
+        for hint in (False, True):
+            P, Lg = pos[None], length[None]
+            order = np.argsort(P, axis=1, kind="stable")
+            kw = {}
+            if hint and (length == length[0]).all():
+                # the true leader (next by position) and its gap, as the engine passes them
+                lead = np.full((1, V), V)
+                lead[0, order[0, :-1]] = order[0, 1:]
+                gap = np.where(lead < V, (P - Lg)[0, np.minimum(lead, V - 1)] - P, math.nan)
+                kw = {"true_lead": lead, "true_gap": gap, "equal_lengths": True}
+            got_lead, got_gap = sense_arrays(P, Lg, order, **kw)
+            for c in range(V):
+                want = _scalar_sense(pos, spd, length, c)
+                if not want.detected:
+                    assert got_lead[0, c] == V, (pos, length, c)
+                    continue
+                j = int(got_lead[0, c])
+                assert j < V and got_gap[0, c] == want.gap_m and spd[j] == want.speed_mps, (pos, length, c)
+
+
+def test_sense_arrays_rows_of_one_batch_are_independent():
+    rows = [r for r in _layouts(99) if len(r[0]) == 6][:10]
+    P = np.array([r[0] for r in rows])
+    Lg = np.array([r[2] for r in rows])
+    lead, gap = sense_arrays(P, Lg)
+    for i, (pos, spd, length) in enumerate(rows):
+        one_lead, one_gap = sense_arrays(pos[None], length[None])
+        assert np.array_equal(lead[i], one_lead[0]) and np.array_equal(gap[i], one_gap[0])
+
+
+def test_vectorised_summaries_equal_summary_exact():
+    rng = np.random.default_rng(5)
+    S, W = 300, 257
+    m = rng.integers(0, W + 1, S)
+    m[:40] = W
+    m[40:60] = 0
+    x = np.full((S, W), math.nan)
+    for i in range(S):
+        x[i, :m[i]] = rng.lognormal(-2, 1, m[i])
+    for keys in (("mean", "p50", "p99", "max"), ("mean", "p99", "max")):
+        got = _summaries(x, m, keys)
+        for i in range(S):
+            assert got[i] == summary_exact(x[i, :m[i]], keys), i
+
+
+def test_labels_behave_like_the_list():
+    lab = Labels(np.array([0, 2, 1, 2], dtype=np.int8), ("a", "b", "c"))
+    assert lab == ["a", "c", "b", "c"] and list(lab) == ["a", "c", "b", "c"] and len(lab) == 4
+    assert lab[1] == "c" and lab[-1] == "c" and lab[:-1] == ["a", "c", "b"]
 
 
 def _inputs(n, seed):
@@ -331,3 +437,16 @@ def test_array_traces_give_the_same_metrics_and_order_is_kept():
         mx.pop("timing"), my.pop("timing")
         assert mx == my
         assert isinstance(y.traces["cav1"].speed_mps, np.ndarray) and y.traces["cav1"].internals["s_net_m"] == []
+
+
+def test_batches_cut_by_the_memory_budget_agree():
+    # a budget for about one replica: every replica its own array batch, the same numbers
+    scenarios = [_cell("ge-latency-0.3", seed) for seed in (0, 1, 2)]
+    together = run_batch(scenarios, record_internals=False, lists=False)
+    apart = run_batch(scenarios, record_internals=False, lists=False, memory_bytes=1)
+    for x, y in zip(together, apart):
+        mx, my = compute_metrics(x), compute_metrics(y)
+        mx.pop("timing"), my.pop("timing")
+        assert mx == my
+        assert np.array_equal(x.traces["cav3"].speed_mps, y.traces["cav3"].speed_mps)
+        assert list(x.traces["cav3"].source) == list(y.traces["cav3"].source)
