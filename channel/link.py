@@ -388,3 +388,30 @@ class Link:
             latency_drawn_s=_summary(self._latency_drawn, _LATENCY_KEYS),
             aoi_s=_summary(self._aoi, _AOI_KEYS),
         )
+
+
+def link_stats_from_wire(d: dict[str, Any]) -> LinkStats:
+    """A ``LinkStats`` from its wire form (the multi-process runners' ``channel/stats``: ``burst_hist``
+    as ``[[length, count], ...]``). The periodic messages carry only ``Link.counts()``; their
+    summaries are then unknown (None / empty)."""
+    st = dict(d)
+    st["burst_hist"] = {int(k): int(v) for k, v in st.get("burst_hist", [])}
+    none = {"mean": None, "p50": None, "p99": None, "max": None}
+    st.setdefault("mean_burst_len", None)
+    st.setdefault("max_burst_len", 0)
+    st.setdefault("latency_s", dict(none))
+    st.setdefault("latency_drawn_s", dict(none))
+    st.setdefault("aoi_s", {"mean": None, "p99": None, "max": None})
+    return LinkStats(**st)
+
+
+class FinishedLink:
+    """A link known only by its stats (a finished multi-process run, a recording): ``stats()`` as ``Link``."""
+
+    __slots__ = ("sender", "receiver", "final_stats")
+
+    def __init__(self, sender: str, receiver: str, final_stats: LinkStats) -> None:
+        self.sender, self.receiver, self.final_stats = sender, receiver, final_stats
+
+    def stats(self) -> LinkStats:
+        return self.final_stats

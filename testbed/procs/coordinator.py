@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -32,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from channel.link import LinkStats
+from channel.link import FinishedLink, link_stats_from_wire as link_stats_from
 from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
@@ -52,30 +53,6 @@ POLL_S = 0.2
 
 class RunFailed(Exception):
     pass
-
-
-class FinishedLink:
-    """A link of a finished multi-process run: only its stats, as ``Link.stats()`` gives them."""
-
-    def __init__(self, sender: str, receiver: str, final_stats: LinkStats) -> None:
-        self.sender, self.receiver, self.final_stats = sender, receiver, final_stats
-
-    def stats(self) -> LinkStats:
-        return self.final_stats
-
-
-def link_stats_from(d: dict) -> LinkStats:
-    """A ``LinkStats`` from the channel's stats: the final full ones, or (a lost channel) the last
-    periodic counters, whose summaries are then unknown (None / empty)."""
-    st = dict(d)
-    st["burst_hist"] = {int(k): int(v) for k, v in st.get("burst_hist", [])}
-    none = {"mean": None, "p50": None, "p99": None, "max": None}
-    st.setdefault("mean_burst_len", None)
-    st.setdefault("max_burst_len", 0)
-    st.setdefault("latency_s", dict(none))
-    st.setdefault("latency_drawn_s", dict(none))
-    st.setdefault("aoi_s", {"mean": None, "p99": None, "max": None})
-    return LinkStats(**st)
 
 
 def main(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
@@ -353,7 +330,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             st = link_stats_from(item["stats"])
             key = (item["sender"], item["receiver"])
             if key in errors and errors[key]:
-                st = LinkStats(**{**st.__dict__, "latency_error_p99_s": float(np.percentile(np.abs(errors[key]), 99))})
+                st = dataclasses.replace(st, latency_error_p99_s=float(np.percentile(np.abs(errors[key]), 99)))
             links[key] = FinishedLink(key[0], key[1], st)
         wall_s = time.perf_counter() - started
         timing = {"startup_s": startup_s, "loop_s": loop_s}

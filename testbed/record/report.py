@@ -18,6 +18,7 @@ report says so.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from channel.link import LinkStats
+from channel.link import FinishedLink, link_stats_from_wire as link_stats_from
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.metrics import compute_metrics
 from testbed.record.mcap_io import read_mcap
@@ -36,22 +37,6 @@ from vehicles.kinematics import KinState
 
 class ReportError(Exception):
     """The input cannot be reported on (not a run directory or an .mcap of a run)."""
-
-
-class RecordedLink:
-    """A link of a recorded run: only its final stats, as ``Link.stats()`` gives them."""
-
-    def __init__(self, stats: LinkStats) -> None:
-        self._stats = stats
-
-    def stats(self) -> LinkStats:
-        return self._stats
-
-
-def link_stats_from(d: dict) -> LinkStats:
-    st = dict(d)
-    st["burst_hist"] = {int(k): int(v) for k, v in st["burst_hist"]}
-    return LinkStats(**st)
 
 
 @dataclass
@@ -124,8 +109,8 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
         st = link_stats_from(item["stats"])
         key = (item["sender"], item["receiver"])
         if errors.get(key):
-            st = LinkStats(**{**st.__dict__, "latency_error_p99_s": float(np.percentile(np.abs(errors[key]), 99))})
-        links[key] = RecordedLink(st)
+            st = dataclasses.replace(st, latency_error_p99_s=float(np.percentile(np.abs(errors[key]), 99)))
+        links[key] = FinishedLink(key[0], key[1], st)
     mode = (summary or {}).get("mode") or head.get("mode", "unknown")
     times = [time_at(k, s.step_s) for k in range(last + 1)]
     return RunResult(s, mode, times, traces, links), summary, last
