@@ -21,7 +21,9 @@ Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle i
 but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
 controller on its sensor alone (no V2X in or out), starting at the tick after its last ``state``,
 and publishes its ``state`` (``by: ghost``) so the run goes on. Its followers stop getting its
-beacons and fall back to their sensors. In real time a lost vehicle is taken off the road instead.
+beacons and fall back to their sensors. In real time the ghost takes over from the vehicle's last
+truth and is stepped with the sensor readings of each step (its states of the step it died in may
+come twice: the coordinator keeps the first).
 
 Anything on its inputs that does not decode (bad bytes/JSON, wrong version or type, missing field,
 NaN/inf, unknown sender, key and payload naming different vehicles, a stale or duplicate tick) is
@@ -261,8 +263,13 @@ def main(opts: ProcOptions) -> int:
             elif kind == "gone":
                 if key_last in names and key_last not in lost:
                     lost.add(key_last)
-                    latest.pop(key_last, None)
-                    log(NAME, f"vehicle {key_last} lost: taken off the road (real time)")
+                    if key_last in latest:
+                        k_last, st = latest[key_last]
+                        ghosts[key_last] = {"spec": ghost_spec(by_id[key_last]), "state": st, "from_k": k_last,
+                                            "k": k_last}
+                        log(NAME, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
+                    else:
+                        log(NAME, f"vehicle {key_last} lost before its first step: taken off the road")
             elif kind == "start":
                 m = decode_start(payload)
                 if m is None:
@@ -301,6 +308,21 @@ def main(opts: ProcOptions) -> int:
             else:
                 dropped[f"{kind}_unexpected"] += 1
 
+        def step_ghost_rt(vid: str, k: int, reading) -> None:
+            """Real time: decide and integrate a lost vehicle at step k (its own controller, its sensor)."""
+            g = ghosts[vid]
+            while g["k"] <= k:  # catch up to k (a ghost may take over a step or two behind)
+                kk, st = g["k"], g["state"]
+                t = time_at(kk, dt)
+                decision = decide(g["spec"], st, t, dt, reading, {})
+                internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
+                pub_state[vid].put(encode_state(State(
+                    vid, kk, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
+                    decision.leader.source, decision.internals.get("bound", ""), internals, by="ghost",
+                    final=kk == n, speed_next_mps=decision.speed_next_mps)))
+                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration) if kk < n else st
+                g["k"] = kk + 1
+
         while t0 is None:
             kind, item = inbox.get("the coordinator's start")
             take(kind, *item)
@@ -331,11 +353,17 @@ def main(opts: ProcOptions) -> int:
                                                          tuple(box[1] for box in got))))
             all_in = all(latest.get(vid, (-1,))[0] >= sensor_k for vid in ids if vid not in lost)
             if sensor_k <= n and (all_in or time.time() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
+                for vid, g in ghosts.items():  # a ghost is where its own stepping put it
+                    if g["k"] <= sensor_k:
+                        latest[vid] = (sensor_k, g["state"])
                 states = {vid: st for vid, (_, st) in latest.items()}
                 present = [spec for spec in specs if spec.id in states]
                 for spec in present:
-                    pub = session_sensor[spec.id]
-                    pub.put(encode_sensor(spec.id, sensor_k, sense(spec, present, states, rngs.get(spec.id))))
+                    reading = sense(spec, present, states, rngs.get(spec.id))
+                    if spec.id in ghosts:
+                        step_ghost_rt(spec.id, sensor_k, reading)
+                    else:
+                        session_sensor[spec.id].put(encode_sensor(spec.id, sensor_k, reading))
                 sensor_k += 1
                 if not all_in:
                     dropped["sensor_step_with_late_truths"] += 1

@@ -207,9 +207,10 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     t0_holder["t0"] = t0
                     pub_start.put(encode_start(t0, mode))
                     end_wait = t0 + time_at(n, dt) + max(2.0, 10 * dt)
-                    while any(n not in states[vid] for vid in vids if vid not in lost):
+                    while any(n not in states[vid] for vid in vids):  # a lost one: its ghost's
                         if time.time() > end_wait:
-                            raise RunFailed("real-time run: the last states did not come in time")
+                            late = [vid for vid in vids if n not in states[vid]]
+                            raise RunFailed(f"real-time run: the last states of {late} did not come in time")
                         try:
                             handle(q.get(timeout=POLL_S), pub_events, 0)
                         except queue.Empty:
@@ -300,8 +301,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         missing = {vid: ks for vid, ks in missing.items() if ks}
         if missing:
             what = ", ".join(f"{vid} (from t={time_at(ks[0], dt):.1f} s)" for vid, ks in missing.items())
-            raise RunFailed(f"no states for {what}: a vehicle lost in real time leaves the road, "
-                            f"so this run has no complete trajectories to score")
+            raise RunFailed(f"no states for {what}: this run has no complete trajectories to score")
         traces = {vid: VehicleTrace() for vid in vids}
         for k in range(n + 1):
             snap = {vid: KinState(states[vid][k].position_m, states[vid][k].speed_mps, 0.0) for vid in vids}

@@ -32,7 +32,7 @@ zenoh = pytest.importorskip("zenoh")
 
 from testbed import keys  # noqa: E402
 from testbed.engine import run_inprocess  # noqa: E402
-from testbed.lockstep import LockstepError, run_lockstep  # noqa: E402
+from testbed.lockstep import LockstepError, run_lockstep, run_multiprocess  # noqa: E402
 from testbed.messages import decode_state  # noqa: E402
 from testbed.metrics import compute_metrics  # noqa: E402
 from testbed.rundir import write_run  # noqa: E402
@@ -424,3 +424,27 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     assert set(codes) == {"coordinator", "channel", "recorder", *IDS}
     assert set(codes.values()) == {0}, codes  # each child stopped cleanly on SIGTERM
     assert procs_with(str(out)) == []
+
+
+def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=15"])
+    killed: dict = {}
+    on_ready, sessions = _kill_at_tick("cav2", 50, "--id cav2", killed)
+    out = tmp_path / "realtime-killed"
+    try:
+        m = run_multiprocess(s, out, mode="realtime", on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        killed.get("sub") and killed["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    assert [e["subject"] for e in lost] == ["cav2"]
+    assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
+    assert m["mode"] == "realtime" and m["platoon"]["collisions"] == 0
+    got = rows(out)
+    assert len(got) == 151 * 5
+    t_kill = killed["k"] * s.step_s
+    cav3_after = [r["source"] for r in got if r["vehicle"] == "cav3" and float(r["t_s"]) > t_kill + 1.0]
+    assert cav3_after and set(cav3_after) == {"sensor"}
+    assert float([r for r in got if r["vehicle"] == "cav2"][-1]["speed_mps"]) > 10.0  # the ghost drove on
+    assert procs_with(killed["run"]) == []
