@@ -10,8 +10,9 @@
    the states as the vehicles step on their own clocks.
 3. Watches every process's liveliness token: a lost process is reported at once (an event on
    ``events`` with the detection time, a line on stderr). A lost vehicle goes on as the channel's
-   ghost; a lost channel means no V2X any more, and in lockstep the coordinator takes over the
-   sensor emulation (``rng_for(seed, "sensor-takeover", id)``) so every CAV drives on its sensor.
+   ghost; a lost channel means no V2X any more, and the coordinator takes over the sensor
+   emulation (``rng_for(seed, "sensor-takeover", id)``; in real time at each step's slot) so every
+   CAV drives on its sensor.
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
    ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
    with ``true_leaders``), writes ``metrics.json``, ``trajectories.csv``, ``events.jsonl`` and
@@ -38,7 +39,7 @@ from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
 from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
-                              encode_rx, encode_start, encode_summary)
+                              encode_rx, encode_sensor, encode_start, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
@@ -49,6 +50,7 @@ READY_TIMEOUT_S = 60.0
 FINAL_STATS_TIMEOUT_S = 10.0
 START_LEAD_S = 0.5  # real time: how far ahead of now step 0 is scheduled
 POLL_S = 0.2
+TAKEOVER_POLL_S = 0.002  # real time without a channel: how often the coordinator looks for a due slot
 
 
 class RunFailed(Exception):
@@ -211,8 +213,12 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                         if time.time() > end_wait:
                             late = [vid for vid in vids if n not in states[vid]]
                             raise RunFailed(f"real-time run: the last states of {late} did not come in time")
+                        if CHANNEL in lost:
+                            if taken_next[0] == 0:
+                                taken_next[0] = min((max(states[v], default=-1) + 1 for v in vids), default=0)
+                            take_over_realtime(rx_pubs, session)
                         try:
-                            handle(q.get(timeout=POLL_S), pub_events, 0)
+                            handle(q.get(timeout=TAKEOVER_POLL_S if CHANNEL in lost else POLL_S), pub_events, 0)
                         except queue.Empty:
                             pass
                 loop_s = time.perf_counter() - t_loop
@@ -257,11 +263,26 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         for spec in present:
             if spec.id in lost:
                 continue
-            if spec.id not in rx_pubs:
-                rx_pubs[spec.id] = publisher(session, keys.rx(run_id, spec.id))
+            key = keys.sensor(run_id, spec.id) if mode == "realtime" else keys.rx(run_id, spec.id)
+            if key not in rx_pubs:
+                rx_pubs[key] = publisher(session, key)
             reading = sense(spec, present, snap, takeover_rngs.get(spec.id))
-            rx_pubs[spec.id].put(encode_rx(Rx(spec.id, k, (), reading)))
+            rx_pubs[key].put(encode_sensor(spec.id, k, reading) if mode == "realtime"
+                             else encode_rx(Rx(spec.id, k, (), reading)))
         taken.add(k)
+
+    def take_over_realtime(rx_pubs: dict, session) -> None:
+        """Real time, the channel lost: each step's sensor readings once its slot has come."""
+        t0 = t0_holder["t0"]
+        k = taken_next[0]
+        while k <= n and time.time() >= t0 + time_at(k, dt):
+            take_over(k, rx_pubs, session)
+            if k not in taken:
+                return  # the states of k-1 are not all in yet
+            k += 1
+            taken_next[0] = k
+
+    taken_next = [0]
 
     taken: set[int] = set()
 

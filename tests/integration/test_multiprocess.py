@@ -448,3 +448,28 @@ def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
     assert cav3_after and set(cav3_after) == {"sensor"}
     assert float([r for r in got if r["vehicle"] == "cav2"][-1]["speed_mps"]) > 10.0  # the ghost drove on
     assert procs_with(killed["run"]) == []
+
+
+def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=15"])
+    killed: dict = {}
+    on_ready, sessions = _kill_at_tick("cav1", 50, "testbed channel", killed)
+    out = tmp_path / "realtime-killed-channel"
+    try:
+        m = run_multiprocess(s, out, mode="realtime", on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        killed.get("sub") and killed["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    assert [e["subject"] for e in lost] == ["channel"]
+    assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
+    assert m["platoon"]["collisions"] == 0
+    got = rows(out)
+    assert len(got) == 151 * 5
+    t_kill = killed["k"] * s.step_s
+    for cav in IDS[1:]:
+        after = [r["source"] for r in got if r["vehicle"] == cav and float(r["t_s"]) > t_kill + 1.0]
+        # on its sensor (a reading that came too late for its step leaves one step 'free')
+        assert after.count("sensor") >= 0.95 * len(after) and set(after) <= {"sensor", "free"}, cav
+    assert procs_with(killed["run"]) == []
