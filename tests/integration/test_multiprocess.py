@@ -279,19 +279,31 @@ def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict):
     return on_ready, sessions
 
 
-def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tmp_path):
-    s = load_scenario("paper-platoon", ["duration_s=60"])
+def run_and_kill(s, out: Path, *, victim: str, k_kill: int, flag: str, mode: str = "lockstep",
+                 max_wall_s: float = RUN_TIMEOUT_S):
+    """Run ``s`` (lockstep or realtime), SIGKILL the process with ``flag`` at ``victim``'s state of
+    ``k_kill``; (metrics, kill info, process_lost events). Our session is closed on every path."""
     killed: dict = {}
-    on_ready, sessions = _kill_at_tick("cav2", 200, "--id cav2", killed)
-    out = tmp_path / "killed-vehicle"
+    on_ready, sessions = _kill_at_tick(victim, k_kill, flag, killed)
     try:
-        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+        m = run_multiprocess(s, out, mode=mode, on_ready=on_ready, max_wall_s=max_wall_s)
     finally:
         killed.get("sub") and killed["sub"].undeclare()
         for z in sessions:
             z.close()
-    assert "wall" in killed
     lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    return m, killed, lost
+
+
+def sources_after(got: list[dict], vehicle: str, t_s: float) -> list[str]:
+    return [r["source"] for r in got if r["vehicle"] == vehicle and float(r["t_s"]) > t_s]
+
+
+def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=60"])
+    out = tmp_path / "killed-vehicle"
+    m, killed, lost = run_and_kill(s, out, victim="cav2", k_kill=200, flag="--id cav2")
+    assert "wall" in killed
     assert [e["subject"] for e in lost] == ["cav2"]
     assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1  # reported within 100 ms
     assert "cav2" in info_of(out)["lost"]
@@ -299,7 +311,7 @@ def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tm
     got = rows(out)
     assert len(got) == 601 * 5  # the run went on to the end, cav2 as a ghost
     t_kill = killed["k"] * s.step_s
-    cav3_after = [r["source"] for r in got if r["vehicle"] == "cav3" and float(r["t_s"]) > t_kill + 1.0]
+    cav3_after = sources_after(got, "cav3", t_kill + 1.0)
     assert cav3_after and set(cav3_after) == {"sensor"}
     cav3_before = [r["source"] for r in got if r["vehicle"] == "cav3" and 1.0 < float(r["t_s"]) < t_kill]
     assert set(cav3_before) == {"v2x"}
@@ -312,16 +324,8 @@ def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tm
 
 def test_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     s = load_scenario("paper-platoon")
-    killed: dict = {}
-    on_ready, sessions = _kill_at_tick("cav1", 300, "testbed channel", killed)
     out = tmp_path / "killed-channel"
-    try:
-        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
-    finally:
-        killed.get("sub") and killed["sub"].undeclare()
-        for z in sessions:
-            z.close()
-    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    m, killed, lost = run_and_kill(s, out, victim="cav1", k_kill=300, flag="testbed channel")
     assert [e["subject"] for e in lost] == ["channel"]
     assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
     assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
@@ -329,8 +333,7 @@ def test_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     assert len(got) == 2001 * 5
     t_kill = killed["k"] * s.step_s
     for cav in IDS[1:]:
-        after = {r["source"] for r in got if r["vehicle"] == cav and float(r["t_s"]) > t_kill + 1.0}
-        assert after == {"sensor"}, cav
+        assert set(sources_after(got, cav, t_kill + 1.0)) == {"sensor"}, cav
     assert procs_with(killed["run"]) == []
 
 
@@ -345,7 +348,7 @@ def test_a_failing_coordinator_fails_the_run_clearly(tmp_path):
         killed.get("sub") and killed["sub"].undeclare()
         for z in sessions:
             z.close()
-    assert procs_with(killed["run"]) == []
+    assert procs_with(killed["run"]) == []  # (no run directory to read: the run failed)
 
 
 def test_single_processes_have_one_entry_shape():
@@ -428,23 +431,15 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
 
 def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=15"])
-    killed: dict = {}
-    on_ready, sessions = _kill_at_tick("cav2", 50, "--id cav2", killed)
     out = tmp_path / "realtime-killed"
-    try:
-        m = run_multiprocess(s, out, mode="realtime", on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
-    finally:
-        killed.get("sub") and killed["sub"].undeclare()
-        for z in sessions:
-            z.close()
-    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    m, killed, lost = run_and_kill(s, out, victim="cav2", k_kill=50, flag="--id cav2", mode="realtime")
     assert [e["subject"] for e in lost] == ["cav2"]
     assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
     assert m["mode"] == "realtime" and m["platoon"]["collisions"] == 0
     got = rows(out)
     assert len(got) == 151 * 5
     t_kill = killed["k"] * s.step_s
-    cav3_after = [r["source"] for r in got if r["vehicle"] == "cav3" and float(r["t_s"]) > t_kill + 1.0]
+    cav3_after = sources_after(got, "cav3", t_kill + 1.0)
     assert cav3_after and set(cav3_after) == {"sensor"}
     assert float([r for r in got if r["vehicle"] == "cav2"][-1]["speed_mps"]) > 10.0  # the ghost drove on
     assert procs_with(killed["run"]) == []
@@ -452,16 +447,8 @@ def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
 
 def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=15"])
-    killed: dict = {}
-    on_ready, sessions = _kill_at_tick("cav1", 50, "testbed channel", killed)
     out = tmp_path / "realtime-killed-channel"
-    try:
-        m = run_multiprocess(s, out, mode="realtime", on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
-    finally:
-        killed.get("sub") and killed["sub"].undeclare()
-        for z in sessions:
-            z.close()
-    lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
+    m, killed, lost = run_and_kill(s, out, victim="cav1", k_kill=50, flag="testbed channel", mode="realtime")
     assert [e["subject"] for e in lost] == ["channel"]
     assert 0.0 <= lost[0]["wall_unix_s"] - killed["wall"] < 0.1
     assert m["platoon"]["collisions"] == 0
@@ -469,7 +456,7 @@ def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     assert len(got) == 151 * 5
     t_kill = killed["k"] * s.step_s
     for cav in IDS[1:]:
-        after = [r["source"] for r in got if r["vehicle"] == cav and float(r["t_s"]) > t_kill + 1.0]
+        after = sources_after(got, cav, t_kill + 1.0)
         # on its sensor (a reading that came too late for its step leaves one step 'free')
         assert after.count("sensor") >= 0.95 * len(after) and set(after) <= {"sensor", "free"}, cav
     assert procs_with(killed["run"]) == []
