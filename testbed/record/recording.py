@@ -97,7 +97,9 @@ class InprocessObserver:
         self.r.bus("events", "", encode_event(Event("run_start", 0.0, _now(), "", "inprocess")))
 
     def _stats(self, k: int, final: bool) -> bytes:
-        return encode_stats([{"sender": a, "receiver": b, "stats": _stats_dict(link)}
+        # as the channel process does: O(1) counters periodically, the full LinkStats at the end
+        stat = _stats_dict if final else (lambda link: link.counts())
+        return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)}
                              for (a, b), link in self.links.items()], {}, k=k, final=final, extra={"ghosts": {}})
 
     def __call__(self, step) -> None:

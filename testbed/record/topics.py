@@ -28,6 +28,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
+import orjson
+
 from testbed.messages import VERSION
 
 NS = 1_000_000_000
@@ -47,7 +49,7 @@ class Record:
     parsed: dict | None = field(default=None, compare=False, repr=False)
 
     def obj(self) -> dict:
-        return self.parsed if self.parsed is not None else json.loads(self.data)
+        return self.parsed if self.parsed is not None else orjson.loads(self.data)
 
 
 def ns(t_s: float) -> int:
@@ -55,12 +57,10 @@ def ns(t_s: float) -> int:
     return int(round(t_s * NS)) if math.isfinite(t_s) and t_s > 0 else 0
 
 
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"))
-
-
 def dump(obj: dict) -> bytes:
-    """Compact JSON, as ``testbed.messages`` writes it (floats round-trip exactly; NaN refused)."""
-    return _ENCODER.encode(obj).encode("utf-8")
+    """Compact JSON with orjson, as ``testbed.messages`` writes it (floats round-trip exactly). The
+    records are built from decoded bus payloads, which are finite by construction."""
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 # ------------------------------------------------------------------ JSON Schemas
@@ -159,7 +159,7 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
     Raises ``ValueError`` (or ``KeyError``/``TypeError``) for a payload that is not what its key says;
     the caller counts and drops it.
     """
-    obj = json.loads(payload)
+    obj = orjson.loads(payload)
     if not isinstance(obj, dict) or obj.get("v") != VERSION:
         raise ValueError("not a versioned payload")
     typ = obj.get("type")
