@@ -30,7 +30,7 @@ from __future__ import annotations
 import heapq
 import math
 from bisect import bisect_right
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Optional
 
 import numpy as np
@@ -415,3 +415,17 @@ class FinishedLink:
 
     def stats(self) -> LinkStats:
         return self.final_stats
+
+
+def finished_links(items: list[dict[str, Any]],
+                   latency_errors: dict[tuple[str, str], list[float]]) -> dict[tuple[str, str], FinishedLink]:
+    """The links of a finished multi-process run from the channel's stats ``items`` (wire form), with
+    ``latency_error_p99_s`` filled in (p99 of |applied - drawn|) where the receiver measured errors."""
+    links = {}
+    for item in items:
+        st = link_stats_from_wire(item["stats"])
+        key = (item["sender"], item["receiver"])
+        if latency_errors.get(key):
+            st = replace(st, latency_error_p99_s=float(np.percentile(np.abs(latency_errors[key]), 99)))
+        links[key] = FinishedLink(key[0], key[1], st)
+    return links

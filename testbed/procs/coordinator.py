@@ -22,7 +22,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import queue
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from channel.link import FinishedLink, link_stats_from_wire as link_stats_from
+from channel.link import finished_links
 from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
@@ -346,13 +345,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             last = states[vid][n]
             for sender, xs in (last.latency_errors or {}).items():
                 errors[(sender, vid)] = xs
-        links = {}
-        for item in (stats_msg or {}).get("links", []):
-            st = link_stats_from(item["stats"])
-            key = (item["sender"], item["receiver"])
-            if key in errors and errors[key]:
-                st = dataclasses.replace(st, latency_error_p99_s=float(np.percentile(np.abs(errors[key]), 99)))
-            links[key] = FinishedLink(key[0], key[1], st)
+        links = finished_links((stats_msg or {}).get("links", []), errors)
         wall_s = time.perf_counter() - started
         timing = {"startup_s": startup_s, "loop_s": loop_s}
         if mode == "realtime":

@@ -18,16 +18,14 @@ report says so.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import yaml
 
-from channel.link import FinishedLink, link_stats_from_wire as link_stats_from
+from channel.link import finished_links
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.metrics import compute_metrics
 from testbed.record.mcap_io import read_mcap
@@ -104,13 +102,7 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
     for vid in vids:
         for sender, xs in (states[vid].get(n, {}).get("latency_errors") or {}).items():
             errors[(sender, vid)] = xs
-    links = {}
-    for item in (final or stats or {}).get("links", []):
-        st = link_stats_from(item["stats"])
-        key = (item["sender"], item["receiver"])
-        if errors.get(key):
-            st = dataclasses.replace(st, latency_error_p99_s=float(np.percentile(np.abs(errors[key]), 99)))
-        links[key] = FinishedLink(key[0], key[1], st)
+    links = finished_links((final or stats or {}).get("links", []), errors)
     mode = (summary or {}).get("mode") or head.get("mode", "unknown")
     times = [time_at(k, s.step_s) for k in range(last + 1)]
     return RunResult(s, mode, times, traces, links), summary, last
