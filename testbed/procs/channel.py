@@ -127,6 +127,23 @@ def main(opts: ProcOptions) -> int:
         if sample.kind == zenoh.SampleKind.DELETE:
             inbox.q.put(("gone", (keys.last(sample.key_expr), b"", time.time())))
 
+    def step_ghost(pub_state, vid: str, k: int, reading) -> None:
+        """Decide and integrate lost vehicle ``vid`` up to step k (its own controller on ``reading``,
+        no V2X), publishing each of its states; a ghost taken over a step behind catches up."""
+        g = ghosts[vid]
+        while g["k"] <= k:
+            kk, st = g["k"], g["state"]
+            t = time_at(kk, dt)
+            decision = decide(g["spec"], st, t, dt, reading if reading is not None else NO_READING, {})
+            internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
+            pub_state[vid].put(encode_state(State(
+                vid, kk, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
+                decision.leader.source, decision.internals.get("bound", ""), internals, by="ghost",
+                final=kk == n, speed_next_mps=decision.speed_next_mps)))
+            if kk < n:
+                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration)
+            g["k"] = kk + 1
+
     # --- lockstep -------------------------------------------------------------------------------
     def lockstep(session, pubs, pub_state, pub_stats) -> int:
         truths: dict[int, dict] = {}
@@ -176,23 +193,10 @@ def main(opts: ProcOptions) -> int:
                 from_k = last.k + 1
                 prev = KinState(last.position_m, last.speed_mps, 0.0)
                 st = integrate(prev, last.speed_next_mps, dt, s.integration)
-            ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k}
+            ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k, "k": from_k}
             log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
             if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
-                step_ghost(vid, k_done, readings_k.get(vid, (k_done, None))[1])
-
-        def step_ghost(vid: str, k: int, reading) -> None:
-            g = ghosts[vid]
-            t = time_at(k, dt)
-            st = g["state"]
-            decision = decide(g["spec"], st, t, dt, reading if reading is not None else NO_READING, {})
-            accel = (decision.speed_next_mps - st.speed_mps) / dt
-            internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
-            pub_state[vid].put(encode_state(State(vid, k, t, st.position_m, st.speed_mps, accel, decision.leader.source,
-                                             decision.internals.get("bound", ""), internals, by="ghost",
-                                             final=k == n, speed_next_mps=decision.speed_next_mps)))
-            if k < n:
-                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration)
+                step_ghost(pub_state, vid, k_done, readings_k.get(vid, (k_done, None))[1])
 
         for k in range(n + 1):
             t = time_at(k, dt)
@@ -236,7 +240,7 @@ def main(opts: ProcOptions) -> int:
                 reading = sense(spec, specs, states, rngs.get(spec.id))
                 readings_k[spec.id] = (k, reading)
                 if spec.id in ghosts and ghosts[spec.id]["from_k"] <= k:
-                    step_ghost(spec.id, k, reading)
+                    step_ghost(pub_state, spec.id, k, reading)
                 elif spec.id not in lost:
                     pubs[spec.id].put(encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
             k_done = k
@@ -308,21 +312,6 @@ def main(opts: ProcOptions) -> int:
             else:
                 dropped[f"{kind}_unexpected"] += 1
 
-        def step_ghost_rt(vid: str, k: int, reading) -> None:
-            """Real time: decide and integrate a lost vehicle at step k (its own controller, its sensor)."""
-            g = ghosts[vid]
-            while g["k"] <= k:  # catch up to k (a ghost may take over a step or two behind)
-                kk, st = g["k"], g["state"]
-                t = time_at(kk, dt)
-                decision = decide(g["spec"], st, t, dt, reading, {})
-                internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
-                pub_state[vid].put(encode_state(State(
-                    vid, kk, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
-                    decision.leader.source, decision.internals.get("bound", ""), internals, by="ghost",
-                    final=kk == n, speed_next_mps=decision.speed_next_mps)))
-                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration) if kk < n else st
-                g["k"] = kk + 1
-
         while t0 is None:
             kind, item = inbox.get("the coordinator's start")
             take(kind, *item)
@@ -361,7 +350,7 @@ def main(opts: ProcOptions) -> int:
                 for spec in present:
                     reading = sense(spec, present, states, rngs.get(spec.id))
                     if spec.id in ghosts:
-                        step_ghost_rt(spec.id, sensor_k, reading)
+                        step_ghost(pub_state, spec.id, sensor_k, reading)
                     else:
                         session_sensor[spec.id].put(encode_sensor(spec.id, sensor_k, reading))
                 sensor_k += 1
