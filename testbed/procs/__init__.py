@@ -32,6 +32,37 @@ class ProcessExit(Exception):
         self.reason = reason
 
 
+class StopSignal:
+    """SIGINT/SIGTERM as a flag that the loops poll (every wait here has a timeout of at most ``POLL_S``).
+
+    The handler only stores the signal number. A handler that takes a lock (``Queue.put``,
+    ``Event.set``) deadlocks when the signal lands while the main thread holds that same lock: Python
+    runs handlers in the main thread between bytecodes, e.g. inside ``Queue.get`` with the queue's
+    mutex held (seen: a channel process hung on SIGTERM about once in fifteen runs until SIGKILLed).
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def install(self) -> "StopSignal":
+        def handler(signum, _frame):
+            self.signum = signum
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Sleep until a signal (True) or ``timeout_s`` (False; None: no limit)."""
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        while self.signum is None:
+            left = POLL_S if end is None else min(POLL_S, end - time.monotonic())
+            if left <= 0:
+                return False
+            time.sleep(left)
+        return True
+
+
 class Inbox:
     """Items from Zenoh callbacks, with deadlines, signals and a parent watch.
 
@@ -44,7 +75,7 @@ class Inbox:
         self.deadline = time.monotonic() + max_wall_s
         self.step_timeout_s = step_timeout_s
         self.parent = os.getppid()
-        self.signalled: int | None = None
+        self.stop = StopSignal()
 
     def feeder(self, kind: str):
         q = self.q
@@ -54,33 +85,34 @@ class Inbox:
 
         return callback
 
-    def install_signals(self) -> None:
-        def handler(signum, _frame):
-            self.signalled = signum
-            self.q.put(("signal", b"", 0.0))
+    @property
+    def signalled(self) -> int | None:
+        return self.stop.signum
 
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+    def install_signals(self) -> None:
+        self.stop.install()
+
+    def check(self, what: str) -> None:
+        """Raise ProcessExit on a signal, the wall-clock limit or a dead parent (for loops that can
+        go on without waiting on the inbox, e.g. a channel stepping only ghosts)."""
+        if self.signalled is not None:
+            raise ProcessExit(0, f"stopped by signal {self.signalled}")
+        if time.monotonic() > self.deadline:
+            raise ProcessExit(1, f"run wall-clock limit reached while {what}")
+        if os.getppid() != self.parent:
+            raise ProcessExit(1, "the launcher is gone")
 
     def get_until(self, wall_unix_s: float, what: str):
         """The next item, or None once the wall clock reaches ``wall_unix_s`` (real-time loops)."""
         while True:
-            if self.signalled is not None:
-                raise ProcessExit(0, f"stopped by signal {self.signalled}")
-            if time.monotonic() > self.deadline:
-                raise ProcessExit(1, f"run wall-clock limit reached while waiting for {what}")
-            if os.getppid() != self.parent:
-                raise ProcessExit(1, "the launcher is gone")
+            self.check(f"waiting for {what}")
             left = wall_unix_s - time.time()
             if left <= 0:
                 return None
             try:
-                item = self.q.get(timeout=min(left, POLL_S))
+                return self.q.get(timeout=min(left, POLL_S))
             except queue.Empty:
                 continue
-            if item[0] == "signal":
-                continue
-            return item
 
     def wait_stop(self, decode_ctl, timeout_s: float = 10.0) -> None:
         """After the last step: keep the session (and the liveliness token) until the coordinator's
@@ -101,22 +133,13 @@ class Inbox:
         """The next item; raises ProcessExit on a signal, a dead parent or a timeout."""
         waited_since = time.monotonic()
         while True:
-            if self.signalled is not None:
-                raise ProcessExit(0, f"stopped by signal {self.signalled}")
-            now = time.monotonic()
-            if now > self.deadline:
-                raise ProcessExit(1, f"run wall-clock limit reached while waiting for {what}")
-            if now - waited_since > self.step_timeout_s:
+            self.check(f"waiting for {what}")
+            if time.monotonic() - waited_since > self.step_timeout_s:
                 raise ProcessExit(1, f"nothing for {self.step_timeout_s:.0f} s while waiting for {what}")
-            if os.getppid() != self.parent:
-                raise ProcessExit(1, "the launcher is gone")
             try:
-                item = self.q.get(timeout=POLL_S)
+                return self.q.get(timeout=POLL_S)
             except queue.Empty:
                 continue
-            if item[0] == "signal":
-                continue  # handled at the top of the loop
-            return item
 
 
 @dataclass(frozen=True)

@@ -200,6 +200,7 @@ def main(opts: ProcOptions) -> int:
 
         for k in range(n + 1):
             t = time_at(k, dt)
+            inbox.check(f"stepping tick {k}")  # with every vehicle a ghost nothing below waits on the inbox
             while True:
                 for vid, at in list(gone.items()):
                     if time.time() >= at + GONE_GRACE_S:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import signal
 import time
 from collections import Counter
 from pathlib import Path
@@ -39,7 +38,7 @@ from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
 from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                               encode_rx, encode_sensor, encode_start, encode_summary)
-from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main, write_json_atomic
+from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
@@ -75,6 +74,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     dt, n = s.step_s, s.n_steps
     wanted = {CHANNEL, *vids, *expect}
     q: queue.Queue = queue.Queue()
+    stop = StopSignal()
     deadline = time.monotonic() + opts.max_wall_s
     dropped: Counter = Counter()
     states: dict[str, dict[int, object]] = {vid: {} for vid in vids}
@@ -109,8 +109,6 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     def handle(item, pub_events, k_now: int) -> None:
         nonlocal final_stats, last_stats
         kind, who, payload, wall = item
-        if kind == "signal":
-            raise ProcessExit(0, f"stopped by signal {who}")
         if kind == "state":
             m = decode_state(payload, names)
             if m is None or m.vehicle != who:
@@ -163,6 +161,12 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             return final_stats is not None
         return False
 
+    def qget(timeout_s: float):
+        """The next item (queue.Empty after ``timeout_s``); ProcessExit(0) once a signal came."""
+        if stop.signum is not None:
+            raise ProcessExit(0, f"stopped by signal {stop.signum}")
+        return q.get(timeout=timeout_s)
+
     def next_item(what: str, timeout_s: float):
         waited = time.monotonic()
         while True:
@@ -172,7 +176,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             if now - waited > timeout_s:
                 raise RunFailed(f"no answer for {timeout_s:.0f} s waiting for {what}")
             try:
-                return q.get(timeout=POLL_S)
+                return qget(POLL_S)
             except queue.Empty:
                 continue
 
@@ -217,14 +221,14 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                 taken_next[0] = min((max(states[v], default=-1) + 1 for v in vids), default=0)
                             take_over_realtime(rx_pubs, session)
                         try:
-                            handle(q.get(timeout=TAKEOVER_POLL_S if CHANNEL in lost else POLL_S), pub_events, 0)
+                            handle(qget(TAKEOVER_POLL_S if CHANNEL in lost else POLL_S), pub_events, 0)
                         except queue.Empty:
                             pass
                 loop_s = time.perf_counter() - t_loop
                 end = time.monotonic() + FINAL_STATS_TIMEOUT_S
                 while final_stats is None and CHANNEL not in lost and time.monotonic() < end:
                     try:
-                        handle(q.get(timeout=POLL_S), pub_events, n + 1)
+                        handle(qget(POLL_S), pub_events, n + 1)
                     except queue.Empty:
                         pass
                 while True:  # anything still queued (late events)
@@ -384,11 +388,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
         return metrics
 
-    def on_signal(signum, _frame) -> None:
-        q.put(("signal", str(signum), b"", time.time()))
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop.install()
     with opts.open_session() as session:
         return body(session)
 

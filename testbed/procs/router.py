@@ -11,13 +11,11 @@ docs/deploy.md). It prints ``router ready on EP ...`` once listening and runs un
 from __future__ import annotations
 
 import json
-import signal
 import sys
-import threading
 
 import zenoh
 
-from testbed.procs import log
+from testbed.procs import StopSignal, log
 from testbed.zenoh_conf import session_config
 
 NAME = "router"
@@ -25,13 +23,7 @@ NAME = "router"
 
 def main(*, listen: list[str], connect: list[str] = (), auth_file: str | None = None, acl_file: str | None = None,
          max_wall_s: float | None = None) -> int:
-    stop = threading.Event()
-
-    def handler(signum, _frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    stop = StopSignal().install()
     try:
         conf = session_config("router", listen=listen, connect=connect, auth_file=auth_file)
         if acl_file is not None:
@@ -43,11 +35,11 @@ def main(*, listen: list[str], connect: list[str] = (), auth_file: str | None = 
     try:
         with zenoh.open(conf):
             print(f"router ready on {' '.join(listen)}", flush=True)
-            stop.wait(timeout=max_wall_s)
+            stop.wait(max_wall_s)
     except zenoh.ZError as exc:
         log(NAME, f"zenoh: {exc}")
         return 1
-    log(NAME, "stopped" if stop.is_set() else "wall-clock limit reached")
+    log(NAME, "stopped" if stop.signum is not None else "wall-clock limit reached")
     return 0
 
 

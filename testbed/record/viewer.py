@@ -175,14 +175,14 @@ class WebViewer:
 def wait_for_interrupt(what: str) -> None:
     """Block until Ctrl-C / SIGTERM (serve: keep the viewer up after the run)."""
     import signal
-    import threading
 
-    stop = threading.Event()
-    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    from testbed.procs import StopSignal
+
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopSignal().install()  # a flag, not an Event: Event.set in a handler can deadlock
     print(f"{what}; Ctrl-C to stop", flush=True)
     try:
-        while not stop.wait(0.5):
-            pass
+        stop.wait()
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
