@@ -404,12 +404,38 @@ def load_scenario(source: str, overrides: list[str] = (), notes: list[str] | Non
     return scenario_from_raw(raw, folder)
 
 
+def coerced_values(raw: Any, validated: Any, loc: tuple = ()) -> list[tuple[tuple, str]]:
+    """(location, what) of every value the lax schema validation silently changed in kind.
+
+    pydantic's lax mode turns ``true`` into 1 (or 1.0) for a number field, ``1`` into true for a
+    flag, and ``"0.8"`` into 0.8: a typo would run as another experiment. ``raw`` is the input and
+    ``validated`` the validated model's ``model_dump()``, walked together; a location missing from
+    either side (union tags, defaults) is skipped. Integers for float fields are fine.
+    """
+    if isinstance(raw, dict) and isinstance(validated, dict):
+        return [hit for key, value in raw.items() if key in validated
+                for hit in coerced_values(value, validated[key], (*loc, key))]
+    if isinstance(raw, (list, tuple)) and isinstance(validated, (list, tuple)) and len(raw) == len(validated):
+        return [hit for i, (a, b) in enumerate(zip(raw, validated)) for hit in coerced_values(a, b, (*loc, i))]
+    number = (int, float)
+    if isinstance(raw, bool) and not isinstance(validated, bool) and isinstance(validated, number):
+        return [(loc, f"expected a number, got {str(raw).lower()}")]
+    if isinstance(validated, bool) and not isinstance(raw, bool):
+        return [(loc, f"expected true or false, got {raw!r}")]
+    if isinstance(raw, str) and isinstance(validated, number):
+        return [(loc, f"expected a number, got the string {raw!r}")]
+    return []
+
+
 def scenario_from_raw(raw: dict, folder: Path | None = None) -> Scenario:
     prepared = prepare_raw(raw, folder)
     try:
         scenario = Scenario.model_validate(prepared)
     except ValidationError as exc:
         raise ScenarioError(_format_errors(exc, prepared)) from None
+    coerced = coerced_values(prepared, scenario.model_dump())
+    if coerced:
+        raise ScenarioError([f"{_loc_path(loc, prepared)}: {what}" for loc, what in coerced])
     problems = check_semantics(scenario)
     if problems:
         raise ScenarioError(problems)

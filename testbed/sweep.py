@@ -46,6 +46,7 @@ from testbed.scenario import (
     Scenario,
     ScenarioError,
     apply_override,
+    coerced_values,
     read_raw,
     scenario_from_raw,
     vehicle_specs,
@@ -193,6 +194,9 @@ def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
             loc = tuple(x for x in err["loc"] if x not in ("int", "list[int]", "list[constrained-int]"))
             problems.append(f"{_loc(loc)}: {msg}")
         raise SweepError(sorted(set(problems), key=problems.index)) from None
+    coerced = coerced_values(raw, spec.model_dump(by_alias=True))
+    if coerced:
+        raise SweepError([f"{_loc(loc)}: {what}" for loc, what in coerced])
     if not spec.grid and not spec.cases:
         raise SweepError(["grid: empty: give at least one grid entry (or a non-empty list)"])
     return spec, folder

@@ -83,6 +83,15 @@ SCHEMA_CASES = [
      ["'scripted'", "'cav'", "'human'"]),
     ("gap-error-enum", ["metrics.gap_error=absolute"], "metrics.gap_error",
      ["'reference'", "'equilibrium'"]),
+    # what pydantic's lax mode would silently convert: true -> 1.0, 1 -> true, "1.5" -> 1.5
+    ("bool-for-float", ["duration_s=true"], "duration_s", ["expected a number", "got true"]),
+    ("bool-for-int", ["seed=false"], "seed", ["expected a number", "got false"]),
+    ("bool-for-float-in-channel", ["channel.pdr.value=true"], "channel.default.pdr.value",
+     ["expected a number", "got true"]),
+    ("int-for-bool", ["vehicles.cav1.connected=1"], "vehicles.cav1.connected",
+     ["expected true or false", "got 1"]),
+    ("numeric-string", ['vehicles.cav2.controller.max_accel_mps2="1.5"'],
+     "vehicles.cav2.controller.max_accel_mps2", ["expected a number", "the string '1.5'"]),
 ]
 
 
