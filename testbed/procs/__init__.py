@@ -201,11 +201,13 @@ def sleep_until(wall_unix_s: float, spin_s: float = 0.0002) -> None:
         time.sleep(0)
 
 
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """Reliable, blocking (never drops on congestion), express (no batching delay)."""
+def publisher(session: zenoh.Session, key: str, *, remote_only: bool = False) -> zenoh.Publisher:
+    """Reliable, blocking (never drops on congestion), express (no batching delay); ``remote_only``:
+    not delivered to this session's own subscribers."""
     return session.declare_publisher(
         key, congestion_control=zenoh.CongestionControl.BLOCK, express=True,
         reliability=zenoh.Reliability.RELIABLE,
+        allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
     )
 
 

@@ -12,7 +12,8 @@
    ``events`` with the detection time, a line on stderr). A lost vehicle goes on as the channel's
    ghost; a lost channel means no V2X any more, and the coordinator takes over the sensor
    emulation (``rng_for(seed, "sensor-takeover", id)``; in real time at each step's slot) so every
-   CAV drives on its sensor.
+   CAV drives on its sensor. A double fault (the channel and a vehicle both lost, in either order):
+   the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
    ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
    with ``true_leaders``), writes ``metrics.json``, ``trajectories.csv``, ``events.jsonl`` and
@@ -36,12 +37,15 @@ from channel.link import finished_links
 from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
-from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
-                              encode_rx, encode_sensor, encode_start, encode_summary)
+from testbed.messages import (Event, Rx, State, decode_stats, decode_state, encode_ctl, encode_event,
+                              encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
+from testbed.procs.channel import ghost_spec
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
+from vehicles.perception import NO_READING
+from vehicles.vehicle import decide
 
 NAME = "coordinator"
 READY_TIMEOUT_S = 60.0
@@ -256,23 +260,61 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     p.undeclare()
 
     def take_over(k: int, rx_pubs: dict, session) -> None:
-        """The channel is lost: hand every live vehicle its sensor reading of tick k (no beacons)."""
-        if k in taken:
-            return
-        snap = truths_at(k)
-        if snap is None:
-            return  # wait for the states of k-1
-        present = [spec for spec in specs if spec.id in snap]
-        for spec in present:
-            if spec.id in lost:
+        """The channel is lost: hand every live vehicle its sensor reading of tick k (no beacons),
+        and step the lost vehicles' ghosts (which lived in the channel) up to k."""
+        step_ghosts(k - 1, rx_pubs, session)  # a vehicle lost before its state of k-1
+        if k not in taken:
+            snap = truths_at(k)
+            if snap is None:
+                return  # wait for the states of k-1
+            for spec in specs:
+                reading = sense(spec, specs, snap, takeover_rngs.get(spec.id))
+                handed[spec.id] = (k, reading)
+                if spec.id in lost:
+                    continue
+                key = keys.sensor(run_id, spec.id) if mode == "realtime" else keys.rx(run_id, spec.id)
+                if key not in rx_pubs:
+                    rx_pubs[key] = publisher(session, key)
+                rx_pubs[key].put(encode_sensor(spec.id, k, reading) if mode == "realtime"
+                                 else encode_rx(Rx(spec.id, k, (), reading)))
+            taken.add(k)
+        step_ghosts(k, rx_pubs, session)
+
+    def step_ghosts(upto: int, rx_pubs: dict, session) -> None:
+        """The channel is lost too (a double fault): the coordinator steps each lost vehicle as the
+        channel would (its own controller on the sensor reading of each tick, no V2X), from the
+        tick after its newest state (its own or its ghost's) up to ``upto``; the states go on the
+        bus for the recorder (not back to us) and straight into ``states``."""
+        for spec in specs:
+            vid = spec.id
+            if vid not in lost:
                 continue
-            key = keys.sensor(run_id, spec.id) if mode == "realtime" else keys.rx(run_id, spec.id)
-            if key not in rx_pubs:
-                rx_pubs[key] = publisher(session, key)
-            reading = sense(spec, present, snap, takeover_rngs.get(spec.id))
-            rx_pubs[key].put(encode_sensor(spec.id, k, reading) if mode == "realtime"
-                             else encode_rx(Rx(spec.id, k, (), reading)))
-        taken.add(k)
+            while (kg := max(states[vid], default=-1) + 1) <= min(upto, n):
+                snap = truths_at(kg)
+                if snap is None:
+                    return  # the states of kg-1 are not all in yet
+                k_read, reading = handed.get(vid, (None, None))
+                if k_read != kg:
+                    reading = sense(spec, specs, snap, takeover_rngs.get(vid))
+                    handed[vid] = (kg, reading)
+                st, t = snap[vid], time_at(kg, dt)
+                decision = decide(ghost_spec(spec), st, t, dt, NO_READING if reading is None else reading, {})
+                m = State(vid, kg, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
+                          decision.leader.source, decision.internals.get("bound", ""),
+                          {key: decision.internals.get(key, math.nan) for key in INTERNAL_KEYS}, by="ghost",
+                          final=kg == n, speed_next_mps=decision.speed_next_mps)
+                key = keys.state(run_id, vid)
+                if key not in rx_pubs:
+                    rx_pubs[key] = publisher(session, key, remote_only=True)
+                rx_pubs[key].put(encode_state(m))
+                states[vid][kg] = m
+                arrivals[vid][kg] = time.time()
+                if vid not in coordinator_ghosts:
+                    coordinator_ghosts[vid] = kg
+                    log(NAME, f"the channel is lost too: stepping {vid} as a ghost from tick {kg}")
+
+    handed: dict[str, tuple[int, object]] = {}  # the sensor reading last computed for each vehicle
+    coordinator_ghosts: dict[str, int] = {}  # lost vehicles the coordinator steps: from which tick
 
     def take_over_realtime(rx_pubs: dict, session) -> None:
         """Real time, the channel lost: each step's sensor readings once its slot has come."""
@@ -384,7 +426,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     traces[vid], times), time.time(), vid, f"min gap {vm['min_gap_m']} m"))
         write_run(result, metrics, out)
         write_info({"timing": {**timing, "wall_s": wall_s}, "final_stats": final_stats is not None,
-                    "ghosts": (stats_msg or {}).get("ghosts", {})})
+                    "ghosts": {**coordinator_ghosts, **(stats_msg or {}).get("ghosts", {})},
+                    "ghosts_by_coordinator": coordinator_ghosts})
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
         return metrics
 

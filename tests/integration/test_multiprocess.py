@@ -257,34 +257,42 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
     assert procs_with(info["run_id"]) == []
 
 
-def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict):
-    """An on_ready hook: SIGKILL the process with ``flag`` once ``victim``'s state of ``k_kill`` is seen."""
+def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict, then: tuple = ()):
+    """An on_ready hook: SIGKILL the process with ``flag`` once ``victim``'s state of ``k_kill`` is
+    seen (``killed``: its wall time and tick); ``then``: more ``(victim, k_kill, flag)`` kills, each
+    after the one before (all of them in ``killed["kills"]``)."""
     sessions = []
+    plans = [(victim, k_kill, flag), *then]
 
     def on_ready(run_id: str, endpoint: str) -> None:
-        pid = pid_of(run_id, flag)
+        pids = [pid_of(run_id, f) for _, _, f in plans]
         z = zenoh.open(client_config(endpoint))
         sessions.append(z)
         killed["run"] = run_id
+        killed["kills"] = []
 
         def on_state(sample) -> None:
             m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is not None and m.k >= k_kill and "wall" not in killed:
-                killed["wall"] = time.time()
-                killed["k"] = m.k
-                os.kill(pid, signal.SIGKILL)
+            i = len(killed["kills"])
+            if m is None or i == len(plans) or m.vehicle != plans[i][0] or m.k < plans[i][1]:
+                return
+            os.kill(pids[i], signal.SIGKILL)
+            killed["kills"].append({"flag": plans[i][2], "wall": time.time(), "k": m.k})
+            if i == 0:
+                killed["wall"], killed["k"] = killed["kills"][0]["wall"], m.k
 
-        killed["sub"] = z.declare_subscriber(keys.state(run_id, victim), on_state)
+        killed["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
 
     return on_ready, sessions
 
 
 def run_and_kill(s, out: Path, *, victim: str, k_kill: int, flag: str, mode: str = "lockstep",
-                 max_wall_s: float = RUN_TIMEOUT_S):
+                 max_wall_s: float = RUN_TIMEOUT_S, then: tuple = ()):
     """Run ``s`` (lockstep or realtime), SIGKILL the process with ``flag`` at ``victim``'s state of
-    ``k_kill``; (metrics, kill info, process_lost events). Our session is closed on every path."""
+    ``k_kill`` (and the ``then`` ones after it); (metrics, kill info, process_lost events). Our
+    session is closed on every path."""
     killed: dict = {}
-    on_ready, sessions = _kill_at_tick(victim, k_kill, flag, killed)
+    on_ready, sessions = _kill_at_tick(victim, k_kill, flag, killed, then)
     try:
         m = run_multiprocess(s, out, mode=mode, on_ready=on_ready, max_wall_s=max_wall_s)
     finally:
@@ -459,4 +467,42 @@ def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
         after = sources_after(got, cav, t_kill + 1.0)
         # on its sensor (a reading that came too late for its step leaves one step 'free')
         assert after.count("sensor") >= 0.95 * len(after) and set(after) <= {"sensor", "free"}, cav
+    assert procs_with(killed["run"]) == []
+
+
+@pytest.mark.parametrize("mode, order", [("lockstep", "channel-first"), ("lockstep", "vehicle-first"),
+                                         ("realtime", "channel-first")])
+def test_double_fault_the_coordinator_steps_the_lost_vehicle_once_the_channel_is_gone(tmp_path, mode, order):
+    duration_s, k1, k2 = (60, 200, 300) if mode == "lockstep" else (15, 40, 70)
+    s = load_scenario("paper-platoon", [f"duration_s={duration_s}"])
+    out = tmp_path / f"double-{mode}-{order}"
+    channel, vehicle = ("cav1", "testbed channel"), ("cav2", "--id cav2")
+    first, second = (channel, vehicle) if order == "channel-first" else (vehicle, channel)
+    m, killed, lost = run_and_kill(s, out, victim=first[0], k_kill=k1, flag=first[1], mode=mode,
+                                   then=((second[0], k2, second[1]),))
+    assert [k["flag"] for k in killed["kills"]] == [first[1], second[1]]
+    want = ["channel", "cav2"] if order == "channel-first" else ["cav2", "channel"]
+    assert [e["subject"] for e in lost] == want
+    for e, k in zip(lost, killed["kills"]):
+        assert 0.0 <= e["wall_unix_s"] - k["wall"] < 0.1  # each reported within 100 ms
+    assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    got = rows(out)
+    n1 = round(duration_s / s.step_s) + 1
+    assert len(got) == n1 * 5  # the run went on to the end, cav2 as a ghost
+    cav2 = [r for r in got if r["vehicle"] == "cav2"]
+    assert float(cav2[-1]["speed_mps"]) > 10.0  # the ghost kept driving
+    t_both = max(k["k"] for k in killed["kills"]) * s.step_s
+    for cav in ("cav2", "cav3", "cav4"):  # no V2X any more: the ghost and the others on their sensors
+        after = sources_after(got, cav, t_both + 1.0)
+        assert after and after.count("sensor") >= 0.95 * len(after) and set(after) <= {"sensor", "free"}, cav
+    info = info_of(out)
+    by_coordinator = info["ghosts_by_coordinator"]
+    assert list(by_coordinator) == ["cav2"]
+    k_vehicle = killed["kills"][want.index("cav2")]["k"]
+    k_channel = killed["kills"][want.index("channel")]["k"]
+    # the coordinator takes cav2 over from its newest state: after the vehicle's (channel first) or
+    # after the channel's ghost's (vehicle first)
+    assert max(k_vehicle, k_channel) <= by_coordinator["cav2"] <= max(k_vehicle, k_channel) + 3
+    if order == "vehicle-first":
+        assert info["ghosts"]["cav2"] <= k_vehicle + 2  # the channel's ghost came first
     assert procs_with(killed["run"]) == []
