@@ -171,10 +171,30 @@ def pow_exact(x: np.ndarray, y) -> np.ndarray:
     """Python's ``x ** y`` for floats, elementwise: the C library's ``pow``. An array exponent keeps
     numpy off its ``x ** 2 -> x * x`` fast path, which rounds differently from ``pow``."""
     x = np.asarray(x, dtype=float)
-    y = np.asarray(y, dtype=float)
-    if y.shape != x.shape:
-        y = np.broadcast_to(y, x.shape).copy()
+    if isinstance(y, (int, float)):
+        y = filled(x.shape, float(y))
+    else:
+        y = np.asarray(y, dtype=float)
+        if y.shape != x.shape:
+            y = np.broadcast_to(y, x.shape).copy()
     return np.power(x, y)
+
+
+_FILLED: dict = {}
+
+
+def filled(shape: tuple, value, dtype=float) -> np.ndarray:
+    """A read-only array of ``shape`` full of ``value``, made once per (shape, value, dtype): the
+    step loop asks for the same few every step."""
+    key = (shape, value, dtype)
+    a = _FILLED.get(key)
+    if a is None:
+        if len(_FILLED) >= 256:
+            _FILLED.clear()
+        a = np.full(shape, value, dtype=dtype)
+        a.setflags(write=False)
+        _FILLED[key] = a
+    return a
 
 
 # ---------------------------------------------------------------- parameters as arrays
@@ -332,7 +352,7 @@ def idm_step_arrays(speed, s_fgap, leader_speed, has_leader, p: IDMArrays, dt: f
             1.0 - pow_exact(speed / p.free_flow_speed_mps, p.accel_exponent) - pow_exact(s_safe / gap, 2.0)
         )
         nxt = speed + dt * accel
-        bound = np.full(np.shape(nxt), B_IDM, dtype=np.int8)
+        bound = filled(np.shape(nxt), B_IDM, np.int8)
         if p.any_decel_limit:
             lim = p.decel_limit & (accel < -p.max_decel_mps2)
             nxt = np.where(lim, speed - p.max_decel_mps2 * dt, nxt)
@@ -1303,8 +1323,8 @@ class _Batch:
                             rd_gap, rd_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
                             sensed[:, sens_d], rd_gap[:, sens_d], rd_spd[:, sens_d] = detected, sg, ss
                     else:
-                        sensed = np.zeros((R, nd), dtype=bool)
-                        rd_gap, rd_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
+                        sensed = filled((R, nd), False, bool)
+                        rd_gap, rd_spd = filled((R, nd), math.inf), filled((R, nd), math.nan)
                     if use_v2x:
                         e_ok, e_gap, e_spd = self._v2x(t, store, pos, ring)
                         if recv_all:
@@ -1313,9 +1333,9 @@ class _Batch:
                             est_ok = np.zeros((R, nd), dtype=bool)
                             est_gap, est_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
                             est_ok[:, recv_d], est_gap[:, recv_d], est_spd[:, recv_d] = e_ok, e_gap, e_spd
-                    else:
-                        est_ok = np.zeros((R, nd), dtype=bool)
-                        est_gap, est_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
+                    else:  # no V2X estimate anywhere (read-only, made once)
+                        est_ok = filled((R, nd), False, bool)
+                        est_gap, est_spd = filled((R, nd), math.inf), filled((R, nd), math.nan)
                     s_fgap, l_speed, has, src = fuse_arrays(
                         sensed, rd_gap, rd_spd, est_ok, est_gap, est_spd, policy=self.policy,
                         assoc_tol_m=self.assoc, cap_m=self.cap, free_gap_m=self.free_gap,
