@@ -7,8 +7,9 @@ reported per N. Then 1,000 replicas of ``paper-platoon`` (seeds 0..999) in the b
 sweep calls it.
 
 A vehicle-step is one vehicle advanced by one step (ours: N x (steps + 1) decisions). The in-process
-engine's sensor emulation looks at every other vehicle (O(N^2) per step), so at large N it is timed
-over fewer steps (``steps_measured``): the per-step cost does not change along the run.
+engine is a Python loop over vehicles (~35 us per vehicle-step), so at large N it is timed over fewer
+steps (``steps_measured``, at most ``inprocess_max_vehicle_steps``): the per-step cost does not change
+along the run.
 """
 
 from __future__ import annotations
@@ -19,9 +20,9 @@ from bench import sumo
 from bench.common import goal, lane_scenario
 
 NAME = "engine"
-FULL = {"ns": (4, 100, 1000), "duration_s": 200.0, "inprocess_max_vehicle_steps": 30_000,
+FULL = {"ns": (4, 100, 1000), "duration_s": 200.0, "inprocess_max_vehicle_steps": 300_000,
         "replicas": 1000, "sumo_repeats": 3}
-QUICK = {"ns": (4, 100, 1000), "duration_s": 10.0, "inprocess_max_vehicle_steps": 3_000,
+QUICK = {"ns": (4, 100, 1000), "duration_s": 10.0, "inprocess_max_vehicle_steps": 30_000,
          "replicas": 100, "sumo_repeats": 1}
 
 
@@ -29,7 +30,7 @@ def _inprocess(n: int, duration_s: float, max_vehicle_steps: int) -> dict:
     from testbed.engine import run_inprocess
 
     steps_full = int(round(duration_s / 0.1))
-    steps = min(steps_full, max(2, max_vehicle_steps // n))  # O(N^2) per step: cap the work
+    steps = min(steps_full, max(2, max_vehicle_steps // n))  # a Python loop: cap the work
     s = lane_scenario(n, connected=False, duration_s=steps * 0.1)
     started = time.perf_counter()
     run_inprocess(s)

@@ -14,6 +14,7 @@ Decisions are made and recorded for k = 0..N (N = duration / step); the state is
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from dataclasses import dataclass, field
@@ -137,8 +138,9 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
         leaders = true_leaders(specs, states)
         decisions = {}
         readings = {}
+        sensing = Sensing(specs, states)
         for spec in specs:  # 3. sense, 4. decide on the same snapshot
-            readings[spec.id] = sense(spec, specs, states, rngs.get(spec.id))
+            readings[spec.id] = sensing.reading(spec, rngs.get(spec.id))
             decisions[spec.id] = decide(spec, states[spec.id], t, dt, readings[spec.id], stores[spec.id])
         for spec in specs:
             record(traces[spec.id], states[spec.id], decisions[spec.id], leaders[spec.id], dt)
@@ -153,13 +155,62 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
 
 
 def sense(spec: VehicleSpec, specs: list[VehicleSpec], states: dict[str, KinState], rng):
-    """The sensor emulation: what ``spec``'s radar reads from the true snapshot."""
+    """The sensor emulation: what ``spec``'s radar reads from the true snapshot (a scan over every
+    other vehicle; ``Sensing`` gives the same readings for a whole step in O(N log N))."""
     if spec.sensor is None or spec.role == "scripted":
         return NO_READING
     others = (
         (states[o.id].position_m, states[o.id].speed_mps, o.length_m) for o in specs if o.id != spec.id
     )
     return sense_leader(states[spec.id].position_m, others, spec.sensor, rng)
+
+
+class Sensing:
+    """``sense`` for every vehicle of one snapshot, bit for bit, without the O(N) scan per vehicle.
+
+    ``sense_leader`` picks, among the vehicles strictly ahead, the smallest gap
+    ``fl(fl(position - length) - own)`` (the first in scenario order on ties). ``x -> fl(x - own)``
+    is monotone, so that is the vehicle with the smallest ``a = fl(position - length)`` in the
+    suffix of the position order beyond ``own``, unless the second smallest ``a`` there gives the
+    same rounded gap (a tie, or two ``a`` within rounding): then, and whenever a position is not
+    finite, the vehicle is read by the full scan. Either way ``sense_leader`` itself computes the
+    reading and draws the noise, so the streams are the same.
+    """
+
+    def __init__(self, specs: list[VehicleSpec], states: dict[str, KinState]) -> None:
+        self.specs, self.states = specs, states
+        pos = [states[o.id].position_m for o in specs]
+        self.fast = all(math.isfinite(p) for p in pos)
+        if not self.fast:
+            return
+        order = sorted(range(len(specs)), key=pos.__getitem__)
+        self.sorted_pos = [pos[i] for i in order]
+        # per rank r: (smallest a over ranks >= r, its vehicle, second smallest a or None)
+        self.suffix: list[tuple[float, int, float | None]] = [None] * len(order)  # type: ignore[list-item]
+        a1 = j1 = a2 = None
+        for r in range(len(order) - 1, -1, -1):
+            i = order[r]
+            a = pos[i] - specs[i].length_m
+            if a1 is None or a < a1:
+                a1, j1, a2 = a, i, a1
+            elif a2 is None or a < a2:
+                a2 = a
+            self.suffix[r] = (a1, j1, a2)
+
+    def reading(self, spec: VehicleSpec, rng):
+        if spec.sensor is None or spec.role == "scripted":
+            return NO_READING
+        own = self.states[spec.id].position_m
+        if self.fast:
+            r = bisect.bisect_right(self.sorted_pos, own)  # the first rank strictly ahead (never itself)
+            if r == len(self.sorted_pos):
+                return sense_leader(own, (), spec.sensor, rng)
+            a1, j1, a2 = self.suffix[r]
+            if a2 is None or a2 - own > a1 - own:  # one vehicle has the smallest gap
+                o = self.specs[j1]
+                st = self.states[o.id]
+                return sense_leader(own, ((st.position_m, st.speed_mps, o.length_m),), spec.sensor, rng)
+        return sense(spec, self.specs, self.states, rng)
 
 
 def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) -> None:

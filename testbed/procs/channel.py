@@ -41,7 +41,7 @@ from collections import Counter, deque
 import zenoh
 
 from testbed import keys
-from testbed.engine import INTERNAL_KEYS, make_links, sense
+from testbed.engine import INTERNAL_KEYS, Sensing, make_links
 from testbed.messages import (Delivery, Rx, State, decode_beacon, decode_ctl, decode_start, decode_state,
                               decode_truth, encode_delivery, encode_rx, encode_sensor, encode_state,
                               encode_stats)
@@ -237,8 +237,9 @@ def main(opts: ProcOptions) -> int:
                         link.send(beacon, gen_time_s=t, distance_m=distance)
             delivered = {spec.id: [b for _, link in inbound[spec.id] for b in link.pop_due(t)]
                          for spec in specs}  # 2. deliver
+            sensing = Sensing(specs, states)
             for spec in specs:  # 3. sense, then hand over
-                reading = sense(spec, specs, states, rngs.get(spec.id))
+                reading = sensing.reading(spec, rngs.get(spec.id))
                 readings_k[spec.id] = (k, reading)
                 if spec.id in ghosts and ghosts[spec.id]["from_k"] <= k:
                     step_ghost(pub_state, spec.id, k, reading)
@@ -348,8 +349,9 @@ def main(opts: ProcOptions) -> int:
                         latest[vid] = (sensor_k, g["state"])
                 states = {vid: st for vid, (_, st) in latest.items()}
                 present = [spec for spec in specs if spec.id in states]
+                sensing = Sensing(present, states)
                 for spec in present:
-                    reading = sense(spec, present, states, rngs.get(spec.id))
+                    reading = sensing.reading(spec, rngs.get(spec.id))
                     if spec.id in ghosts:
                         step_ghost(pub_state, spec.id, sensor_k, reading)
                     else:

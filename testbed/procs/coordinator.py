@@ -36,7 +36,7 @@ import zenoh
 from channel.link import finished_links
 from channel.seeding import rng_for
 from testbed import keys
-from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, sense, true_leaders
+from testbed.engine import INTERNAL_KEYS, RunResult, Sensing, VehicleTrace, sense, true_leaders
 from testbed.messages import (Event, Rx, State, decode_stats, decode_state, encode_ctl, encode_event,
                               encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
@@ -267,8 +267,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             snap = truths_at(k)
             if snap is None:
                 return  # wait for the states of k-1
+            sensing = Sensing(specs, snap)
             for spec in specs:
-                reading = sense(spec, specs, snap, takeover_rngs.get(spec.id))
+                reading = sensing.reading(spec, takeover_rngs.get(spec.id))
                 handed[spec.id] = (k, reading)
                 if spec.id in lost:
                     continue
