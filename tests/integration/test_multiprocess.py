@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import pytest
+from proctools import procs_with
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -41,22 +42,6 @@ from testbed.zenoh_conf import client_config  # noqa: E402
 
 RUN_TIMEOUT_S = 180
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
-
-
-def procs_with(text: str) -> list[int]:
-    """Pids of live processes whose command line contains ``text``."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = Path(f"/proc/{entry}/stat").read_text().split(") ", 1)[1][0]
-        except OSError:
-            continue
-        if text in cmd and state != "Z" and int(entry) != os.getpid():
-            found.append(int(entry))
-    return found
 
 
 def listening_addresses(pids: list[int]) -> set[str]:

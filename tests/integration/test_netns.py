@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import pytest
+from proctools import procs_with
 
 from testbed.scenario import load_scenario
 
@@ -67,22 +68,6 @@ def _skip_reason() -> str | None:
 
 
 pytestmark = pytest.mark.skipif(bool(reason := _skip_reason()), reason=reason or "")
-
-
-def procs_with(text: str) -> list[int]:
-    """Pids of live processes whose command line contains ``text``."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            cmd = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            state = Path(f"/proc/{entry}/stat").read_text().split(") ", 1)[1][0]
-        except OSError:
-            continue
-        if text in cmd and state != "Z":
-            found.append(int(entry))
-    return found
 
 
 class Hosts:
