@@ -329,12 +329,6 @@ def test_deploy_doc_compose_overrides_are_valid(tmp_path):
         assert p.returncode == 0, f"{name}: {p.stderr}"
 
 
-def deploy_acl() -> str:
-    blocks = re.findall(r"```json5\n(.*?)```", DEPLOY_DOC.read_text(encoding="utf-8"), flags=re.S)
-    assert len(blocks) == 1, "docs/deploy.md should show exactly one ACL (```json5 block)"
-    return blocks[0]
-
-
 def _session(endpoint: str, user: str, password: str):
     import zenoh
 
@@ -347,20 +341,38 @@ def _session(endpoint: str, user: str, password: str):
     return zenoh.open(conf)
 
 
-def test_deploy_doc_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
-    """docs/deploy.md's ACL on a real ``testbed router`` (127.0.0.1): who may publish rx and tx."""
+def _expected(user: str, rel: str) -> bool:
+    """The trust model, written out here on its own (not read from testbed/access.py)."""
+    family, _, who = rel.partition("/")
+    if family in ("tx", "truth"):
+        return user == who
+    if family == "state":
+        return user in (who, "channel", "coordinator")  # the channel and the coordinator step ghosts
+    if family in ("rx", "sensor"):
+        return user in ("channel", "coordinator")  # the coordinator hands out readings without a channel
+    if rel == "channel/stats":
+        return user == "channel"
+    if rel in ("start", "ctl", "summary", "events"):
+        return user == "coordinator"
+    return True  # anything else: allowed (the ACL's default)
+
+
+def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
+    """``testbed compose --secure``'s ACL and passwords on a real ``testbed router`` (127.0.0.1):
+    each process may publish its own keys and declare its own liveliness token, nothing else."""
     import queue
 
     from testbed.zenoh_conf import free_port
 
     run = "paper-platoon-compose"
+    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0
+    passwords = dict(line.split(":", 1) for line in (tmp_path / "zenoh-users.txt").read_text().splitlines())
     vids = [v.id for v in load_scenario("paper-platoon").vehicles]
     users = ["coordinator", "channel", "recorder", *vids]
-    (tmp_path / "acl.json5").write_text(deploy_acl(), encoding="utf-8")
-    (tmp_path / "users.txt").write_text("".join(f"{u}:{u}-pw\n" for u in users), encoding="utf-8")
+    assert sorted(passwords) == sorted(users) and len(set(passwords.values())) == len(users)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", endpoint, "--auth-file",
-                               str(tmp_path / "users.txt"), "--acl", str(tmp_path / "acl.json5")],
+                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "zenoh-acl.json5")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sessions = []
     try:
@@ -368,16 +380,21 @@ def test_deploy_doc_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
         assert "router ready" in ready, f"router did not start: {ready}{router.stdout.read()[-2000:]}"
         with pytest.raises(Exception):
             _session(endpoint, "cav1", "wrong-password").close()
+        with pytest.raises(Exception):
+            _session(endpoint, "cav1", passwords["cav2"]).close()  # another process's password
         got: queue.Queue = queue.Queue()
-        watcher = _session(endpoint, "recorder", "recorder-pw")
+        watcher = _session(endpoint, "recorder", passwords["recorder"])
         sessions.append(watcher)
         sub = watcher.declare_subscriber(f"v2x/{run}/**", lambda s: got.put((str(s.key_expr), bytes(s.payload.to_bytes()))))
+        tokens: queue.Queue = queue.Queue()
+        token_sub = watcher.liveliness().declare_subscriber(f"v2x/{run}/alive/**",
+                                                            lambda s: tokens.put(str(s.key_expr)))
 
         def delivered(z, key: str, tag: bytes) -> bool:
             """Put ``key`` then an always-allowed sentinel; the sentinel arriving means ``key`` was
             either delivered before it (same session, same route: in order) or denied."""
             z.put(key, tag)
-            sentinel = f"v2x/{run}/events"
+            sentinel = f"v2x/{run}/probe"
             for _ in range(100):  # the first puts may race the subscription's propagation
                 z.put(sentinel, tag)
                 try:
@@ -392,19 +409,30 @@ def test_deploy_doc_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
             raise AssertionError(f"the sentinel of {key} never came back")
 
         seen: set[bytes] = set()
-        expect = {}
+        rels = [f"{family}/{v}" for family in ("tx", "truth", "state") for v in ("lead", "cav1")]
+        rels += ["rx/cav1", "sensor/cav1", "channel/stats", "start", "ctl", "summary", "events"]
+        counts = {True: 0, False: 0}
         for user in users:
-            z = _session(endpoint, user, f"{user}-pw")
+            z = _session(endpoint, user, passwords[user])
             sessions.append(z)
-            for target in vids:
-                expect[(user, f"tx/{target}")] = user == target
-            expect[(user, "rx/cav1")] = user in ("channel", "coordinator")
-            expect[(user, "truth/cav1")] = True
-            for (who, rel), allowed in expect.items():
-                if who == user:
-                    tag = f"{user}:{rel}".encode()
-                    assert delivered(z, f"v2x/{run}/{rel}", tag) == allowed, \
-                        f"{user} publishing {rel}: expected {'allowed' if allowed else 'denied'}"
+            for rel in rels:
+                allowed = _expected(user, rel)
+                counts[allowed] += 1
+                tag = f"{user}:{rel}".encode()
+                assert delivered(z, f"v2x/{run}/{rel}", tag) == allowed, \
+                    f"{user} publishing {rel}: expected {'allowed' if allowed else 'denied'}"
+        assert counts == {True: 19, False: 85}  # both kinds were really tried
+        for user, other in (("cav1", "channel"), ("channel", "cav2")):  # liveliness: only its own token
+            z = sessions[1 + users.index(user)]
+            denied = z.liveliness().declare_token(f"v2x/{run}/alive/{other}")
+            own = z.liveliness().declare_token(f"v2x/{run}/alive/{user}")
+            seen_tokens = []
+            while f"v2x/{run}/alive/{user}" not in seen_tokens:
+                seen_tokens.append(tokens.get(timeout=10))
+            assert f"v2x/{run}/alive/{other}" not in seen_tokens, f"{user} declared {other}'s token"
+            own.undeclare()
+            denied.undeclare()
+        token_sub.undeclare()
         sub.undeclare()
     finally:
         for z in sessions:
@@ -416,3 +444,31 @@ def test_deploy_doc_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
             if router.poll() is None:
                 router.kill()
                 router.wait(timeout=5)
+
+
+def test_secure_files_are_valid_compose_and_keep_existing_passwords(tmp_path, capsys):
+    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0
+    users_before = (tmp_path / "zenoh-users.txt").read_text()
+    for name in ("zenoh-users.txt", "zenoh.env"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == 0o600, name
+    shutil.copy(COMMITTED, tmp_path / "docker-compose.yml")
+    env = dict(line.split("=", 1) for line in (tmp_path / "zenoh.env").read_text().splitlines())
+    assert len(env) == 8
+    p = compose_config(tmp_path / "docker-compose.yml", tmp_path / "docker-compose.secure.yml", cwd=tmp_path,
+                       extra_env=env, fmt="json")
+    assert p.returncode == 0, p.stderr
+    merged = json.loads(p.stdout)["services"]
+    assert merged["vehicle-cav2"]["environment"] == {"TESTBED_ZENOH_USER": "cav2",
+                                                     "TESTBED_ZENOH_PASSWORD": env["TESTBED_ZENOH_PASSWORD_CAV2"]}
+    assert merged["vehicle-cav2"]["command"][0] == "vehicle"  # the base file's command is kept
+    assert "--acl" in merged["router"]["command"] and merged["router"]["secrets"][0]["source"] == "zenoh-users"
+    missing = compose_config(tmp_path / "docker-compose.yml", tmp_path / "docker-compose.secure.yml",
+                             cwd=tmp_path)
+    assert missing.returncode != 0 and "TESTBED_ZENOH_PASSWORD_" in missing.stderr  # no env file: refused
+    capsys.readouterr()
+    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0  # again: the passwords are kept
+    assert (tmp_path / "zenoh-users.txt").read_text() == users_before
+    assert "kept" in capsys.readouterr().err
+    (tmp_path / "zenoh.env").unlink()
+    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # half a pair of password files
+    assert "zenoh-users.txt exists but" in capsys.readouterr().err
