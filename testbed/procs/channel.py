@@ -13,7 +13,8 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
   the beacons due are published on ``rx/<receiver>`` (one message per receiver) at wall time
   ``t0 + delivery time`` (a heap of due times across links), early by the one-hop
   transport latency (the smallest inbound hop of the last beacons) so the applied latency matches
-  the drawn one; the sensor readings of
+  the drawn one; the packets of a due time are taken off their links and encoded up to
+  ``PREPARE_S`` ahead, so only the publishing is left for the due time; the sensor readings of
   step k are published on ``sensor/<id>`` once every vehicle's truth of k is in (or a quarter step
   after the slot, with the newest truths it has).
 
@@ -56,6 +57,7 @@ from vehicles.vehicle import decide
 NAME = "channel"
 STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
+PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded this long before they are due
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
 # A token can be reported gone before the last messages its process sent are taken from the inbox
 # (different callback threads): wait this long before the vehicle is stepped as a ghost.
@@ -319,29 +321,36 @@ def main(opts: ProcOptions) -> int:
             take(kind, *item)
         end = t0 + time_at(n, dt) + dt
         next_stats = STATS_EVERY_S
+
+        def deliver_next() -> None:
+            """The packets of the earliest due time: taken off their links and encoded now (up to
+            PREPARE_S ahead), published at the due time less the transport's hop. Doing the work
+            ahead keeps this thread free at the due time, when every vehicle's new messages come in
+            (their arrival times, and so the hop estimate, are taken by the callbacks under the GIL)."""
+            target = due_heap[0][0]
+            ready = set()
+            while due_heap and due_heap[0][0] <= target + DUE_EPS_S:
+                ready.add(heapq.heappop(due_heap)[1])
+            due: dict[str, list] = {}
+            for key in sorted(ready, key=link_order.__getitem__):  # the links' own order
+                due.setdefault(key[1], []).extend(links[key].pop_due(target + DUE_EPS_S))
+            out = [(pubs[b], encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got))))
+                   for b, got in due.items() if got and b not in lost]  # one message per receiver
+            sleep_until(t0 + target - hop_s)
+            for pub, payload in out:
+                pub.put(payload)
+
         while True:
             now = time.time()
             if now >= end:
                 break
             next_due = t0 + due_heap[0][0] - hop_s if due_heap else end
             sensor_deadline = t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
-            wake = min(next_due, sensor_deadline, end)
-            item = inbox.get_until(wake - 0.001, "channel input")
+            item = inbox.get_until(min(next_due - PREPARE_S, sensor_deadline, end), "channel input")
             if item is not None:
                 take(item[0], *item[1])
-            else:
-                sleep_until(min(next_due, wake))
-            now_sim = time.time() - t0 + hop_s
-            due: dict[str, list] = {}
-            ready = set()
-            while due_heap and due_heap[0][0] <= now_sim + DUE_EPS_S:
-                ready.add(heapq.heappop(due_heap)[1])
-            for key in sorted(ready, key=link_order.__getitem__):  # the links' own order
-                due.setdefault(key[1], []).extend(links[key].pop_due(now_sim))
-            for b, got in due.items():  # one message per receiver
-                if b not in lost:
-                    pubs[b].put(encode_delivery(Delivery(b, tuple(box[0] for box in got),
-                                                         tuple(box[1] for box in got))))
+            if due_heap and time.time() >= t0 + due_heap[0][0] - hop_s - PREPARE_S:
+                deliver_next()
             all_in = all(latest.get(vid, (-1,))[0] >= sensor_k for vid in ids if vid not in lost)
             if sensor_k <= n and (all_in or time.time() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
                 for vid, g in ghosts.items():  # a ghost is where its own stepping put it
