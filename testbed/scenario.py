@@ -407,10 +407,11 @@ def load_scenario(source: str, overrides: list[str] = (), notes: list[str] | Non
 def coerced_values(raw: Any, validated: Any, loc: tuple = ()) -> list[tuple[tuple, str]]:
     """(location, what) of every value the lax schema validation silently changed in kind.
 
-    pydantic's lax mode turns ``true`` into 1 (or 1.0) for a number field, ``1`` into true for a
-    flag, and ``"0.8"`` into 0.8: a typo would run as another experiment. ``raw`` is the input and
-    ``validated`` the validated model's ``model_dump()``, walked together; a location missing from
-    either side (union tags, defaults) is skipped. Integers for float fields are fine.
+    pydantic's lax mode turns ``true`` into 1 (or 1.0) for a number field and ``1`` into true for
+    a flag: a typo would run as another experiment. ``raw`` is the input and ``validated`` the
+    validated model's ``model_dump()``, walked together; a location missing from either side
+    (union tags, defaults) is skipped. Integers for float fields are fine, and so are numeric
+    strings: PyYAML (YAML 1.1) reads ``1e-2`` or ``1e3`` as a string, which pydantic parses.
     """
     if isinstance(raw, dict) and isinstance(validated, dict):
         return [hit for key, value in raw.items() if key in validated
@@ -422,8 +423,6 @@ def coerced_values(raw: Any, validated: Any, loc: tuple = ()) -> list[tuple[tupl
         return [(loc, f"expected a number, got {str(raw).lower()}")]
     if isinstance(validated, bool) and not isinstance(raw, bool):
         return [(loc, f"expected true or false, got {raw!r}")]
-    if isinstance(raw, str) and isinstance(validated, number):
-        return [(loc, f"expected a number, got the string {raw!r}")]
     return []
 
 

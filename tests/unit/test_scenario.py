@@ -83,15 +83,13 @@ SCHEMA_CASES = [
      ["'scripted'", "'cav'", "'human'"]),
     ("gap-error-enum", ["metrics.gap_error=absolute"], "metrics.gap_error",
      ["'reference'", "'equilibrium'"]),
-    # what pydantic's lax mode would silently convert: true -> 1.0, 1 -> true, "1.5" -> 1.5
+    # what pydantic's lax mode would silently convert: true -> 1.0, 1 -> true
     ("bool-for-float", ["duration_s=true"], "duration_s", ["expected a number", "got true"]),
     ("bool-for-int", ["seed=false"], "seed", ["expected a number", "got false"]),
     ("bool-for-float-in-channel", ["channel.pdr.value=true"], "channel.default.pdr.value",
      ["expected a number", "got true"]),
     ("int-for-bool", ["vehicles.cav1.connected=1"], "vehicles.cav1.connected",
      ["expected true or false", "got 1"]),
-    ("numeric-string", ['vehicles.cav2.controller.max_accel_mps2="1.5"'],
-     "vehicles.cav2.controller.max_accel_mps2", ["expected a number", "the string '1.5'"]),
 ]
 
 
@@ -461,3 +459,9 @@ def test_channel_shorthand_merges_over_the_default():
     assert s.channel.default.drops.mean_burst_len == 3  # the rest of the default is kept
     s2 = load_scenario("lossy-v2x", ["channel.latency={kind: constant, value_s: 0.05}"])
     assert s2.channel.default.latency.value_s == 0.05
+
+
+@pytest.mark.parametrize("assignment, key, value", [("step_s=1e-2", "step_s", 0.01), ("duration_s=2e2", "duration_s", 200.0)])
+def test_exponent_notation_is_a_number(assignment, key, value):
+    # PyYAML (YAML 1.1) reads 1e-2 as a string; it is still the number it reads as
+    assert getattr(load_scenario("paper-platoon", [assignment]), key) == value
