@@ -11,8 +11,11 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 * each process declares only its own liveliness token ``alive/<name>``; the recorder publishes
   nothing.
 
-In Zenoh's ACL a ``deny`` wins over an ``allow``, so the list allows by default and denies each user
-every key it must not publish (one rule per user), on the ingress of the router.
+The list denies by default and allows each user exactly its own keys. (Denying the keys a user must
+not publish is not enough: Zenoh applies a rule only when the rule's key expression contains the
+message's, so a put on a wildcard such as ``v2x/<run>/*/cav2`` or ``v2x/<run>/**`` matched no deny
+rule and reached every subscriber of the keys under it.) Everyone may subscribe (and query
+liveliness) under ``v2x/<run>/**`` and be sent what is published there.
 """
 
 from __future__ import annotations
@@ -47,36 +50,31 @@ def allowed_keys(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
     return []  # the recorder
 
 
-def _denied(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
-    """Every key of the run's vocabulary that ``user`` may not publish, as exact keys or ``/**``."""
-    mine = set(allowed_keys(user, run_id, vehicle_ids))
-    out = []
-    for family in (keys.rx, keys.sensor, keys.tx, keys.truth, keys.state):
-        if family(run_id) in mine:
-            continue  # all of the family: allowed
-        per_vehicle = [family(run_id, v) for v in vehicle_ids if family(run_id, v) not in mine]
-        if len(per_vehicle) == len(vehicle_ids):
-            out.append(family(run_id).replace("/*", "/**"))
-        else:
-            out.extend(per_vehicle)
-    out += [k for k in (keys.stats(run_id), keys.start(run_id), keys.ctl(run_id), keys.summary(run_id),
-                        keys.events(run_id)) if k not in mine]
-    return out
-
-
 def acl(run_id: str, vehicle_ids: list[str]) -> dict:
     """Zenoh's ``access_control`` object for the run."""
     everyone = users(vehicle_ids)
-    rules, policies = [], []
+    every_key = [keys.everything(run_id)]
+    rules = [
+        {"id": "observe", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": every_key},
+        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": [*_DATA, *_TOKEN],
+         "key_exprs": every_key},
+    ]
+    policies = []
     for user in everyone:
-        rules.append({"id": f"data-{user}", "permission": "deny", "flows": ["ingress"], "messages": _DATA,
-                      "key_exprs": _denied(user, run_id, vehicle_ids)})
-        rules.append({"id": f"token-{user}", "permission": "deny", "flows": ["ingress"], "messages": _TOKEN,
-                      "key_exprs": [keys.alive(run_id, other) for other in everyone if other != user]})
-        policies.append({"rules": [f"data-{user}", f"token-{user}"], "subjects": [f"user-{user}"]})
+        mine = ["observe", "receive", f"token-{user}"]
+        rules.append({"id": f"token-{user}", "permission": "allow", "flows": ["ingress"], "messages": _TOKEN,
+                      "key_exprs": [keys.alive(run_id, user)]})
+        publish = allowed_keys(user, run_id, vehicle_ids)
+        if publish:
+            rules.append({"id": f"publish-{user}", "permission": "allow", "flows": ["ingress"], "messages": _DATA,
+                          "key_exprs": publish})
+            mine.append(f"publish-{user}")
+        policies.append({"rules": mine, "subjects": [f"user-{user}"]})
     return {
         "enabled": True,
-        "default_permission": "allow",
+        "default_permission": "deny",
         "rules": rules,
         "subjects": [{"id": f"user-{user}", "usernames": [user]} for user in everyone],
         "policies": policies,

@@ -354,12 +354,13 @@ def _expected(user: str, rel: str) -> bool:
         return user == "channel"
     if rel in ("start", "ctl", "summary", "events"):
         return user == "coordinator"
-    return True  # anything else: allowed (the ACL's default)
+    return False  # anything else, wildcards included: denied (the ACL's default)
 
 
 def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
     """``testbed compose --secure``'s ACL and passwords on a real ``testbed router`` (127.0.0.1):
-    each process may publish its own keys and declare its own liveliness token, nothing else."""
+    each process may publish its own keys and declare its own liveliness token, nothing else (no
+    wildcard put either)."""
     import queue
 
     from testbed.zenoh_conf import free_port
@@ -370,9 +371,17 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
     vids = [v.id for v in load_scenario("paper-platoon").vehicles]
     users = ["coordinator", "channel", "recorder", *vids]
     assert sorted(passwords) == sorted(users) and len(set(passwords.values())) == len(users)
+    # the test's own addition: everyone may put on a probe key, the sentinel that orders the checks
+    acl = json.loads((tmp_path / "zenoh-acl.json5").read_text().split("\n", 2)[2])
+    assert acl["default_permission"] == "deny"
+    acl["rules"].append({"id": "probe", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                         "key_exprs": [f"v2x/{run}/probe"]})
+    for policy in acl["policies"]:
+        policy["rules"].append("probe")
+    (tmp_path / "acl-with-probe.json5").write_text(json.dumps(acl), encoding="utf-8")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", endpoint, "--auth-file",
-                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "zenoh-acl.json5")],
+                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "acl-with-probe.json5")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sessions = []
     try:
@@ -411,6 +420,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
         seen: set[bytes] = set()
         rels = [f"{family}/{v}" for family in ("tx", "truth", "state") for v in ("lead", "cav1")]
         rels += ["rx/cav1", "sensor/cav1", "channel/stats", "start", "ctl", "summary", "events"]
+        rels += ["*/cav1", "tx/*", "**", "c$*"]  # wildcards: a deny-list ACL let these through
         counts = {True: 0, False: 0}
         for user in users:
             z = _session(endpoint, user, passwords[user])
@@ -421,7 +431,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
                 tag = f"{user}:{rel}".encode()
                 assert delivered(z, f"v2x/{run}/{rel}", tag) == allowed, \
                     f"{user} publishing {rel}: expected {'allowed' if allowed else 'denied'}"
-        assert counts == {True: 19, False: 85}  # both kinds were really tried
+        assert counts == {True: 19, False: 117}  # both kinds were really tried
         for user, other in (("cav1", "channel"), ("channel", "cav2")):  # liveliness: only its own token
             z = sessions[1 + users.index(user)]
             denied = z.liveliness().declare_token(f"v2x/{run}/alive/{other}")
@@ -472,3 +482,66 @@ def test_secure_files_are_valid_compose_and_keep_existing_passwords(tmp_path, ca
     (tmp_path / "zenoh.env").unlink()
     assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # half a pair of password files
     assert "zenoh-users.txt exists but" in capsys.readouterr().err
+
+
+def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
+    """The compose services of paper-platoon (20 s), run as local processes with the users,
+    passwords and ACL of ``--secure`` through a real ``testbed router``: the run completes and
+    equals the in-process one (the ACL denies by default, so anything a process needs and the
+    ACL lacks would stall or fail it)."""
+    from testbed.engine import run_inprocess
+    from testbed.metrics import compute_metrics
+    from testbed.rundir import write_run
+    from testbed.zenoh_conf import free_port
+
+    assert main(["paper-platoon", "--set", "duration_s=20", "-o", str(tmp_path / "docker-compose.yml"),
+                 "--secure", str(tmp_path)]) == 0
+    base = services_of((tmp_path / "docker-compose.yml").read_text())
+    secure = services_of((tmp_path / "docker-compose.secure.yml").read_text())
+    passwords = dict(line.split("=", 1) for line in (tmp_path / "zenoh.env").read_text().splitlines())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / "run"
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", endpoint, "--auth-file",
+                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "zenoh-acl.json5")],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "router ready" in router.stdout.readline()
+        for name, svc in base.items():
+            if name in ("router", "viewer"):
+                continue
+            command = [c.replace("tcp/router:7447", endpoint).replace("/runs/paper-platoon-compose", str(run_dir))
+                       for c in svc["command"]]
+            assert command != svc["command"]  # it had a router endpoint and a run directory to replace
+            env_spec = secure[name]["environment"]
+            variable = env_spec["TESTBED_ZENOH_PASSWORD"].split(":", 1)[0].lstrip("${")
+            env = dict(os.environ, TESTBED_ZENOH_USER=env_spec["TESTBED_ZENOH_USER"],
+                       TESTBED_ZENOH_PASSWORD=passwords[variable])
+            log = (tmp_path / f"{name}.log").open("w")
+            logs.append(log)
+            procs[name] = subprocess.Popen([sys.executable, "-m", "testbed", *command, "--max-wall-s", "120"],
+                                           stdout=log, stderr=subprocess.STDOUT, env=env)
+        codes = {name: p.wait(timeout=150) for name, p in procs.items()}
+        tails = {name: (tmp_path / f"{name}.log").read_text()[-600:] for name, c in codes.items() if c != 0}
+        assert set(codes.values()) == {0}, (codes, tails)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+        for log in logs:
+            log.close()
+        router.terminate()
+        router.wait(timeout=15)
+        router.stdout.close()
+    ref = tmp_path / "inprocess"
+    result = run_inprocess(load_scenario("paper-platoon", ["duration_s=20"]))
+    write_run(result, compute_metrics(result), ref)
+    assert (run_dir / "trajectories.csv").read_bytes() == (ref / "trajectories.csv").read_bytes()
+    got, want = (json.loads((d / "metrics.json").read_text()) for d in (run_dir, ref))
+    for m in (got, want):
+        m.pop("timing"), m.pop("mode")
+    assert got == want
+    assert json.loads((run_dir / "procs" / "coordinator.json").read_text())["dropped"] == \
+        {"coordinator": {}, "channel": {}}
