@@ -254,17 +254,18 @@ def write_secure(folder: Path, scenario: str, *, overrides: Sequence[str] = (), 
         have, lack = (users_path, env_path) if users_path.exists() else (env_path, users_path)
         raise ValueError(f"{have} exists but {lack} does not: remove {have} to make new passwords, "
                          "or write the other file to match it")
+    if users_path.exists():  # checked before anything is written
+        have = {line.split(":", 1)[0] for line in users_path.read_text(encoding="utf-8").splitlines() if ":" in line}
+        missing = [u for u in names if u not in have]
+        if missing:
+            raise ValueError(f"{users_path} has no password for {missing}: add them (and to {env_path}), or "
+                             "remove both files to make new passwords")
     done = []
     folder.mkdir(parents=True, exist_ok=True)
     for name, text in files.items():
         (folder / name).write_text(text, encoding="utf-8")
         done.append(f"wrote {folder / name}")
     if users_path.exists():
-        have = {line.split(":", 1)[0] for line in users_path.read_text(encoding="utf-8").splitlines() if ":" in line}
-        missing = [u for u in names if u not in have]
-        if missing:
-            raise ValueError(f"{users_path} has no password for {missing}: add them (and to {env_path}), or "
-                             "remove both files to make new passwords")
         done.append(f"kept {users_path} and {env_path} (existing passwords)")
         return done
     passwords = {u: secrets.token_urlsafe(18) for u in names}

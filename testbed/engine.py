@@ -180,7 +180,7 @@ class Sensing:
     def __init__(self, specs: list[VehicleSpec], states: dict[str, KinState]) -> None:
         self.specs, self.states = specs, states
         pos = [states[o.id].position_m for o in specs]
-        self.fast = all(math.isfinite(p) for p in pos)
+        self.fast = all(math.isfinite(p) for p in pos) and all(math.isfinite(o.length_m) for o in specs)
         if not self.fast:
             return
         order = sorted(range(len(specs)), key=pos.__getitem__)

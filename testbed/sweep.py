@@ -264,6 +264,8 @@ def _apply(raw: dict, entry: Entry, value: Any, notes: list[str]) -> dict:
 
 def _set_penetration(raw: dict, share: float) -> dict:
     """Connect the first round(share x n) CAVs (in the order listed), disconnect the others."""
+    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+        raise ScenarioError([f"penetration: a share of connected CAVs in [0, 1], got {share!r}"])
     out = copy.deepcopy(raw)
     cavs = [v for v in out.get("vehicles", []) if isinstance(v, dict) and v.get("role") == "cav"]
     keep = math.floor(share * len(cavs) + 0.5)
@@ -284,7 +286,7 @@ def _related(entry_path: str, problem: str, ids: list[str]) -> bool:
     loc = problem.split(":", 1)[0].strip().split(" ")[0]
     a, b = _norm_path(entry_path), _norm_path(loc)
     if entry_path == "penetration":
-        return b[:1] == ["vehicles"] and len(b) > 2 and b[2] in ("connected", "v2x")
+        return b[:1] == ["penetration"] or (b[:1] == ["vehicles"] and len(b) > 2 and b[2] in ("connected", "v2x"))
     n = min(len(a), len(b))
     for x, y in zip(a[:n], b[:n]):
         if x != y and not (x == "*" and y in ids) and not (y == "*" and x in ids):

@@ -336,7 +336,10 @@ def main(opts: ProcOptions) -> int:
                 due.setdefault(key[1], []).extend(links[key].pop_due(target + DUE_EPS_S))
             out = [(pubs[b], encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got))))
                    for b, got in due.items() if got and b not in lost]  # one message per receiver
-            sleep_until(t0 + target - hop_s)
+            publish_at = t0 + target - hop_s
+            while (item := inbox.get_until(publish_at - 0.0005, "channel input")) is not None:
+                take(item[0], *item[1])  # a packet due by then is delivered right after these
+            sleep_until(publish_at)
             for pub, payload in out:
                 pub.put(payload)
 

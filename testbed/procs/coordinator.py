@@ -41,7 +41,7 @@ from testbed.messages import (Event, Rx, State, decode_stats, decode_state, enco
                               encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
-from testbed.procs.channel import ghost_spec
+from testbed.procs.channel import GONE_GRACE_S, ghost_spec
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING
@@ -203,12 +203,23 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 if mode == "lockstep":
                     pub_start.put(encode_start(time.time(), mode))
                     for k in range(n + 1):
+                        waited = time.monotonic()
                         while True:
                             if CHANNEL in lost:
                                 take_over(k, rx_pubs, session)
                             pending = [vid for vid in vids if k not in states[vid]]
                             if not pending:
                                 break
+                            if CHANNEL in lost and any(vid in lost for vid in pending):
+                                # a ghost of ours steps once its grace is over: look again soon
+                                if time.monotonic() - waited > opts.step_timeout_s:
+                                    raise RunFailed(f"no state of tick {k} from {pending} for "
+                                                    f"{opts.step_timeout_s:.0f} s")
+                                try:
+                                    handle(qget(TAKEOVER_POLL_S), pub_events, k)
+                                except queue.Empty:
+                                    pass
+                                continue
                             handle(next_item(f"the state of tick {k} from {pending}", opts.step_timeout_s),
                                    pub_events, k)
                 else:
@@ -288,12 +299,12 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         bus for the recorder (not back to us) and straight into ``states``."""
         for spec in specs:
             vid = spec.id
-            if vid not in lost:
-                continue
+            if vid not in lost or time.time() < lost[vid] + GONE_GRACE_S:
+                continue  # (a token can go before its process's last messages are handled)
             while (kg := max(states[vid], default=-1) + 1) <= min(upto, n):
                 snap = truths_at(kg)
                 if snap is None:
-                    return  # the states of kg-1 are not all in yet
+                    break  # the states of kg-1 are not all in yet (another lost vehicle's, perhaps)
                 k_read, reading = handed.get(vid, (None, None))
                 if k_read != kg:
                     reading = sense(spec, specs, snap, takeover_rngs.get(vid))

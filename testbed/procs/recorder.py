@@ -126,7 +126,8 @@ def record(opts: ProcOptions, target) -> int:
         if viewer is not None:
             try:
                 if info.get("finished") in ("ctl", "coordinator gone"):
-                    wait_for_interrupt(f"[{NAME}] the run is over; the web viewer stays at {viewer.url}")
+                    wait_for_interrupt(f"[{NAME}] the run is over; the web viewer stays at {viewer.url}",
+                                       inbox.stop)
             finally:
                 viewer.close()
     return 0

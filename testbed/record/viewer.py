@@ -172,17 +172,23 @@ class WebViewer:
         self.close()
 
 
-def wait_for_interrupt(what: str) -> None:
-    """Block until Ctrl-C / SIGTERM (serve: keep the viewer up after the run)."""
+def wait_for_interrupt(what: str, stop=None) -> None:
+    """Block until Ctrl-C / SIGTERM (serve: keep the viewer up after the run). ``stop``: a
+    ``testbed.procs.StopSignal`` already installed (a signal it caught before returns at once);
+    None: one is installed for the wait and the old handlers are put back after it."""
     import signal
 
     from testbed.procs import StopSignal
 
-    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    stop = StopSignal().install()  # a flag, not an Event: Event.set in a handler can deadlock
+    old = None
+    if stop is None:
+        old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        stop = StopSignal().install()  # a flag, not an Event: Event.set in a handler can deadlock
+    if stop.signum is not None:
+        return
     print(f"{what}; Ctrl-C to stop", flush=True)
     try:
         stop.wait()
     finally:
-        for sig, handler in old.items():
+        for sig, handler in (old or {}).items():
             signal.signal(sig, handler)

@@ -479,6 +479,12 @@ def test_secure_files_are_valid_compose_and_keep_existing_passwords(tmp_path, ca
     assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0  # again: the passwords are kept
     assert (tmp_path / "zenoh-users.txt").read_text() == users_before
     assert "kept" in capsys.readouterr().err
+    acl_mtime = (tmp_path / "zenoh-acl.json5").stat().st_mtime_ns
+    (tmp_path / "zenoh-users.txt").write_text("".join(line + "\n" for line in users_before.splitlines()
+                                                      if not line.startswith("cav3:")))
+    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # a user without a password
+    assert "no password for ['cav3']" in capsys.readouterr().err
+    assert (tmp_path / "zenoh-acl.json5").stat().st_mtime_ns == acl_mtime  # nothing written
     (tmp_path / "zenoh.env").unlink()
     assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # half a pair of password files
     assert "zenoh-users.txt exists but" in capsys.readouterr().err

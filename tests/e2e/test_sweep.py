@@ -173,6 +173,8 @@ def test_interrupted_sweep_resumes_without_redoing_finished_cells(tmp_path, monk
     ({"list": [{"vehicles.cav2.v2x.timeout_s": 99}]}, "list[0].vehicles.cav2.v2x.timeout_s: 99:"),
     ({"penetration": [0.5, 1.2]}, "penetration[1]: Input should be less than or equal to 1"),
     ({"penetration": [0.5, True]}, "penetration[1]: expected a number, got true"),
+    ({"grid": GRID[:1] + [{"penetration": [0.5, True]}]},
+     "grid[1].values[1]: True: penetration: a share of connected CAVs in [0, 1], got True"),
     ({"scenario": "no-such-scenario"}, "scenario: scenario: 'no-such-scenario' is neither a file"),
     ({"report": {"heatmap": {"x": "burst", "y": "latency"}}}, "report.heatmap: no dimension 'latency'"),
 ])

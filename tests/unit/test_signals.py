@@ -53,3 +53,12 @@ def test_stop_signal_wait_returns_on_a_signal_or_the_timeout():
     """)
     assert p.returncode == 0, p.stderr
     assert p.stdout.split("\n")[:2] == ["timeout False 0.3", "signal True 2 True"]
+
+
+def test_the_viewer_wait_returns_at_once_on_a_signal_caught_before_it():
+    from testbed.procs import StopSignal
+    from testbed.record.viewer import wait_for_interrupt
+
+    stop = StopSignal()  # as the recorder's inbox holds it: a SIGTERM came during rec.close()
+    stop.signum = 15
+    wait_for_interrupt("the run is over", stop)  # returns; before, a fresh flag waited for a second signal
