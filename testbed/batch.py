@@ -197,6 +197,19 @@ def filled(shape: tuple, value, dtype=float) -> np.ndarray:
     return a
 
 
+def _nothing(shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(found, gap, speed) where nothing is found: false, inf, nan (read-only, made once)."""
+    return filled(shape, False, bool), filled(shape, math.inf), filled(shape, math.nan)
+
+
+def _in_columns(shape: tuple, cols, found, gap, speed) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(found, gap, speed) of every driven vehicle from those of some of them (columns ``cols``);
+    the others found nothing."""
+    f, g, v = np.zeros(shape, dtype=bool), np.full(shape, math.inf), np.full(shape, math.nan)
+    f[:, cols], g[:, cols], v[:, cols] = found, gap, speed
+    return f, g, v
+
+
 # ---------------------------------------------------------------- parameters as arrays
 def _field_arrays(params: Sequence[Sequence[object]], shape: tuple[int, int]) -> dict[str, np.ndarray]:
     """``params[r][c]`` (frozen dataclasses) -> {field: (R, C) array} (floats, or object for text)."""
@@ -1316,26 +1329,16 @@ class _Batch:
                             sg = sg + self.gap_std * self.noise[k, :, :, 0]
                         if self.noisy_speed:
                             ss = ss + self.speed_std * self.noise[k, :, :, 1]
-                        if sens_all:
-                            sensed, rd_gap, rd_spd = detected, sg, ss
-                        else:
-                            sensed = np.zeros((R, nd), dtype=bool)
-                            rd_gap, rd_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
-                            sensed[:, sens_d], rd_gap[:, sens_d], rd_spd[:, sens_d] = detected, sg, ss
+                        sensed, rd_gap, rd_spd = ((detected, sg, ss) if sens_all
+                                                  else _in_columns((R, nd), sens_d, detected, sg, ss))
                     else:
-                        sensed = filled((R, nd), False, bool)
-                        rd_gap, rd_spd = filled((R, nd), math.inf), filled((R, nd), math.nan)
+                        sensed, rd_gap, rd_spd = _nothing((R, nd))
                     if use_v2x:
                         e_ok, e_gap, e_spd = self._v2x(t, store, pos, ring)
-                        if recv_all:
-                            est_ok, est_gap, est_spd = e_ok, e_gap, e_spd
-                        else:
-                            est_ok = np.zeros((R, nd), dtype=bool)
-                            est_gap, est_spd = np.full((R, nd), math.inf), np.full((R, nd), math.nan)
-                            est_ok[:, recv_d], est_gap[:, recv_d], est_spd[:, recv_d] = e_ok, e_gap, e_spd
-                    else:  # no V2X estimate anywhere (read-only, made once)
-                        est_ok = filled((R, nd), False, bool)
-                        est_gap, est_spd = filled((R, nd), math.inf), filled((R, nd), math.nan)
+                        est_ok, est_gap, est_spd = ((e_ok, e_gap, e_spd) if recv_all
+                                                    else _in_columns((R, nd), recv_d, e_ok, e_gap, e_spd))
+                    else:
+                        est_ok, est_gap, est_spd = _nothing((R, nd))
                     s_fgap, l_speed, has, src = fuse_arrays(
                         sensed, rd_gap, rd_spd, est_ok, est_gap, est_spd, policy=self.policy,
                         assoc_tol_m=self.assoc, cap_m=self.cap, free_gap_m=self.free_gap,
