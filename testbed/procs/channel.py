@@ -75,6 +75,18 @@ def ghost_spec(spec):
     return dataclasses.replace(spec, connected=False, v2x=None)
 
 
+def ghost_state(spec, st: KinState, k: int, dt: float, n: int, reading) -> State:
+    """One step of a lost vehicle (``spec`` from ``ghost_spec``) at step k from its true state
+    ``st``: its own controller on ``reading`` (None: nothing read), no V2X; the ``state`` message
+    (``by: ghost``) with the speed it decided for k + 1."""
+    t = time_at(k, dt)
+    decision = decide(spec, st, t, dt, NO_READING if reading is None else reading, {})
+    return State(spec.id, k, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
+                 decision.leader.source, decision.internals.get("bound", ""),
+                 {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}, by="ghost",
+                 final=k == n, speed_next_mps=decision.speed_next_mps)
+
+
 def main(opts: ProcOptions) -> int:
     s = opts.load_scenario()
     run_id = opts.run_id
@@ -135,15 +147,10 @@ def main(opts: ProcOptions) -> int:
         g = ghosts[vid]
         while g["k"] <= k:
             kk, st = g["k"], g["state"]
-            t = time_at(kk, dt)
-            decision = decide(g["spec"], st, t, dt, reading if reading is not None else NO_READING, {})
-            internals = {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}
-            pub_state[vid].put(encode_state(State(
-                vid, kk, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
-                decision.leader.source, decision.internals.get("bound", ""), internals, by="ghost",
-                final=kk == n, speed_next_mps=decision.speed_next_mps)))
+            m = ghost_state(g["spec"], st, kk, dt, n, reading)
+            pub_state[vid].put(encode_state(m))
             if kk < n:
-                g["state"] = integrate(st, decision.speed_next_mps, dt, s.integration)
+                g["state"] = integrate(st, m.speed_next_mps, dt, s.integration)
             g["k"] = kk + 1
 
     # --- lockstep -------------------------------------------------------------------------------

@@ -37,15 +37,13 @@ from channel.link import finished_links
 from channel.seeding import rng_for
 from testbed import keys
 from testbed.engine import INTERNAL_KEYS, RunResult, Sensing, VehicleTrace, sense, true_leaders
-from testbed.messages import (Event, Rx, State, decode_stats, decode_state, encode_ctl, encode_event,
+from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                               encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
 from testbed.procs.channel import NAME as CHANNEL
-from testbed.procs.channel import GONE_GRACE_S, ghost_spec
+from testbed.procs.channel import GONE_GRACE_S, ghost_spec, ghost_state
 from testbed.scenario import dump_yaml, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
-from vehicles.perception import NO_READING
-from vehicles.vehicle import decide
 
 NAME = "coordinator"
 READY_TIMEOUT_S = 60.0
@@ -309,12 +307,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 if k_read != kg:
                     reading = sense(spec, specs, snap, takeover_rngs.get(vid))
                     handed[vid] = (kg, reading)
-                st, t = snap[vid], time_at(kg, dt)
-                decision = decide(ghost_spec(spec), st, t, dt, NO_READING if reading is None else reading, {})
-                m = State(vid, kg, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
-                          decision.leader.source, decision.internals.get("bound", ""),
-                          {key: decision.internals.get(key, math.nan) for key in INTERNAL_KEYS}, by="ghost",
-                          final=kg == n, speed_next_mps=decision.speed_next_mps)
+                m = ghost_state(ghost_spec(spec), snap[vid], kg, dt, n, reading)
                 key = keys.state(run_id, vid)
                 if key not in rx_pubs:
                     rx_pubs[key] = publisher(session, key, remote_only=True)
