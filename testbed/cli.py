@@ -7,12 +7,13 @@ import os
 import sys
 from pathlib import Path
 
+from testbed.record.viewer import URL_SCHEMES
 from testbed.scenario import ScenarioError, load_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 MODES = ("inprocess", "lockstep", "realtime")
 NOT_BUILT: dict[str, str] = {}  # commands announced but not built yet (none at present)
-RERUN_HELP = "none|save|spawn|connect URL|serve"
+RERUN_HELP = "none|save|spawn|serve|URL"
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -22,12 +23,18 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from testbed import version
+
     parser = argparse.ArgumentParser(prog="testbed", description="V2X platoon testbed (IADM / IDM)")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one scenario and write its run directory")
     _scenario_args(run)
     run.add_argument("--mode", choices=MODES, default="inprocess")
-    run.add_argument("--out", type=Path, help="run directory (default runs/<scenario>-<timestamp>)")
+    run.add_argument("--out", type=Path, help="run directory (default runs/<scenario>-<timestamp>); must be new "
+                                                "or empty")
+    run.add_argument("--force", action="store_true",
+                     help="with --out: replace the older run in that directory (its files are removed first)")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--duration-s", type=float, help="override the scenario duration")
     run.add_argument("--connect", metavar="EP",
@@ -35,9 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external", action="append", default=[], metavar="VEHICLE_ID",
                      help="lockstep/realtime: do not start this vehicle's process; another program or "
                           "host plays it (repeatable)")
-    run.add_argument("--rerun", nargs="+", default=["save"], metavar=RERUN_HELP,
-                     help="Rerun: save run.rrd (default), spawn a viewer, connect URL, serve the web viewer "
-                          "on 127.0.0.1, or none (run.mcap is written in every case; docs/recording.md)")
+    run.add_argument("--rerun", default="save", metavar=RERUN_HELP,
+                     help="Rerun: save run.rrd (default), spawn a viewer, serve the web viewer on 127.0.0.1, "
+                          "connect to a viewer's URL (rerun+http://HOST:PORT/proxy), or none (run.mcap is "
+                          "written in every case; docs/recording.md)")
     val = sub.add_parser("validate", help="check a scenario without running it")
     _scenario_args(val)
     paper = sub.add_parser("paper", help="reproduce the paper's case study and check its claims")
@@ -80,8 +88,18 @@ def _process_parsers(sub) -> None:
             sp.add_argument("--expect", action="append", default=[], metavar="NAME",
                             help="also wait for this process's liveliness token before starting (repeatable)")
         if name == "recorder":
-            sp.add_argument("--rerun", nargs="+", default=["save"], metavar=RERUN_HELP,
+            sp.add_argument("--rerun", default="save", metavar=RERUN_HELP,
                             help="Rerun target besides run.mcap (default save: RUN_DIR/run.rrd)")
+    vw = sub.add_parser("viewer", help="serve a run's recording in the Rerun web viewer once it is finished "
+                                       "(compose's viewer; read-only)")
+    vw.add_argument("run", type=Path, help="a run directory (or a .rrd)")
+    vw.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1; a container "
+                                                        "binds inside its own network and publishes on 127.0.0.1)")
+    vw.add_argument("--web-port", type=int, help="the web viewer's HTTP port (default: a free one)")
+    vw.add_argument("--grpc-port", type=int, help="the gRPC port it reads the recording from (default: a free one)")
+    vw.add_argument("--url-host", default="127.0.0.1", help="the host the printed URL names (default 127.0.0.1)")
+    vw.add_argument("--wait-s", type=float, default=3600.0,
+                    help="wait at most this long for the run's recording to finish (default 3600)")
     rt = sub.add_parser("router", help="a standalone Zenoh router (for compose and multi-host runs)")
     rt.add_argument("--listen", action="append", default=[], metavar="EP",
                     help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
@@ -90,6 +108,8 @@ def _process_parsers(sub) -> None:
     rt.add_argument("--auth-file", help="usrpwd dictionary file (user:password lines)")
     rt.add_argument("--acl", dest="acl_file", help="a JSON5 file with Zenoh's access_control object")
     rt.add_argument("--max-wall-s", type=float, help="stop after this many seconds")
+    rt.add_argument("--run-id", help="also stop once this run is over (every process of the run that came has "
+                                     "left): compose's router, so that `docker compose up` returns")
 
 
 def _process_args(sp: argparse.ArgumentParser) -> None:
@@ -162,12 +182,23 @@ def _cmd_compose(args) -> int:
     return cmd_compose(args)
 
 
+def cmd_viewer(args) -> int:
+    from testbed.record.viewer import serve_run
+
+    try:
+        return serve_run(args.run, bind=args.bind, http_port=args.web_port, grpc_port=args.grpc_port,
+                         url_host=args.url_host, wait_s=args.wait_s)
+    except RuntimeError as exc:
+        print(f"testbed viewer: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+
+
 def cmd_router(args) -> int:
     from testbed.procs.router import main as router_main
     from testbed.zenoh_conf import DEFAULT_PORT, endpoint
 
     return router_main(listen=args.listen or [endpoint(DEFAULT_PORT)], connect=args.connect, auth_file=args.auth_file,
-                       acl_file=args.acl_file, max_wall_s=args.max_wall_s)
+                       acl_file=args.acl_file, max_wall_s=args.max_wall_s, run_id=args.run_id)
 
 
 def _load(args) -> object:
@@ -202,9 +233,14 @@ def cmd_run(args) -> int:
     target = resolve(target, notes)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    from testbed.rundir import default_out
+    from testbed.rundir import OutDirError, default_out, prepare_out
 
     out = args.out or default_out(s.name)
+    try:
+        prepare_out(out, force=args.force)
+    except OutDirError as exc:
+        print(f"testbed run: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     viewer = None
     if target.mode == "serve":
         viewer = WebViewer()
@@ -226,7 +262,7 @@ def _run(args, s, out: Path, target) -> int:
 
         try:
             metrics = run_multiprocess(s, out, mode=args.mode, connect=args.connect,
-                                       external=tuple(args.external), rerun=target.argv())
+                                       external=tuple(args.external), rerun=target.value())
         except LockstepError as exc:
             print(f"testbed run: {args.mode} run failed: {exc}", file=sys.stderr)
             return EXIT_FAILED
@@ -313,7 +349,25 @@ def cmd_paper(args) -> int:
     return run_paper(args.out)
 
 
+def deprecated_rerun_connect(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``--rerun connect URL`` (two words, the first form of the flag) -> ``--rerun URL``, with a note."""
+    out, notes, i = [], [], 0
+    while i < len(argv):
+        if argv[i] == "--rerun" and argv[i + 1:i + 2] == ["connect"] and argv[i + 2:i + 3] \
+                and argv[i + 2].startswith(URL_SCHEMES):
+            out += ["--rerun", argv[i + 2]]
+            notes.append(f"--rerun connect URL is deprecated: write --rerun {argv[i + 2]}")
+            i += 3
+            continue
+        out.append(argv[i])
+        i += 1
+    return out, notes
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv, notes = deprecated_rerun_connect(list(sys.argv[1:] if argv is None else argv))
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command in NOT_BUILT:
@@ -321,12 +375,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     handler = {"run": cmd_run, "validate": cmd_validate, "paper": cmd_paper, "vehicle": cmd_process,
                "channel": cmd_process, "coordinator": cmd_process, "recorder": cmd_process, "router": cmd_router,
+               "viewer": cmd_viewer,
                "compose": _cmd_compose, "sweep": _cmd_sweep, "report": cmd_report, "replay": cmd_replay}[args.command]
     try:
         return handler(args)
     except ScenarioError as exc:
         print("scenario error:", file=sys.stderr)
-        for problem in exc.problems:
+        for problem in exc.lines():
             print(f"  {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

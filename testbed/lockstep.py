@@ -81,11 +81,11 @@ def run_lockstep(s: Scenario, out: Path, **kw) -> dict:
 def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: str | None = None,
                      connect: str | None = None, max_wall_s: float | None = None,
                      step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = (),
-                     rerun: list[str] | tuple[str, ...] = ("none",)) -> dict:
+                     rerun: str = "none") -> dict:
     """Run ``s`` across processes; returns the run's ``metrics.json`` (the coordinator wrote it).
 
-    ``rerun``: the recorder's ``--rerun`` words (``none``: run.mcap only; ``save``: also run.rrd;
-    ``connect URL``: also stream to that viewer).
+    ``rerun``: the recorder's ``--rerun`` value (``none``: run.mcap only; ``save``: also run.rrd;
+    a viewer's URL: also stream to that viewer).
 
     ``external``: vehicles of the scenario not to start here (another program, a real vehicle or a
     ``testbed vehicle`` on another host plays them); the coordinator waits for them like any other.
@@ -127,12 +127,12 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             child_wall = f"{max_wall_s + 30.0:.1f}"
             common = ["--run-dir", str(out), "--run-id", run_id, "--connect", ep, "--mode", mode,
                       "--max-wall-s", child_wall, "--step-timeout-s", f"{step_timeout_s:g}"]
-            argvs = {COORDINATOR: [sys.executable, "-m", "testbed", "coordinator", *common, "--expect", RECORDER,
+            argvs = {COORDINATOR: [sys.executable, "-P", "-m", "testbed", "coordinator", *common, "--expect", RECORDER,
                                    *(["--expect", LAUNCHER] if on_ready is not None else [])],
-                     CHANNEL: [sys.executable, "-m", "testbed", "channel", *common],
-                     RECORDER: [sys.executable, "-m", "testbed", "recorder", *common, "--rerun", *rerun]}
+                     CHANNEL: [sys.executable, "-P", "-m", "testbed", "channel", *common],
+                     RECORDER: [sys.executable, "-P", "-m", "testbed", "recorder", *common, "--rerun", rerun]}
             for vid in (v for v in vids if v not in external):
-                argvs[vid] = [sys.executable, "-m", "testbed", "vehicle", *common, "--id", vid]
+                argvs[vid] = [sys.executable, "-P", "-m", "testbed", "vehicle", *common, "--id", vid]
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             for name, argv in argvs.items():
                 fh = (procs_dir / f"{name}.log").open("w", encoding="utf-8")

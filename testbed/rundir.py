@@ -14,6 +14,37 @@ from testbed.scenario import dump_yaml
 TRAJECTORY_COLUMNS = ("t_s", "vehicle", "position_m", "speed_mps", "accel_mps2", "gap_m", "source")
 
 
+RUN_MARKERS = ("scenario.yaml", "metrics.json", "run.mcap")  # a folder holding one of these is a run directory
+
+
+class OutDirError(ValueError):
+    """``--out`` names a folder that cannot take a new run."""
+
+
+def prepare_out(out: Path, *, force: bool = False) -> None:
+    """Make ``out`` ready for a new run: a missing or empty folder is taken as it is. A non-empty one
+    is refused, so no stale file of an older run stays beside the new ones, unless ``force`` and it
+    is a run directory (it holds one of ``RUN_MARKERS``): then its contents are removed first. A
+    non-empty folder that is not a run directory is never emptied."""
+    import shutil
+
+    if out.exists() and not out.is_dir():
+        raise OutDirError(f"--out {out}: exists and is not a directory")
+    if not out.exists() or not any(out.iterdir()):
+        return
+    if not force:
+        raise OutDirError(f"--out {out}: the directory is not empty (an older run?); give a new directory, "
+                          "or --force to replace the run in it")
+    if not any((out / m).exists() for m in RUN_MARKERS):
+        raise OutDirError(f"--out {out}: not empty and not a run directory (none of {', '.join(RUN_MARKERS)}): "
+                          "--force only replaces a run; give a new directory")
+    for child in out.iterdir():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+
+
 def default_out(scenario_name: str, root: Path = Path("runs")) -> Path:
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
     return root / f"{scenario_name}-{stamp}"

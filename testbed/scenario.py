@@ -26,18 +26,18 @@ from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
 
+from testbed.yamlsource import LocatedError, Source, YamlSyntaxError
+from testbed.yamlsource import load as load_yaml
+
 ROLES = ("scripted", "cav", "human")
 Controller = Annotated[Union[IADMParams, IDMParams, ScriptedParams], Field(discriminator="model")]
 CONTROLLER_TYPES = {"iadm": IADMParams, "idm": IDMParams, "scripted": ScriptedParams}
 ID_PATTERN = r"^[A-Za-z][A-Za-z0-9_-]{0,31}$"  # ids become Zenoh key chunks: no '/', '*', '$', '?'
 
 
-class ScenarioError(Exception):
-    """A scenario that cannot run; ``problems`` are 'field.path: what is wrong' lines."""
-
-    def __init__(self, problems: list[str]):
-        super().__init__("\n".join(problems))
-        self.problems = problems
+class ScenarioError(LocatedError):
+    """A scenario that cannot run; ``problems`` are 'field.path: what is wrong' lines, ``where``
+    the file and line of each where known (``lines()`` for a person)."""
 
 
 class _Strict(BaseModel):
@@ -126,25 +126,32 @@ def builtin_names() -> list[str]:
 
 def read_raw(source: str) -> tuple[dict, Path | None]:
     """The raw mapping of a scenario given as a path or a built-in name, and its folder."""
+    raw, folder, _ = read_source(source)
+    return raw, folder
+
+
+def read_source(source: str) -> tuple[dict, Path | None, Source]:
+    """``read_raw`` and the YAML's ``Source`` (errors name the file and line: testbed/yamlsource.py)."""
     path = Path(source)
     if path.is_file():
-        text, folder = path.read_text(encoding="utf-8"), path.resolve().parent
+        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
     elif source in builtin_names():
         text, folder = resources.files("scenarios").joinpath(f"{source}.yaml").read_text("utf-8"), None
+        name = f"{source}.yaml (built-in)"
     else:
         raise ScenarioError(
             [f"scenario: {source!r} is neither a file nor a built-in scenario "
              f"(built-ins: {', '.join(builtin_names())})"]
         )
     try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ScenarioError([f"scenario: not valid YAML: {exc}"]) from exc
+        raw, src = load_yaml(text, name)
+    except YamlSyntaxError as exc:
+        raise ScenarioError([f"scenario: {exc.what}"], [exc.where]) from None
     if not isinstance(raw, dict):
-        raise ScenarioError(["scenario: the top level must be a mapping of fields"])
+        raise ScenarioError(["scenario: the top level must be a mapping of fields"], [name])
     # YAML anchors and merge keys share one object between vehicles: copy them apart so an
     # override of one vehicle never changes another.
-    return json.loads(json.dumps(raw, default=str)), folder
+    return json.loads(json.dumps(raw, default=str)), folder, src
 
 
 def _parse_value(text: str) -> Any:
@@ -397,11 +404,15 @@ def check_semantics(s: Scenario) -> list[str]:
 
 
 def load_scenario(source: str, overrides: list[str] = (), notes: list[str] | None = None) -> Scenario:
-    """Read, override, validate. Raises ScenarioError naming every bad field."""
-    raw, folder = read_raw(source)
-    for assignment in overrides:
-        raw = apply_override(raw, assignment, notes)
-    return scenario_from_raw(raw, folder)
+    """Read, override, validate. Raises ScenarioError naming every bad field, with the file and
+    line it is written on (or the ``--set`` that wrote it)."""
+    raw, folder, src = read_source(source)
+    try:
+        for assignment in overrides:
+            raw = apply_override(raw, assignment, notes)
+        return scenario_from_raw(raw, folder)
+    except ScenarioError as exc:
+        raise ScenarioError(exc.problems, src.locate(exc.problems, list(overrides))) from None
 
 
 def coerced_values(raw: Any, validated: Any, loc: tuple = ()) -> list[tuple[tuple, str]]:

@@ -51,6 +51,8 @@ from testbed.scenario import (
     scenario_from_raw,
     vehicle_specs,
 )
+from testbed.yamlsource import LocatedError, YamlSyntaxError
+from testbed.yamlsource import load as load_yaml
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
@@ -59,12 +61,9 @@ MIN_GAP_QUANTILES = (("min", 0.0), ("p05", 5.0), ("p50", 50.0), ("p95", 95.0), (
 DIM_NAME = r"^[A-Za-z][A-Za-z0-9_.*-]{0,63}$"
 
 
-class SweepError(Exception):
-    """A sweep that cannot run; ``problems`` are 'entry: what is wrong' lines."""
-
-    def __init__(self, problems: list[str]):
-        super().__init__("\n".join(problems))
-        self.problems = problems
+class SweepError(LocatedError):
+    """A sweep that cannot run; ``problems`` are 'entry: what is wrong' lines, ``where`` the file
+    and line of each where known (``lines()`` for a person)."""
 
 
 # ---------------------------------------------------------------- the sweep file
@@ -164,22 +163,31 @@ def _normalise_grid(raw: dict) -> None:
 
 
 def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
-    """The validated sweep spec of a file or a built-in sweep name, and the file's folder."""
+    """The validated sweep spec of a file or a built-in sweep name, and the file's folder.
+
+    ``SweepError`` problems name the file and the line (testbed/yamlsource.py)."""
     path = Path(source)
     if path.is_file():
-        text, folder = path.read_text(encoding="utf-8"), path.resolve().parent
+        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
     elif source in builtin_sweeps():
         text = resources.files("scenarios").joinpath("sweeps", f"{source}.yaml").read_text("utf-8")
-        folder = None
+        folder, name = None, f"sweeps/{source}.yaml (built-in)"
     else:
         raise SweepError([(f"sweep: {source!r} is neither a file nor a built-in sweep "
                            f"(built-ins: {', '.join(builtin_sweeps()) or 'none'})")])
     try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SweepError([f"sweep: not valid YAML: {exc}"]) from None
+        raw, src = load_yaml(text, name)
+    except YamlSyntaxError as exc:
+        raise SweepError([f"sweep: {exc.what}"], [exc.where]) from None
     if not isinstance(raw, dict):
-        raise SweepError(["sweep: the top level must be a mapping of fields"])
+        raise SweepError(["sweep: the top level must be a mapping of fields"], [name])
+    try:
+        return _validate_sweep(raw), folder
+    except SweepError as exc:
+        raise SweepError(exc.problems, src.locate(exc.problems)) from None
+
+
+def _validate_sweep(raw: dict) -> SweepSpec:
     _normalise_grid(raw)
     try:
         spec = SweepSpec.model_validate(raw)
@@ -199,7 +207,7 @@ def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
         raise SweepError([f"{_loc(loc)}: {what}" for loc, what in coerced])
     if not spec.grid and not spec.cases:
         raise SweepError(["grid: empty: give at least one grid entry (or a non-empty list)"])
-    return spec, folder
+    return spec
 
 
 # ---------------------------------------------------------------- expansion into cells
@@ -310,7 +318,7 @@ def expand(spec: SweepSpec, folder: Path | None) -> tuple[list[Cell], list[Cell]
     try:
         base_raw, base_folder = read_raw(source)
     except ScenarioError as exc:
-        raise SweepError([f"scenario: {p}" for p in exc.problems]) from None
+        raise SweepError([f"scenario: {p}" for p in exc.lines()]) from None
     base_name = str(base_raw.get("name", source))
     ids = [str(v.get("id")) for v in base_raw.get("vehicles", []) if isinstance(v, dict)]
     set_entries = [(Entry("set", p, None), v) for p, v in spec.set.items()]
@@ -785,7 +793,7 @@ def cmd_sweep(args) -> int:
                             executor=executor, quiet=args.quiet)
     except SweepError as exc:
         print("sweep error:", file=sys.stderr)
-        for problem in exc.problems:
+        for problem in exc.lines():
             print(f"  {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return outcome.status

@@ -32,11 +32,11 @@ QUIET_S = 0.2
 POLL_S = 0.25
 
 
-def main(opts: ProcOptions, rerun_words: list[str]) -> int:
+def main(opts: ProcOptions, rerun: str) -> int:
     from testbed.record.viewer import parse_rerun
 
     try:
-        target = parse_rerun(rerun_words)
+        target = parse_rerun(rerun)
     except ValueError as exc:
         log(NAME, str(exc))
         return 2
@@ -44,7 +44,7 @@ def main(opts: ProcOptions, rerun_words: list[str]) -> int:
 
 
 def record(opts: ProcOptions, target) -> int:
-    from testbed.record.recording import Recording
+    from testbed.record.recording import Recording, RecordingExists
     from testbed.record.topics import bus_kind
     from testbed.record.viewer import RerunTarget, WebViewer, resolve, wait_for_interrupt
 
@@ -75,7 +75,13 @@ def record(opts: ProcOptions, target) -> int:
         target = RerunTarget("connect", viewer.grpc_url)
     info: dict = {"run_id": run_id, "mode": opts.mode, "rerun": target.mode}
     backlog_max = 0
-    rec = Recording(s, run_dir, run_id, opts.mode, target)
+    try:
+        rec = Recording(s, run_dir, run_id, opts.mode, target)
+    except RecordingExists as exc:
+        log(NAME, str(exc))
+        if viewer is not None:
+            viewer.close()
+        return 2
     try:
         with opts.open_session() as session, session.declare_subscriber(keys.everything(run_id), on_sample), \
                 session.liveliness().declare_subscriber(keys.alive(run_id, COORDINATOR), on_coordinator), \

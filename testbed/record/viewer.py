@@ -1,12 +1,14 @@
 """The ``--rerun`` targets, and the Rerun web viewer served through the ``rerun`` CLI on 127.0.0.1.
 
-``--rerun`` modes (``parse_rerun``):
+``--rerun MODE`` takes exactly one value (``parse_rerun``):
 
 * ``none``: no Rerun at all (the MCAP is still written);
 * ``save`` (default): ``run.rrd`` in the run directory;
 * ``spawn``: a native viewer (``rerun`` on a free port) where there is a display, plus ``run.rrd``;
   without a display (no ``$DISPLAY`` / ``$WAYLAND_DISPLAY``) it falls back to ``save`` with a note;
-* ``connect URL``: stream to a running viewer or server (``rerun+http://HOST:PORT/proxy``), plus ``run.rrd``;
+* a URL (``rerun+http://HOST:PORT/proxy``): connect, i.e. stream to a running viewer or server, plus
+  ``run.rrd``; the older two-word form ``--rerun connect URL`` is still taken, with a note
+  (``cli.deprecated_rerun_connect``);
 * ``serve``: starts ``rerun --serve-web --bind 127.0.0.1`` (gRPC and HTTP on free loopback ports),
   prints the web viewer's URL, streams to it, plus ``run.rrd``.
 
@@ -26,7 +28,8 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-MODES = ("none", "save", "spawn", "connect", "serve")
+MODES = ("none", "save", "spawn", "serve")  # or a URL: connect
+URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 HOST = "127.0.0.1"
 READY_TIMEOUT_S = 30.0
 
@@ -36,23 +39,19 @@ class RerunTarget:
     mode: str = "save"
     url: str | None = None  # connect: the viewer's gRPC proxy URL
 
-    def argv(self) -> list[str]:
-        return [self.mode, *([self.url] if self.url else [])]
+    def value(self) -> str:
+        """The ``--rerun`` value that gives this target back (``parse_rerun``)."""
+        return self.url if self.mode == "connect" else self.mode
 
 
-def parse_rerun(words: list[str]) -> RerunTarget:
-    """``--rerun`` words -> a target; ``ValueError`` with the allowed forms otherwise."""
-    allowed = "allowed none, save, spawn, connect URL, serve"
-    if not words or words[0] not in MODES:
-        raise ValueError(f"--rerun {' '.join(words)!r}: {allowed}")
-    mode, rest = words[0], words[1:]
-    if mode == "connect":
-        if len(rest) != 1 or not rest[0].startswith(("rerun://", "rerun+http://", "rerun+https://")):
-            raise ValueError(f"--rerun connect needs one URL like rerun+http://127.0.0.1:9876/proxy ({allowed})")
-        return RerunTarget("connect", rest[0])
-    if rest:
-        raise ValueError(f"--rerun {mode} takes no argument ({allowed})")
-    return RerunTarget(mode)
+def parse_rerun(value: str) -> RerunTarget:
+    """The ``--rerun`` value -> a target; ``ValueError`` with the allowed forms otherwise."""
+    if value in MODES:
+        return RerunTarget(value)
+    if value.startswith(URL_SCHEMES) and len(value) > len(value.split("//", 1)[0]) + 2:
+        return RerunTarget("connect", value)
+    raise ValueError(f"--rerun {value!r}: allowed none, save, spawn, serve, or a viewer's URL to connect to "
+                     "(e.g. rerun+http://127.0.0.1:9876/proxy)")
 
 
 def has_display() -> bool:
@@ -121,15 +120,18 @@ class WebViewer:
     """``rerun --serve-web`` bound to 127.0.0.1 (optionally loading ``paths``); a context manager.
 
     ``url`` is the web viewer's address (it reads from ``grpc_url``); an SDK streams to ``grpc_url``.
+    ``bind``, the ports and ``url_host`` are for a container (``testbed viewer`` in compose: bound
+    inside its own network namespace, published on the host's 127.0.0.1, which the URLs name).
     """
 
-    def __init__(self, paths: tuple[Path, ...] = (), *, log: Path | None = None) -> None:
-        self.grpc_port, self.http_port = _free_port(), _free_port()
+    def __init__(self, paths: tuple[Path, ...] = (), *, log: Path | None = None, bind: str = HOST,
+                 grpc_port: int | None = None, http_port: int | None = None, url_host: str = HOST) -> None:
+        self.grpc_port, self.http_port = grpc_port or _free_port(), http_port or _free_port()
         while self.http_port == self.grpc_port:
             self.http_port = _free_port()
-        self.grpc_url = f"rerun+http://{HOST}:{self.grpc_port}/proxy"
-        self.url = f"http://{HOST}:{self.http_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
-        argv = [rerun_cli(), "--serve-web", "--bind", HOST, "--port", str(self.grpc_port),
+        self.grpc_url = f"rerun+http://{url_host}:{self.grpc_port}/proxy"
+        self.url = f"http://{url_host}:{self.http_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+        argv = [rerun_cli(), "--serve-web", "--bind", bind, "--port", str(self.grpc_port),
                 "--web-viewer-port", str(self.http_port), *map(str, paths)]
         self._log = open(log, "w", encoding="utf-8") if log else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
@@ -192,3 +194,51 @@ def wait_for_interrupt(what: str, stop=None) -> None:
     finally:
         for sig, handler in (old or {}).items():
             signal.signal(sig, handler)
+
+
+# ---------------------------------------------------------------- testbed viewer
+def finished_recording(run: Path) -> Path | None:
+    """The ``.rrd`` to show for ``run`` (a run directory or an ``.rrd``) once its recording is
+    finished, else None. A run directory is finished when its recorder wrote ``procs/recorder.json``
+    (its last act) or, for an in-process run, ``metrics.json``."""
+    if run.suffix == ".rrd":
+        return run if run.is_file() else None
+    multiprocess = (run / "procs").is_dir()
+    done = (run / "procs" / "recorder.json").is_file() if multiprocess else (run / "metrics.json").is_file()
+    return (run / "run.rrd") if done else None
+
+
+def serve_run(run: Path, *, bind: str = HOST, http_port: int | None = None, grpc_port: int | None = None,
+              url_host: str = HOST, wait_s: float = 3600.0) -> int:
+    """``testbed viewer RUN``: wait (at most ``wait_s``) for the run's recording to be finished, then
+    serve it read-only in the web viewer until SIGINT/SIGTERM (exit 0). A run recorded without Rerun
+    (no ``run.rrd``) is shown from its ``run.mcap``, converted into a temporary file outside the run."""
+    import tempfile
+
+    from testbed.procs import StopSignal
+
+    stop = StopSignal().install()
+    end = time.monotonic() + wait_s
+    rrd = finished_recording(run)
+    if rrd is None:
+        print(f"[viewer] waiting for the recording of {run} to finish", flush=True)
+    while rrd is None:
+        if stop.wait(min(0.25, max(0.0, end - time.monotonic()))):
+            return 0
+        if time.monotonic() >= end:
+            print(f"[viewer] {run}: no finished recording after {wait_s:.0f} s", file=sys.stderr, flush=True)
+            return 1
+        rrd = finished_recording(run)
+    with tempfile.TemporaryDirectory(prefix="testbed-viewer-") as tmp:
+        if not rrd.is_file():
+            mcap = rrd.with_suffix(".mcap")
+            if not mcap.is_file():
+                print(f"[viewer] {run}: neither run.rrd nor run.mcap", file=sys.stderr, flush=True)
+                return 1
+            from testbed.record.replay import replay
+
+            rrd = replay(mcap, save=Path(tmp) / "replay.rrd", notes=[])
+        with WebViewer((rrd,), bind=bind, http_port=http_port, grpc_port=grpc_port, url_host=url_host) as viewer:
+            print(f"[viewer] {rrd} in the Rerun web viewer: {viewer.url}", flush=True)
+            wait_for_interrupt("[viewer] serving", stop)
+    return 0

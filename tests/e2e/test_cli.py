@@ -279,7 +279,72 @@ def test_run_external_must_name_a_vehicle(tmp_path, capsys):
 def test_run_bad_rerun_value_exits_2(tmp_path, capsys):
     argv = ["run", "paper-platoon", "--rerun", "sometimes", "--out", str(tmp_path / "x")]
     assert main(argv) == 2
-    assert "allowed none, save, spawn, connect URL, serve" in capsys.readouterr().err
+    assert "allowed none, save, spawn, serve, or a viewer's URL" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_rerun_takes_exactly_one_value_so_the_scenario_may_come_after_it(tmp_path):
+    out = tmp_path / "r"
+    p = cli("run", "--rerun", "none", "free-road", "--duration-s", "1", "--out", str(out), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert json.loads((out / "metrics.json").read_text())["scenario"] == "free-road"
+    assert not (out / "run.rrd").exists()
+
+
+def test_rerun_connect_url_two_word_form_is_deprecated_but_taken():
+    from testbed.cli import deprecated_rerun_connect
+
+    url = "rerun+http://127.0.0.1:9876/proxy"
+    argv, notes = deprecated_rerun_connect(["run", "--rerun", "connect", url, "stop"])
+    assert argv == ["run", "--rerun", url, "stop"]
+    assert notes == [f"--rerun connect URL is deprecated: write --rerun {url}"]
+    assert deprecated_rerun_connect(["run", "--rerun", "connect"]) == (["run", "--rerun", "connect"], [])
+
+
+def test_version_is_the_installed_distributions():
+    from importlib.metadata import version
+
+    p = cli("--version", cwd=Path.cwd())
+    assert p.returncode == 0
+    assert p.stdout.strip() == f"testbed {version('v2x-testbed')}"
+
+
+def test_run_refuses_a_non_empty_out_unless_force(tmp_path):
+    out = tmp_path / "r"
+    assert cli(*run_args(out, "--duration-s", "1", scenario="free-road"), cwd=tmp_path).returncode == 0
+    (out / "stale.txt").write_text("from an older run", encoding="utf-8")
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    p = cli(*run_args(out, "--duration-s", "2", scenario="free-road"), cwd=tmp_path)
+    assert p.returncode == 2 and "is not empty" in p.stderr and "--force" in p.stderr
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before  # nothing touched
+    p = cli(*run_args(out, "--duration-s", "2", "--force", scenario="free-road"), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert not (out / "stale.txt").exists()
+    assert json.loads((out / "metrics.json").read_text())["duration_s"] == 2.0
+    # --force never empties a folder that is not a run directory
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("precious", encoding="utf-8")
+    p = cli(*run_args(other, "--force", scenario="free-road"), cwd=tmp_path)
+    assert p.returncode == 2 and "not a run directory" in p.stderr
+    assert (other / "thesis.tex").read_text() == "precious"
+
+
+def test_errors_name_the_file_and_line(tmp_path):
+    text = (Path(__file__).parents[2] / "scenarios" / "free-road.yaml").read_text(encoding="utf-8")
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if "initial_speed_mps" in line)
+    lines[at] = lines[at].split(":")[0] + ": -4"
+    (tmp_path / "mine.yaml").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    p = cli("validate", "mine.yaml", cwd=tmp_path)
+    assert p.returncode == 2
+    assert f"mine.yaml:{at + 1}: vehicles." in p.stderr and "initial_speed_mps" in p.stderr
+    (tmp_path / "broken.yaml").write_text("name: x\nvehicles: [a: b: c]\n", encoding="utf-8")
+    p = cli("validate", "broken.yaml", cwd=tmp_path)
+    assert p.returncode == 2 and "broken.yaml:2:16: scenario: not valid YAML" in p.stderr
+    assert "<unicode string>" not in p.stderr
+    p = cli("validate", "free-road", "--set", "vehicles.cav1.length_m=-1", cwd=tmp_path)
+    assert p.returncode == 2 and "--set vehicles.cav1.length_m: vehicles.cav1.length_m:" in p.stderr
 
 
 def test_sweep_command_is_wired_and_refuses_a_missing_sweep(tmp_path):

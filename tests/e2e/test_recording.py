@@ -192,7 +192,7 @@ def test_a_killed_recorder_leaves_files_that_report_and_replay_read(tmp_path):
 
     out = tmp_path / "killed-recorder"
     try:
-        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S, rerun=["save"])
+        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S, rerun="save")
     finally:
         killed.get("sub") and killed["sub"].undeclare()
         for z in sessions:

@@ -32,7 +32,7 @@ def _problems(exc: pytest.ExceptionInfo) -> list[str]:
     err = exc.value
     assert isinstance(err, ScenarioError)
     assert err.problems, "a ScenarioError must carry at least one problem line"
-    assert str(err) == "\n".join(err.problems)
+    assert str(err) == "\n".join(err.lines())  # each problem with the file and line (or --set) it comes from
     return err.problems
 
 

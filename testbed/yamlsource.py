@@ -1,0 +1,123 @@
+"""YAML read with its source, so an error names the file and the line (``my.yaml:12: field: what``).
+
+``load(text, name)`` parses once (PyYAML's safe loader) and keeps the node tree beside the data;
+``Source.locate(problems)`` tells, for each ``dotted.path: what is wrong`` problem, ``name:line``,
+the line being where that field is written (or, for a field that is not written, where its nearest
+written parent is). Paths are the ones the scenario and sweep errors use: dotted, list items by
+index (``grid[0]`` or ``links.0``) or, for mappings with an ``id``, by that id (``vehicles.cav2``).
+A problem on a path a ``--set`` override wrote names the override instead of a line.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import yaml
+
+_CHUNK = re.compile(r"[^.\[\]]+")
+
+
+class LocatedError(Exception):
+    """Problems of a YAML input: ``problems`` are 'field.path: what is wrong' lines, ``where`` (if
+    known) the file and line of each (``file.yaml:12``, or the ``--set`` that wrote it)."""
+
+    def __init__(self, problems: list[str], where: list[str] | None = None):
+        self.problems = problems
+        self.where = where
+        super().__init__("\n".join(self.lines()))
+
+    def lines(self) -> list[str]:
+        """The problems as a person reads them: ``file.yaml:12: field.path: what is wrong``."""
+        return located(self.problems, self.where)
+
+
+class YamlSyntaxError(ValueError):
+    """Text that is not YAML: ``where`` is ``name:line:column``, ``what`` PyYAML's words."""
+
+    def __init__(self, where: str, what: str) -> None:
+        super().__init__(f"{where}: {what}")
+        self.where, self.what = where, what
+
+
+@dataclass(frozen=True)
+class Source:
+    name: str  # a file's path, or e.g. "paper-platoon.yaml (built-in)"
+    root: Any = None  # the yaml.Node tree of the document, None for an empty one
+
+    def line_of(self, path: str) -> int | None:
+        """1-based line of the field at dotted ``path`` (or of its nearest written parent)."""
+        node, line = self.root, None
+        if node is None:
+            return None
+        line = node.start_mark.line + 1
+        for chunk in _CHUNK.findall(path):
+            nxt = _child(node, chunk)
+            if nxt is None:
+                break
+            key_node, node = nxt
+            line = key_node.start_mark.line + 1
+        return line
+
+    def locate(self, problems: list[str], overrides: list[str] = ()) -> list[str]:
+        """Where each of ``problems`` is written: ``NAME:LINE`` (or ``--set PATH`` for a path an
+        override wrote, or ``NAME`` alone for one that names no field)."""
+        set_paths = [o.split("=", 1)[0].strip() for o in overrides]
+        out = []
+        for problem in problems:
+            path = problem.split(":", 1)[0].strip() if ": " in problem else ""
+            by_set = next((p for p in set_paths if _covers(p, path)), None) if path else None
+            line = self.line_of(path) if path and by_set is None else None
+            out.append(f"--set {by_set}" if by_set is not None else f"{self.name}:{line}" if line else self.name)
+        return out
+
+
+def located(problems: list[str], where: list[str] | None) -> list[str]:
+    """``where: problem`` lines for a person to read (``where`` from ``Source.locate``, or none)."""
+    return [f"{w}: {p}" if w else p for p, w in zip(problems, where or [""] * len(problems))]
+
+
+def _child(node: Any, chunk: str) -> tuple[Any, Any] | None:
+    """(the node to point at, the node to walk on) for one path chunk, or None."""
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            if isinstance(k, yaml.ScalarNode) and k.value == chunk:
+                return k, v
+        return None
+    if isinstance(node, yaml.SequenceNode):
+        if chunk.isdigit() and int(chunk) < len(node.value):
+            item = node.value[int(chunk)]
+            return item, item
+        for item in node.value:  # a list of mappings named by their id (vehicles)
+            if isinstance(item, yaml.MappingNode) and any(
+                    isinstance(k, yaml.ScalarNode) and k.value == "id" and getattr(v, "value", None) == chunk
+                    for k, v in item.value):
+                return item, item
+    return None
+
+
+def _covers(override: str, path: str) -> bool:
+    """Whether the ``--set`` path ``override`` (``*`` matches one chunk) is ``path`` or a parent of it."""
+    a, b = _CHUNK.findall(override), _CHUNK.findall(path)
+    return len(a) <= len(b) and all(x in ("*", y) for x, y in zip(a, b))
+
+
+def load(text: str, name: str) -> tuple[Any, Source]:
+    """The data of YAML ``text`` and its ``Source``; ``YamlSyntaxError`` naming ``name``, line and column."""
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.YAMLError as exc:
+        raise YamlSyntaxError(*_syntax_message(exc, name)) from None
+    finally:
+        loader.dispose()
+    return data, Source(name, node)
+
+
+def _syntax_message(exc: yaml.YAMLError, name: str) -> tuple[str, str]:
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+    where = f"{name}:{mark.line + 1}:{mark.column + 1}" if mark is not None else name
+    what = " ".join(x for x in (getattr(exc, "context", None), getattr(exc, "problem", None)) if x) or str(exc)
+    return where, f"not valid YAML: {what}"
