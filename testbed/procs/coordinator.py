@@ -65,6 +65,10 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     started = time.perf_counter()
     s = opts.load_scenario()
     out = Path(opts.run_dir)
+    if (out / "metrics.json").exists():
+        log(NAME, f"{out} holds a finished run (metrics.json): a run is never overwritten; give another --run-dir "
+                  "or --run-id, or remove the old run (compose: docker compose down -v)")
+        return 2
     (out / "procs").mkdir(parents=True, exist_ok=True)
     tmp = out / "scenario.yaml.tmp"  # atomically: the other processes may be reading it
     tmp.write_text(dump_yaml(s), encoding="utf-8")

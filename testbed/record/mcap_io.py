@@ -34,7 +34,7 @@ class McapWriter:
 
     def __init__(self, path: Path, *, chunk_bytes: int = CHUNK_BYTES, flush_every_s: float = FLUSH_EVERY_S) -> None:
         self.path = Path(path)
-        self._fh = self.path.open("wb")
+        self._fh = self.path.open("xb")  # never over an existing recording (FileExistsError)
         self._w = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library="v2x-testbed")
         self._schemas: dict[str, int] = {}

@@ -26,15 +26,27 @@ STATS_EVERY_S = 5.0  # as the channel process (testbed/procs/channel.py)
 MCAP_NAME, RRD_NAME = "run.mcap", "run.rrd"
 
 
+class RecordingExists(FileExistsError):
+    """The run directory already holds a recording: a recording is never overwritten."""
+
+
 class Recording:
-    """``run_dir/run.mcap`` always; Rerun per ``target`` (``run_dir/run.rrd`` unless ``none``)."""
+    """``run_dir/run.mcap`` always; Rerun per ``target`` (``run_dir/run.rrd`` unless ``none``).
+
+    Raises ``RecordingExists`` (before anything is opened) if either file is already there.
+    """
 
     def __init__(self, scenario, run_dir: Path, run_id: str, mode: str, target: RerunTarget = RerunTarget("none"),
                  *, mcap_path: Path | None = None) -> None:
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
+        mcap_path = mcap_path or run_dir / MCAP_NAME
+        there = [p for p in (mcap_path, *([run_dir / RRD_NAME] if target.mode != "none" else [])) if p.exists()]
+        if there:
+            raise RecordingExists(f"{', '.join(map(str, there))} already exists: a recording is never overwritten "
+                                  "(record into a new run directory, or remove the old one)")
         self.dt = scenario.step_s
-        self.mcap = McapWriter(mcap_path or run_dir / MCAP_NAME)
+        self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)
         self.dropped: Counter = Counter()
         self.last_t_s = 0.0

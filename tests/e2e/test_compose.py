@@ -145,12 +145,16 @@ def test_published_ports_are_loopback_only():
     assert published == {"router": ["127.0.0.1:7447:7447"],
                          "viewer": ["127.0.0.1:9090:9090", "127.0.0.1:9876:9876"]}
     router = services["router"]
-    assert router["command"] == ["router", "--listen", "tcp/0.0.0.0:7447"]  # inside its container
-    assert "7447" in " ".join(router["healthcheck"]["test"])
+    assert router["command"] == ["router", "--listen", "tcp/0.0.0.0:7447",  # inside its container
+                                 "--run-id", "paper-platoon-compose"]  # and leaves when the run is over
+    test = router["healthcheck"]["test"]
+    assert "7447" in " ".join(test) and not any(" " in arg for arg in test)  # podman splits on spaces
     viewer = services["viewer"]
-    assert viewer["profiles"] == ["viewer"] and viewer["entrypoint"] == ["rerun"]
-    assert viewer["command"][-1] == "/runs/paper-platoon-compose/run.rrd"
-    assert viewer["depends_on"] == {"recorder": {"condition": "service_completed_successfully"}}
+    assert viewer["profiles"] == ["viewer"] and "entrypoint" not in viewer  # testbed viewer
+    assert viewer["command"][:2] == ["viewer", "/runs/paper-platoon-compose"]
+    # no dependency: `up viewer` after the run must not start the recorder (or anything) again
+    assert "depends_on" not in viewer
+    assert viewer["volumes"] == ["runs:/runs:ro"]
 
 
 def test_a_scenario_file_is_embedded_resolved(tmp_path):
@@ -230,24 +234,42 @@ def stages(instructions: list[tuple[str, str]]) -> list[list[tuple[str, str]]]:
     for op, rest in instructions:
         if op == "FROM":
             result.append([])
+        if not result and op == "ARG":
+            continue  # a global ARG (global_args)
         assert result, f"{op} before the first FROM"
         result[-1].append((op, rest))
     return result
 
 
+def global_args(instructions: list[tuple[str, str]]) -> dict[str, str]:
+    """The ``ARG NAME=default`` lines before the first FROM (the ones a FROM line may use)."""
+    out = {}
+    for op, rest in instructions:
+        if op == "FROM":
+            break
+        if op == "ARG" and "=" in rest:
+            name, default = rest.split("=", 1)
+            out[name.strip()] = default.strip()
+    return out
+
+
 def test_dockerfile_is_multi_stage_slim_and_non_root():
-    all_stages = stages(dockerfile_instructions(DOCKERFILE.read_text(encoding="utf-8")))
+    instructions = dockerfile_instructions(DOCKERFILE.read_text(encoding="utf-8"))
+    args = global_args(instructions)
+    assert "BASE" in args, "ARG BASE: another base where Docker Hub is out of reach (docs/deploy.md)"
+    all_stages = stages(instructions)
     assert len(all_stages) >= 2
     first_from = all_stages[0][0][1].split()
     assert len(first_from) == 3 and first_from[1].upper() == "AS" and first_from[2] == "builder"
     final = all_stages[-1]
     final_image = final[0][1].split()[0]
+    assert first_from[0] == final_image == "${BASE}", "the builder and the final stage must share the base (venv)"
     slim = re.compile(r"^python:3\.\d+-slim-[a-z]+(@sha256:[0-9a-f]{64})?$")
-    assert slim.match(final_image), f"final stage base {final_image!r}: want python:3.X-slim-<debian>"
-    assert first_from[0] == final_image, "the builder and the final stage must share the base (venv paths)"
-    for stage in all_stages:
-        image = stage[0][1].split()[0]
-        assert "." not in image.split("/")[0] or "/" not in image, f"{image}: no registry host names"
+    assert slim.match(args["BASE"]), f"default base {args['BASE']!r}: want python:3.X-slim-<debian>"
+    image = args["BASE"]
+    assert "." not in image.split("/")[0] or "/" not in image, f"{image}: no registry host names"
+    runs_all = " ".join(rest for op, rest in instructions if op == "RUN")
+    assert not re.search(r"(^|[\s;&|])python\s", runs_all), "call python3: a Debian base has no `python`"
 
     users = [rest for op, rest in final if op == "USER"]
     assert users, "the final stage sets no USER (it would run as root)"
@@ -262,8 +284,11 @@ def test_dockerfile_is_multi_stage_slim_and_non_root():
 
     builder = all_stages[0]
     copied = {src for op, rest in builder if op == "COPY" for src in rest.split()[:-1]}
-    assert {"pyproject.toml", "testbed", "vehicles", "channel", "scenarios"} <= copied
-    assert any(op == "RUN" and re.search(r"pip install .*\s\.(\s|$)", rest) for op, rest in builder)
+    assert {"pyproject.toml", "LICENSE", "testbed", "vehicles", "channel", "scenarios"} <= copied
+    assert any(op == "RUN" and re.search(r"pip install .*\s/src(\s|$)", rest) for op, rest in builder)
+    # the build checks every role compose starts (each role's --help imports its modules)
+    checks = " ".join(rest for op, rest in builder if op == "RUN")
+    assert all(role in checks for role in ("router", "coordinator", "channel", "recorder", "vehicle", "viewer"))
 
 
 def dockerignored(path: str, patterns: list[str]) -> bool:
@@ -289,7 +314,7 @@ def test_dockerignore_keeps_what_the_build_copies_and_nothing_else():
         if op == "COPY" and not rest.startswith("--from"):
             for src in rest.split()[:-1]:
                 assert (ROOT / src).exists() and not dockerignored(src, patterns), src
-    for path in ("testbed/cli.py", "scenarios/paper-platoon.yaml", "channel/link.py"):
+    for path in ("testbed/cli.py", "scenarios/paper-platoon.yaml", "channel/link.py", "LICENSE"):
         assert not dockerignored(path, patterns), path
     for path in (".venv/bin/python", ".git/HEAD", "runs/x/metrics.json", "tests/e2e/test_compose.py",
                  "testbed/__pycache__/cli.cpython-311.pyc", "docker-compose.yml"):
