@@ -43,6 +43,9 @@ def test_readme_example_runs(command, tmp_path):
 def test_readme_setup_commands_are_the_ci_command():
     ci = (README.parent / ".ci" / "run").read_text(encoding="utf-8")
     text = README.read_text(encoding="utf-8")
-    test_cmd = "python3 -m venv .venv && .venv/bin/pip install -e '.[test]' && .venv/bin/python -m pytest -q"
-    assert test_cmd in text
-    assert test_cmd.replace("pip install -e", "pip install -q -e") in ci
+    setup = re.search(r"## Set up and run.*?```bash\n(.*?)```", text, flags=re.S).group(1)
+    commands = [line for line in setup.splitlines() if line.strip() and not line.lstrip().startswith("#")]
+    assert commands[1:] == ["bash .ci/run"], commands  # the second set-up command is what CI runs
+    assert commands[0].endswith(".venv/bin/testbed run paper-platoon --mode lockstep --rerun none")
+    assert "pip install -q -e '.[test]'" in ci
+    assert ".venv/bin/python -m pytest -q  " in ci and ".venv/bin/python -m pytest -q -m container" in ci
