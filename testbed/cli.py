@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external", action="append", default=[], metavar="VEHICLE_ID",
                      help="lockstep/realtime: do not start this vehicle's process; another program or "
                           "host plays it (repeatable)")
+    run.add_argument("--quiet", action="store_true",
+                     help="lockstep/realtime: no progress line (none is shown when stderr is not a terminal)")
     run.add_argument("--rerun", default="save", metavar=RERUN_HELP,
                      help="Rerun: save run.rrd (default), spawn a viewer, serve the web viewer on 127.0.0.1, "
                           "connect to a viewer's URL (rerun+http://HOST:PORT/proxy), or none (run.mcap is "
@@ -262,7 +264,7 @@ def _run(args, s, out: Path, target) -> int:
 
         try:
             metrics = run_multiprocess(s, out, mode=args.mode, connect=args.connect,
-                                       external=tuple(args.external), rerun=target.value())
+                                       external=tuple(args.external), rerun=target.value(), quiet=args.quiet)
         except LockstepError as exc:
             print(f"testbed run: {args.mode} run failed: {exc}", file=sys.stderr)
             return EXIT_FAILED

@@ -81,7 +81,7 @@ def run_lockstep(s: Scenario, out: Path, **kw) -> dict:
 def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: str | None = None,
                      connect: str | None = None, max_wall_s: float | None = None,
                      step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = (),
-                     rerun: str = "none") -> dict:
+                     rerun: str = "none", quiet: bool = True) -> dict:
     """Run ``s`` across processes; returns the run's ``metrics.json`` (the coordinator wrote it).
 
     ``rerun``: the recorder's ``--rerun`` value (``none``: run.mcap only; ``save``: also run.rrd;
@@ -89,6 +89,9 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
     ``external``: vehicles of the scenario not to start here (another program, a real vehicle or a
     ``testbed vehicle`` on another host plays them); the coordinator waits for them like any other.
+
+    ``quiet=False``: a progress line on a terminal (``testbed.progress.RunProgress``) from one
+    vehicle's truth and the channel's periodic stats.
     """
     out = Path(out)
     procs_dir = out / "procs"
@@ -140,6 +143,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                 children[name] = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
                                                   stderr=subprocess.STDOUT, env=env)
             coord = children[COORDINATOR]
+            progress = _Progress(z, run_id, s, [v for v in vids if v not in external], mode, quiet)
             if on_ready is not None:
                 alive: set[str] = set()
                 ready_by = time.monotonic() + READY_TIMEOUT_S
@@ -164,11 +168,13 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                         raise LockstepError(f"run wall-clock limit {max_wall_s:.0f} s reached")
                     if _check_early_exit(children, procs_dir, fatal_only=True):
                         break
+                    progress.show()
                     try:
                         events.get(timeout=POLL_S)
                     except queue.Empty:
                         pass
             finally:
+                progress.close()
                 if token is not None:
                     token.undeclare()
             rc = coord.wait(timeout=EXIT_TIMEOUT_S)
@@ -196,6 +202,45 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             signal.signal(signal.SIGTERM, old_term)
         write_json_atomic(procs_dir / "launcher.json", info)
     return json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+
+
+class _Progress:
+    """The launcher's progress line: the latest step of one vehicle's truth and the channel's periodic
+    counters, kept by Zenoh callbacks (plain assignments), shown from the launcher's wait loop."""
+
+    def __init__(self, z: zenoh.Session, run_id: str, s: Scenario, vids: list[str], mode: str, quiet: bool) -> None:
+        from testbed.progress import RunProgress
+
+        self.bar = RunProgress(f"{s.name} ({mode})", s.duration_s, quiet=quiet or not vids)
+        self.dt, self.k, self.sent, self.delivered = s.step_s, 0, 0, 0
+        self.subs = []
+        if self.bar.enabled:
+            self.subs = [z.declare_subscriber(keys.truth(run_id, vids[0]), self._on_truth),
+                         z.declare_subscriber(keys.stats(run_id), self._on_stats)]
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        from testbed.messages import decode_truth
+
+        m = decode_truth(sample.payload.to_bytes(), (keys.last(sample.key_expr),))
+        if m is not None:
+            self.k = max(self.k, m.k)
+
+    def _on_stats(self, sample: zenoh.Sample) -> None:
+        from testbed.messages import decode_stats
+
+        obj = decode_stats(sample.payload.to_bytes())
+        if obj is not None:
+            links = [link.get("stats") or {} for link in obj["links"]]
+            self.sent = sum(int(x.get("sent") or 0) for x in links)
+            self.delivered = sum(int(x.get("delivered") or 0) for x in links)
+
+    def show(self) -> None:
+        self.bar.update(self.k * self.dt, sent=self.sent, delivered=self.delivered)
+
+    def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.bar.close()
 
 
 def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fatal_only: bool = False) -> bool:

@@ -1,0 +1,56 @@
+"""Progress on a terminal: a multi-process run shows simulated time, the real-time factor and V2X
+losses on a terminal (a pseudo-terminal here), and nothing when stderr is not one or with --quiet."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import struct
+import subprocess
+import sys
+import termios
+
+ARGS = ["run", "lossy-v2x", "--mode", "lockstep", "--duration-s", "40", "--rerun", "none"]
+
+
+def _on_a_terminal(argv: list[str], cwd) -> tuple[int, str]:
+    """Run ``python -m testbed ARGV`` with stderr on a 120-column pseudo-terminal; (status, what it showed)."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    p = subprocess.Popen([sys.executable, "-m", "testbed", *argv], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=slave, cwd=cwd)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the child closed its end
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    return p.wait(timeout=300), b"".join(chunks).decode("utf-8", "replace")
+
+
+def test_a_multiprocess_run_shows_progress_on_a_terminal(tmp_path):
+    code, shown = _on_a_terminal([*ARGS, "--out", str(tmp_path / "tty")], tmp_path)
+    assert code == 0, shown[-2000:]
+    lines = [x for x in shown.replace("\r", "\n").splitlines() if "real time" in x]
+    assert lines, shown[-2000:]
+    last = lines[-1]
+    assert last.startswith("lossy-v2x (lockstep): ") and "/40.0 s |" in last
+    sim_s = float(last.split(": ", 1)[1].split("/", 1)[0])
+    assert 20.0 <= sim_s <= 40.0, last
+    lost, sent = (int(x) for x in last.split("V2X lost ", 1)[1].split(" of "))
+    assert sent > 1000 and 0.05 < lost / sent < 0.5, last  # lossy-v2x: PDR 0.8
+
+
+def test_no_progress_when_quiet_or_not_a_terminal(tmp_path):
+    code, shown = _on_a_terminal([*ARGS, "--out", str(tmp_path / "quiet"), "--quiet"], tmp_path)
+    assert code == 0 and "real time" not in shown, shown[-2000:]
+    p = subprocess.run([sys.executable, "-m", "testbed", *ARGS, "--out", str(tmp_path / "pipe")],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "real time" not in p.stderr and "\r" not in p.stderr
