@@ -25,7 +25,7 @@ vehicles:
     initial_speed_mps: 15
     controller: {model: iadm, max_accel_mps2: 1.5, max_decel_mps2: 1.5, free_flow_speed_mps: 25}
     sensor: {range_m: 150}
-    v2x: {range_m: 300}
+    v2x: {range_m: 300, extrapolation: none}  # as the paper writes it (docs/model.md)
 metrics:
   platoon: [cav1]
   jerk_from_s: 0

@@ -28,7 +28,7 @@ IDM = ["vehicles.*.controller.model=idm"]
 VARIANTS = {
     "speed_equal_tol_0.1": ["vehicles.*.controller.speed_equal_tol_mps=0.1"],
     "decel_limit_b_max": ["vehicles.*.controller.decel_limit=b_max"],
-    "no_extrapolation": ["vehicles.*.v2x.extrapolation=none"],
+    "constant_speed_extrapolation": ["vehicles.*.v2x.extrapolation=constant_speed"],
     "constrained_dec_binding": ["vehicles.*.controller.constrained_when=dec_binding"],
     "sensor_first": ["vehicles.*.fusion.policy=sensor_first"],
     "euler_positions": ["integration=euler"],
