@@ -18,6 +18,7 @@ from testbed.engine import RunResult, run_inprocess
 from testbed.metrics import compute_metrics, jerk_mps3
 from testbed.rundir import write_json, write_run
 from testbed.scenario import load_scenario
+from vehicles.scripted import scripted_speed_mps
 
 PAPER_TABLES = {  # Tables 3 and 4 of the paper
     "speed_error": {"iadm": {"l1": 1205.0, "l2": 47.0}, "idm": {"l1": 2897.0, "l2": 105.0}},
@@ -33,12 +34,15 @@ VARIANTS = {
     "sensor_first": ["vehicles.*.fusion.policy=sensor_first"],
     "euler_positions": ["integration=euler"],
 }
-# Windows inside the upstream vehicle's steady states (uniform speed or constant acceleration),
-# away from the transitions, where the paper says IADM shows no jerk.
-STEADY_WINDOWS_S = ((25.0, 38.0), (55.0, 78.0), (85.0, 98.0), (115.0, 128.0), (165.0, 198.0))
+# "No jerk in steady states": the upstream vehicle's uniform-speed and constant-acceleration periods
+# come from its profile (``leader_phases``); each is entered SETTLE_S after it begins, the time a
+# change of state takes to pass down the four CAVs and die out (the jerk decays geometrically; with
+# 5 s the last CAV still shows 0.06 m/s3 after the 80 s change, with 10 s under 0.001 m/s3).
+SETTLE_S = 10.0
 STEADY_JERK_TOL_MPS3 = 0.05
-EQUILIBRIUM_TIMES_S = (79.9, 129.9, 199.9)  # ends of the 25, 15 and 20 m/s uniform states
 EQUILIBRIUM_TOL_M = 0.5
+LOCAL_DECAY = 0.05  # local stability: the last 2 s deviate by at most 5 % of the peak deviation
+FREE_ROAD_TOL_MPS = 1e-9  # eq. 4 says v -> v^freeflow: "reached" up to floating-point rounding
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,54 @@ class Claim:
     claim: str  # the paper's words, short
     measured: str
     holds: bool
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One state of the upstream vehicle's profile: 'uniform', 'accel' or 'decel' over [start_s, end_s]."""
+
+    kind: str
+    start_s: float
+    end_s: float
+    speed_from_mps: float
+    speed_to_mps: float
+
+
+def upstream_id(result: RunResult) -> str:
+    """The vehicle ahead of the platoon's first vehicle at t = 0 (the paper's upstream vehicle)."""
+    return result.traces[result.scenario.platoon[0]].leader[0]
+
+
+def leader_phases(scenario, vid: str) -> list[Phase]:
+    """The uniform-speed and constant-acceleration periods of scripted vehicle ``vid``'s profile."""
+    v = scenario.vehicle(vid)
+    profile, speed, t, end_run = v.controller.profile, v.initial_speed_mps, 0.0, scenario.duration_s
+    phases: list[Phase] = []
+
+    def add(kind, a, b, v0, v1):
+        if b > a + 1e-9:
+            phases.append(Phase(kind, a, b, v0, v1))
+
+    for i, ramp in enumerate(profile):
+        add("uniform", t, ramp.start_s, speed, speed)
+        stop = profile[i + 1].start_s if i + 1 < len(profile) else end_run
+        reach = ramp.start_s + abs(ramp.target_mps - speed) / ramp.accel_mps2
+        t = min(reach, stop)
+        to = ramp.target_mps if reach <= stop else scripted_speed_mps(t, v.initial_speed_mps, profile)
+        add("accel" if ramp.target_mps > speed else "decel", ramp.start_s, t, speed, to)
+        speed = to
+    add("uniform", t, end_run, speed, speed)
+    return phases
+
+
+def steady_windows(scenario, vid: str, settle_s: float = SETTLE_S, from_s: float = 0.0):
+    """Each phase of ``vid`` from ``settle_s`` after its start to its end, from ``from_s`` on."""
+    out = []
+    for ph in leader_phases(scenario, vid):
+        a = max(ph.start_s + settle_s, from_s)
+        if ph.end_s > a:
+            out.append((a, ph.end_s))
+    return out
 
 
 def _run(name: str, overrides: list[str], out: Path) -> tuple[RunResult, dict]:
@@ -62,83 +114,158 @@ def _max_abs_jerk_in(result: RunResult, vid: str, windows) -> float:
     jerk = jerk_mps3(np.asarray(result.traces[vid].accel_mps2), result.scenario.step_s)
     mask = np.zeros_like(times, dtype=bool)
     for a, b in windows:
-        mask |= (times >= a) & (times <= b)
+        mask |= (times >= a - 1e-9) & (times <= b + 1e-9)
     return float(np.abs(jerk[mask]).max())
 
 
-def _gap_at(result: RunResult, vid: str, t_s: float) -> tuple[float, float]:
+def _at(result: RunResult, vid: str, t_s: float) -> tuple[float, float]:
     """(true gap, speed) of ``vid`` at ``t_s``."""
     k = int(round(t_s / result.scenario.step_s))
     return result.traces[vid].gap_m[k], result.traces[vid].speed_mps[k]
 
 
+def _cavs(result: RunResult) -> list[str]:
+    return list(result.scenario.platoon)
+
+
+def claims_errors_below_idm(m_iadm: dict, m_idm: dict) -> list[Claim]:
+    out = []
+    p_ia, p_id = m_iadm["platoon"], m_idm["platoon"]
+    for kind, label, table in (("speed_error", "speed", 3), ("gap_error", "gap", 4)):
+        a1, a2, d1, d2 = (p_ia[f"{kind}_l1"], p_ia[f"{kind}_l2"], p_id[f"{kind}_l1"], p_id[f"{kind}_l2"])
+        out.append(Claim(f"{kind}_below_idm", f"IADM {label} errors (l1, l2) are below IDM's (Table {table})",
+                         f"IADM l1 {a1:.0f} vs IDM {d1:.0f}; l2 {a2:.1f} vs {d2:.1f}", a1 < d1 and a2 < d2))
+    return out
+
+
+def _jerks(m: dict) -> dict[str, float]:
+    return {v: m["vehicles"][v]["max_abs_jerk_mps3"] for v in m["platoon"]["vehicles"]}
+
+
+def claim_jerk_below_1(m: dict) -> Claim:
+    jerks = _jerks(m)
+    return Claim("jerk_below_1", "IADM jerk is below 1 m/s3 (from 20 s on) for every CAV",
+                 "max |jerk| " + ", ".join(f"{v} {j:.3f}" for v, j in jerks.items()), max(jerks.values()) < 1.0)
+
+
+def claim_jerk_largest_first(m: dict) -> Claim:
+    jerks = _jerks(m)
+    worst, first = max(jerks, key=jerks.get), m["platoon"]["vehicles"][0]
+    return Claim("jerk_largest_first", "the first vehicle of the platoon shows the largest jerk",
+                 f"largest at {worst} ({jerks[worst]:.3f} m/s3); first is {first}", worst == first)
+
+
+def claim_no_jerk_in_steady_states(result: RunResult, settle_s: float = SETTLE_S) -> Claim:
+    s = result.scenario
+    wins = steady_windows(s, upstream_id(result), settle_s, s.metrics.jerk_from_s)
+    steady = {v: _max_abs_jerk_in(result, v, wins) for v in _cavs(result)}
+    return Claim("no_jerk_in_steady_states",
+                 "IADM shows jerk only at changes of traffic state, none in uniform-speed or constant-"
+                 f"acceleration states (|jerk| < {STEADY_JERK_TOL_MPS3} m/s3 in the upstream vehicle's "
+                 f"steady periods from its profile, each entered {settle_s:g} s after it begins: "
+                 f"{', '.join(f'{a:g}-{b:g}' for a, b in wins)} s)",
+                 "max |jerk| there " + ", ".join(f"{v} {j:.3g}" for v, j in steady.items()),
+                 max(steady.values()) < STEADY_JERK_TOL_MPS3)
+
+
+def claim_string_stability(m: dict) -> Claim:
+    ss = m["platoon"]["string_stability"]
+    return Claim("string_stability", "IADM is string stable: the disturbance does not grow along the "
+                 "platoon (peak speed-deviation ratio <= 1)",
+                 "ratios " + ", ".join(f"{r:.3f}" for r in ss["speed_peak_ratio"]), ss["stable"])
+
+
+def equilibrium_after(result: RunResult) -> tuple[float, dict[str, float]]:
+    """The equilibrium the platoon should return to after the disturbance, from the scenario: the
+    upstream vehicle's final profile speed and each CAV's dynamic-equilibrium gap s^0 + v dt
+    (eqs. 23-28)."""
+    s = result.scenario
+    v_eq = leader_phases(s, upstream_id(result))[-1].speed_to_mps
+    return v_eq, {v: s.vehicle(v).controller.standstill_gap_m + v_eq * s.step_s for v in _cavs(result)}
+
+
+def claim_local_stability(result: RunResult) -> Claim:
+    s = result.scenario
+    t0 = s.metrics.stability_window_s[0] if s.metrics.stability_window_s else 0.0
+    v_eq, g_eq = equilibrium_after(result)
+    times = np.asarray(result.times_s)
+    win = times >= t0 - 1e-9
+    tail = times >= times[-1] - 2.0 + 1e-9
+    rows, ok = [], True
+    for v in _cavs(result):
+        sp, gp = np.asarray(result.traces[v].speed_mps), np.asarray(result.traces[v].gap_m)
+        dv, dg = np.abs(sp - v_eq), np.abs(gp - g_eq[v])
+        pv, ev, pg, eg = dv[win].max(), dv[tail].max(), dg[win].max(), dg[tail].max()
+        ok &= bool(ev <= LOCAL_DECAY * pv and eg <= LOCAL_DECAY * pg)
+        rows.append(f"{v} speed {pv:.3f}->{ev:.2g} m/s, gap {pg:.2f}->{eg:.2f} m (gap {gp[win][0]:.2f} m "
+                    f"at {t0:g} s, {gp[-1]:.2f} m at the end)")
+    return Claim("local_stability", "IADM is locally stable: after the disturbance (from "
+                 f"{t0:g} s) each CAV's speed and gap return to the equilibrium, v = {v_eq:g} m/s "
+                 f"(the upstream vehicle's final speed) and s^0 + v dt = {next(iter(g_eq.values())):g} m "
+                 f"(eqs. 23-28); the deviation in the last 2 s is at most {LOCAL_DECAY:.0%} of its peak",
+                 f"|deviation| from {v_eq:g} m/s and the equilibrium gap, peak -> last 2 s: " + "; ".join(rows), ok)
+
+
+def claim_static_equilibrium(result: RunResult, vid: str = "cav1") -> Claim:
+    s0 = result.scenario.vehicle(vid).controller.standstill_gap_m
+    gap_end, v_end = result.traces[vid].gap_m[-1], result.traces[vid].speed_mps[-1]
+    return Claim("static_equilibrium", f"at a standstill the CAV keeps s0 = {s0} m (eqs. 18-22)",
+                 f"final gap {gap_end:.3f} m at {v_end:.3g} m/s", abs(gap_end - s0) < 0.05 and v_end < 0.01)
+
+
+def claim_dynamic_equilibrium(result: RunResult) -> Claim:
+    s = result.scenario
+    dt = s.step_s
+    ends = [ph.end_s - dt for ph in leader_phases(s, upstream_id(result)) if ph.kind == "uniform" and ph.start_s > 0]
+    eq = []
+    for t in ends:
+        for v in _cavs(result)[1:]:
+            gap, speed = _at(result, v, t)
+            eq.append((t, v, gap, s.vehicle(v).controller.standstill_gap_m + speed * dt))
+    worst = max(eq, key=lambda e: abs(e[2] - e[3]))
+    return Claim("dynamic_equilibrium", "in a uniform-speed state the gap is s0 + v dt (eqs. 23-28; "
+                 f"within {EQUILIBRIUM_TOL_M} m at the ends of the upstream vehicle's uniform periods, "
+                 f"t = {', '.join(f'{t:g}' for t in ends)} s)",
+                 f"worst: {worst[1]} at {worst[0]:g} s gap {worst[2]:.2f} m vs {worst[3]:.2f} m",
+                 all(abs(g - e) <= EQUILIBRIUM_TOL_M for _, _, g, e in eq))
+
+
+def claim_free_road(result: RunResult, other_free_gap: RunResult, vid: str = "cav1") -> Claim:
+    """Eqs. 3-4 and 10: with nothing ahead the CAV reaches v^freeflow and stays there (a -> 0), and
+    its acceleration does not depend on s^fgap: ``other_free_gap`` is the same run with another
+    ``fusion.free_gap`` (so another s^fgap), and must end at the same speed."""
+    vf = result.scenario.vehicle(vid).controller.free_flow_speed_mps
+    v_end, v_other = result.traces[vid].speed_mps[-1], other_free_gap.traces[vid].speed_mps[-1]
+    a_end = result.traces[vid].accel_mps2[-2]
+    ok = abs(v_end - vf) <= FREE_ROAD_TOL_MPS and abs(v_other - vf) <= FREE_ROAD_TOL_MPS
+    return Claim("free_road", f"on a free road the CAV reaches the free-flow speed {vf:g} m/s and its "
+                 f"acceleration goes to 0 (eqs. 3-4), whatever s^fgap (eq. 10): within {FREE_ROAD_TOL_MPS:g} "
+                 f"m/s at the end, with s^fgap = min and max of the ranges",
+                 f"final speed {vf:g} - {vf - v_end:.3g} m/s (a {a_end:.2g} m/s2); with the other s^fgap "
+                 f"{vf:g} - {vf - v_other:.3g} m/s", ok)
+
+
+def claim_no_collision(metrics: dict[str, dict]) -> Claim:
+    col = {k: m["platoon"]["collisions"] for k, m in metrics.items()}
+    return Claim("no_collision", "IADM keeps a positive gap: no collision",
+                 ", ".join(f"{k} {c}" for k, c in col.items()), all(c == 0 for c in col.values()))
+
+
 def check_claims(runs: dict[str, tuple[RunResult, dict]]) -> list[Claim]:
     (ia, mia), (_, mid) = runs["iadm"], runs["idm"]
     (pa, mpa) = runs["iadm_perturbation"]
-    (st, _), (fr, _) = runs["stop"], runs["free_road"]
-    cavs = mia["platoon"]["vehicles"]
-    claims: list[Claim] = []
-    p_ia, p_id = mia["platoon"], mid["platoon"]
-    for kind, label in (("speed_error", "speed"), ("gap_error", "gap")):
-        a1, a2, d1, d2 = (p_ia[f"{kind}_l1"], p_ia[f"{kind}_l2"], p_id[f"{kind}_l1"], p_id[f"{kind}_l2"])
-        claims.append(Claim(
-            f"{kind}_below_idm", f"IADM {label} errors (l1, l2) are below IDM's (Table {3 if label == 'speed' else 4})",
-            f"IADM l1 {a1:.0f} vs IDM {d1:.0f}; l2 {a2:.1f} vs {d2:.1f}", a1 < d1 and a2 < d2))
-    jerks = {v: mia["vehicles"][v]["max_abs_jerk_mps3"] for v in cavs}
-    worst = max(jerks, key=jerks.get)
-    claims.append(Claim("jerk_below_1", "IADM jerk is below 1 m/s3 (from 20 s on) for every CAV",
-                        "max |jerk| " + ", ".join(f"{v} {j:.3f}" for v, j in jerks.items()),
-                        max(jerks.values()) < 1.0))
-    claims.append(Claim("jerk_largest_first", "the first vehicle of the platoon shows the largest jerk",
-                        f"largest at {worst} ({jerks[worst]:.3f} m/s3); first is {cavs[0]}",
-                        worst == cavs[0]))
-    steady = {v: _max_abs_jerk_in(ia, v, STEADY_WINDOWS_S) for v in cavs}
-    claims.append(Claim("no_jerk_in_steady_states",
-                        "IADM shows jerk only at changes of traffic state, none in uniform-speed or "
-                        f"constant-acceleration states (|jerk| < {STEADY_JERK_TOL_MPS3} m/s3 in "
-                        f"{', '.join(f'{a:g}-{b:g}' for a, b in STEADY_WINDOWS_S)} s)",
-                        "max |jerk| there " + ", ".join(f"{v} {j:.3g}" for v, j in steady.items()),
-                        max(steady.values()) < STEADY_JERK_TOL_MPS3))
-    ss = mpa["platoon"]["string_stability"]
-    claims.append(Claim("string_stability", "IADM is string stable: the disturbance does not grow "
-                        "along the platoon (peak speed-deviation ratio <= 1)",
-                        "ratios " + ", ".join(f"{r:.3f}" for r in ss["speed_peak_ratio"]), ss["stable"]))
-    local = []
-    times = np.asarray(pa.times_s)
-    win = (times >= 150) & (times <= 200)
-    for v in cavs:
-        dev = np.abs(np.asarray(pa.traces[v].speed_mps)[win] - 20.0)
-        local.append((v, float(dev.max()), float(dev[-20:].max())))
-    claims.append(Claim("local_stability", "IADM is locally stable: speed fluctuations after the "
-                        "disturbance decay (last 2 s below 5 % of the peak)",
-                        "peak -> last 2 s: " + ", ".join(f"{v} {p:.3f}->{e:.4f}" for v, p, e in local),
-                        all(e <= 0.05 * p for _, p, e in local)))
-    s0 = st.scenario.vehicle("cav1").controller.standstill_gap_m
-    gap_end, v_end = st.traces["cav1"].gap_m[-1], st.traces["cav1"].speed_mps[-1]
-    claims.append(Claim("static_equilibrium", f"at a standstill the CAV keeps s0 = {s0} m (eqs. 18-22)",
-                        f"final gap {gap_end:.3f} m at {v_end:.3g} m/s",
-                        abs(gap_end - s0) < 0.05 and v_end < 0.01))
-    dt = ia.scenario.step_s
-    eq = []
-    for t in EQUILIBRIUM_TIMES_S:
-        for v in cavs[1:]:
-            gap, speed = _gap_at(ia, v, t)
-            eq.append((t, v, gap, s0 + speed * dt))
-    worst_eq = max(eq, key=lambda e: abs(e[2] - e[3]))
-    claims.append(Claim("dynamic_equilibrium", "in a uniform-speed state the gap is s0 + v dt "
-                        f"(eqs. 23-28; within {EQUILIBRIUM_TOL_M} m at t = "
-                        f"{', '.join(map(str, EQUILIBRIUM_TIMES_S))} s)",
-                        f"worst: {worst_eq[1]} at {worst_eq[0]} s gap {worst_eq[2]:.2f} m vs "
-                        f"{worst_eq[3]:.2f} m", all(abs(g - e) <= EQUILIBRIUM_TOL_M for _, _, g, e in eq)))
-    vf = fr.scenario.vehicle("cav1").controller.free_flow_speed_mps
-    v_free = fr.traces["cav1"].speed_mps[-1]
-    claims.append(Claim("free_road", f"on a free road the CAV reaches the free-flow speed {vf} m/s (eq. 4)",
-                        f"final speed {v_free:.4f} m/s", abs(v_free - vf) < 0.01))
-    col = {k: m["platoon"]["collisions"] for k, (_, m) in runs.items()}
-    claims.append(Claim("no_collision", "IADM keeps a positive gap: no collision",
-                        ", ".join(f"{k} {c}" for k, c in col.items() if k.startswith("iadm") or k in ("stop",)),
-                        all(c == 0 for k, c in col.items() if k.startswith("iadm") or k == "stop")))
-    return claims
+    return [
+        *claims_errors_below_idm(mia, mid),
+        claim_jerk_below_1(mia),
+        claim_jerk_largest_first(mia),
+        claim_no_jerk_in_steady_states(ia),
+        claim_string_stability(mpa),
+        claim_local_stability(pa),
+        claim_static_equilibrium(runs["stop"][0]),
+        claim_dynamic_equilibrium(ia),
+        claim_free_road(runs["free_road"][0], runs["free_road_max_range"][0]),
+        claim_no_collision({k: runs[k][1] for k in ("iadm", "iadm_perturbation", "stop")}),
+    ]
 
 
 def tables(runs) -> dict:
@@ -191,6 +318,7 @@ def run_paper(out: Path) -> int:
         "iadm": ("paper-platoon", []), "idm": ("paper-platoon", IDM),
         "iadm_perturbation": ("paper-perturbation", []), "idm_perturbation": ("paper-perturbation", IDM),
         "stop": ("stop", []), "free_road": ("free-road", []),
+        "free_road_max_range": ("free-road", ["vehicles.*.fusion.free_gap=max_range"]),
     }
     runs = {key: _run(name, ov, out / "runs" / key) for key, (name, ov) in specs.items()}
     variants = {
