@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(val)
     paper = sub.add_parser("paper", help="reproduce the paper's case study and check its claims")
     paper.add_argument("--out", type=Path, default=Path("runs/paper"))
+    paper.add_argument("--readings", action="store_true",
+                       help="also search the readings of the paper's ambiguities nearest to its Tables 3-4")
+    paper.add_argument("--readings-grid", choices=("full", "small"), default="full",
+                       help="the switch and profile grid of --readings (small: a few seconds, for tests)")
     _process_parsers(sub)
     rep = sub.add_parser("report", help="metrics of a finished run (a run directory or an .mcap)")
     rep.add_argument("run", type=Path, help="a run directory or a run.mcap")
@@ -310,7 +314,7 @@ def cmd_replay(args) -> int:
 def cmd_paper(args) -> int:
     from testbed.paper import run_paper
 
-    return run_paper(args.out)
+    return run_paper(args.out, readings=args.readings_grid if args.readings else None)
 
 
 def main(argv: list[str] | None = None) -> int:

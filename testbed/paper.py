@@ -311,7 +311,8 @@ def render_markdown(tab: dict, claims: list[Claim], variants: dict, figures: lis
     return "\n".join(lines)
 
 
-def run_paper(out: Path) -> int:
+def run_paper(out: Path, readings: str | None = None) -> int:
+    """``readings``: None, or the grid of ``testbed.readings`` to search ('full' or 'small')."""
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     specs = {
@@ -330,9 +331,21 @@ def run_paper(out: Path) -> int:
     from testbed.figures import paper_figures
 
     figures = paper_figures({k: r for k, (r, _) in runs.items()}, out)
-    write_json({"tables": tab, "claims": [asdict(c) for c in claims], "variants": variants,
-                "figures": figures}, out / "paper.json")
-    (out / "paper.md").write_text(render_markdown(tab, claims, variants, figures), encoding="utf-8")
+    doc = {"tables": tab, "claims": [asdict(c) for c in claims], "variants": variants, "figures": figures}
+    md = render_markdown(tab, claims, variants, figures)
+    if readings:
+        from testbed.readings import GRIDS, READINGS_KEPT, render_readings, search_readings
+
+        res = search_readings(PAPER_TABLES, GRIDS[readings])
+        doc["readings"] = res.pop("readings")[:READINGS_KEPT]
+        doc["readings_search"] = {**res, "grid": readings}
+        md += "\n".join(render_readings({**res, "readings": doc["readings"]})) + "\n"
+        best = doc["readings"][0]
+        print(f"readings: nearest {best['distance']:.3f} (mean relative error), default "
+              f"{res['default']['distance']:.3f} (rank {res['default_rank'] + 1} of {res['scored']}); "
+              f"{res['runs']} runs in {res['wall_s']:.0f} s")
+    write_json(doc, out / "paper.json")
+    (out / "paper.md").write_text(md, encoding="utf-8")
     for c in claims:
         print(f"{'holds' if c.holds else 'FAILS':5}  {c.id}: {c.measured}")
     t3 = tab["speed_error"]["ours"]
