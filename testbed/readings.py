@@ -254,7 +254,8 @@ def render_readings(res: dict, n: int = 10) -> list[str]:
         rows.append((res["default_rank"], res["default"]))
     for i, r in rows:
         o = r["ours"]
-        cells = [f"{o[k]['iadm'][m]:.0f} / {o[k]['idm'][m]:.0f}" for k in ("speed_error", "gap_error") for m in ("l1", "l2")]
+        cells = [f"{o[k]['iadm'][m]:.0f} / {o[k]['idm'][m]:.0f}"
+                 for k in ("speed_error", "gap_error") for m in ("l1", "l2")]
         lines.append(f"| {i + 1} | {_switch_text(r, defaults)} | {' | '.join(cells)} | {r['distance']:.3f} |")
     lines.append("| paper | | 1205 / 2897 | 47 / 105 | 782 / 4714 | 39 / 152 | 0 |")
     best = res["readings"][0]

@@ -37,7 +37,8 @@ def test_readings_are_nearest_first_with_switches_and_distances(paper):
     assert len(rs) > 10
     assert [r["distance"] for r in rs] == sorted(r["distance"] for r in rs)
     for r in rs:
-        assert {"extrapolation", "decel_sign", "idm_decel_limit", "free_gap", "gap_error", "window_s"} <= set(r["switches"])
+        assert {"extrapolation", "decel_sign", "idm_decel_limit", "free_gap", "gap_error",
+                "window_s"} <= set(r["switches"])
         assert r["distance"] == pytest.approx(distance(r["ours"], PAPER_TABLES), rel=1e-12)
     assert doc["readings_search"]["grid"] == "small" and doc["readings_search"]["runs"] >= 24
 
@@ -58,5 +59,5 @@ def test_paper_md_has_the_readings_table(paper):
     assert "## Which reading did the authors use?" in md
     assert "| paper | | 1205 / 2897 | 47 / 105 | 782 / 4714 | 39 / 152 | 0 |" in md
     best = doc["readings"][0]
-    assert f"| 1 | " in md and f"{best['distance']:.3f} |" in md
+    assert "| 1 | " in md and f"{best['distance']:.3f} |" in md
     assert f"still {best['distance']:.1%} off" in md

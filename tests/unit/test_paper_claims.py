@@ -160,4 +160,5 @@ def test_no_collision_fails_when_the_cav_cannot_brake_hard_enough(runs):
     assert P.claim_no_collision({"stop": runs["stop"][1], "iadm": runs["iadm"][1]}).holds
     c = P.claim_no_collision({"stop_hard": runs["stop_hard"][1]})
     assert not c.holds and c.measured == "stop_hard 2"
-    assert runs["stop_hard"][1]["platoon"]["min_gap_m"] < 0 and not math.isnan(runs["stop_hard"][1]["platoon"]["min_gap_m"])
+    min_gap = runs["stop_hard"][1]["platoon"]["min_gap_m"]
+    assert min_gap < 0 and not math.isnan(min_gap)
