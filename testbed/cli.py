@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(val)
     paper = sub.add_parser("paper", help="reproduce the paper's case study and check its claims")
     paper.add_argument("--out", type=Path, default=Path("runs/paper"))
+    paper.add_argument("--quiet", action="store_true",
+                       help="no progress line (none is shown when stderr is not a terminal)")
     paper.add_argument("--readings", action="store_true",
                        help="also search the readings of the paper's ambiguities nearest to its Tables 3-4")
     paper.add_argument("--readings-grid", choices=("full", "small"), default="full",
@@ -352,7 +354,7 @@ def cmd_replay(args) -> int:
 def cmd_paper(args) -> int:
     from testbed.paper import run_paper
 
-    return run_paper(args.out, readings=args.readings_grid if args.readings else None)
+    return run_paper(args.out, readings=args.readings_grid if args.readings else None, quiet=args.quiet)
 
 
 def deprecated_rerun_connect(argv: list[str]) -> tuple[list[str], list[str]]:

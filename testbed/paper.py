@@ -311,8 +311,17 @@ def render_markdown(tab: dict, claims: list[Claim], variants: dict, figures: lis
     return "\n".join(lines)
 
 
-def run_paper(out: Path, readings: str | None = None) -> int:
-    """``readings``: None, or the grid of ``testbed.readings`` to search ('full' or 'small')."""
+def _search(grid: str) -> dict:
+    from testbed.readings import GRIDS, search_readings
+
+    return search_readings(PAPER_TABLES, GRIDS[grid])
+
+
+def run_paper(out: Path, readings: str | None = None, *, quiet: bool = False) -> int:
+    """``readings``: None, or the grid of ``testbed.readings`` to search ('full' or 'small');
+    ``quiet``: no progress line (none is shown either when stderr is not a terminal)."""
+    from testbed.progress import StepsProgress
+
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     specs = {
@@ -321,22 +330,34 @@ def run_paper(out: Path, readings: str | None = None) -> int:
         "stop": ("stop", []), "free_road": ("free-road", []),
         "free_road_max_range": ("free-road", ["vehicles.*.fusion.free_gap=max_range"]),
     }
-    runs = {key: _run(name, ov, out / "runs" / key) for key, (name, ov) in specs.items()}
-    variants = {
-        name: _run("paper-platoon", ov, out / "runs" / f"variant-{name}")[1]["platoon"]
-        for name, ov in VARIANTS.items()
-    }
-    claims = check_claims(runs)
-    tab = tables(runs)
-    from testbed.figures import paper_figures
+    progress = StepsProgress("testbed paper", len(specs) + len(VARIANTS) + 1 + bool(readings), quiet=quiet)
 
-    figures = paper_figures({k: r for k, (r, _) in runs.items()}, out)
+    def step(name: str, work):
+        progress.start(name)
+        done = work()
+        progress.done()
+        return done
+
+    try:
+        runs, variants = {}, {}
+        for key, (name, ov) in specs.items():  # each lambda is called at once, inside its turn of the loop
+            runs[key] = step(key, lambda: _run(name, ov, out / "runs" / key))  # noqa: B023
+        for name, ov in VARIANTS.items():
+            run_dir = out / "runs" / f"variant-{name}"
+            variants[name] = step(f"variant {name}", lambda: _run("paper-platoon", ov, run_dir))[1]["platoon"]  # noqa: B023
+        claims = check_claims(runs)
+        tab = tables(runs)
+        from testbed.figures import paper_figures
+
+        figures = step("figures", lambda: paper_figures({k: r for k, (r, _) in runs.items()}, out))
+        res = step(f"readings ({readings} grid)", lambda: _search(readings)) if readings else None
+    finally:
+        progress.close()
     doc = {"tables": tab, "claims": [asdict(c) for c in claims], "variants": variants, "figures": figures}
     md = render_markdown(tab, claims, variants, figures)
-    if readings:
-        from testbed.readings import GRIDS, READINGS_KEPT, render_readings, search_readings
+    if res is not None:
+        from testbed.readings import READINGS_KEPT, render_readings
 
-        res = search_readings(PAPER_TABLES, GRIDS[readings])
         doc["readings"] = res.pop("readings")[:READINGS_KEPT]
         doc["readings_search"] = {**res, "grid": readings}
         md += "\n".join(render_readings({**res, "readings": doc["readings"]})) + "\n"

@@ -57,7 +57,7 @@ class StepsProgress:
 
     def __init__(self, desc: str, total: int, *, quiet: bool = False) -> None:
         self._bar = _bar(total, desc=desc, unit="run", quiet=quiet,
-                         bar_format="{desc}: {n}/{total} |{bar}| {elapsed} {postfix}")
+                         bar_format="{desc}: {n}/{total} |{bar}| {elapsed}{postfix}")
 
     def start(self, name: str) -> None:
         self._bar.set_postfix_str(name)

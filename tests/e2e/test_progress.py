@@ -54,3 +54,13 @@ def test_no_progress_when_quiet_or_not_a_terminal(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "real time" not in p.stderr and "\r" not in p.stderr
+
+
+def test_testbed_paper_shows_its_runs_on_a_terminal(tmp_path):
+    code, shown = _on_a_terminal(["paper", "--out", str(tmp_path / "paper")], tmp_path)
+    assert code == 0, shown[-2000:]
+    lines = [x for x in shown.replace("\r", "\n").splitlines() if x.startswith("testbed paper: ")]
+    assert lines, shown[-2000:]
+    assert any(x.startswith("testbed paper: 14/14 |") for x in lines), lines[-3:]
+    assert any(x.endswith(", variant sensor_first") for x in lines), lines[-3:]
+    assert (tmp_path / "paper" / "paper.json").is_file()
