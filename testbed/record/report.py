@@ -151,15 +151,47 @@ def report(path: Path) -> Report:
     raise ReportError(f"{path}: no such run directory or .mcap file")
 
 
+def _num(x, fmt: str, unit: str = "", none: str = "-") -> str:
+    return none if x is None else f"{x:{fmt}}{unit}"
+
+
+def _ms(x) -> str:
+    return _num(None if x is None else 1000.0 * x, ".1f", " ms")
+
+
 def summary_lines(m: dict) -> list[str]:
+    """The metrics of a run for a person: rounded, with units (``--json`` gives every digit)."""
     p = m["platoon"]
+    ratios = p["string_stability"]["speed_peak_ratio"]
     lines = [f"{m['scenario']} ({m['mode']}, seed {m['seed']}): {m['duration_s']:g} s in steps of {m['step_s']:g} s",
-             f"platoon {', '.join(p['vehicles'])}: speed error l1 {p['speed_error_l1']:.3f} l2 {p['speed_error_l2']:.3f}; "
-             f"gap error l1 {p['gap_error_l1']:.3f} l2 {p['gap_error_l2']:.3f}",
-             f"min gap {p['min_gap_m']} m; collisions {p['collisions']}; max |jerk| {p['max_abs_jerk_mps3']:.3f} m/s^3; "
-             f"string stable {p['string_stability']['stable']}"]
-    for name, link in m["channel"]["links"].items():
-        lat = link["latency_s"]
-        lines.append(f"  {name}: pdr {link['pdr']}, sent {link['sent']}, delivered {link['delivered']}, "
-                     f"latency p99 {lat['p99']} s")
+             f"platoon {', '.join(p['vehicles'])}",
+             f"  speed error  l1 {p['speed_error_l1']:.1f} m/s  l2 {p['speed_error_l2']:.2f} m/s",
+             f"  gap error    l1 {p['gap_error_l1']:.1f} m    l2 {p['gap_error_l2']:.2f} m",
+             f"  min gap {_num(p['min_gap_m'], '.2f', ' m')}; collisions {p['collisions']}; "
+             f"max |jerk| {p['max_abs_jerk_mps3']:.3f} m/s^3; string stable "
+             f"{'yes' if p['string_stability']['stable'] else 'no'}"
+             + (f" (speed peak ratios {min(ratios):.3f}-{max(ratios):.3f})" if ratios else ""),
+             f"{'vehicle':<10} {'min gap':>9} {'min TTC':>9} {'max |a|':>12} {'max |jerk|':>12}  "
+             "time on v2x / sensor / fused / free"]
+    for vid, v in m["vehicles"].items():
+        src = v["time_by_source_s"]
+        lines.append(f"{vid:<10} {_num(v['min_gap_m'], '.2f', ' m'):>9} {_num(v['min_ttc_s'], '.1f', ' s'):>9} "
+                     f"{v['max_abs_accel_mps2']:>7.2f} m/s2 {v['max_abs_jerk_mps3']:>7.3f} m/s3  "
+                     + " / ".join(f"{src[k]:.1f}" for k in ("v2x", "sensor", "fused", "free")) + " s"
+                     + ("  COLLIDED" if v["collided"] else ""))
+    links = m["channel"]["links"]
+    if links:
+        lines.append(f"{'link':<16} {'sent':>6} {'delivered':>9} {'PDR':>6} {'max burst':>9} {'latency p50':>12} "
+                     f"{'p99':>10} {'max':>10}" + ("  applied-drawn p99" if any(
+                         link.get("latency_error_p99_s") is not None for link in links.values()) else ""))
+    for name, link in links.items():
+        lat, err = link["latency_s"], link.get("latency_error_p99_s")
+        lines.append(f"{name:<16} {link['sent']:>6} {link['delivered']:>9} {_num(link['pdr'], '.3f'):>6} "
+                     f"{link['max_burst_len']:>9} {_ms(lat['p50']):>12} {_ms(lat['p99']):>10} {_ms(lat['max']):>10}"
+                     + (f"  {_ms(err)}" if err is not None else ""))
+    timing = m.get("timing") or {}
+    if timing.get("wall_s") is not None:
+        lines.append(f"wall {timing['wall_s']:.2f} s, {_num(timing.get('realtime_factor'), '.1f', 'x')} real time"
+                     + (f", step overruns {timing['step_overrun_count']}, step jitter p99 "
+                        f"{_ms(timing.get('step_jitter_p99_s'))}" if "step_overrun_count" in timing else ""))
     return lines

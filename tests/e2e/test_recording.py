@@ -126,6 +126,21 @@ def test_report_on_the_mcap_equals_the_runs_metrics_json(runs):
     assert p.returncode == 0 and "paper-platoon (lockstep" in p.stdout
 
 
+def test_report_prints_rounded_figures_with_units(runs):
+    import re
+
+    m = json.loads((runs["lockstep"] / "metrics.json").read_text())
+    out = _testbed("report", str(runs["lockstep"])).stdout
+    p = m["platoon"]
+    assert f"speed error  l1 {p['speed_error_l1']:.1f} m/s  l2 {p['speed_error_l2']:.2f} m/s" in out
+    assert f"min gap {p['min_gap_m']:.2f} m;" in out
+    cav1 = next(line for line in out.splitlines() if line.startswith("cav1 "))
+    assert f"{m['vehicles']['cav1']['min_gap_m']:.2f} m" in cav1 and "m/s2" in cav1 and "m/s3" in cav1
+    link = next(line for line in out.splitlines() if line.startswith("lead->cav1 "))
+    assert "100.0 ms" in link  # paper-platoon: a constant 100 ms
+    assert not re.search(r"\d\.\d{5,}", out), out  # no float printed with all its digits
+
+
 def test_replay_gives_the_live_entities_and_rows(runs, tmp_path):
     out = tmp_path / "replay.rrd"
     p = _testbed("replay", str(runs["lockstep"] / "run.mcap"), "--save", str(out))
