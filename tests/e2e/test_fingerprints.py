@@ -1,0 +1,34 @@
+"""Every built-in scenario gives the numbers recorded in tests/fingerprints.json, in all three engines.
+
+The guard of every refactor (tests/fingerprint.py): in-process and batch compare trajectories,
+metrics and controller internals; a lockstep run (one process per vehicle over Zenoh) its run
+directory's trajectories.csv and metrics.json, against the in-process fingerprint.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fingerprint import FILE, compute, of_run_dir
+
+from testbed.lockstep import run_multiprocess
+from testbed.scenario import builtin_names, load_scenario
+
+RECORDED = json.loads(FILE.read_text(encoding="utf-8"))
+
+
+def test_every_builtin_scenario_has_a_fingerprint():
+    assert sorted(RECORDED) == builtin_names()
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED))
+def test_inprocess_and_batch_give_the_recorded_numbers(name):
+    assert compute(name) == RECORDED[name]
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED))
+def test_lockstep_gives_the_recorded_numbers(name, tmp_path):
+    run_multiprocess(load_scenario(name), tmp_path / "run", mode="lockstep", rerun="none")
+    want = RECORDED[name]["inprocess"]
+    assert of_run_dir(tmp_path / "run") == {"trajectories": want["trajectories"], "metrics": want["metrics"]}
