@@ -28,7 +28,7 @@ bit on the same seed (the tests ask for 1e-9 relative and get 0):
   this reproduces ``math.tanh`` (else element by element with ``math.tanh``), ``pow`` with
   exponent 2 (eq. 32) with ``np.power`` and an array exponent, ``exp`` (logistic PDR) with
   ``math.exp``;
-* Python's ``min``/``max`` are mirrored exactly (``_pymin``/``_pymax``), ties included.
+* Python's ``min``/``max`` are mirrored exactly (``pymin``/``pymax``), ties included.
 
 The only difference left: where two V2X senders give exactly the same extrapolated gap, the scalar
 engine keeps the one it received first, this engine the one whose link comes first; an exact tie of
@@ -70,15 +70,15 @@ from channel.models import (
 from channel.seeding import _name_words
 from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace
 from testbed.scenario import Scenario, time_at, vehicle_specs
-from vehicles.iadm import IADMParams
-from vehicles.idm import IDMParams
+from vehicles import registry
+from vehicles.exact import exp_exact, filled, pymax, pymin
 from vehicles.scripted import scripted_speed_mps
 
 MODE = "batch"
 SOURCE_NAMES = ("v2x", "sensor", "fused", "free", "script")
 V2X, SENSOR, FUSED, FREE, SCRIPT = range(5)
-BOUND_NAMES = ("acc", "free", "dec", "decel_limit", "stop", "idm", "script")
-B_ACC, B_FREE, B_DEC, B_LIMIT, B_STOP, B_IDM, B_SCRIPT = range(7)
+BOUND_NAMES = (*registry.bound_names(), "script")  # every registered model's, and a scripted vehicle's
+B_SCRIPT = BOUND_NAMES.index("script")
 OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS = range(4)
 MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch sizes batches by it)
 BLOCK = 64  # steps buffered before the traces are written out (replica-major) in one copy
@@ -103,100 +103,6 @@ def _rng(seed: int, purpose: str, *names: str) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy=seed, spawn_key=key)))
 
 
-# ---------------------------------------------------------------- exact twins of Python scalars
-def _pymin(a, b):
-    """Python's ``min(a, b)`` elementwise: ``b`` only if ``b < a`` (ties and NaN keep ``a``)."""
-    return np.where(b < a, b, a)
-
-
-def _pymax(a, b):
-    """Python's ``max(a, b)`` elementwise: ``b`` only if ``b > a``."""
-    return np.where(b > a, b, a)
-
-
-def _tanh_loop(x: np.ndarray) -> np.ndarray:
-    return np.fromiter(map(math.tanh, x.ravel().tolist()), float, count=x.size).reshape(x.shape)
-
-
-def _tanh_formula(x: np.ndarray) -> np.ndarray:
-    """The C library's ``tanh`` (fdlibm ``s_tanh.c``, as glibc has it) on numpy's ``expm1``:
-    |x| < 2**-55: x (1 + x); |x| < 1: -t / (t + 2), t = expm1(-2|x|); |x| < 22: 1 - 2 / (t + 2),
-    t = expm1(2|x|); else 1; the sign of x. Exact where numpy's ``expm1`` is the C library's."""
-    with np.errstate(all="ignore"):
-        ax = np.abs(x)
-        big = ax >= 1.0
-        t = np.expm1(np.where(big, 2.0 * ax, -2.0 * ax))
-        t2 = t + 2.0
-        z = np.where(big, 1.0 - 2.0 / t2, -t / t2)
-        z = np.where(ax >= 22.0, 1.0, z)
-        z = np.where(x < 0.0, -z, z)
-        tiny = ax < 2.0**-55
-        if tiny.any():
-            z = np.where(tiny, x * (1.0 + x), z)
-    return z
-
-
-def _tanh_check_inputs() -> np.ndarray:
-    rng = np.random.default_rng(20240611)
-    x = np.concatenate([
-        rng.standard_normal(40000) * 3.0, rng.uniform(-25.0, 25.0, 20000), rng.random(10000) * 1e-4,
-        np.exp(rng.uniform(-60.0, 3.5, 20000)), -np.exp(rng.uniform(-60.0, 3.5, 5000)),
-        [0.0, -0.0, 1.0, -1.0, 22.0, -22.0, 2.0**-55, 2.0**-56, np.inf, -np.inf, np.nan,
-         np.nextafter(1.0, 0.0), np.nextafter(22.0, 0.0), 1e-300, 5e-324, 19.0, 19.1, 0.5493]])
-    return x
-
-
-@functools.lru_cache(maxsize=1)
-def tanh_formula_is_exact() -> bool:
-    """Whether ``_tanh_formula`` reproduces ``math.tanh`` here (checked once on ~95,000 inputs
-    spanning every branch; numpy's ``expm1`` is the C library's on most builds)."""
-    x = _tanh_check_inputs()
-    return bool(np.array_equal(_tanh_formula(x), _tanh_loop(x), equal_nan=True))
-
-
-def tanh_exact(x: np.ndarray) -> np.ndarray:
-    """``math.tanh`` elementwise (numpy's SIMD tanh differs from the C library's in the last bit):
-    the C library's formula on numpy's ``expm1`` where it is exact here, else ``math.tanh``."""
-    x = np.asarray(x, dtype=float)
-    return _tanh_formula(x) if tanh_formula_is_exact() else _tanh_loop(x)
-
-
-def exp_exact(x: np.ndarray) -> np.ndarray:
-    """``math.exp`` elementwise."""
-    x = np.asarray(x, dtype=float)
-    return np.fromiter(map(math.exp, x.ravel().tolist()), float, count=x.size).reshape(x.shape)
-
-
-def pow_exact(x: np.ndarray, y) -> np.ndarray:
-    """Python's ``x ** y`` for floats, elementwise: the C library's ``pow``. An array exponent keeps
-    numpy off its ``x ** 2 -> x * x`` fast path, which rounds differently from ``pow``."""
-    x = np.asarray(x, dtype=float)
-    if isinstance(y, (int, float)):
-        y = filled(x.shape, float(y))
-    else:
-        y = np.asarray(y, dtype=float)
-        if y.shape != x.shape:
-            y = np.broadcast_to(y, x.shape).copy()
-    return np.power(x, y)
-
-
-_FILLED: dict = {}
-
-
-def filled(shape: tuple, value, dtype=float) -> np.ndarray:
-    """A read-only array of ``shape`` full of ``value``, made once per (shape, value, dtype): the
-    step loop asks for the same few every step."""
-    key = (shape, value, dtype)
-    a = _FILLED.get(key)
-    if a is None:
-        if len(_FILLED) >= 256:
-            _FILLED.clear()
-        a = np.full(shape, value, dtype=dtype)
-        a.setflags(write=False)
-        _FILLED[key] = a
-    return a
-
-
 def _nothing(shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(found, gap, speed) where nothing is found: false, inf, nan (read-only, made once)."""
     return filled(shape, False, bool), filled(shape, math.inf), filled(shape, math.nan)
@@ -211,171 +117,10 @@ def _in_columns(shape: tuple, cols, found, gap, speed) -> tuple[np.ndarray, np.n
 
 
 # ---------------------------------------------------------------- parameters as arrays
-def _field_arrays(params: Sequence[Sequence[object]], shape: tuple[int, int]) -> dict[str, np.ndarray]:
-    """``params[r][c]`` (frozen dataclasses) -> {field: (R, C) array} (floats, or object for text)."""
-    names = list(type(params[0][0]).__dataclass_fields__)
-    out = {}
-    for name in names:
-        values = [[getattr(p, name) for p in row] for row in params]
-        arr = np.array(values, dtype=object if isinstance(values[0][0], str) else float)
-        out[name] = arr.reshape(shape)
-    return out
-
-
 def _distinct(params: Sequence[Sequence[object]]):
     """The rows of ``params`` with one entry per distinct parameter set (frozen dataclasses hash)."""
     cache: dict = {}
     return [[cache.setdefault(p, p) for p in row] for row in params]
-
-
-@dataclass(frozen=True)
-class IADMArrays:
-    """``IADMParams`` fields as arrays broadcastable against the state (one value per vehicle)."""
-
-    max_accel_mps2: np.ndarray
-    max_decel_mps2: np.ndarray
-    aggressiveness: np.ndarray
-    standstill_gap_m: np.ndarray
-    free_flow_speed_mps: np.ndarray
-    decel_negative: np.ndarray  # decel_sign == 'negative'
-    radicand_zero: np.ndarray  # negative_radicand == 'zero'
-    decel_limit: np.ndarray  # decel_limit == 'b_max'
-    speed_equal_tol_mps: np.ndarray
-    dec_binding: np.ndarray  # constrained_when == 'dec_binding'
-    # what every / any element has, to skip the alternatives no vehicle uses
-    all_negative: bool = True
-    all_radicand_zero: bool = True
-    any_decel_limit: bool = True
-    any_dec_binding: bool = True
-
-    @classmethod
-    def of(cls, params: Sequence[Sequence[IADMParams]]) -> IADMArrays:
-        shape = (len(params), len(params[0]))
-        f = _field_arrays(params, shape)
-        neg, rz = f["decel_sign"] == "negative", f["negative_radicand"] == "zero"
-        lim, dec = f["decel_limit"] == "b_max", f["constrained_when"] == "dec_binding"
-        return cls(
-            max_accel_mps2=f["max_accel_mps2"], max_decel_mps2=f["max_decel_mps2"],
-            aggressiveness=f["aggressiveness"], standstill_gap_m=f["standstill_gap_m"],
-            free_flow_speed_mps=f["free_flow_speed_mps"],
-            decel_negative=neg, radicand_zero=rz, decel_limit=lim,
-            speed_equal_tol_mps=f["speed_equal_tol_mps"], dec_binding=dec,
-            all_negative=bool(neg.all()), all_radicand_zero=bool(rz.all()),
-            any_decel_limit=bool(lim.any()), any_dec_binding=bool(dec.any()),
-        )
-
-
-@dataclass(frozen=True)
-class IDMArrays:
-    """``IDMParams`` fields as arrays; ``two_sqrt_ab`` is eq. 30's ``2 sqrt(a b)``."""
-
-    max_accel_mps2: np.ndarray
-    max_decel_mps2: np.ndarray
-    standstill_gap_m: np.ndarray
-    free_flow_speed_mps: np.ndarray
-    time_headway_s: np.ndarray
-    accel_exponent: np.ndarray
-    decel_limit: np.ndarray
-    min_gap_m: np.ndarray
-    two_sqrt_ab: np.ndarray
-    any_decel_limit: bool = True
-
-    @classmethod
-    def of(cls, params: Sequence[Sequence[IDMParams]]) -> IDMArrays:
-        shape = (len(params), len(params[0]))
-        f = _field_arrays(params, shape)
-        two_sqrt = np.array([[2.0 * math.sqrt(p.max_accel_mps2 * p.max_decel_mps2) for p in row]
-                             for row in params], dtype=float).reshape(shape)
-        lim = f["decel_limit"] == "b_max"
-        return cls(
-            max_accel_mps2=f["max_accel_mps2"], max_decel_mps2=f["max_decel_mps2"],
-            standstill_gap_m=f["standstill_gap_m"], free_flow_speed_mps=f["free_flow_speed_mps"],
-            time_headway_s=f["time_headway_s"], accel_exponent=f["accel_exponent"],
-            decel_limit=lim, min_gap_m=f["min_gap_m"], two_sqrt_ab=two_sqrt, any_decel_limit=bool(lim.any()),
-        )
-
-
-# ---------------------------------------------------------------- vectorised controllers
-def _iadm_terms(speed, fspeed, s_fgap, p: IADMArrays, dt):
-    """Eqs. 12-17 elementwise, in the operation order of ``vehicles.iadm._terms``."""
-    s_safe = p.standstill_gap_m + speed * dt + _pymax(0.0, (speed - fspeed) * dt)
-    s_net = s_fgap - s_safe
-    dv = fspeed - speed
-    adv = np.abs(dv)
-    x = np.where(adv > p.speed_equal_tol_mps, adv, np.abs(s_net))
-    th = tanh_exact(p.aggressiveness * x)
-    a_comf = p.max_accel_mps2 * th
-    b = p.max_decel_mps2 * th
-    if p.all_negative:
-        b_comf = -b
-    else:
-        b_comf = np.where(p.decel_negative, -b, b)
-    v_acc = speed + a_comf * dt
-    radicand = fspeed * fspeed - 2.0 * b_comf * s_net
-    ok = radicand >= 0.0
-    root = np.sqrt(np.where(ok, radicand, 0.0))
-    if p.all_radicand_zero:
-        v_dec = root  # sqrt(0.0) = 0.0 where the radicand is negative (or NaN)
-    else:
-        v_dec = np.where(ok, root, np.where(p.radicand_zero, 0.0, math.inf))
-    return s_safe, s_net, a_comf, b_comf, v_acc, v_dec
-
-
-def iadm_step_arrays(speed, s_fgap, leader_speed, has_leader, p: IADMArrays, dt: float) -> dict:
-    """``vehicles.iadm.iadm_step`` elementwise (``has_leader`` False: ``leader_speed_mps=None``).
-
-    Returns the terms of ``IADMTerms`` as arrays, ``bound`` as codes into ``BOUND_NAMES``.
-    """
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        v_free = np.broadcast_to(p.free_flow_speed_mps, np.shape(speed))
-        fspeed = np.where(has_leader, leader_speed, v_free)
-        terms = _iadm_terms(speed, fspeed, s_fgap, p, dt)
-        if p.any_dec_binding:
-            redo = has_leader & p.dec_binding & (terms[5] >= v_free)
-            if redo.any():
-                alt = _iadm_terms(speed, v_free, s_fgap, p, dt)
-                terms = tuple(np.where(redo, a, t) for a, t in zip(alt, terms))
-                fspeed = np.where(redo, v_free, fspeed)
-        s_safe, s_net, a_comf, b_comf, v_acc, v_dec = terms
-        nxt = _pymin(_pymin(v_acc, v_free), v_dec)
-        bound = np.where(nxt == v_acc, B_ACC, np.where(nxt == v_free, B_FREE, B_DEC))
-        if p.any_decel_limit:
-            limit = speed - p.max_decel_mps2 * dt
-            lim = p.decel_limit & (nxt < limit)
-            nxt = np.where(lim, limit, nxt)
-            bound = np.where(lim, B_LIMIT, bound)
-        stop = nxt < 0.0
-        if stop.any():
-            nxt = np.where(stop, 0.0, nxt)
-            bound = np.where(stop, B_STOP, bound)
-    return {"speed_next_mps": nxt, "v_acc_mps": v_acc, "v_free_mps": v_free, "v_dec_mps": v_dec,
-            "fspeed_mps": fspeed, "s_fgap_m": s_fgap, "s_safe_m": s_safe, "s_net_m": s_net,
-            "a_comf_mps2": a_comf, "b_comf_mps2": b_comf, "bound": bound}
-
-
-def idm_step_arrays(speed, s_fgap, leader_speed, has_leader, p: IDMArrays, dt: float) -> dict:
-    """``vehicles.idm.idm_step`` elementwise, in its operation order."""
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        fspeed = np.where(has_leader, leader_speed, p.free_flow_speed_mps)
-        dv = speed - fspeed
-        dyn = speed * p.time_headway_s + speed * dv / p.two_sqrt_ab
-        s_safe = p.standstill_gap_m + _pymax(0.0, dyn)
-        gap = _pymax(s_fgap, p.min_gap_m)
-        accel = p.max_accel_mps2 * (
-            1.0 - pow_exact(speed / p.free_flow_speed_mps, p.accel_exponent) - pow_exact(s_safe / gap, 2.0)
-        )
-        nxt = speed + dt * accel
-        bound = filled(np.shape(nxt), B_IDM, np.int8)
-        if p.any_decel_limit:
-            lim = p.decel_limit & (accel < -p.max_decel_mps2)
-            nxt = np.where(lim, speed - p.max_decel_mps2 * dt, nxt)
-            bound = np.where(lim, B_LIMIT, bound)
-        stop = nxt < 0.0
-        if stop.any():
-            nxt = np.where(stop, 0.0, nxt)
-            bound = np.where(stop, B_STOP, bound)
-    return {"speed_next_mps": nxt, "accel_mps2": accel, "fspeed_mps": fspeed, "s_fgap_m": s_fgap,
-            "s_safe_m": s_safe, "s_net_m": s_fgap - s_safe, "bound": bound}
 
 
 # ---------------------------------------------------------------- vectorised perception
@@ -497,11 +242,11 @@ def fuse_arrays(sensed, rd_gap, rd_speed, est_ok, est_gap, est_speed, *, policy,
                 source = np.where(sensor_first, SENSOR, source)
             if any_min:
                 fused = both & (policy == 2)
-                gap = np.where(fused, _pymin(est_gap, rd_gap), gap)
-                speed = np.where(fused, _pymin(est_speed, rd_speed), speed)
+                gap = np.where(fused, pymin(est_gap, rd_gap), gap)
+                speed = np.where(fused, pymin(est_speed, rd_speed), speed)
                 source = np.where(fused, FUSED, source)
         has = est_ok | sensed
-        s_fgap = np.where(has, _pymin(cap_m, gap), free_gap_m)
+        s_fgap = np.where(has, pymin(cap_m, gap), free_gap_m)
     return s_fgap, np.where(has, speed, np.nan), has, np.where(has, source, FREE)
 
 
@@ -636,7 +381,7 @@ class _DropGroup:
         u1 = self.u_flat.take(flat)
         p = self.p_fixed
         if pdr is not None:
-            per = np.where(pdr <= 0.0, 1.0, _pymin(1.0, self.r * (1.0 - pdr) / pdr))
+            per = np.where(pdr <= 0.0, 1.0, pymin(1.0, self.r * (1.0 - pdr) / pdr))
             p = np.where(np.isnan(p), per, p)
         bad = np.where(self.bad, ~(u1 < self.r), u1 < p)
         if self.lossless_good_lossy_bad:  # u2 < 0 never, u2 < 1 always: the loss is the state
@@ -653,7 +398,7 @@ class _DropGroup:
         fresh = reach & ~running & ~self.after
         q = self.q_fixed
         if pdr is not None:
-            per = np.where(pdr <= 0.0, 1.0, _pymin(1.0, (1.0 - pdr) / (self.mean * pdr)))
+            per = np.where(pdr <= 0.0, 1.0, pymin(1.0, (1.0 - pdr) / (self.mean * pdr)))
             q = np.where(np.isnan(q), per, q)
         u1 = self.u_flat.take(self.base + self.ptr)
         u2 = self.u_flat.take(self.base + self.ptr + 1)
@@ -1109,13 +854,16 @@ class _Batch:
         self.rx = np.array([col[b] for _, b in self.links], dtype=np.intp)
         self.scripted = [i for i, v in enumerate(specs) if v.role == "scripted"]
         self.driven = [i for i, v in enumerate(specs) if v.role != "scripted"]
-        self.iadm = [i for i in self.driven if specs[i].controller.model == "iadm"]
-        self.idm = [i for i in self.driven if specs[i].controller.model == "idm"]
         self._setup_perception()
-        if self.iadm:
-            self.p_iadm = IADMArrays.of(_distinct([[sp[i].controller for i in self.iadm] for sp in self.all_specs]))
-        if self.idm:
-            self.p_idm = IDMArrays.of(_distinct([[sp[i].controller for i in self.idm] for sp in self.all_specs]))
+        # the driven vehicles of each registered model: (model, their columns, the model's array
+        # params over replicas x those vehicles, its bound codes -> BOUND_NAMES codes)
+        self.controllers = []
+        for model in registry.models():
+            cols = [i for i in self.driven if specs[i].controller.model == model.name]
+            if cols:
+                params = model.arrays(_distinct([[sp[i].controller for i in cols] for sp in self.all_specs]))
+                codes = np.array([BOUND_NAMES.index(b) for b in model.bounds], np.int8)
+                self.controllers.append((model, cols, params, codes))
         times_next = [t + self.dt for t in self.times.tolist()]
         self.script_speed = {c: _unique_profile_speeds(scenarios, c, times_next) for c in self.scripted}
 
@@ -1209,7 +957,7 @@ class _Batch:
                 position = np.where(self.l_none, bp, position)
         speed = bs
         if self.any_accel:
-            sp = _pymax(0.0, bs + ba * age0)
+            sp = pymax(0.0, bs + ba * age0)
             position = np.where(self.l_accel, bp + 0.5 * (bs + sp) * age0, position)
             speed = np.where(self.l_accel, sp, bs)
         own = pos.ravel().take(self.rx_flat)
@@ -1268,9 +1016,8 @@ class _Batch:
         recv_d = _ix([pos_in_d[c] for c in self.recv])
         sens_all = self.sens == self.driven
         recv_all = self.recv == self.driven
-        ctrl = [(_ix(cols), _ix([pos_in_d[c] for c in cols]), step, getattr(self, p, None))
-                for cols, step, p in ((self.iadm, iadm_step_arrays, "p_iadm"), (self.idm, idm_step_arrays, "p_idm"))
-                if cols]
+        ctrl = [(_ix(cols), _ix([pos_in_d[c] for c in cols]), model.step_arrays, params, codes)
+                for model, cols, params, codes in self.controllers]
         use_v2x = chan is not None and self.use_v2x
         if use_v2x:
             ring = np.empty((self.ring_depth, 3, R, V))
@@ -1344,14 +1091,14 @@ class _Batch:
                         assoc_tol_m=self.assoc, cap_m=self.cap, free_gap_m=self.free_gap,
                         any_sensor_first=self.any_sensor_first, any_min=self.any_min)
                 b_src[kb][:, d_ix] = src
-                for cols, idx, step, p in ctrl:
+                for cols, idx, step, p, codes in ctrl:
                     if isinstance(idx, slice) and idx == slice(0, nd):  # every driven vehicle
                         fg, ls, hs = s_fgap, l_speed, has
                     else:
                         fg, ls, hs = s_fgap[:, idx], l_speed[:, idx], has[:, idx]
                     terms = step(np.ascontiguousarray(spd[:, cols]), fg, ls, hs, p, dt)
                     nxt[:, cols] = terms["speed_next_mps"]
-                    b_bound[kb][:, cols] = terms["bound"]
+                    b_bound[kb][:, cols] = codes[terms["bound"]]
                     for key, bk in b_int.items():
                         if key in terms:
                             bk[kb][:, cols] = terms[key]

@@ -24,12 +24,12 @@ import numpy as np
 from channel.link import Link
 from channel.seeding import rng_for
 from testbed.scenario import Scenario, time_at, vehicle_specs
+from vehicles import registry
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, Beacon, newest_beacons, sense_leader
 from vehicles.vehicle import VehicleSpec, beacon_of, decide
 
-INTERNAL_KEYS = ("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps", "v_acc_mps", "v_dec_mps",
-                 "a_comf_mps2", "b_comf_mps2")
+INTERNAL_KEYS = registry.internal_keys()  # every registered controller's internals, each once
 
 
 @dataclass

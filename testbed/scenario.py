@@ -20,8 +20,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
-from vehicles.iadm import IADMParams
-from vehicles.idm import IDMParams
+from vehicles import registry
 from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
@@ -30,8 +29,9 @@ from testbed.yamlsource import LocatedError, Source, YamlSyntaxError
 from testbed.yamlsource import load as load_yaml
 
 ROLES = ("scripted", "cav", "human")
-Controller = Annotated[Union[IADMParams, IDMParams, ScriptedParams], Field(discriminator="model")]
-CONTROLLER_TYPES = {"iadm": IADMParams, "idm": IDMParams, "scripted": ScriptedParams}
+# every registered controller model (vehicles/registry.py) and the scripted profile, by controller.model
+CONTROLLER_TYPES = {**{m.name: m.params for m in registry.models()}, "scripted": ScriptedParams}
+Controller = Annotated[Union[tuple(CONTROLLER_TYPES.values())], Field(discriminator="model")]  # noqa: UP007
 ID_PATTERN = r"^[A-Za-z][A-Za-z0-9_-]{0,31}$"  # ids become Zenoh key chunks: no '/', '*', '$', '?'
 
 
@@ -271,7 +271,7 @@ def _format_errors(exc: ValidationError, raw: dict) -> list[str]:
             msg = "unknown field (not allowed here)"
         elif err["type"] == "union_tag_not_found":
             tag = err.get("ctx", {}).get("discriminator", "kind").strip("'")
-            allowed = "iadm, idm, scripted" if tag == "model" else "see docs/channel.md"
+            allowed = ", ".join(CONTROLLER_TYPES) if tag == "model" else "see docs/channel.md"
             where, msg = f"{where}.{tag}", f"missing (allowed: {allowed})"
         elif "input" in err and not isinstance(err["input"], (dict, list)):
             msg = f"{msg} (got {err['input']!r})"
@@ -373,7 +373,7 @@ def check_semantics(s: Scenario) -> list[str]:
     for v in s.vehicles:
         scripted = v.controller.model == "scripted"
         if (v.role == "scripted") != scripted:
-            want = "scripted" if v.role == "scripted" else "iadm or idm"
+            want = "scripted" if v.role == "scripted" else " or ".join(registry.names())
             problems.append(f"vehicles.{v.id}.controller.model: role {v.role} needs {want}, "
                             f"got {v.controller.model}")
         if v.role == "human" and v.sensor is None:

@@ -1,6 +1,7 @@
 """Information-Aware Driver Model (IADM), eqs. 11-17 of the paper, as a pure function.
 
-``iadm_step`` maps the CAV's own speed and its fused view of the vehicle ahead (eq. 1, computed in
+``iadm_step`` (scalar) and ``iadm_step_arrays`` (elementwise, the batch engine's; the same bits)
+map the CAV's own speed and its fused view of the vehicle ahead (eq. 1, computed in
 ``vehicles.perception``) to the speed at t + dt. Every intermediate term of the paper is returned so
 the recorder can log it and the tests can pin it. See docs/model.md for the readings chosen where the
 paper is ambiguous; each alternative is a field of ``IADMParams``.
@@ -9,13 +10,17 @@ paper is ambiguous; each alternative is a field of ``IADMParams``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as pdataclass
 
 from vehicles._config import STRICT
+from vehicles.exact import pymax, pymin, tanh_exact
+from vehicles.registry import ControllerModel, field_arrays, register
 
 
 @pdataclass(frozen=True, config=STRICT)
@@ -126,3 +131,109 @@ def iadm_step(
         fspeed_mps=fspeed, s_fgap_m=s_fgap_m, s_safe_m=s_safe, s_net_m=s_net,
         a_comf_mps2=a_comf, b_comf_mps2=b_comf, bound=bound,
     )
+
+
+# ---------------------------------------------------------------- the array form (batch engine)
+BOUNDS = ("acc", "free", "dec", "decel_limit", "stop")  # the scalar's bound values; array codes
+ACC, FREE, DEC, LIMIT, STOP = range(len(BOUNDS))
+
+
+@dataclass(frozen=True)
+class IADMArrays:
+    """``IADMParams`` fields as arrays broadcastable against the state (one value per vehicle)."""
+
+    max_accel_mps2: np.ndarray
+    max_decel_mps2: np.ndarray
+    aggressiveness: np.ndarray
+    standstill_gap_m: np.ndarray
+    free_flow_speed_mps: np.ndarray
+    decel_negative: np.ndarray  # decel_sign == 'negative'
+    radicand_zero: np.ndarray  # negative_radicand == 'zero'
+    decel_limit: np.ndarray  # decel_limit == 'b_max'
+    speed_equal_tol_mps: np.ndarray
+    dec_binding: np.ndarray  # constrained_when == 'dec_binding'
+    # what every / any element has, to skip the alternatives no vehicle uses
+    all_negative: bool = True
+    all_radicand_zero: bool = True
+    any_decel_limit: bool = True
+    any_dec_binding: bool = True
+
+    @classmethod
+    def of(cls, params: Sequence[Sequence[IADMParams]]) -> IADMArrays:
+        f = field_arrays(params)
+        neg, rz = f["decel_sign"] == "negative", f["negative_radicand"] == "zero"
+        lim, dec = f["decel_limit"] == "b_max", f["constrained_when"] == "dec_binding"
+        return cls(
+            max_accel_mps2=f["max_accel_mps2"], max_decel_mps2=f["max_decel_mps2"],
+            aggressiveness=f["aggressiveness"], standstill_gap_m=f["standstill_gap_m"],
+            free_flow_speed_mps=f["free_flow_speed_mps"],
+            decel_negative=neg, radicand_zero=rz, decel_limit=lim,
+            speed_equal_tol_mps=f["speed_equal_tol_mps"], dec_binding=dec,
+            all_negative=bool(neg.all()), all_radicand_zero=bool(rz.all()),
+            any_decel_limit=bool(lim.any()), any_dec_binding=bool(dec.any()),
+        )
+
+
+def _terms_arrays(speed, fspeed, s_fgap, p: IADMArrays, dt):
+    """Eqs. 12-17 elementwise, in the operation order of ``vehicles.iadm._terms``."""
+    s_safe = p.standstill_gap_m + speed * dt + pymax(0.0, (speed - fspeed) * dt)
+    s_net = s_fgap - s_safe
+    dv = fspeed - speed
+    adv = np.abs(dv)
+    x = np.where(adv > p.speed_equal_tol_mps, adv, np.abs(s_net))
+    th = tanh_exact(p.aggressiveness * x)
+    a_comf = p.max_accel_mps2 * th
+    b = p.max_decel_mps2 * th
+    if p.all_negative:
+        b_comf = -b
+    else:
+        b_comf = np.where(p.decel_negative, -b, b)
+    v_acc = speed + a_comf * dt
+    radicand = fspeed * fspeed - 2.0 * b_comf * s_net
+    ok = radicand >= 0.0
+    root = np.sqrt(np.where(ok, radicand, 0.0))
+    if p.all_radicand_zero:
+        v_dec = root  # sqrt(0.0) = 0.0 where the radicand is negative (or NaN)
+    else:
+        v_dec = np.where(ok, root, np.where(p.radicand_zero, 0.0, math.inf))
+    return s_safe, s_net, a_comf, b_comf, v_acc, v_dec
+
+
+def iadm_step_arrays(speed, s_fgap, leader_speed, has_leader, p: IADMArrays, dt: float) -> dict:
+    """``vehicles.iadm.iadm_step`` elementwise (``has_leader`` False: ``leader_speed_mps=None``).
+
+    Returns the terms of ``IADMTerms`` as arrays, ``bound`` as codes into ``BOUNDS``.
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        v_free = np.broadcast_to(p.free_flow_speed_mps, np.shape(speed))
+        fspeed = np.where(has_leader, leader_speed, v_free)
+        terms = _terms_arrays(speed, fspeed, s_fgap, p, dt)
+        if p.any_dec_binding:
+            redo = has_leader & p.dec_binding & (terms[5] >= v_free)
+            if redo.any():
+                alt = _terms_arrays(speed, v_free, s_fgap, p, dt)
+                terms = tuple(np.where(redo, a, t) for a, t in zip(alt, terms))
+                fspeed = np.where(redo, v_free, fspeed)
+        s_safe, s_net, a_comf, b_comf, v_acc, v_dec = terms
+        nxt = pymin(pymin(v_acc, v_free), v_dec)
+        bound = np.where(nxt == v_acc, ACC, np.where(nxt == v_free, FREE, DEC))
+        if p.any_decel_limit:
+            limit = speed - p.max_decel_mps2 * dt
+            lim = p.decel_limit & (nxt < limit)
+            nxt = np.where(lim, limit, nxt)
+            bound = np.where(lim, LIMIT, bound)
+        stop = nxt < 0.0
+        if stop.any():
+            nxt = np.where(stop, 0.0, nxt)
+            bound = np.where(stop, STOP, bound)
+    return {"speed_next_mps": nxt, "v_acc_mps": v_acc, "v_free_mps": v_free, "v_dec_mps": v_dec,
+            "fspeed_mps": fspeed, "s_fgap_m": s_fgap, "s_safe_m": s_safe, "s_net_m": s_net,
+            "a_comf_mps2": a_comf, "b_comf_mps2": b_comf, "bound": bound}
+
+
+MODEL = register(ControllerModel(
+    name="iadm", params=IADMParams, step=iadm_step, arrays=IADMArrays.of, step_arrays=iadm_step_arrays,
+    internals=("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps", "v_acc_mps", "v_dec_mps", "a_comf_mps2",
+               "b_comf_mps2"),
+    bounds=BOUNDS, summary="Information-Aware Driver Model (the paper's eqs. 11-17)",
+))

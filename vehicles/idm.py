@@ -1,15 +1,22 @@
-"""Intelligent Driver Model (IDM) as the paper writes it: eq. 32 with s^safe from eq. 30, Table 2."""
+"""Intelligent Driver Model (IDM) as the paper writes it: eq. 32 with s^safe from eq. 30, Table 2.
+
+``idm_step`` (scalar) and ``idm_step_arrays`` (elementwise, the batch engine's; the same bits).
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import Field
 from pydantic.dataclasses import dataclass as pdataclass
 
 from vehicles._config import STRICT
+from vehicles.exact import filled, pow_exact, pymax
+from vehicles.registry import ControllerModel, field_arrays, register
 
 
 @pdataclass(frozen=True, config=STRICT)
@@ -71,3 +78,70 @@ def idm_step(
         speed_next_mps=speed_next, accel_mps2=accel, fspeed_mps=fspeed, s_fgap_m=s_fgap_m,
         s_safe_m=s_safe, s_net_m=s_fgap_m - s_safe, bound=bound,
     )
+
+
+# ---------------------------------------------------------------- the array form (batch engine)
+BOUNDS = ("idm", "decel_limit", "stop")  # the scalar's bound values; array codes
+IDM, LIMIT, STOP = range(len(BOUNDS))
+
+
+@dataclass(frozen=True)
+class IDMArrays:
+    """``IDMParams`` fields as arrays; ``two_sqrt_ab`` is eq. 30's ``2 sqrt(a b)``."""
+
+    max_accel_mps2: np.ndarray
+    max_decel_mps2: np.ndarray
+    standstill_gap_m: np.ndarray
+    free_flow_speed_mps: np.ndarray
+    time_headway_s: np.ndarray
+    accel_exponent: np.ndarray
+    decel_limit: np.ndarray
+    min_gap_m: np.ndarray
+    two_sqrt_ab: np.ndarray
+    any_decel_limit: bool = True
+
+    @classmethod
+    def of(cls, params: Sequence[Sequence[IDMParams]]) -> IDMArrays:
+        shape = (len(params), len(params[0]))
+        f = field_arrays(params)
+        two_sqrt = np.array([[2.0 * math.sqrt(p.max_accel_mps2 * p.max_decel_mps2) for p in row]
+                             for row in params], dtype=float).reshape(shape)
+        lim = f["decel_limit"] == "b_max"
+        return cls(
+            max_accel_mps2=f["max_accel_mps2"], max_decel_mps2=f["max_decel_mps2"],
+            standstill_gap_m=f["standstill_gap_m"], free_flow_speed_mps=f["free_flow_speed_mps"],
+            time_headway_s=f["time_headway_s"], accel_exponent=f["accel_exponent"],
+            decel_limit=lim, min_gap_m=f["min_gap_m"], two_sqrt_ab=two_sqrt, any_decel_limit=bool(lim.any()),
+        )
+
+
+def idm_step_arrays(speed, s_fgap, leader_speed, has_leader, p: IDMArrays, dt: float) -> dict:
+    """``idm_step`` elementwise, in its operation order; ``bound`` as codes into ``BOUNDS``."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        fspeed = np.where(has_leader, leader_speed, p.free_flow_speed_mps)
+        dv = speed - fspeed
+        dyn = speed * p.time_headway_s + speed * dv / p.two_sqrt_ab
+        s_safe = p.standstill_gap_m + pymax(0.0, dyn)
+        gap = pymax(s_fgap, p.min_gap_m)
+        accel = p.max_accel_mps2 * (
+            1.0 - pow_exact(speed / p.free_flow_speed_mps, p.accel_exponent) - pow_exact(s_safe / gap, 2.0)
+        )
+        nxt = speed + dt * accel
+        bound = filled(np.shape(nxt), IDM, np.int8)
+        if p.any_decel_limit:
+            lim = p.decel_limit & (accel < -p.max_decel_mps2)
+            nxt = np.where(lim, speed - p.max_decel_mps2 * dt, nxt)
+            bound = np.where(lim, LIMIT, bound)
+        stop = nxt < 0.0
+        if stop.any():
+            nxt = np.where(stop, 0.0, nxt)
+            bound = np.where(stop, STOP, bound)
+    return {"speed_next_mps": nxt, "accel_mps2": accel, "fspeed_mps": fspeed, "s_fgap_m": s_fgap,
+            "s_safe_m": s_safe, "s_net_m": s_fgap - s_safe, "bound": bound}
+
+
+MODEL = register(ControllerModel(
+    name="idm", params=IDMParams, step=idm_step, arrays=IDMArrays.of, step_arrays=idm_step_arrays,
+    internals=("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps"), bounds=BOUNDS,
+    summary="Intelligent Driver Model as the paper writes it (eqs. 30-32)",
+))

@@ -1,6 +1,7 @@
 """One vehicle's decision for one step, shared by every runner (in-process, lockstep, realtime).
 
-``decide`` is the whole vehicle logic: fuse what the vehicle perceives, run its controller, return
+``decide`` is the whole vehicle logic: fuse what the vehicle perceives, run its controller (the
+registered model of its ``controller.model``: ``vehicles.registry``), return
 the speed at t + dt and the controller internals for the recorder. It never sees another vehicle's
 truth: the sensor reading and the beacons are its only inputs.
 """
@@ -11,8 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Union
 
-from vehicles.iadm import IADMParams, iadm_step
-from vehicles.idm import IDMParams, idm_step
+from vehicles import registry
 from vehicles.kinematics import KinState
 from vehicles.perception import (
     Beacon,
@@ -26,7 +26,7 @@ from vehicles.perception import (
 )
 from vehicles.scripted import ScriptedParams, scripted_speed_mps
 
-ControllerParams = Union[IADMParams, IDMParams, ScriptedParams]
+ControllerParams = Union[tuple(m.params for m in registry.models()) + (ScriptedParams,)]  # noqa: UP007
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,20 +69,10 @@ def decide(
         v2x_estimate(beacons, state.position_m, t_s, spec.v2x) if spec.v2x is not None else None
     )
     leader = fuse(reading, estimate, sensor=spec.sensor, v2x=spec.v2x, fusion=spec.fusion)
-    step = iadm_step if isinstance(c, IADMParams) else idm_step
-    terms = step(state.speed_mps, leader.s_fgap_m, leader.speed_mps, c, dt_s)
-    internals = {
-        "s_fgap_m": terms.s_fgap_m,
-        "s_safe_m": terms.s_safe_m,
-        "s_net_m": terms.s_net_m,
-        "fspeed_mps": terms.fspeed_mps,
-        "bound": terms.bound,
-    }
-    if isinstance(c, IADMParams):
-        internals.update(
-            v_acc_mps=terms.v_acc_mps, v_dec_mps=terms.v_dec_mps,
-            a_comf_mps2=terms.a_comf_mps2, b_comf_mps2=terms.b_comf_mps2,
-        )
+    model = registry.get(c.model)
+    terms = model.step(state.speed_mps, leader.s_fgap_m, leader.speed_mps, c, dt_s)
+    internals = {key: getattr(terms, key) for key in model.internals}
+    internals["bound"] = terms.bound
     if estimate is not None:
         internals["v2x_age_s"] = estimate.age_s
     return Decision(terms.speed_next_mps, leader, internals)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import orjson
 
 from testbed.messages import VERSION
+from vehicles import registry
 
 NS = 1_000_000_000
 
@@ -101,8 +102,7 @@ SCHEMAS: dict[str, dict] = {
         "source": {"enum": ["v2x", "sensor", "fused", "free", "script"]},
         "bound": {"type": "string", "description": "which term of eq. 11 bound: acc, free, dec, ..."},
         "internals": {"type": "object", "additionalProperties": _OPT_NUM,
-                      "description": "s_fgap_m, s_safe_m, s_net_m, fspeed_mps, v_acc_mps, v_dec_mps, "
-                                     "a_comf_mps2, b_comf_mps2 (null: not defined)"},
+                      "description": f"{', '.join(registry.internal_keys())} (null: not defined)"},
         "by": {"enum": ["vehicle", "ghost"]}, "final": {"type": "boolean"}, "lateness_s": _NUM, "busy_s": _NUM,
         "speed_next_mps": _NUM, "latency_errors": {"type": "object"}},
         required=["vehicle", "k", "t_s", "position_m", "speed_mps", "accel_mps2", "source", "bound",

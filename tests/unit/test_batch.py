@@ -19,30 +19,24 @@ from channel.link import _summary
 from channel.models import LinkModel, latency_sampler
 from channel.seeding import rng_for
 from testbed.batch import (
-    BOUND_NAMES,
     SOURCE_NAMES,
-    IADMArrays,
-    IDMArrays,
     Labels,
     _summaries,
-    _tanh_formula,
     fuse_arrays,
-    iadm_step_arrays,
-    idm_step_arrays,
     latency_sequence,
     layout_key,
-    pow_exact,
     run_batch,
     sense_arrays,
     summary_exact,
-    tanh_exact,
-    tanh_formula_is_exact,
 )
 from testbed.engine import run_inprocess
 from testbed.metrics import compute_metrics
 from testbed.scenario import load_scenario
-from vehicles.iadm import IADMParams, iadm_step
-from vehicles.idm import IDMParams, idm_step
+from vehicles import iadm as iadm_model
+from vehicles import idm as idm_model
+from vehicles.exact import pow_exact, tanh_exact, tanh_formula, tanh_formula_is_exact
+from vehicles.iadm import IADMArrays, IADMParams, iadm_step, iadm_step_arrays
+from vehicles.idm import IDMArrays, IDMParams, idm_step, idm_step_arrays
 from vehicles.perception import (
     FusionParams,
     SensorParams,
@@ -133,7 +127,7 @@ def test_tanh_formula_is_bit_exact_on_random_inputs():
                         np.exp(rng.uniform(-80, 3.2, 100000)) * rng.choice([-1.0, 1.0], 100000),
                         rng.random(50000) * 1e-6, [0.0, -0.0, 1.0, -1.0, 22.0, 2.0**-55, math.inf]])
     want = np.array([math.tanh(v) for v in x.tolist()])
-    assert np.array_equal(_tanh_formula(x), want)
+    assert np.array_equal(tanh_formula(x), want)
     assert np.array_equal(tanh_exact(x), want)
     assert np.isnan(tanh_exact(np.array([math.nan])))[0]
 
@@ -260,7 +254,7 @@ def test_iadm_step_arrays_equals_iadm_step(variant):
                     "a_comf_mps2", "b_comf_mps2"):
             a, b = float(got[key][0, i]), getattr(t, key)
             assert a == b or (math.isnan(a) and math.isnan(b)), (key, i, a, b)
-        assert BOUND_NAMES[got["bound"][0, i]] == t.bound
+        assert iadm_model.BOUNDS[got["bound"][0, i]] == t.bound
 
 
 @pytest.mark.parametrize("variant", [{}, {"decel_limit": "b_max"}, {"accel_exponent": 2.0, "min_gap_m": 0.5},
@@ -274,7 +268,7 @@ def test_idm_step_arrays_equals_idm_step(variant):
         t = idm_step(speed[i], gap[i], leader[i] if has[i] else None, params[i], dt)
         for key in ("speed_next_mps", "accel_mps2", "fspeed_mps", "s_safe_m", "s_net_m"):
             assert float(got[key][0, i]) == getattr(t, key), (key, i)
-        assert BOUND_NAMES[got["bound"][0, i]] == t.bound
+        assert idm_model.BOUNDS[got["bound"][0, i]] == t.bound
 
 
 @pytest.mark.parametrize("policy", ["v2x_first", "sensor_first", "min"])
