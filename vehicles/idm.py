@@ -24,15 +24,18 @@ class IDMParams:
     """IDM parameters; defaults are the paper's Table 2."""
 
     model: Literal["idm"] = "idm"
-    max_accel_mps2: Annotated[float, Field(gt=0, le=20)] = 1.5  # a (a^max in eq. 29)
-    max_decel_mps2: Annotated[float, Field(gt=0, le=20)] = 1.5  # b (b^max, "comfortable braking")
+    # Lower bounds well above 0: eq. 30 divides by 2 sqrt(a b) and eq. 32 by v0 and s^fgap, so values
+    # near 0 (1e-300) made the step overflow (OverflowError) instead of running (found by
+    # tests/unit/test_registry.py's property test).
+    max_accel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 1.5  # a (a^max in eq. 29)
+    max_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 1.5  # b (b^max, "comfortable braking")
     standstill_gap_m: Annotated[float, Field(ge=0, le=100)] = 2.0  # s^0
-    free_flow_speed_mps: Annotated[float, Field(gt=0, le=100)] = 25.0  # v^freeflow (v^splim)
+    free_flow_speed_mps: Annotated[float, Field(ge=0.1, le=100)] = 25.0  # v^freeflow (v^splim)
     time_headway_s: Annotated[float, Field(ge=0, le=10)] = 0.1  # T
     accel_exponent: Annotated[float, Field(gt=0, le=20)] = 4.0  # delta
     # Alternatives (docs/model.md): IDM's braking is unbounded as written.
     decel_limit: Literal["none", "b_max"] = "none"
-    min_gap_m: Annotated[float, Field(gt=0, le=1)] = 0.01  # floor of s^fgap in eq. 32's ratio
+    min_gap_m: Annotated[float, Field(ge=0.001, le=1)] = 0.01  # floor of s^fgap in eq. 32's ratio
 
 
 @dataclass(frozen=True, slots=True)
