@@ -14,6 +14,7 @@ The whole-run property test (random scenarios, batch == inprocess) is tests/unit
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import typing
 
@@ -199,3 +200,70 @@ def test_the_array_step_equals_the_scalar_step_on_random_params(model):
         assert _same(scalar, _arrays(model, rows, speed, gap, leader, has))
 
     check()
+
+
+# ---------------------------------------------------------------- a model from another package
+PLUGIN = '''
+"""A model of another package: IDM under another name, registered through the entry point."""
+import dataclasses
+from typing import Literal
+from pydantic.dataclasses import dataclass as pdataclass
+from vehicles import idm
+from vehicles._config import STRICT
+from vehicles.registry import ControllerModel, register
+
+
+@pdataclass(frozen=True, config=STRICT)
+class CopyParams:
+    model: Literal["idm_copy"] = "idm_copy"
+    time_headway_s: float = 1.0
+
+
+def _as_idm(p):
+    return idm.IDMParams(time_headway_s=p.time_headway_s)
+
+
+def step(speed, gap, leader, p, dt):
+    return idm.idm_step(speed, gap, leader, _as_idm(p), dt)
+
+
+def arrays(rows):
+    return idm.IDMArrays.of([[_as_idm(p) for p in row] for row in rows])
+
+
+register(ControllerModel("idm_copy", CopyParams, step, arrays, idm.idm_step_arrays,
+                         idm.MODEL.internals, idm.MODEL.bounds))
+'''
+
+PROBE = '''
+import json
+from fingerprint import of_result
+from testbed.batch import run_batch
+from testbed.engine import run_inprocess
+from testbed.scenario import load_scenario
+mine = load_scenario("paper-platoon", ["duration_s=20", "vehicles.cav2.controller.model=idm_copy"])
+same = load_scenario("paper-platoon", ["duration_s=20", "vehicles.cav2.controller.model=idm",
+                                       "vehicles.cav2.controller.time_headway_s=1.0"])
+a, b, c = of_result(run_inprocess(mine)), of_result(run_batch([mine])[0]), of_result(run_inprocess(same))
+print(json.dumps({"model": mine.vehicle("cav2").controller.model, "batch_equal": a == b,
+                  "as_idm": a["trajectories"] == c["trajectories"]}))
+'''
+
+
+def test_a_model_of_another_package_runs_in_every_engine_by_its_entry_point(tmp_path):
+    """Registering through the ``v2x_testbed.controllers`` entry point is all a model needs: the
+    scenario takes it, the in-process and batch engines run it (and agree)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    (tmp_path / "idm_copy_pkg.py").write_text(PLUGIN, encoding="utf-8")
+    dist = tmp_path / "idm_copy_pkg-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: idm-copy-pkg\nVersion: 0.1\n", encoding="utf-8")
+    (dist / "entry_points.txt").write_text("[v2x_testbed.controllers]\nidm_copy = idm_copy_pkg\n", encoding="utf-8")
+    tests = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=120,
+                       env={**__import__("os").environ, "PYTHONPATH": f"{tmp_path}:{tests}"})
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"model": "idm_copy", "batch_equal": True, "as_idm": True}
