@@ -180,8 +180,8 @@ def lane_raw(n: int, *, model: str = "idm", connected: bool = True, duration_s: 
 
 
 def lane_scenario(n: int, **kw):
-    """``lane_raw`` validated by the scenario model (testbed.scenario), as a ``Scenario``."""
-    from testbed.scenario import scenario_from_raw
+    """``lane_raw`` validated by the scenario model (testbed.config.scenario), as a ``Scenario``."""
+    from testbed.config.scenario import scenario_from_raw
 
     raw = lane_raw(n, **kw)
     if n == 1:

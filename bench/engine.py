@@ -27,7 +27,7 @@ QUICK = {"ns": (4, 100, 1000), "duration_s": 10.0, "inprocess_max_vehicle_steps"
 
 
 def _inprocess(n: int, duration_s: float, max_vehicle_steps: int) -> dict:
-    from testbed.engine import run_inprocess
+    from testbed.engines.inprocess import run_inprocess
 
     steps_full = int(round(duration_s / 0.1))
     steps = min(steps_full, max(2, max_vehicle_steps // n))  # a Python loop: cap the work
@@ -42,9 +42,9 @@ def _inprocess(n: int, duration_s: float, max_vehicle_steps: int) -> dict:
 
 def _batch_engine():
     try:
-        from testbed.batch import run_batch
+        from testbed.engines.batch import run_batch
     except Exception as exc:  # noqa: BLE001 - another engineer's module: report, never fail
-        return None, f"testbed.batch not available: {type(exc).__name__}: {exc}"
+        return None, f"testbed.engines.batch not available: {type(exc).__name__}: {exc}"
     return run_batch, None
 
 
@@ -59,7 +59,7 @@ def _batch(run_batch, n: int, duration_s: float) -> dict:
 
 
 def _replicas(run_batch, count: int) -> dict:
-    from testbed.scenario import load_scenario
+    from testbed.config.scenario import load_scenario
 
     base = load_scenario("paper-platoon")
     scenarios = [base.model_copy(update={"seed": i}) for i in range(count)]

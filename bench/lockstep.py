@@ -1,6 +1,6 @@
 """Benchmark 2, lockstep: real-time factor of ``paper-platoon`` across processes.
 
-``testbed.lockstep.run_multiprocess(paper-platoon, mode="lockstep")``: a coordinator, the channel and
+``testbed.engines.lockstep.run_multiprocess(paper-platoon, mode="lockstep")``: a coordinator, the channel and
 five vehicle processes over Zenoh on 127.0.0.1. Reported: simulated time over the tick loop's wall
 time (``metrics.timing.loop_s``), the same over the whole run including start-up and the run
 directory, and the per-tick time. ``--quick`` runs 50 s of the scenario instead of 200 s.
@@ -20,8 +20,8 @@ QUICK = {"duration_s": 50.0, "repeats": 1}
 
 
 def _one(duration_s: float) -> dict:
-    from testbed.lockstep import run_multiprocess
-    from testbed.scenario import load_scenario
+    from testbed.engines.lockstep import run_multiprocess
+    from testbed.config.scenario import load_scenario
 
     s = load_scenario("paper-platoon", [f"duration_s={duration_s:g}"])
     with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp:

@@ -30,7 +30,7 @@ QUICK = {"ns": (5, 20), "duration_s": 6.0}
 
 def run_realtime(n: int, duration_s: float, *, model: str = "iadm") -> dict:
     """One real-time run of the single lane; the timing figures of its metrics.json."""
-    from testbed.lockstep import run_multiprocess
+    from testbed.engines.lockstep import run_multiprocess
 
     s = lane_scenario(n, model=model, connected=True, duration_s=duration_s, name=f"bench-rt-{n}")
     run_id = f"bench-rt-{n}-{uuid.uuid4().hex[:8]}"

@@ -47,7 +47,7 @@ LEAD_S = 0.5  # the start message schedules t0 this far ahead
 def _session(ep: str):
     import zenoh
 
-    from testbed.zenoh_conf import client_config
+    from testbed.bus.zenoh_conf import client_config
 
     return zenoh.open(client_config(ep, connect_timeout_ms=10_000))
 
@@ -100,8 +100,8 @@ def worker_raw_pub(ep: str, tag: str, key: str, seconds: float, settings: str = 
 
 def worker_beacons(ep: str, run_id: str, t0: float, rates: list[int], stage_s: float) -> int:
     """Publish beacons of 'lead' on tx/lead at each offered rate for ``stage_s``, paced by the clock."""
-    from testbed import keys
-    from testbed.messages import encode_beacon
+    from testbed.bus import keys
+    from testbed.bus.messages import encode_beacon
     from vehicles.perception import Beacon
 
     with _session(ep) as z, _publisher(z, keys.tx(run_id, "lead")) as pub:
@@ -125,8 +125,8 @@ def worker_beacons(ep: str, run_id: str, t0: float, rates: list[int], stage_s: f
 
 def worker_deliveries(ep: str, run_id: str, t0: float, stages: int, total_s: float, out: Path) -> int:
     """Receive deliveries on rx/cav1; per stage: count and the applied - drawn latency errors."""
-    from testbed import keys
-    from testbed.messages import decode_delivery
+    from testbed.bus import keys
+    from testbed.bus.messages import decode_delivery
 
     lock = threading.Lock()
     errors: list[list[float]] = [[] for _ in range(stages)]
@@ -211,7 +211,7 @@ def _raw(z, ep: str, seconds: float, tmp: Path, settings: str = "testbed") -> di
 
 
 def _channel_scenario(duration_s: float):
-    from testbed.scenario import scenario_from_raw
+    from testbed.config.scenario import scenario_from_raw
 
     return scenario_from_raw({
         "name": "bench-relay", "step_s": 0.1, "duration_s": round(duration_s, 1),
@@ -225,9 +225,9 @@ def _channel_scenario(duration_s: float):
 
 
 def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
-    from testbed import keys
-    from testbed.messages import encode_ctl, encode_start
-    from testbed.scenario import dump_yaml
+    from testbed.bus import keys
+    from testbed.bus.messages import encode_ctl, encode_start
+    from testbed.config.scenario import dump_yaml
 
     rates = list(cfg["rates"])
     stage_s = cfg["stage_seconds"]
@@ -279,7 +279,7 @@ def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
 def run(*, quick: bool, log=print) -> dict:
     import zenoh
 
-    from testbed.zenoh_conf import endpoint, free_port, router_config
+    from testbed.bus.zenoh_conf import endpoint, free_port, router_config
 
     cfg = QUICK if quick else FULL
     ep = endpoint(free_port())

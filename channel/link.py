@@ -179,8 +179,8 @@ def _summary(values: list[float], keys: tuple[str, ...]) -> dict[str, Optional[f
     return out
 
 
-_LATENCY_KEYS = ("mean", "p50", "p99", "max")
-_AOI_KEYS = ("mean", "p99", "max")
+LATENCY_KEYS = ("mean", "p50", "p99", "max")
+AOI_KEYS = ("mean", "p99", "max")
 
 
 @dataclass(frozen=True)
@@ -235,8 +235,8 @@ class LinkStats:
                 "outage": int(self.lost_outage),
                 "loss": int(self.lost_loss),
             },
-            "latency_s": {k: f(self.latency_s[k]) for k in _LATENCY_KEYS},
-            "aoi_s": {k: f(self.aoi_s[k]) for k in _AOI_KEYS},
+            "latency_s": {k: f(self.latency_s[k]) for k in LATENCY_KEYS},
+            "aoi_s": {k: f(self.aoi_s[k]) for k in AOI_KEYS},
             "latency_error_p99_s": f(self.latency_error_p99_s),
         }
 
@@ -384,9 +384,9 @@ class Link:
             burst_hist=dict(sorted(hist.items())),
             mean_burst_len=mean_burst,
             max_burst_len=max(hist) if hist else 0,
-            latency_s=_summary(self._latency_applied, _LATENCY_KEYS),
-            latency_drawn_s=_summary(self._latency_drawn, _LATENCY_KEYS),
-            aoi_s=_summary(self._aoi, _AOI_KEYS),
+            latency_s=_summary(self._latency_applied, LATENCY_KEYS),
+            latency_drawn_s=_summary(self._latency_drawn, LATENCY_KEYS),
+            aoi_s=_summary(self._aoi, AOI_KEYS),
         )
 
 

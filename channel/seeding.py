@@ -15,7 +15,7 @@ import numpy as np
 _WORDS_PER_NAME = 4
 
 
-def _name_words(name: str) -> tuple[int, ...]:
+def name_words(name: str) -> tuple[int, ...]:
     digest = hashlib.sha256(name.encode("utf-8")).digest()
     return tuple(
         int.from_bytes(digest[4 * i : 4 * i + 4], "little") for i in range(_WORDS_PER_NAME)
@@ -26,9 +26,9 @@ def seed_sequence(seed: int, purpose: str, *names: str) -> np.random.SeedSequenc
     """The SeedSequence for one purpose (e.g. ``"link"``) and its names (e.g. sender, receiver)."""
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    key: tuple[int, ...] = _name_words(purpose)
+    key: tuple[int, ...] = name_words(purpose)
     for name in names:
-        key += _name_words(name)
+        key += name_words(name)
     return np.random.SeedSequence(entropy=seed, spawn_key=key)
 
 

@@ -1,4 +1,22 @@
-"""v2x-testbed: a Zenoh-based multi-process V2X emulation testbed for CAV platoons (README.md)."""
+"""v2x-testbed: a Zenoh-based multi-process V2X emulation testbed for CAV platoons (README.md).
+
+The adapters around the pure core (vehicles/, channel/: models with no I/O, which import nothing
+of testbed/), in layers; a module imports only from its own layer or a lower one
+(tests/unit/test_layers.py checks it), lowest first:
+
+1. ``config``: the scenario and its YAML;
+2. ``common``: the vocabulary of a run (result, metrics, run directory, stop signal);
+3. ``bus``: Zenoh keys, message formats, session configuration, access control;
+4. ``engines``: in-process, batch, and the lockstep launcher;
+5. ``record``: recording (MCAP), viewing (Rerun), replay, report;
+6. ``procs``: the single processes of a multi-process run;
+7. ``studies``: paper, readings, sweeps and their reports;
+8. ``deploy``: Docker Compose;
+9. ``cli`` and ``__main__``: the command line, on top of everything.
+
+This module (``version``) and ``progress`` (progress bars) import nothing of testbed/ and may be
+imported from any layer.
+"""
 
 from __future__ import annotations
 

@@ -7,8 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from testbed.config.scenario import ScenarioError, load_scenario
 from testbed.record.viewer import URL_SCHEMES
-from testbed.scenario import ScenarioError, load_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 MODES = ("inprocess", "lockstep", "realtime")
@@ -68,8 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     how.add_argument("--save", type=Path, metavar="OUT.rrd", help="write a Rerun recording (default: RUN-replay.rrd)")
     how.add_argument("--spawn", action="store_true", help="open a native viewer (needs a display)")
     how.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
-    from testbed.compose import add_parser as add_compose_parser
-    from testbed.sweep import add_parser as add_sweep_parser
+    from testbed.deploy.compose import add_parser as add_compose_parser
+    from testbed.studies.sweep import add_parser as add_sweep_parser
 
     add_compose_parser(sub)
     add_sweep_parser(sub)
@@ -143,7 +143,7 @@ def _process_args(sp: argparse.ArgumentParser) -> None:
 
 def _proc_options(args):
     from testbed.procs import ProcOptions
-    from testbed.zenoh_conf import check_endpoint
+    from testbed.bus.zenoh_conf import check_endpoint
 
     for ep in [*args.connect, *args.listen]:
         check_endpoint(ep)
@@ -179,19 +179,19 @@ def cmd_process(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from testbed.sweep import cmd_sweep
+    from testbed.studies.sweep import cmd_sweep
 
     return cmd_sweep(args)
 
 
 def _cmd_compose(args) -> int:
-    from testbed.compose import cmd_compose
+    from testbed.deploy.compose import cmd_compose
 
     return cmd_compose(args)
 
 
 def cmd_viewer(args) -> int:
-    from testbed.record.viewer import serve_run
+    from testbed.record.serve import serve_run
 
     try:
         return serve_run(args.run, bind=args.bind, http_port=args.web_port, grpc_port=args.grpc_port,
@@ -203,7 +203,7 @@ def cmd_viewer(args) -> int:
 
 def cmd_router(args) -> int:
     from testbed.procs.router import main as router_main
-    from testbed.zenoh_conf import DEFAULT_PORT, endpoint
+    from testbed.bus.zenoh_conf import DEFAULT_PORT, endpoint
 
     return router_main(listen=args.listen or [endpoint(DEFAULT_PORT)], connect=args.connect, auth_file=args.auth_file,
                        acl_file=args.acl_file, max_wall_s=args.max_wall_s, run_id=args.run_id)
@@ -241,7 +241,7 @@ def cmd_run(args) -> int:
     target = resolve(target, notes)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    from testbed.rundir import OutDirError, default_out, prepare_out
+    from testbed.common.rundir import OutDirError, default_out, prepare_out
 
     out = args.out or default_out(s.name)
     try:
@@ -266,7 +266,7 @@ def cmd_run(args) -> int:
 
 def _run(args, s, out: Path, target) -> int:
     if args.mode in ("lockstep", "realtime"):
-        from testbed.lockstep import LockstepError, run_multiprocess
+        from testbed.engines.lockstep import LockstepError, run_multiprocess
 
         try:
             metrics = run_multiprocess(s, out, mode=args.mode, connect=args.connect,
@@ -292,10 +292,10 @@ def _run(args, s, out: Path, target) -> int:
 
 def run_recorded_inprocess(s, out: Path, target) -> tuple[dict, float]:
     """``inprocess`` with its recording: run.mcap always, Rerun per ``target``; the run directory."""
-    from testbed.engine import run_inprocess
-    from testbed.metrics import compute_metrics
+    from testbed.engines.inprocess import run_inprocess
+    from testbed.common.metrics import compute_metrics
     from testbed.record.recording import InprocessObserver, Recording
-    from testbed.rundir import write_run
+    from testbed.common.rundir import write_run
 
     run_id = "".join(c if c.isalnum() or c in "-_." else "-" for c in out.name) or "run"
     rec = Recording(s, out, run_id, "inprocess", target)
@@ -352,7 +352,7 @@ def cmd_replay(args) -> int:
 
 
 def cmd_paper(args) -> int:
-    from testbed.paper import run_paper
+    from testbed.studies.paper import run_paper
 
     return run_paper(args.out, readings=args.readings_grid if args.readings else None, quiet=args.quiet)
 

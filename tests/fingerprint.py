@@ -30,7 +30,7 @@ def metrics_sha(metrics: dict) -> str:
 
 
 def trajectories_sha(result) -> str:
-    from testbed.rundir import write_trajectories
+    from testbed.common.rundir import write_trajectories
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "t.csv"
@@ -46,7 +46,7 @@ def internals_sha(result) -> str:
 
 
 def of_result(result) -> dict:
-    from testbed.metrics import compute_metrics
+    from testbed.common.metrics import compute_metrics
 
     return {"trajectories": trajectories_sha(result), "metrics": metrics_sha(compute_metrics(result)),
             "internals": internals_sha(result)}
@@ -59,16 +59,16 @@ def of_run_dir(run_dir: Path) -> dict:
 
 def compute(name: str) -> dict[str, dict]:
     """The fingerprints of built-in scenario ``name`` in the in-process and batch engines."""
-    from testbed.batch import run_batch
-    from testbed.engine import run_inprocess
-    from testbed.scenario import load_scenario
+    from testbed.engines.batch import run_batch
+    from testbed.engines.inprocess import run_inprocess
+    from testbed.config.scenario import load_scenario
 
     s = load_scenario(name)
     return {"inprocess": of_result(run_inprocess(s)), "batch": of_result(run_batch([s])[0])}
 
 
 def main(argv: list[str]) -> int:
-    from testbed.scenario import builtin_names
+    from testbed.config.scenario import builtin_names
 
     if argv != ["--write"]:
         print(__doc__)

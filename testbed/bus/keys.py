@@ -26,6 +26,9 @@ from __future__ import annotations
 import re
 
 PREFIX = "v2x"
+# The services of a run, by the name they take in ``alive/<process>`` and as Zenoh users
+# (testbed/bus/access.py): here, so the launcher names them without importing the processes.
+COORDINATOR, CHANNEL, RECORDER = "coordinator", "channel", "recorder"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 

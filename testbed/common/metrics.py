@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from testbed.engine import RunResult, as_arrays
+from testbed.common.result import RunResult, as_arrays
 from vehicles.perception import SOURCES
 
 STABILITY_TOL = 1e-9
@@ -30,7 +30,7 @@ def _f(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _mask(times: np.ndarray, window: tuple[float, float] | None) -> np.ndarray:
+def window_mask(times: np.ndarray, window: tuple[float, float] | None) -> np.ndarray:
     if window is None:
         return np.ones_like(times, dtype=bool)
     return (times >= window[0] - 1e-9) & (times <= window[1] + 1e-9)
@@ -73,7 +73,7 @@ def errors_l1_l2(errors: list[np.ndarray]) -> tuple[float, float]:
 
 def string_stability(result: RunResult, arrays, times: np.ndarray) -> dict:
     s = result.scenario
-    mask = _mask(times, s.metrics.stability_window_s)
+    mask = window_mask(times, s.metrics.stability_window_s)
     start = int(np.argmax(mask))
     leaders_at_start = {vid: tr.leader[start] for vid, tr in result.traces.items()}
 
@@ -105,7 +105,7 @@ def compute_metrics(result: RunResult) -> dict:
     }
     platoon, ref = s.platoon, s.reference
     followers = [v for v in platoon if v != ref]
-    mask = _mask(times, s.metrics.window_s)
+    mask = window_mask(times, s.metrics.window_s)
     speed_err = [arrays[ref]["speed_mps"][mask] - arrays[j]["speed_mps"][mask] for j in followers]
     if s.metrics.gap_error == "reference":
         gap_err = [arrays[ref]["gap_m"][mask] - arrays[j]["gap_m"][mask] for j in followers]

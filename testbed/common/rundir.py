@@ -1,15 +1,17 @@
-"""The run directory of docs/interface.md: scenario.yaml, metrics.json, trajectories.csv."""
+"""The run directory of docs/interface.md: scenario.yaml, metrics.json, trajectories.csv; and the
+atomic JSON write of the status files every runner leaves in ``procs/`` (``write_json_atomic``)."""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
+import os
 from datetime import datetime, timezone
 from pathlib import Path
 
-from testbed.engine import RunResult
-from testbed.scenario import dump_yaml
+from testbed.common.result import RunResult
+from testbed.config.scenario import dump_yaml
 
 TRAJECTORY_COLUMNS = ("t_s", "vehicle", "position_m", "speed_mps", "accel_mps2", "gap_m", "source")
 
@@ -77,3 +79,10 @@ def write_run(result: RunResult, metrics: dict, out: Path) -> Path:
     write_trajectories(result, out / "trajectories.csv")
     write_json(metrics, out / "metrics.json")
     return out
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` (NaN/inf allowed: an internal file read back by Python) via a rename."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data), encoding="utf-8")
+    os.replace(tmp, path)

@@ -26,8 +26,8 @@ from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
 
-from testbed.yamlsource import LocatedError, Source, YamlSyntaxError
-from testbed.yamlsource import load as load_yaml
+from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError
+from testbed.config.yamlsource import load as load_yaml
 
 ROLES = ("scripted", "cav", "human")
 Controller = Annotated[Union[IADMParams, IDMParams, ScriptedParams], Field(discriminator="model")]
@@ -131,7 +131,7 @@ def read_raw(source: str) -> tuple[dict, Path | None]:
 
 
 def read_source(source: str) -> tuple[dict, Path | None, Source]:
-    """``read_raw`` and the YAML's ``Source`` (errors name the file and line: testbed/yamlsource.py)."""
+    """``read_raw`` and the YAML's ``Source`` (errors name the file and line: testbed/config/yamlsource.py)."""
     path = Path(source)
     if path.is_file():
         text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)

@@ -6,7 +6,7 @@ who has a sensor or a V2X receiver, the same step, duration and integration rule
 may differ per replica: the seed, every channel parameter of every link, every controller, sensor,
 V2X and fusion parameter, initial positions, speeds and lengths, the scripted profiles.
 
-The engine runs the five phases of ``testbed.engine`` (tx, deliver, sense, decide, integrate) with
+The engine runs the five phases of ``testbed.engines.inprocess`` (tx, deliver, sense, decide, integrate) with
 the same equations in the same floating-point order, so it reproduces the in-process engine bit for
 bit on the same seed (the tests ask for 1e-9 relative and get 0):
 
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from channel.link import _AOI_KEYS, _LATENCY_KEYS, DUE_EPS_S, LinkStats
+from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats
 from channel.models import (
     DropsEmpirical,
     DropsGilbertElliott,
@@ -67,9 +67,9 @@ from channel.models import (
     ge_transition_probs,
     lognormal_mu_sigma,
 )
-from channel.seeding import _name_words
-from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace
-from testbed.scenario import Scenario, time_at, vehicle_specs
+from channel.seeding import name_words
+from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace
+from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles.iadm import IADMParams
 from vehicles.idm import IDMParams
 from vehicles.scripted import scripted_speed_mps
@@ -90,7 +90,7 @@ class BatchError(ValueError):
 
 @functools.lru_cache(maxsize=4096)
 def _words(name: str) -> tuple[int, ...]:
-    return _name_words(name)
+    return name_words(name)
 
 
 def _rng(seed: int, purpose: str, *names: str) -> np.random.Generator:
@@ -882,14 +882,14 @@ class _Channel:
             if hold.size:  # held until the previous delivery: a running maximum
                 tdel[hold] = np.maximum.accumulate(tdel[hold], axis=1)
             applied = tdel - sent_at
-            lat = _summaries(applied, m, _LATENCY_KEYS)
-            lat_drawn = _summaries(drawn, m, _LATENCY_KEYS)
+            lat = _summaries(applied, m, LATENCY_KEYS)
+            lat_drawn = _summaries(drawn, m, LATENCY_KEYS)
             store = np.maximum.accumulate(self.schedule[:, s0:s1], axis=0).T.astype(np.intp)
             seen = store >= 0
             m_seen = seen.sum(axis=1)
             aoi = np.full((S, n1), math.nan)
             aoi[cols < m_seen[:, None]] = (times[None, :] - times[np.maximum(store, 0)])[seen]
-            age = _summaries(aoi, m_seen, _AOI_KEYS)
+            age = _summaries(aoi, m_seen, AOI_KEYS)
             for i in range(S):
                 slot = s0 + i
                 h = hist.get(slot, {})

@@ -37,13 +37,11 @@ from pathlib import Path
 
 import zenoh
 
-from testbed import keys
-from testbed.procs import write_json_atomic
-from testbed.procs.channel import NAME as CHANNEL
-from testbed.procs.coordinator import NAME as COORDINATOR
-from testbed.procs.recorder import NAME as RECORDER
-from testbed.scenario import Scenario, dump_yaml, vehicle_specs
-from testbed.zenoh_conf import client_config, endpoint, free_port, router_config
+from testbed.bus import keys
+from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
+from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config
+from testbed.common.rundir import write_json_atomic
+from testbed.config.scenario import Scenario, dump_yaml, vehicle_specs
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 20.0
@@ -219,14 +217,14 @@ class _Progress:
                          z.declare_subscriber(keys.stats(run_id), self._on_stats)]
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        from testbed.messages import decode_truth
+        from testbed.bus.messages import decode_truth
 
         m = decode_truth(sample.payload.to_bytes(), (keys.last(sample.key_expr),))
         if m is not None:
             self.k = max(self.k, m.k)
 
     def _on_stats(self, sample: zenoh.Sample) -> None:
-        from testbed.messages import decode_stats
+        from testbed.bus.messages import decode_stats
 
         obj = decode_stats(sample.payload.to_bytes())
         if obj is not None:

@@ -1,16 +1,17 @@
-"""The single processes of the multi-process runners (``testbed vehicle``, ``testbed channel``).
+"""Layer 6, the single processes of the multi-process runners (``testbed vehicle``, ``testbed
+channel``, ``testbed coordinator``, ``testbed recorder``, ``testbed router``). They may import the
+pure core and every layer below (config, common, bus, engines, record); a process module never
+imports another one: what two of them share lives here or in ``ghost.py``.
 
 Shared plumbing: an inbox fed by Zenoh callbacks (a ``queue.Queue``, so every wait has a timeout),
-signal handling that turns SIGINT/SIGTERM into a clean stop, a watch on the parent process, and
-reliable, blocking, express publishers.
+signal handling that turns SIGINT/SIGTERM into a clean stop (``testbed.common.signals``), a watch
+on the parent process, and reliable, blocking, express publishers.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import queue
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -18,8 +19,9 @@ from pathlib import Path
 
 import zenoh
 
+from testbed.common.signals import POLL_S, StopSignal
+
 STEP_TIMEOUT_S = 30.0  # a process gives up when nothing it waits for comes for this long
-POLL_S = 0.25
 CONNECT_TIMEOUT_S = 30.0
 
 
@@ -30,37 +32,6 @@ class ProcessExit(Exception):
         super().__init__(reason)
         self.code = code
         self.reason = reason
-
-
-class StopSignal:
-    """SIGINT/SIGTERM as a flag that the loops poll (every wait here has a timeout of at most ``POLL_S``).
-
-    The handler only stores the signal number. A handler that takes a lock (``Queue.put``,
-    ``Event.set``) deadlocks when the signal lands while the main thread holds that same lock: Python
-    runs handlers in the main thread between bytecodes, e.g. inside ``Queue.get`` with the queue's
-    mutex held (seen: a channel process hung on SIGTERM about once in fifteen runs until SIGKILLed).
-    """
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-
-    def install(self) -> "StopSignal":
-        def handler(signum, _frame):
-            self.signum = signum
-
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
-        return self
-
-    def wait(self, timeout_s: float | None = None) -> bool:
-        """Sleep until a signal (True) or ``timeout_s`` (False; None: no limit)."""
-        end = None if timeout_s is None else time.monotonic() + timeout_s
-        while self.signum is None:
-            left = POLL_S if end is None else min(POLL_S, end - time.monotonic())
-            if left <= 0:
-                return False
-            time.sleep(left)
-        return True
 
 
 class Inbox:
@@ -160,14 +131,14 @@ class ProcOptions:
     extra: dict = field(default_factory=dict)
 
     def load_scenario(self):
-        from testbed.scenario import load_scenario
+        from testbed.config.scenario import load_scenario
 
         if self.scenario is not None:
             return load_scenario(self.scenario, list(self.overrides))
         return load_scenario(str(Path(self.run_dir) / "scenario.yaml"))
 
     def open_session(self) -> zenoh.Session:
-        from testbed.zenoh_conf import session_config
+        from testbed.bus.zenoh_conf import session_config
 
         # retry for a while if the router is not up yet (compose starts services in any order)
         return zenoh.open(session_config("client", connect=self.connect, listen=self.listen,
@@ -209,13 +180,6 @@ def publisher(session: zenoh.Session, key: str, *, remote_only: bool = False) ->
         reliability=zenoh.Reliability.RELIABLE,
         allowed_destination=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY,
     )
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write ``data`` (NaN/inf allowed: an internal file read back by Python) via a rename."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data), encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def log(name: str, text: str) -> None:

@@ -6,7 +6,7 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
 ``rng_for(seed, "sensor", id)``).
 
 * lockstep: for tick k, once it holds the truth of every vehicle and the beacon of every connected
-  vehicle for k, it runs the engine's phases 1-3 exactly as testbed/engine.py does (senders in
+  vehicle for k, it runs the engine's phases 1-3 exactly as testbed/engines/inprocess.py does (senders in
   scenario order, receivers in link order, ``pop_due(t_k)`` per receiver, ``sense`` per vehicle) and
   publishes one ``rx/<id>`` message per vehicle: bit-identical to ``inprocess``.
 * realtime: beacons are fed to their links as they come (generation time = the beacon's t_k) and
@@ -41,50 +41,29 @@ from collections import Counter, deque
 
 import zenoh
 
-from testbed import keys
-from testbed.engine import INTERNAL_KEYS, Sensing, make_links
-from testbed.messages import (Delivery, Rx, State, decode_beacon, decode_ctl, decode_start, decode_state,
-                              decode_truth, encode_delivery, encode_rx, encode_sensor, encode_state,
-                              encode_stats)
-from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
-from testbed.scenario import time_at, vehicle_specs
 from channel.link import DUE_EPS_S
 from channel.seeding import rng_for
+from testbed.bus import keys
+from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_ctl, decode_start, decode_state, decode_truth,
+                                  encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
+from testbed.config.scenario import time_at, vehicle_specs
+from testbed.engines.inprocess import Sensing, make_links
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
+from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles.kinematics import KinState, integrate
-from vehicles.perception import NO_READING
-from vehicles.vehicle import decide
 
-NAME = "channel"
+NAME = keys.CHANNEL
 STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
 PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded this long before they are due
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
-# A token can be reported gone before the last messages its process sent are taken from the inbox
-# (different callback threads): wait this long before the vehicle is stepped as a ghost.
-GONE_GRACE_S = 0.05
+
 
 
 def stats_dict(link) -> dict:
     d = dataclasses.asdict(link.stats())
     d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
     return d
-
-
-def ghost_spec(spec):
-    """A vehicle whose process is lost: its own controller on its own sensor, no V2X in or out."""
-    return dataclasses.replace(spec, connected=False, v2x=None)
-
-
-def ghost_state(spec, st: KinState, k: int, dt: float, n: int, reading) -> State:
-    """One step of a lost vehicle (``spec`` from ``ghost_spec``) at step k from its true state
-    ``st``: its own controller on ``reading`` (None: nothing read), no V2X; the ``state`` message
-    (``by: ghost``) with the speed it decided for k + 1."""
-    t = time_at(k, dt)
-    decision = decide(spec, st, t, dt, NO_READING if reading is None else reading, {})
-    return State(spec.id, k, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
-                 decision.leader.source, decision.internals.get("bound", ""),
-                 {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}, by="ghost",
-                 final=k == n, speed_next_mps=decision.speed_next_mps)
 
 
 def main(opts: ProcOptions) -> int:

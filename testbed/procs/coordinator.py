@@ -35,17 +35,19 @@ import zenoh
 
 from channel.link import finished_links
 from channel.seeding import rng_for
-from testbed import keys
-from testbed.engine import INTERNAL_KEYS, RunResult, Sensing, VehicleTrace, sense, true_leaders
-from testbed.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
-                              encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
-from testbed.procs import ProcessExit, ProcOptions, StopSignal, log, publisher, run_main, write_json_atomic
-from testbed.procs.channel import NAME as CHANNEL
-from testbed.procs.channel import GONE_GRACE_S, ghost_spec, ghost_state
-from testbed.scenario import dump_yaml, time_at, vehicle_specs
+from testbed.bus import keys
+from testbed.bus.keys import CHANNEL
+from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
+                                  encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
+from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
+from testbed.common.signals import StopSignal
+from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
+from testbed.engines.inprocess import Sensing, sense
+from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main
+from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles.kinematics import KinState, integrate
 
-NAME = "coordinator"
+NAME = keys.COORDINATOR
 READY_TIMEOUT_S = 60.0
 FINAL_STATS_TIMEOUT_S = 10.0
 START_LEAD_S = 0.5  # real time: how far ahead of now step 0 is scheduled
@@ -369,8 +371,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                      "subject": e.subject, "detail": e.detail}) + "\n")
 
     def finish(startup_s: float, loop_s: float) -> int:
-        from testbed.metrics import compute_metrics
-        from testbed.rundir import write_run
+        from testbed.common.metrics import compute_metrics
+        from testbed.common.rundir import write_run
 
         missing = {vid: [k for k in range(n + 1) if k not in states[vid]] for vid in vids}
         missing = {vid: ks for vid, ks in missing.items() if ks}

@@ -21,11 +21,12 @@ from pathlib import Path
 
 import zenoh
 
-from testbed import keys
-from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main, write_json_atomic
+from testbed.bus import keys
+from testbed.bus.keys import COORDINATOR
+from testbed.common.rundir import write_json_atomic
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main
 
-NAME = "recorder"
-COORDINATOR = "coordinator"  # testbed.procs.coordinator.NAME (not imported: it pulls in the whole runner)
+NAME = keys.RECORDER
 NICE = 10
 DRAIN_S = 2.0  # after ctl: keep taking what is still in flight until quiet for QUIET_S, at most this long
 QUIET_S = 0.2

@@ -18,9 +18,10 @@ import time
 
 import zenoh
 
-from testbed import keys
-from testbed.procs import POLL_S, StopSignal, log
-from testbed.zenoh_conf import session_config
+from testbed.bus import keys
+from testbed.bus.zenoh_conf import session_config
+from testbed.common.signals import POLL_S, StopSignal
+from testbed.procs import log
 
 NAME = "router"
 

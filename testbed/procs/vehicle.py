@@ -1,7 +1,7 @@
 """``testbed vehicle``: one vehicle of a multi-process run, in its own OS process.
 
 It never sees another vehicle's truth: its inputs are the beacons and sensor readings the channel
-hands it. Per step k (the phases of testbed/engine.py) it publishes its true state at t_k on
+hands it. Per step k (the phases of testbed/engines/inprocess.py) it publishes its true state at t_k on
 ``truth/<id>`` and, if connected, its beacon on ``tx/<id>``, then decides on what it got for k
 with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>``.
 
@@ -21,12 +21,12 @@ import math
 import time
 
 
-from testbed import keys
-from testbed.engine import INTERNAL_KEYS, VehicleTrace, record
-from testbed.messages import (State, Truth, decode_ctl, decode_delivery, decode_rx, decode_sensor, decode_start,
-                              encode_beacon, encode_state, encode_truth)
+from testbed.bus import keys
+from testbed.bus.messages import (State, Truth, decode_ctl, decode_delivery, decode_rx, decode_sensor, decode_start,
+                                  encode_beacon, encode_state, encode_truth)
+from testbed.common.result import INTERNAL_KEYS, VehicleTrace, record
+from testbed.config.scenario import time_at, vehicle_specs
 from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
-from testbed.scenario import time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, newest_beacons
 from vehicles.vehicle import beacon_of, decide

@@ -3,7 +3,7 @@
 * ``Steps`` gathers the ``/state`` records of each step k; once every vehicle's state of k is in,
   it gives the step with each vehicle's true leader and bumper gap (``true_leaders`` on the true
   positions, as the coordinator and the in-process engine compute them).
-* ``EventDeriver`` turns the stream into events (``testbed.messages.Event`` kinds):
+* ``EventDeriver`` turns the stream into events (``testbed.bus.messages.Event`` kinds):
   ``fallback_sensor`` / ``fallback_v2x`` when a vehicle's controller input goes from V2X (or fused)
   to its sensor and back; ``burst_start`` / ``burst_end`` when a link's delivered sequence numbers
   jump (the first lost beacon's generation time starts the burst, the next delivered one ends it;
@@ -16,10 +16,10 @@ from __future__ import annotations
 import math
 import time
 
-from testbed.engine import true_leaders
-from testbed.messages import Event, encode_event
+from testbed.bus.messages import Event, encode_event
+from testbed.common.result import true_leaders
+from testbed.config.scenario import time_at, vehicle_specs
 from testbed.record.topics import Record, ns
-from testbed.scenario import time_at, vehicle_specs
 from vehicles.kinematics import KinState
 
 V2X_SOURCES = ("v2x", "fused")

@@ -13,13 +13,13 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
-from testbed.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
-                              encode_stats, encode_summary, encode_truth)
+from testbed.bus.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
+                                  encode_stats, encode_summary, encode_truth)
+from testbed.config.scenario import time_at
 from testbed.record.derive import EventDeriver
 from testbed.record.mcap_io import McapWriter
 from testbed.record.topics import NS, Record, from_bus, scenario_record
 from testbed.record.viewer import RerunTarget
-from testbed.scenario import time_at
 
 _STATE_HAS_SPEED_NEXT = "speed_next_mps" in State.__dataclass_fields__  # as the vehicle process sends it
 STATS_EVERY_S = 5.0  # as the channel process (testbed/procs/channel.py)
@@ -115,7 +115,7 @@ class InprocessObserver:
                              for (a, b), link in self.links.items()], {}, k=k, final=final, extra={"ghosts": {}})
 
     def __call__(self, step) -> None:
-        """``step``: a ``testbed.engine.StepView`` of the step just decided."""
+        """``step``: a ``testbed.engines.inprocess.StepView`` of the step just decided."""
         bus, k, t = self.r.bus, step.k, step.t_s
         self.links = step.links
         for vid, st in step.states.items():
@@ -134,7 +134,7 @@ class InprocessObserver:
 
     def finish(self, metrics: dict) -> None:
         """After the run: the final stats, ``run_end``, the summary (metrics.json) and the stop."""
-        from testbed.messages import encode_ctl
+        from testbed.bus.messages import encode_ctl
 
         if self.links is not None:
             self.r.bus("channel", "stats", self._stats(self.n, final=True))

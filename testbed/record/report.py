@@ -26,10 +26,10 @@ from pathlib import Path
 import yaml
 
 from channel.link import finished_links
-from testbed.engine import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
-from testbed.metrics import compute_metrics
+from testbed.common.metrics import compute_metrics
+from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
+from testbed.config.scenario import scenario_from_raw, time_at, vehicle_specs
 from testbed.record.mcap_io import read_mcap
-from testbed.scenario import scenario_from_raw, time_at, vehicle_specs
 from vehicles.kinematics import KinState
 
 

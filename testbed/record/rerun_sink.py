@@ -31,9 +31,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from testbed.config.scenario import vehicle_specs
 from testbed.record.derive import Steps
 from testbed.record.topics import NS, Record
-from testbed.scenario import vehicle_specs
 
 APP_ID = "v2x-testbed"
 TIMELINE = "sim_time"
@@ -97,7 +97,7 @@ class RerunSink:
 
     def _static(self, scenario, specs) -> None:
         rec = self.rec
-        from testbed.engine import make_links
+        from testbed.engines.inprocess import make_links
 
         rec.send_blueprint(blueprint(list(make_links(scenario, specs))), make_active=True, make_default=True)
         x0 = min(v.initial_position_m for v in specs) - 50.0

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import orjson
 
-from testbed.messages import VERSION
+from testbed.bus.messages import VERSION
 
 NS = 1_000_000_000
 
@@ -58,7 +58,7 @@ def ns(t_s: float) -> int:
 
 
 def dump(obj: dict) -> bytes:
-    """Compact JSON with orjson, as ``testbed.messages`` writes it (floats round-trip exactly). The
+    """Compact JSON with orjson, as ``testbed.bus.messages`` writes it (floats round-trip exactly). The
     records are built from decoded bus payloads, which are finite by construction."""
     return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
@@ -123,7 +123,7 @@ def schema_bytes(name: str) -> bytes:
 
 # ------------------------------------------------------------------ bus message -> records
 def scenario_record(s, run_id: str, mode: str) -> Record:
-    from testbed.scenario import dump_yaml
+    from testbed.config.scenario import dump_yaml
 
     return Record("/run/scenario", "v2x.Scenario", 0, dump({
         "v": VERSION, "type": "scenario", "name": s.name, "run_id": run_id, "mode": mode,

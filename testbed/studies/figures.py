@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from testbed.engine import RunResult  # noqa: E402
-from testbed.metrics import jerk_mps3  # noqa: E402
+from testbed.common.metrics import jerk_mps3  # noqa: E402
+from testbed.common.result import RunResult  # noqa: E402
 
 
 def _series(r: RunResult, vid: str, what: str) -> tuple[np.ndarray, np.ndarray]:

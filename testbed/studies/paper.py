@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from testbed.engine import RunResult, run_inprocess
-from testbed.metrics import compute_metrics, jerk_mps3
-from testbed.rundir import write_json, write_run
-from testbed.scenario import load_scenario
+from testbed.common.result import RunResult
+
+from testbed.common.metrics import compute_metrics, jerk_mps3
+from testbed.common.rundir import write_json, write_run
+from testbed.config.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
 from vehicles.scripted import scripted_speed_mps
 
 PAPER_TABLES = {  # Tables 3 and 4 of the paper
@@ -312,13 +314,13 @@ def render_markdown(tab: dict, claims: list[Claim], variants: dict, figures: lis
 
 
 def _search(grid: str) -> dict:
-    from testbed.readings import GRIDS, search_readings
+    from testbed.studies.readings import GRIDS, search_readings
 
     return search_readings(PAPER_TABLES, GRIDS[grid])
 
 
 def run_paper(out: Path, readings: str | None = None, *, quiet: bool = False) -> int:
-    """``readings``: None, or the grid of ``testbed.readings`` to search ('full' or 'small');
+    """``readings``: None, or the grid of ``testbed.studies.readings`` to search ('full' or 'small');
     ``quiet``: no progress line (none is shown either when stderr is not a terminal)."""
     from testbed.progress import StepsProgress
 
@@ -347,7 +349,7 @@ def run_paper(out: Path, readings: str | None = None, *, quiet: bool = False) ->
             variants[name] = step(f"variant {name}", lambda: _run("paper-platoon", ov, run_dir))[1]["platoon"]  # noqa: B023
         claims = check_claims(runs)
         tab = tables(runs)
-        from testbed.figures import paper_figures
+        from testbed.studies.figures import paper_figures
 
         figures = step("figures", lambda: paper_figures({k: r for k, (r, _) in runs.items()}, out))
         res = step(f"readings ({readings} grid)", lambda: _search(readings)) if readings else None
@@ -356,7 +358,7 @@ def run_paper(out: Path, readings: str | None = None, *, quiet: bool = False) ->
     doc = {"tables": tab, "claims": [asdict(c) for c in claims], "variants": variants, "figures": figures}
     md = render_markdown(tab, claims, variants, figures)
     if res is not None:
-        from testbed.readings import READINGS_KEPT, render_readings
+        from testbed.studies.readings import READINGS_KEPT, render_readings
 
         doc["readings"] = res.pop("readings")[:READINGS_KEPT]
         doc["readings_search"] = {**res, "grid": readings}

@@ -2,7 +2,7 @@
 numbers (Tables 3-4: speed and gap error, l1 and l2, IADM and IDM)?
 
 The search runs the combinations of the discrete switches of docs/model.md on ``paper-platoon`` with
-the batch engine (``testbed.batch.run_batch``, bit-identical to the in-process engine), then the
+the batch engine (``testbed.engines.batch.run_batch``, bit-identical to the in-process engine), then the
 nearest readings again over a small grid of upstream-vehicle profiles (the paper gives the seven
 states, not their periods or the acceleration). The distance of a reading is the mean relative
 error over the eight numbers, ``mean_k |ours_k - paper_k| / paper_k``.
@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from testbed.batch import run_batch
-from testbed.metrics import _mask, errors_l1_l2
-from testbed.scenario import load_scenario
+from testbed.common.metrics import window_mask, errors_l1_l2
+from testbed.config.scenario import load_scenario
+from testbed.engines.batch import run_batch
 
 SCENARIO = "paper-platoon"
 # name: (override path, values; the first is the default reading)
@@ -105,7 +105,7 @@ def table_numbers(result, gap_error: str, window) -> dict:
     """The four numbers of Tables 3-4 for one model's run (eqs. 33-34, as ``compute_metrics``)."""
     s = result.scenario
     times = np.asarray(result.times_s)
-    mask = _mask(times, window)
+    mask = window_mask(times, window)
     ref = s.reference
     followers = [v for v in s.platoon if v != ref]
     speed = {v: np.asarray(result.traces[v].speed_mps)[mask] for v in s.platoon}

@@ -3,7 +3,7 @@
 ``testbed sweep SWEEP.yaml`` (docs/sweeps.md) expands the sweep into *cells* (one combination of
 override values) and *runs* (a cell on one seed), runs them in chunks of cells on the local cores
 (``concurrent.futures`` with spawned processes) or on a Dask cluster, with the batch engine by
-default (``testbed.batch``: the replicas of a chunk are stepped together as arrays), and writes
+default (``testbed.engines.batch``: the replicas of a chunk are stepped together as arrays), and writes
 
 * ``cells/<cell>.json``: the finished runs of one cell, written atomically as soon as its chunk is
   done; a re-run of the same sweep into the same folder skips every cell found there;
@@ -35,13 +35,13 @@ from dataclasses import dataclass, field
 from importlib import resources
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import ValidationError
 
-from testbed.scenario import (
+from testbed.config.scenario import (
     LINK_FIELDS,
     Scenario,
     ScenarioError,
@@ -51,87 +51,20 @@ from testbed.scenario import (
     scenario_from_raw,
     vehicle_specs,
 )
-from testbed.yamlsource import LocatedError, YamlSyntaxError
-from testbed.yamlsource import load as load_yaml
+from testbed.config.yamlsource import LocatedError, YamlSyntaxError
+from testbed.config.yamlsource import load as load_yaml
+from testbed.studies.sweep_report import check_report, write_report
+from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval, write_atomic
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
-Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 MIN_GAP_QUANTILES = (("min", 0.0), ("p05", 5.0), ("p50", 50.0), ("p95", 95.0), ("max", 100.0))
-DIM_NAME = r"^[A-Za-z][A-Za-z0-9_.*-]{0,63}$"
+
 
 
 class SweepError(LocatedError):
     """A sweep that cannot run; ``problems`` are 'entry: what is wrong' lines, ``where`` the file
     and line of each where known (``lines()`` for a person)."""
-
-
-# ---------------------------------------------------------------- the sweep file
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
-
-
-class GridEntry(_Strict):
-    """One axis of the cartesian grid: a scenario field by dotted path and its values."""
-
-    path: Annotated[str, Field(min_length=1)]
-    values: Annotated[list[Any], Field(min_length=1)]
-    name: Annotated[str, Field(pattern=DIM_NAME)] | None = None
-
-
-class HeatmapSpec(_Strict):
-    x: str
-    y: str
-    metrics: Annotated[list[str], Field(min_length=1)] = ["collision_rate", "speed_error_l1"]
-
-
-class LineSpec(_Strict):
-    x: str
-    hue: str | None = None
-    metrics: Annotated[list[str], Field(min_length=1)] = ["collision_rate", "speed_error_l1",
-                                                         "min_gap_m", "sensor_fallback_share"]
-
-
-class ReportSpec(_Strict):
-    heatmap: HeatmapSpec | None = None
-    line: LineSpec | None = None
-    compare: str | None = None  # the dimension whose values the findings compare (e.g. controller)
-
-
-class SweepSpec(_Strict):
-    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
-    description: str = ""
-    scenario: Annotated[str, Field(min_length=1)]  # a built-in name or a path (relative to the sweep)
-    set: dict[str, Any] = {}  # overrides applied to every cell
-    grid: list[GridEntry] = []
-    cases: list[Annotated[dict[str, Any], Field(min_length=1)]] = Field(default=[], alias="list")
-    penetration: list[Annotated[float, Field(ge=0.0, le=1.0)]] | None = None
-    seeds: Any = 1  # a count N (seeds 0..N-1) or a list of seeds; checked by _check_seeds
-    infeasible: Literal["error", "skip"] = "error"
-    report: ReportSpec = ReportSpec()
-
-    @field_validator("seeds")
-    @classmethod
-    def _check_seeds(cls, v):
-        def is_int(x):
-            return isinstance(x, int) and not isinstance(x, bool)
-
-        if is_int(v):
-            if not 1 <= v <= 1_000_000:
-                raise ValueError(f"a count of seeds must be in 1..1000000 (got {v})")
-            return v
-        if not isinstance(v, list) or not v:
-            raise ValueError(f"give a count of seeds or a non-empty list of seeds (got {v!r})")
-        bad = [x for x in v if not is_int(x) or not 0 <= x <= 2**63 - 1]
-        if bad:
-            raise ValueError(f"seeds must be integers in 0..2**63-1 (got {bad[0]!r})")
-        if len(set(v)) != len(v):
-            raise ValueError(f"listed twice: {sorted({x for x in v if v.count(x) > 1})}")
-        return v
-
-    @property
-    def seed_list(self) -> list[int]:
-        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
 
 
 def builtin_sweeps() -> list[str]:
@@ -165,7 +98,7 @@ def _normalise_grid(raw: dict) -> None:
 def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
     """The validated sweep spec of a file or a built-in sweep name, and the file's folder.
 
-    ``SweepError`` problems name the file and the line (testbed/yamlsource.py)."""
+    ``SweepError`` problems name the file and the line (testbed/config/yamlsource.py)."""
     path = Path(source)
     if path.is_file():
         text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
@@ -386,7 +319,7 @@ def _check_cells(spec, cells: list[Cell], dims, ids: list[str], base_name: str) 
                                   else f"{where.where}.{where.path}: no such field in scenario "
                                        f"{base_name} ({problem})")
                 else:
-                    errors.append(f"cell {_label_text(c.labels)}: {problem}")
+                    errors.append(f"cell {label_text(c.labels)}: {problem}")
                 continue
             bad = [(e, v) for e, v in related if (e.where, e.index) in always]
             for e, v in bad[-1:]:
@@ -395,14 +328,10 @@ def _check_cells(spec, cells: list[Cell], dims, ids: list[str], base_name: str) 
                 else:
                     errors.append(f"{e.where}.values[{e.index}]: {v!r}: {problem}")
             if not bad and spec.infeasible == "error":
-                errors.append(f"cell {_label_text(c.labels)}: infeasible combination: {problem} "
+                errors.append(f"cell {label_text(c.labels)}: infeasible combination: {problem} "
                               "(set 'infeasible: skip' to leave such cells out)")
     if errors:
         raise SweepError(sorted(set(errors), key=errors.index))
-
-
-def _label_text(labels: dict) -> str:
-    return "{" + ", ".join(f"{k}={v}" for k, v in labels.items()) + "}"
 
 
 def cell_id(s: Scenario, seeds: list[int]) -> str:
@@ -441,9 +370,9 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
     """Run the cells of one chunk (every seed of each); returns {cell_id, rows} per cell.
 
     This is what a worker process (or a Dask worker) runs: pure computation, no file I/O."""
-    from testbed.batch import run_batch
-    from testbed.engine import run_inprocess
-    from testbed.metrics import compute_metrics
+    from testbed.engines.batch import run_batch
+    from testbed.engines.inprocess import run_inprocess
+    from testbed.common.metrics import compute_metrics
 
     scenarios, owners = [], []
     for i, c in enumerate(cells):
@@ -467,7 +396,7 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
 
 def chunks(cells: list[Cell], runs_per_chunk: int) -> list[list[Cell]]:
     """Cells grouped by layout (so a chunk is one array batch), then cut into chunks."""
-    from testbed.batch import layout_key
+    from testbed.engines.batch import layout_key
 
     groups: dict[tuple, list[Cell]] = {}
     for c in cells:
@@ -546,12 +475,6 @@ class DaskExecutor:
 
 
 # ---------------------------------------------------------------- results on disk
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _load_cell(path: Path, c: Cell) -> list[dict] | None:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -587,21 +510,10 @@ def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], di
         labels = [_csv_text(c.labels[d]) for d in dims]
         for row in rows_by_cell[c.cell_id]:
             w.writerow([c.cell_id, *labels, row["seed"], *(_csv_text(row.get(k)) for k in columns)])
-    _write_atomic(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------- summary statistics
-def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
 def _mean_std(values: list[float]) -> dict[str, float | None]:
     vals = np.asarray([v for v in values if v is not None], dtype=float)
     if vals.size == 0:
@@ -653,9 +565,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         raise SweepError([f"--engine: {engine!r}: allowed {', '.join(ENGINES)}"])
     spec, folder = read_sweep(source)
     cells, skipped, notes, base_name = expand(spec, folder)
-    from testbed.sweep_report import _check_report
-
-    problems = _check_report(spec, [dim for dim, _ in _dims(spec)])
+    problems = check_report(spec, [dim for dim, _ in _dims(spec)])
     if problems:
         raise SweepError(problems)
     seeds = spec.seed_list
@@ -690,7 +600,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         nonlocal computed
         for res in results:
             c = by_id[res["cell_id"]]
-            _write_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
+            write_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
                 {"cell_id": c.cell_id, "labels": c.labels, "seeds": seeds, "rows": res["rows"]},
                 allow_nan=False))
             rows_by_cell[c.cell_id] = res["rows"]
@@ -726,27 +636,12 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
         "definitions": DEFINITIONS,
     }
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    from testbed.sweep_report import write_report
-
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(spec, summary, out, run_s=run_s, computed_cells=computed)
     wall = time.perf_counter() - started
     log(f"sweep {spec.name}: {total_runs} runs ({computed} cells computed now) in {wall:.1f} s; "
         f"results in {out}")
     return SweepOutcome(status, out, computed, wall)
-
-
-DEFINITIONS = {
-    "collision_rate": "share of runs with at least one platoon collision (platoon.collisions > 0); "
-                      "ci95: Wilson score interval",
-    "min_gap_m": "quantiles (numpy linear) and mean/std over runs of platoon.min_gap_m",
-    "speed_error_l1": "mean and sample std (ddof=1) over runs of platoon.speed_error_l1 (eq. 33)",
-    "speed_error_l2": "mean and sample std over runs of platoon.speed_error_l2 (eq. 34)",
-    "max_abs_jerk_mps3": "max, mean and std over runs of platoon.max_abs_jerk_mps3",
-    "sensor_fallback_share": "per run: sensor time / decision time summed over the platoon's "
-                             "V2X-equipped vehicles; mean and std over runs",
-    "string_stable_rate": "share of runs with platoon.string_stability.stable",
-}
 
 
 def _dim_values(cells: list[Cell], skipped: list[Cell], dim: str) -> list:

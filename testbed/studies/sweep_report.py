@@ -1,6 +1,6 @@
 """The report of a sweep (``report.md`` + PNG plots, a generated text of the findings), docs/sweeps.md.
 
-Split from testbed/sweep.py, which runs the sweep and calls ``write_report`` with the summary.
+Split from testbed/studies/sweep.py, which runs the sweep and calls ``write_report`` with the summary.
 """
 
 from __future__ import annotations
@@ -14,16 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from testbed.sweep import (
-    DEFINITIONS,
-    Z95,
-    HeatmapSpec,
-    LineSpec,
-    SweepSpec,
-    _label_text,
-    _write_atomic,
-    wilson_interval,
-)
+from testbed.studies.sweep_spec import (DEFINITIONS, Z95, HeatmapSpec, LineSpec, SweepSpec, label_text, wilson_interval,
+                                        write_atomic)
 
 
 @dataclass(frozen=True)
@@ -97,7 +89,7 @@ def report_layout(spec: SweepSpec, dims: dict[str, list]) -> tuple[str | None, H
     return compare, heat, line
 
 
-def _check_report(spec: SweepSpec, dims: list[str]) -> list[str]:
+def check_report(spec: SweepSpec, dims: list[str]) -> list[str]:
     problems = []
     r = spec.report
     for where, names in (("report.heatmap", [r.heatmap.x, r.heatmap.y] if r.heatmap else []),
@@ -180,7 +172,7 @@ def _plot_heatmaps(heat: HeatmapSpec, dims, summaries, out: Path, plt) -> list[s
                             ax.text(b, a, "skipped", ha="center", va="center", fontsize=6, color="grey")
             fig.colorbar(im, ax=axes, shrink=0.8, label=PLOT_METRICS[metric].label)
             suffix = "".join(f"_{k}-{v}" for k, v in fixed.items())
-            fig.suptitle(f"{PLOT_METRICS[metric].label}" + (f" ({_label_text(fixed)})" if fixed else ""))
+            fig.suptitle(f"{PLOT_METRICS[metric].label}" + (f" ({label_text(fixed)})" if fixed else ""))
             name = _safe_name(f"heatmap_{metric}{suffix}.png")
             fig.savefig(out / name, dpi=90)
             plt.close(fig)
@@ -236,7 +228,7 @@ def _plot_lines(line: LineSpec, dims, summaries, out: Path, plt) -> list[str]:
             if handles:
                 fig.legend(handles, labels_, loc="upper right", title=line.hue)
             fig.suptitle(f"{PLOT_METRICS[metric].label}: mean with 95 % band"
-                         + (f" ({_label_text(fixed)})" if fixed else ""))
+                         + (f" ({label_text(fixed)})" if fixed else ""))
             suffix = "".join(f"_{k}-{v}" for k, v in fixed.items())
             name = _safe_name(f"line_{metric}_vs_{line.x}{suffix}.png")
             fig.savefig(out / name, dpi=90)
@@ -268,7 +260,7 @@ def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
     collided = sum(cs["collision_rate"]["collided_runs"] for cs in summaries)
     lines.append(f"{runs} runs in {len(summaries)} cells; {collided} runs had a platoon collision"
                  + (f"; {len(skipped)} cells were skipped as infeasible "
-                    f"(e.g. {_label_text(skipped[0]['labels'])}: {skipped[0]['problems'][0]})"
+                    f"(e.g. {label_text(skipped[0]['labels'])}: {skipped[0]['problems'][0]})"
                     if skipped else "") + ".")
     if compare and len(dims.get(compare, [])) >= 2:
         a = dims[compare][0]
@@ -296,7 +288,7 @@ def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
     if worst is not None and (metric_value(worst, "sensor_fallback_share")[0] or 0) > 0:
         lines.append(f"The largest share of time on sensor fallback, "
                      f"{_fmt(metric_value(worst, 'sensor_fallback_share')[0])}, is at "
-                     f"{_label_text(worst['labels'])}.")
+                     f"{label_text(worst['labels'])}.")
     return lines
 
 
@@ -403,6 +395,6 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
                     + f" | {_fmt(cs['max_abs_jerk_mps3']['max'])} | {_fmt(cs['sensor_fallback_share']['mean'])} |")
     if summary["skipped"]:
         text += ["", "## Skipped (infeasible) cells", ""]
-        text += [f"- {_label_text(c['labels'])}: {'; '.join(c['problems'])}" for c in summary["skipped"]]
+        text += [f"- {label_text(c['labels'])}: {'; '.join(c['problems'])}" for c in summary["skipped"]]
     text += ["", "Definitions: " + "; ".join(f"`{k}`: {v}" for k, v in DEFINITIONS.items()) + ".", ""]
-    _write_atomic(out / "report.md", "\n".join(text))
+    write_atomic(out / "report.md", "\n".join(text))

@@ -8,9 +8,9 @@ import sys
 import pytest
 
 from testbed.cli import main
-from testbed.engine import run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import load_scenario
+from testbed.common.metrics import compute_metrics
+from testbed.config.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
 
 CAVS = ("cav1", "cav2", "cav3", "cav4")
 
@@ -85,7 +85,7 @@ def test_adding_a_vehicle_does_not_change_an_existing_links_draws():
     raw = base.model_dump(mode="json")
     extra = dict(raw["vehicles"][-1], id="cav5", initial_position_m=-20.0)
     raw["vehicles"].append(extra)
-    from testbed.scenario import scenario_from_raw
+    from testbed.config.scenario import scenario_from_raw
 
     grown = scenario_from_raw(raw)
     a, b = run_inprocess(base), run_inprocess(grown)

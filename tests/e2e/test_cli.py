@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from testbed.cli import main
-from testbed.scenario import load_scenario
+from testbed.config.scenario import load_scenario
 
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
 CAVS = IDS[1:]

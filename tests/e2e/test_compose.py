@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from testbed.compose import SCENARIO_PATH, compose_yaml, main
-from testbed.scenario import load_scenario
+from testbed.config.scenario import load_scenario
+from testbed.deploy.compose import SCENARIO_PATH, compose_yaml, main
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "docker-compose.yml"
@@ -68,7 +68,7 @@ def test_committed_compose_file_is_the_generated_one():
 
 
 def test_compose_command_prints_the_file(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "testbed.compose", "paper-platoon"], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "testbed.deploy.compose", "paper-platoon"], capture_output=True,
                        text=True, cwd=tmp_path, timeout=60)
     assert p.returncode == 0, p.stderr
     assert p.stdout == COMMITTED.read_text(encoding="utf-8")
@@ -367,7 +367,7 @@ def _session(endpoint: str, user: str, password: str):
 
 
 def _expected(user: str, rel: str) -> bool:
-    """The trust model, written out here on its own (not read from testbed/access.py)."""
+    """The trust model, written out here on its own (not read from testbed/bus/access.py)."""
     family, _, who = rel.partition("/")
     if family in ("tx", "truth"):
         return user == who
@@ -388,7 +388,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
     wildcard put either)."""
     import queue
 
-    from testbed.zenoh_conf import free_port
+    from testbed.bus.zenoh_conf import free_port
 
     run = "paper-platoon-compose"
     assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0
@@ -520,10 +520,10 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
     passwords and ACL of ``--secure`` through a real ``testbed router``: the run completes and
     equals the in-process one (the ACL denies by default, so anything a process needs and the
     ACL lacks would stall or fail it)."""
-    from testbed.engine import run_inprocess
-    from testbed.metrics import compute_metrics
-    from testbed.rundir import write_run
-    from testbed.zenoh_conf import free_port
+    from testbed.engines.inprocess import run_inprocess
+    from testbed.common.metrics import compute_metrics
+    from testbed.common.rundir import write_run
+    from testbed.bus.zenoh_conf import free_port
 
     assert main(["paper-platoon", "--set", "duration_s=20", "-o", str(tmp_path / "docker-compose.yml"),
                  "--secure", str(tmp_path)]) == 0

@@ -30,9 +30,9 @@ from containertools import (PodmanService, build_image, compose_bin, ensure_base
 from mcap.reader import make_reader
 
 from testbed import version
-from testbed.engine import run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import load_scenario
+from testbed.common.metrics import compute_metrics
+from testbed.config.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
 
 pytestmark = pytest.mark.container
 

@@ -12,8 +12,8 @@ import json
 import pytest
 from fingerprint import FILE, compute, of_run_dir
 
-from testbed.lockstep import run_multiprocess
-from testbed.scenario import builtin_names, load_scenario
+from testbed.config.scenario import builtin_names, load_scenario
+from testbed.engines.lockstep import run_multiprocess
 
 RECORDED = json.loads(FILE.read_text(encoding="utf-8"))
 

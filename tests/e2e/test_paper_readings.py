@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from testbed.paper import PAPER_TABLES, run_paper
-from testbed.readings import KEYS, RECONSTRUCTED, distance, profile_overrides
-from testbed.scenario import load_scenario
+from testbed.config.scenario import load_scenario
+from testbed.studies.paper import PAPER_TABLES, run_paper
+from testbed.studies.readings import KEYS, RECONSTRUCTED, distance, profile_overrides
 
 
 @pytest.fixture(scope="module")

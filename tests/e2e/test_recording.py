@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from testbed.scenario import load_scenario
+from testbed.config.scenario import load_scenario
 
 mcap_reader = pytest.importorskip("mcap.reader")
 rr_chunk = pytest.importorskip("rerun.chunk")
@@ -183,10 +183,10 @@ def _recorder_pid(run_id: str) -> int:
 
 def test_a_killed_recorder_leaves_files_that_report_and_replay_read(tmp_path):
     zenoh = pytest.importorskip("zenoh")
-    from testbed import keys
-    from testbed.lockstep import run_lockstep
-    from testbed.messages import decode_state
-    from testbed.zenoh_conf import client_config
+    from testbed.bus import keys
+    from testbed.engines.lockstep import run_lockstep
+    from testbed.bus.messages import decode_state
+    from testbed.bus.zenoh_conf import client_config
 
     s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
     killed: dict = {}

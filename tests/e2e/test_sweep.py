@@ -1,6 +1,6 @@
 """End to end: ``testbed sweep`` on reduced grids (docs/sweeps.md).
 
-A reduced grid runs through ``testbed.sweep.main`` (the entry point the CLI wires in): the files it
+A reduced grid runs through ``testbed.studies.sweep.main`` (the entry point the CLI wires in): the files it
 writes and the numbers in them, the batch engine against ``--engine inprocess`` (the same bytes),
 resuming an interrupted sweep without redoing finished cells, malformed sweeps (exit 2 naming the
 entry) and a Dask cluster on 127.0.0.1 giving the same results.csv as the local executor.
@@ -18,10 +18,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from testbed import sweep
-from testbed.engine import run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import load_scenario
+from testbed.common.metrics import compute_metrics
+from testbed.config.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
+from testbed.studies import sweep
 
 BASE_SET = {"duration_s": 25, "metrics.stability_window_s": [10, 25],
             "channel.drops": {"kind": "gilbert_elliott", "mean_burst_len": 1}}
@@ -48,9 +48,9 @@ def read_csv(path: Path) -> tuple[list[str], list[dict]]:
 
 
 def cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    """``python -m testbed.sweep`` in a subprocess: whatever processes it spawns (worker pools,
+    """``python -m testbed.studies.sweep`` in a subprocess: whatever processes it spawns (worker pools,
     Dask nannies, multiprocessing's resource tracker) end with it."""
-    return subprocess.run([sys.executable, "-m", "testbed.sweep", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "testbed.studies.sweep", *args], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout, check=False)
 
 
@@ -219,7 +219,7 @@ def test_penetration_and_list_cases(tmp_path):
 DASK_HELPER = """
 import json, sys
 from distributed import LocalCluster
-import testbed.sweep as sweep
+import testbed.studies.sweep as sweep
 
 if __name__ == "__main__":  # the nannies spawn: they re-import this file
     sweep_file, out = sys.argv[1], sys.argv[2]

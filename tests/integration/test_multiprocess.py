@@ -31,14 +31,14 @@ from proctools import procs_with
 
 zenoh = pytest.importorskip("zenoh")
 
-from testbed import keys  # noqa: E402
-from testbed.engine import run_inprocess  # noqa: E402
-from testbed.lockstep import LockstepError, run_lockstep, run_multiprocess  # noqa: E402
-from testbed.messages import decode_state  # noqa: E402
-from testbed.metrics import compute_metrics  # noqa: E402
-from testbed.rundir import write_run  # noqa: E402
-from testbed.scenario import load_scenario  # noqa: E402
-from testbed.zenoh_conf import client_config  # noqa: E402
+from testbed.bus import keys  # noqa: E402
+from testbed.bus.messages import decode_state  # noqa: E402
+from testbed.bus.zenoh_conf import client_config  # noqa: E402
+from testbed.common.metrics import compute_metrics  # noqa: E402
+from testbed.common.rundir import write_run  # noqa: E402
+from testbed.config.scenario import load_scenario  # noqa: E402
+from testbed.engines.inprocess import run_inprocess  # noqa: E402
+from testbed.engines.lockstep import LockstepError, run_lockstep, run_multiprocess  # noqa: E402
 
 RUN_TIMEOUT_S = 180
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
@@ -366,7 +366,7 @@ def _start_router(port: int) -> subprocess.Popen:
 
 
 def test_run_joins_an_existing_router_with_connect(tmp_path):
-    from testbed.zenoh_conf import free_port
+    from testbed.bus.zenoh_conf import free_port
 
     port = free_port()
     router = _start_router(port)
@@ -388,7 +388,7 @@ def test_run_joins_an_existing_router_with_connect(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
-    from testbed.zenoh_conf import free_port
+    from testbed.bus.zenoh_conf import free_port
 
     port = free_port()
     router = _start_router(port)

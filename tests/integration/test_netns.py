@@ -34,7 +34,7 @@ from pathlib import Path
 import pytest
 from proctools import procs_with
 
-from testbed.scenario import load_scenario
+from testbed.config.scenario import load_scenario
 
 SCENARIO = "paper-platoon"
 OVERRIDES = ["duration_s=30"]

@@ -1,4 +1,4 @@
-"""The batch engine (testbed/batch.py) against the in-process engine and the scalar equations.
+"""The batch engine (testbed/engines/batch.py) against the in-process engine and the scalar equations.
 
 Three layers: (1) numpy's array draws equal the sequential scalar draws for every distribution the
 batch engine pre-draws; (2) each vectorised twin equals its scalar original (IADM, IDM, fusion,
@@ -18,7 +18,9 @@ import pytest
 from channel.link import _summary
 from channel.models import LinkModel, latency_sampler
 from channel.seeding import rng_for
-from testbed.batch import (
+from testbed.common.metrics import compute_metrics
+from testbed.config.scenario import load_scenario
+from testbed.engines.batch import (
     BOUND_NAMES,
     SOURCE_NAMES,
     IADMArrays,
@@ -38,9 +40,7 @@ from testbed.batch import (
     tanh_exact,
     tanh_formula_is_exact,
 )
-from testbed.engine import run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
 from vehicles.iadm import IADMParams, iadm_step
 from vehicles.idm import IDMParams, idm_step
 from vehicles.perception import (

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from testbed.engine import run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import scenario_from_raw
+from testbed.common.metrics import compute_metrics
+from testbed.config.scenario import scenario_from_raw
+from testbed.engines.inprocess import run_inprocess
 
 CAV = {"role": "cav", "length_m": 5.0, "controller": {"model": "iadm"}, "sensor": {"range_m": 150},
        "v2x": {"range_m": 300}}
@@ -85,7 +85,7 @@ def test_ideal_link_delays_beacons_by_100_ms():
 
 
 def test_two_phase_step_does_not_depend_on_vehicle_order(tmp_path):
-    from testbed.scenario import load_scenario
+    from testbed.config.scenario import load_scenario
 
     s = load_scenario("paper-platoon", ["duration_s=30"])
     raw = s.model_dump(mode="json")
@@ -98,7 +98,7 @@ def test_two_phase_step_does_not_depend_on_vehicle_order(tmp_path):
 
 
 def test_same_seed_same_numbers_with_noisy_sensors():
-    from testbed.scenario import load_scenario
+    from testbed.config.scenario import load_scenario
 
     ov = ["vehicles.*.sensor.gap_noise_std_m=0.3", "vehicles.*.fusion.policy=sensor_first",
           "duration_s=20"]
@@ -110,7 +110,7 @@ def test_same_seed_same_numbers_with_noisy_sensors():
 
 
 def test_paper_platoon_metrics_are_consistent():
-    from testbed.scenario import load_scenario
+    from testbed.config.scenario import load_scenario
 
     r = run_inprocess(load_scenario("paper-platoon"))
     m = compute_metrics(r)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from testbed.messages import Event, Rx, Truth, encode_event, encode_rx, encode_truth
+from testbed.bus.messages import Event, Rx, Truth, encode_event, encode_rx, encode_truth
 from testbed.record.mcap_io import McapWriter, read_mcap
 from testbed.record.topics import SCHEMAS, Record, from_bus
 from vehicles.perception import Beacon, SensorReading

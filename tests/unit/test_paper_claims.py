@@ -1,4 +1,4 @@
-"""The claim checks of ``testbed paper`` (testbed/paper.py): each one holds where the property holds
+"""The claim checks of ``testbed paper`` (testbed/studies/paper.py): each one holds where the property holds
 and FAILS, with its measured number, on a model or setting for which it does not (IDM, a broken or
 harsher IADM setting, a wrong window). The runs are real engine runs of the paper's scenarios."""
 
@@ -10,10 +10,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from testbed import paper as P
-from testbed.engine import RunResult, run_inprocess
-from testbed.metrics import compute_metrics
-from testbed.scenario import load_scenario
+from testbed.common.metrics import compute_metrics
+from testbed.common.result import RunResult
+from testbed.config.scenario import load_scenario
+from testbed.engines.inprocess import run_inprocess
+from testbed.studies import paper as P
 
 
 def _run(name: str, *overrides: str):

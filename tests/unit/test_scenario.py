@@ -1,4 +1,4 @@
-"""Scenario loading, validation and ``--set`` overrides (testbed/scenario.py).
+"""Scenario loading, validation and ``--set`` overrides (testbed/config/scenario.py).
 
 Every bad input must raise ScenarioError whose message names the field by its dotted path, vehicles
 named by their id (``vehicles.cav2.controller.aggressiveness``), and says what is allowed.
@@ -12,7 +12,7 @@ from importlib import resources
 import pytest
 import yaml
 
-from testbed.scenario import (
+from testbed.config.scenario import (
     ScenarioError,
     apply_override,
     builtin_names,

@@ -1,4 +1,4 @@
-"""``testbed.engine.Sensing`` (a step's sensor emulation in O(N log N)) equals ``sense`` (the full
+"""``testbed.engines.inprocess.Sensing`` (a step's sensor emulation in O(N log N)) equals ``sense`` (the full
 scan per vehicle) bit for bit, noise draws included, also where gaps tie or round equal."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from channel.seeding import rng_for
-from testbed.engine import Sensing, run_inprocess, sense
-from testbed.scenario import load_scenario, vehicle_specs
+from testbed.config.scenario import load_scenario, vehicle_specs
+from testbed.engines.inprocess import Sensing, run_inprocess, sense
 from vehicles.kinematics import KinState
 
 
@@ -82,7 +82,7 @@ def test_a_large_lane_runs_the_same_as_the_scan(monkeypatch):
 
     s = lane_scenario(60, connected=False, duration_s=5.0)
     fast = run_inprocess(s)
-    import testbed.engine as engine
+    import testbed.engines.inprocess as engine
 
     class ScanOnly(engine.Sensing):
         def reading(self, spec, rng):

@@ -43,7 +43,7 @@ def test_a_signal_while_the_inbox_lock_is_held_stops_the_inbox_cleanly():
 def test_stop_signal_wait_returns_on_a_signal_or_the_timeout():
     p = _run("""
         import os, signal, threading, time
-        from testbed.procs import StopSignal
+        from testbed.common.signals import StopSignal
         stop = StopSignal().install()
         t = time.monotonic()
         print("timeout", stop.wait(0.3), round(time.monotonic() - t, 1))
@@ -56,7 +56,7 @@ def test_stop_signal_wait_returns_on_a_signal_or_the_timeout():
 
 
 def test_the_viewer_wait_returns_at_once_on_a_signal_caught_before_it():
-    from testbed.procs import StopSignal
+    from testbed.common.signals import StopSignal
     from testbed.record.viewer import wait_for_interrupt
 
     stop = StopSignal()  # as the recorder's inbox holds it: a SIGTERM came during rec.close()
