@@ -7,7 +7,7 @@ coordinator, the channel, the recorder, one service per vehicle (``vehicle-<id>`
 * a built-in scenario is passed by name, with the ``--set`` overrides repeated to every process;
 * a scenario file is not in the image, so its fully resolved form (``testbed.config.scenario.dump_yaml``,
   overrides applied) is embedded in the compose file as a config and mounted at
-  ``/etc/testbed/config/scenario.yaml`` in every service.
+  ``/etc/testbed/scenario.yaml`` in every service.
 
 ``compose_yaml`` is deterministic: the same scenario, overrides and options give the same bytes,
 so the committed ``docker-compose.yml`` is checked against ``testbed compose paper-platoon``.
@@ -33,7 +33,7 @@ ROUTER = "router"
 RUNS_VOLUME = "runs"
 RUNS_DIR = "/runs"
 SCENARIO_CONFIG = "scenario"
-SCENARIO_PATH = "/etc/testbed/config/scenario.yaml"
+SCENARIO_PATH = "/etc/testbed/scenario.yaml"
 STOP_GRACE = "10s"  # SIGTERM, then this long to stop cleanly before SIGKILL (written out: podman's API kills at once)
 VIEWER_HTTP_PORT = 9090  # rerun --web-viewer-port default
 VIEWER_GRPC_PORT = 9876  # rerun --port default (the gRPC server the web viewer reads from)
