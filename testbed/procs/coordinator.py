@@ -40,6 +40,7 @@ from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                                   encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
+from testbed.common.rundir import write_json_atomic
 from testbed.common.signals import StopSignal
 from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, sense
