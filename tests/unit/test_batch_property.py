@@ -18,9 +18,9 @@ from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 from test_registry import params_strategy
 
-from testbed.batch import run_batch
-from testbed.engine import run_inprocess
-from testbed.scenario import ScenarioError, load_scenario
+from testbed.engines.batch import run_batch
+from testbed.engines.inprocess import run_inprocess
+from testbed.config.scenario import ScenarioError, load_scenario
 from vehicles import registry
 
 BASE = "lossy-v2x"

@@ -23,9 +23,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from testbed.batch import BOUND_NAMES
-from testbed.engine import INTERNAL_KEYS
-from testbed.scenario import CONTROLLER_TYPES, ScenarioError, load_scenario
+from testbed.engines.batch import BOUND_NAMES
+from testbed.common.result import INTERNAL_KEYS
+from testbed.config.scenario import CONTROLLER_TYPES, ScenarioError, load_scenario
 from vehicles import registry
 
 MODELS = registry.models()
@@ -238,9 +238,9 @@ register(ControllerModel("idm_copy", CopyParams, step, arrays, idm.idm_step_arra
 PROBE = '''
 import json
 from fingerprint import of_result
-from testbed.batch import run_batch
-from testbed.engine import run_inprocess
-from testbed.scenario import load_scenario
+from testbed.engines.batch import run_batch
+from testbed.engines.inprocess import run_inprocess
+from testbed.config.scenario import load_scenario
 mine = load_scenario("paper-platoon", ["duration_s=20", "vehicles.cav2.controller.model=idm_copy"])
 same = load_scenario("paper-platoon", ["duration_s=20", "vehicles.cav2.controller.model=idm",
                                        "vehicles.cav2.controller.time_headway_s=1.0"])
