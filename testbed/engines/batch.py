@@ -6,6 +6,14 @@ who has a sensor or a V2X receiver, the same step, duration and integration rule
 may differ per replica: the seed, every channel parameter of every link, every controller, sensor,
 V2X and fusion parameter, initial positions, speeds and lengths, the scripted profiles.
 
+This module is the stepping only; the array forms it steps live with their scalar twins:
+
+* the controllers: each registered model's ``step_arrays`` (``vehicles/registry.py``;
+  ``vehicles/iadm.py``, ``vehicles/idm.py``), one call per model on its vehicles' columns;
+* perception: ``vehicles.perception.sense_arrays`` and ``fuse_arrays`` beside ``sense_leader`` and ``fuse``;
+* the channel: ``channel.arrays.ChannelArrays`` (every link of every replica) beside ``channel.link.Link``;
+* the exact twins of Python's float operations: ``vehicles/exact.py``.
+
 The engine runs the five phases of ``testbed.engines.inprocess`` (tx, deliver, sense, decide, integrate) with
 the same equations in the same floating-point order, so it reproduces the in-process engine bit for
 bit on the same seed (the tests ask for 1e-9 relative and get 0):
@@ -18,7 +26,7 @@ bit on the same seed (the tests ask for 1e-9 relative and get 0):
   the truncated normal keeps the non-negative values of the normal stream, which is exactly what
   the scalar rejection loop consumes;
 * the drop models (Bernoulli, Gilbert-Elliott, empirical bursts) are stepped as arrays over links,
-  each reading its own pre-drawn uniforms through a per-link pointer;
+  each reading its own pre-drawn uniforms through a per-link pointer (``channel.arrays``);
 * the sensor's leader (``sense_leader``: the smallest gap ``position - length - own`` ahead, the
   first in scenario order on ties) and the true leader come from one stable argsort of the
   positions per step (``sense_arrays``, O(V log V)); a row where two gaps could round to the same
@@ -39,68 +47,39 @@ Pure core: no Zenoh, Rerun, MCAP or YAML.
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
-from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats
+from channel.arrays import BatchLink, ChannelArrays, rng_cached
 from channel.models import (
-    DropsEmpirical,
-    DropsGilbertElliott,
     LatencyConstant,
-    LatencyEmpirical,
-    LatencyGamma,
-    LatencyLognormal,
-    LatencyNormal,
-    LatencyUniform,
-    LinkModel,
     PdrConstant,
-    PdrLogistic,
-    PdrTable,
-    empirical_burst_start_prob,
-    empirical_mean_burst_len,
-    gamma_shape_scale,
-    ge_transition_probs,
-    lognormal_mu_sigma,
 )
-from channel.seeding import name_words
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles import registry
-from vehicles.exact import exp_exact, filled, pymax, pymin
+from vehicles.exact import filled, pymax
+from vehicles.perception import (
+    POLICIES,
+    SCRIPT,
+    SOURCE_NAMES,
+    fuse_arrays,
+    sense_arrays,
+)
 from vehicles.scripted import scripted_speed_mps
 
 MODE = "batch"
-SOURCE_NAMES = ("v2x", "sensor", "fused", "free", "script")
-V2X, SENSOR, FUSED, FREE, SCRIPT = range(5)
 BOUND_NAMES = (*registry.bound_names(), "script")  # every registered model's, and a scripted vehicle's
 B_SCRIPT = BOUND_NAMES.index("script")
-OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS = range(4)
 MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch sizes batches by it)
 BLOCK = 64  # steps buffered before the traces are written out (replica-major) in one copy
 
 
 class BatchError(ValueError):
     """Scenarios that cannot be stepped together (different layouts)."""
-
-
-@functools.lru_cache(maxsize=4096)
-def _words(name: str) -> tuple[int, ...]:
-    return name_words(name)
-
-
-def _rng(seed: int, purpose: str, *names: str) -> np.random.Generator:
-    """``channel.seeding.rng_for`` with the name hashes cached (the same generator, faster)."""
-    key = _words(purpose)
-    for name in names:
-        key += _words(name)
-    if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy=seed, spawn_key=key)))
 
 
 def _nothing(shape: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -121,633 +100,6 @@ def _distinct(params: Sequence[Sequence[object]]):
     """The rows of ``params`` with one entry per distinct parameter set (frozen dataclasses hash)."""
     cache: dict = {}
     return [[cache.setdefault(p, p) for p in row] for row in params]
-
-
-# ---------------------------------------------------------------- vectorised perception
-POLICIES = ("v2x_first", "sensor_first", "min")
-FREE_GAPS = ("min_range", "max_range", "infinite")
-
-
-def _scan_ahead(pos: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``sense_leader``'s choice by the full O(V^2) scan: (index, V if none; gap, inf if none)."""
-    R, V = pos.shape
-    lead = np.empty((R, V), dtype=np.intp)
-    gap = np.empty((R, V))
-    a = pos - length
-    step = max(1, 4_000_000 // max(1, V * V))
-    with np.errstate(invalid="ignore"):
-        for r0 in range(0, R, step):
-            p, aa = pos[r0:r0 + step], a[r0:r0 + step]
-            own = p[:, :, None]
-            g = np.where(p[:, None, :] > own, aa[:, None, :] - own, math.inf)  # self: never ahead
-            j = np.argmin(g, axis=2)  # the first minimum: the scalar's strict '<' in column order
-            best = np.take_along_axis(g, j[:, :, None], axis=2)[:, :, 0]
-            ahead = (p[:, None, :] > own).any(axis=2)
-            lead[r0:r0 + step] = np.where(ahead, j, V)
-            gap[r0:r0 + step] = np.where(ahead, best, math.inf)
-    return lead, gap
-
-
-def sense_arrays(pos: np.ndarray, length: np.ndarray, order: np.ndarray | None = None, *,
-                 true_lead: np.ndarray | None = None, true_gap: np.ndarray | None = None,
-                 equal_lengths: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """``vehicles.perception.sense_leader``'s choice for every vehicle of every row, before the
-    range check and the noise: (index of the vehicle picked, V where none is ahead; its gap
-    ``position - length - own``, inf where none).
-
-    The scalar takes the smallest gap over the vehicles strictly ahead, the first in column order
-    on ties. ``x -> fl(x - own)`` is monotone, so the smallest gap is that of the smallest
-    ``a = position - length`` ahead: a suffix minimum over the stable argsort of the positions
-    (``order``), O(V log V). Where two vehicles' ``a`` are closer than the rounding of a gap (or
-    equal, or a position is not finite), their gaps could tie: those rows are scanned in full.
-    ``equal_lengths`` (every row's lengths are all the same; the caller knows) with ``true_lead`` /
-    ``true_gap`` (the next vehicle by position and its gap, from the same ``order``) returns those
-    when no row can tie: with equal lengths and distinct ``a`` the nearest by gap is the next one.
-    """
-    R, V = pos.shape
-    if V < 2:
-        return np.full((R, V), V, dtype=np.intp), np.full((R, V), math.inf)
-    if order is None:
-        order = np.argsort(pos, axis=1, kind="stable")
-    a = pos - length
-    if equal_lengths and true_lead is not None:  # one check over every row: no gap can tie
-        sa = np.take(a, order + (np.arange(R) * V)[:, None])
-        with np.errstate(invalid="ignore", over="ignore"):
-            top = float(np.abs(sa[:, ::V - 1]).max())
-            tol = 2.0 * float(np.spacing(2.0 * (2.0 * top + float(np.abs(length).max()))))
-            if float((sa[:, 1:] - sa[:, :-1]).min()) > tol:  # NaN: not
-                return true_lead, true_gap
-    sa = np.take_along_axis(a, order, axis=1)
-    sp = np.take_along_axis(pos, order, axis=1)
-    if equal_lengths:
-        sorted_a = sa  # fl(p - L) is monotone in p
-    else:
-        eq = (length == length[:, :1]).all(axis=1)
-        sorted_a = sa if eq.all() else np.where(eq[:, None], sa, np.sort(a, axis=1))
-    with np.errstate(invalid="ignore", over="ignore"):
-        # |fl(a1 - p) - fl(a2 - p)| >= |a1 - a2| - ulp(max |a - p|): no tie once |a1 - a2| > tol
-        bound = np.abs(sorted_a[:, ::V - 1]).max(axis=1) + np.abs(sp[:, ::V - 1]).max(axis=1)
-        tol = 2.0 * np.spacing(2.0 * bound)
-        good = (np.diff(sorted_a, axis=1) > tol[:, None]).all(axis=1)  # NaN, inf: not good
-    if equal_lengths and true_lead is not None and good.all():
-        return true_lead, true_gap
-    idx = np.arange(V)
-    same = sp[:, 1:] == sp[:, :-1]
-    if same.any():  # the candidates of rank q start at the first rank with a greater position
-        starts = np.where(np.concatenate([np.ones((R, 1), bool), ~same], axis=1), idx, V)
-        first = np.minimum.accumulate(starts[:, ::-1], axis=1)[:, ::-1]
-        nxt = np.concatenate([first[:, 1:], np.full((R, 1), V)], axis=1)
-    else:
-        nxt = np.broadcast_to(idx + 1, (R, V))
-    rev = sa[:, ::-1]
-    cm = np.minimum.accumulate(rev, axis=1)
-    at = np.maximum.accumulate(np.where(rev == cm, idx, 0), axis=1)  # reversed index of the minimum
-    best_from = (V - 1 - at)[:, ::-1]  # rank of the smallest a over ranks >= j
-    has = nxt < V
-    pick = np.take_along_axis(order, np.take_along_axis(best_from, np.minimum(nxt, V - 1), axis=1), axis=1)
-    lead = np.empty((R, V), dtype=np.intp)
-    np.put_along_axis(lead, order, np.where(has, pick, V), axis=1)
-    with np.errstate(invalid="ignore"):
-        gap = np.where(lead < V, np.take_along_axis(a, np.minimum(lead, V - 1), axis=1) - pos, math.inf)
-    if not good.all():
-        bad = np.flatnonzero(~good)
-        lead[bad], gap[bad] = _scan_ahead(pos[bad], length[bad])
-    return lead, gap
-
-
-def fuse_arrays(sensed, rd_gap, rd_speed, est_ok, est_gap, est_speed, *, policy, assoc_tol_m,
-                cap_m, free_gap_m, any_sensor_first=None, any_min=None):
-    """``vehicles.perception.fuse`` elementwise.
-
-    ``policy`` holds indices into ``POLICIES``; ``cap_m`` is min(s^sens, s^comm) over the equipment
-    the vehicle has and ``free_gap_m`` the gap used when nothing is detected (per ``free_gap``);
-    ``any_sensor_first`` / ``any_min`` (optional) say whether any element has that policy.
-    Returns (s_fgap_m, leader speed, has_leader, source code).
-    """
-    if any_sensor_first is None:
-        any_sensor_first = bool(np.any(policy == 1))
-    if any_min is None:
-        any_min = bool(np.any(policy == 2))
-    with np.errstate(invalid="ignore"):
-        est_ok = est_ok & ~(sensed & (rd_gap < est_gap - assoc_tol_m))
-        gap = np.where(est_ok, est_gap, rd_gap)
-        speed = np.where(est_ok, est_speed, rd_speed)
-        source = np.where(est_ok, V2X, SENSOR)
-        if any_sensor_first or any_min:
-            both = est_ok & sensed
-            if any_sensor_first:
-                sensor_first = both & (policy == 1)
-                gap = np.where(sensor_first, rd_gap, gap)
-                speed = np.where(sensor_first, rd_speed, speed)
-                source = np.where(sensor_first, SENSOR, source)
-            if any_min:
-                fused = both & (policy == 2)
-                gap = np.where(fused, pymin(est_gap, rd_gap), gap)
-                speed = np.where(fused, pymin(est_speed, rd_speed), speed)
-                source = np.where(fused, FUSED, source)
-        has = est_ok | sensed
-        s_fgap = np.where(has, pymin(cap_m, gap), free_gap_m)
-    return s_fgap, np.where(has, speed, np.nan), has, np.where(has, source, FREE)
-
-
-# ---------------------------------------------------------------- the channel, vectorised
-def latency_sequence(model, rng: np.random.Generator | None, count: int) -> np.ndarray:
-    """The first ``count`` latencies (s) a ``Link`` with this model draws from ``rng``, in order."""
-    if isinstance(model, LatencyConstant):
-        return np.full(count, float(model.value_s))
-    if isinstance(model, LatencyUniform):
-        return rng.uniform(float(model.low_s), float(model.high_s), count)
-    if isinstance(model, LatencyNormal):
-        mean, std = float(model.mean_s), float(model.std_s)
-        kept = np.empty(0)
-        while kept.size < count:  # the scalar sampler rejects negatives, one normal per attempt
-            draw = rng.normal(mean, std, max(64, 2 * (count - kept.size) + 16))
-            kept = np.concatenate([kept, draw[draw >= 0.0]])
-        return kept[:count]
-    if isinstance(model, LatencyLognormal):
-        mu, sigma = lognormal_mu_sigma(model)
-        return rng.lognormal(mu, sigma, count)
-    if isinstance(model, LatencyGamma):
-        shape, scale = gamma_shape_scale(model)
-        return rng.gamma(shape, scale, count)
-    if isinstance(model, LatencyEmpirical):
-        return model.samples[rng.integers(len(model.samples), size=count)].astype(float)
-    raise TypeError(f"not a latency model: {model!r}")
-
-
-class _Pdr:
-    """``pdr_function`` of each slot's model, evaluated elementwise over a group of slots."""
-
-    def __init__(self, models: list) -> None:
-        self.groups: list[tuple[np.ndarray, object]] = []
-        keyed: dict[str, tuple[list[int], object]] = {}
-        for i, m in enumerate(models):
-            keyed.setdefault(("constant", float(m.value)) if isinstance(m, PdrConstant) else repr(m), ([], m))[0].append(i)
-        for idx, m in keyed.values():
-            self.groups.append((np.asarray(idx), m))
-        self.size = len(models)
-        self.constant = None  # every model constant: the values, no distance needed
-        if all(isinstance(m, PdrConstant) for m in models):
-            self.constant = np.array([float(m.value) for m in models])
-
-    def __call__(self, d: np.ndarray | None) -> np.ndarray:
-        if self.constant is not None:
-            return self.constant
-        out = np.empty(self.size)
-        for idx, m in self.groups:
-            out[idx] = _pdr_values(m, d[idx])
-        return out
-
-
-def _pdr_values(m, d: np.ndarray) -> np.ndarray:
-    if isinstance(m, PdrConstant):
-        return np.full(d.shape, float(m.value))
-    if isinstance(m, PdrTable):
-        xs, ys = np.asarray(m.distance_m, float), np.asarray(m.pdr, float)
-        if len(xs) == 1:
-            return np.full(d.shape, ys[0])
-        i = np.clip(np.searchsorted(xs, d, side="right"), 1, len(xs) - 1)
-        x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
-        mid = y0 + (y1 - y0) * (d - x0) / (x1 - x0)
-        return np.where(d <= xs[0], ys[0], np.where(d >= xs[-1], ys[-1], mid))
-    if isinstance(m, PdrLogistic):
-        x = float(m.slope_per_m) * (d - float(m.d50_m))
-        safe = np.where(x > 700.0, 0.0, x)
-        return np.where(x > 700.0, 0.0, float(m.max_pdr) / (1.0 + exp_exact(safe)))
-    raise TypeError(f"not a PDR model: {m!r}")
-
-
-class _DropGroup:
-    """The links of one drop-model kind (and one burst table), stepped as arrays.
-
-    Each slot reads its own pre-drawn loss uniforms through ``ptr``; a slot whose outcome cannot
-    depend on the draws (PDR constant 1 and a PDR-driven model) draws nothing.
-    """
-
-    def __init__(self, kind: str, slots: list[int], models: list[LinkModel], uniforms: np.ndarray):
-        self.kind = kind
-        self.slots = np.asarray(slots, dtype=np.intp)
-        self.u = uniforms  # (G, M)
-        self.u_flat = uniforms.ravel()
-        g = len(slots)
-        self.base = np.arange(g, dtype=np.intp) * uniforms.shape[1]
-        self.ptr = np.zeros(g, dtype=np.intp)
-        self.pdr = _Pdr([m.pdr for m in models])
-        constant = np.array([m.pdr.kind == "constant" for m in models])
-        self.needs_pdr = kind == "bernoulli"
-        if kind == "gilbert_elliott":
-            self.bad = np.zeros(g, dtype=bool)
-            self.loss_good = np.array([float(m.drops.loss_good) for m in models])
-            self.loss_bad = np.array([float(m.drops.loss_bad) for m in models])
-            p_fixed, r = [], []
-            for m, const in zip(models, constant):
-                if m.drops.explicit or const:
-                    p, rr = ge_transition_probs(m.drops, float(_pdr_values(m.pdr, np.zeros(1))[0]))
-                    p_fixed.append(min(p, 1.0))
-                    r.append(rr)
-                else:
-                    p_fixed.append(math.nan)
-                    r.append(1.0 / float(m.drops.mean_burst_len))
-            self.p_fixed, self.r = np.array(p_fixed), np.array(r)
-            self.lossless_good_lossy_bad = bool((self.loss_good == 0.0).all() and (self.loss_bad == 1.0).all())
-            self.needs_pdr = bool(np.isnan(self.p_fixed).any())
-        elif kind == "empirical":  # one table per group
-            table = models[0].drops
-            cum = np.cumsum(np.asarray(table.prob, dtype=float))
-            cum[-1] = math.inf
-            self.cum, self.lengths = cum, np.asarray(table.burst_len, dtype=np.int64)
-            self.mean = empirical_mean_burst_len(table)
-            self.q_fixed = np.array([
-                min(1.0, empirical_burst_start_prob(table, float(m.pdr.value))) if const else math.nan
-                for m, const in zip(models, constant)])
-            self.needs_pdr = bool(np.isnan(self.q_fixed).any())
-            self.remaining = np.zeros(g, dtype=np.int64)
-            self.after = np.zeros(g, dtype=bool)
-
-    def lost(self, reach: np.ndarray, distance: np.ndarray) -> np.ndarray:
-        """Step the models of the slots that reach the drop model; True where a packet is lost."""
-        with np.errstate(invalid="ignore", divide="ignore"):
-            pdr = self.pdr(distance) if self.needs_pdr else None
-            if self.kind == "bernoulli":
-                u = self.u_flat.take(self.base + self.ptr)
-                self.ptr += reach
-                return reach & ~(u < pdr)
-            if self.kind == "gilbert_elliott":
-                return self._ge(reach, pdr)
-            return self._empirical(reach, pdr)
-
-    def _ge(self, reach, pdr):
-        flat = self.base + self.ptr
-        u1 = self.u_flat.take(flat)
-        p = self.p_fixed
-        if pdr is not None:
-            per = np.where(pdr <= 0.0, 1.0, pymin(1.0, self.r * (1.0 - pdr) / pdr))
-            p = np.where(np.isnan(p), per, p)
-        bad = np.where(self.bad, ~(u1 < self.r), u1 < p)
-        if self.lossless_good_lossy_bad:  # u2 < 0 never, u2 < 1 always: the loss is the state
-            lost = bad
-        else:
-            lost = self.u_flat.take(flat + 1) < np.where(bad, self.loss_bad, self.loss_good)
-        self.bad = np.where(reach, bad, self.bad)
-        self.ptr += 2 * reach
-        return reach & lost
-
-    def _empirical(self, reach, pdr):
-        running = reach & (self.remaining > 0)
-        forced = reach & ~running & self.after
-        fresh = reach & ~running & ~self.after
-        q = self.q_fixed
-        if pdr is not None:
-            per = np.where(pdr <= 0.0, 1.0, pymin(1.0, (1.0 - pdr) / (self.mean * pdr)))
-            q = np.where(np.isnan(q), per, q)
-        u1 = self.u_flat.take(self.base + self.ptr)
-        u2 = self.u_flat.take(self.base + self.ptr + 1)
-        start = fresh & (u1 < q)
-        length = self.lengths[np.searchsorted(self.cum, u2, side="right").clip(0, len(self.lengths) - 1)]
-        rem = np.where(running, self.remaining - 1, np.where(start, length - 1, self.remaining))
-        self.after = np.where(running | start, rem == 0, np.where(forced, False, self.after))
-        self.remaining = rem
-        self.ptr += fresh.astype(np.intp) + start
-        return running | start
-
-
-def _due_steps(k, tdel: np.ndarray, dt: float) -> np.ndarray:
-    """The step at whose ``pop_due(time_at(j))`` each delivery time is first due (``k``: the send
-    step, a number or an array like ``tdel``)."""
-    j = np.maximum(k, np.ceil((tdel - DUE_EPS_S) / dt).astype(np.int64) - 1)
-    while True:  # up: not yet due at j
-        late = j * dt + DUE_EPS_S < tdel
-        if not late.any():
-            break
-        j = j + late
-    while True:  # down: due at j - 1 already (only if the estimate overshot)
-        early = (j > k) & ((j - 1) * dt + DUE_EPS_S >= tdel)
-        if not early.any():
-            return j
-        j = j - early
-
-
-class _Channel:
-    """Every directed link of every replica: ``N = R * L`` slots, slot ``r * L + l``.
-
-    Recorded per step and slot: the outcome (int8) and the schedule (the send step delivered at
-    each step); the latencies and the receiver's newest packet are rebuilt from them, and from the
-    pre-drawn latency samples, when the statistics are asked for.
-    """
-
-    def __init__(self, scenarios: list[Scenario], links: list[tuple[str, str]], n: int, dt: float,
-                 tx: np.ndarray, rx: np.ndarray, times: np.ndarray):
-        R, L = len(scenarios), len(links)
-        N = R * L
-        self.R, self.L, self.N, self.n, self.dt = R, L, N, n, dt
-        self.times = times
-        self.tx, self.rx = tx, rx
-        models = [s.link_model(a, b) for s in scenarios for a, b in links]
-        names = [(s.seed, a, b) for s in scenarios for a, b in links]
-        self.models = models
-        distinct = {id(m): m for m in models}
-        self.range_m = np.array([float(m.range_m) for m in models])
-        self.range_min = self.range_m.reshape(R, L).min(axis=1)
-        w = max((len(m.outages_s) for m in distinct.values()), default=0)
-        self.has_outages = w > 0
-        if self.has_outages:
-            self.o_start = np.full((N, w), math.inf)
-            self.o_end = np.full((N, w), -math.inf)
-            windows = set()
-            for i, m in enumerate(models):
-                for j, (a, b) in enumerate(m.outages_s):
-                    self.o_start[i, j], self.o_end[i, j] = float(a), float(b)
-                    windows.add((float(a), float(b)))
-            self.dark_any = np.zeros(n + 1, dtype=bool)
-            for a, b in windows:
-                self.dark_any |= (a <= times) & (times < b)
-        self.reorder = np.array([bool(m.reorder) for m in models])
-        # latency: a constant value (its due step precomputed per send step), or a pre-drawn sequence
-        is_const = np.array([isinstance(m.latency, LatencyConstant) for m in models])
-        self.lat_const = np.array([float(m.latency.value_s) if c else math.nan for m, c in zip(models, is_const)])
-        self.const_groups = []  # (slots or None for all, due step per send step)
-        values = self.lat_const[is_const]
-        for c in np.unique(values):
-            slots = np.flatnonzero(is_const & (self.lat_const == c))
-            due = _due_steps(np.arange(n + 1), times + c, dt)
-            self.const_groups.append((None if slots.size == N else slots, due.tolist()))
-        seq = np.flatnonzero(~is_const)
-        self.seq_slots = seq
-        self.seq_row = np.full(N, -1, dtype=np.intp)
-        self.seq_row[seq] = np.arange(seq.size)
-        self.lat_seq = np.empty((len(seq), n + 1))
-        for row, i in enumerate(seq.tolist()):
-            seed, a, b = names[i]
-            self.lat_seq[row] = latency_sequence(models[i].latency, _rng(seed, "link-latency", a, b), n + 1)
-        self.lat_ptr = np.zeros(len(seq), dtype=np.intp)
-        self.seq_rows = np.arange(len(seq))
-        self.seq_hold = ~self.reorder[seq]
-        self.seq_last = np.full(len(seq), -math.inf)
-        self.groups = self._drop_groups(models, names, n)
-        self.need_distance = any(g.needs_distance for g in self.groups)
-        self.outcome = np.zeros((n + 1, N), dtype=np.int8)
-        sdt = np.int16 if n < 32000 else np.int32
-        self.schedule = np.full((n + 1, N), -1, dtype=sdt)
-        self.store = np.full(N, -1, dtype=np.intp)  # newest delivered send step per slot
-        self.all_true = np.ones(N, dtype=bool)
-        self._stats: dict[int, LinkStats] | None = None
-
-    @staticmethod
-    def _drop_groups(models, names, n) -> list[_DropGroup]:
-        keyed: dict[tuple, list[int]] = {}
-        for i, m in enumerate(models):
-            d = m.drops
-            certain = (isinstance(m.pdr, PdrConstant) and float(m.pdr.value) == 1.0
-                       and not (isinstance(d, DropsGilbertElliott) and d.explicit))
-            if certain:
-                continue  # nothing can be lost by the drop model: no draw changes an outcome
-            key = (d.kind, repr((d.burst_len, d.prob)) if isinstance(d, DropsEmpirical) else "")
-            keyed.setdefault(key, []).append(i)
-        groups = []
-        for (kind, _), slots in keyed.items():
-            per_packet = 1 if kind == "bernoulli" else 2
-            u = np.empty((len(slots), per_packet * (n + 1) + 1))
-            for row, i in enumerate(slots):
-                seed, a, b = names[i]
-                _rng(seed, "link-loss", a, b).random(out=u[row])
-            g = _DropGroup(kind, slots, [models[i] for i in slots], u)
-            g.all_slots = len(slots) == len(models)
-            g.needs_distance = g.needs_pdr and any(not isinstance(models[i].pdr, PdrConstant) for i in slots)
-            groups.append(g)
-        return groups
-
-    def _distance(self, pos: np.ndarray) -> np.ndarray:
-        return np.abs(pos[:, self.rx] - pos[:, self.tx]).ravel()
-
-    def send(self, k: int, t: float, pos: np.ndarray, span: np.ndarray | None = None) -> None:
-        """Phase 1 on every slot: one beacon generated at ``t`` per link, the sender and receiver at
-        ``pos`` (R, V); ``span``: max - min of each row's positions (NaN if one is NaN), if known."""
-        out = self.outcome[k]
-        distance = self._distance(pos) if self.need_distance else None
-        reach = None  # None: every slot reaches the drop model
-        if distance is None:
-            # fl(|x - y|) <= fl(max - min): when the span is within every range, nothing is out of it
-            if span is None:
-                span = pos.max(axis=1) - pos.min(axis=1)
-            if not (span <= self.range_min).all():
-                distance = self._distance(pos)
-        if distance is not None:
-            lost_range = distance > self.range_m
-            if lost_range.any():
-                out[lost_range] = OUT_RANGE
-                reach = ~lost_range
-        if self.has_outages and self.dark_any[k]:
-            dark = ((self.o_start <= t) & (t < self.o_end)).any(axis=1)
-            if reach is not None:
-                dark &= reach
-            if dark.any():
-                out[dark] = OUT_OUTAGE
-                reach = ~dark if reach is None else reach & ~dark
-        if reach is None:
-            reach = self.all_true
-        delivered = reach
-        for g in self.groups:
-            if g.all_slots:
-                lost = g.lost(reach, distance)
-                if lost.any():
-                    out[lost] = OUT_LOSS
-                    delivered = delivered & ~lost
-            else:
-                lost = g.lost(reach[g.slots], None if distance is None else distance[g.slots])
-                if lost.any():
-                    gone = g.slots[lost]
-                    out[gone] = OUT_LOSS
-                    delivered = delivered.copy() if delivered is reach else delivered
-                    delivered[gone] = False
-        n = self.n
-        for slots, due_steps in self.const_groups:
-            due = due_steps[k]
-            if due > n:
-                continue
-            row = self.schedule[due]
-            if slots is None:
-                if delivered is self.all_true:
-                    row.fill(k)
-                else:
-                    np.copyto(row, k, where=delivered)
-            else:
-                row[slots] = np.where(delivered[slots], k, row[slots])
-        if self.seq_slots.size:
-            seq = self.seq_slots
-            dl = delivered[seq]
-            drawn = self.lat_seq[self.seq_rows, self.lat_ptr]
-            self.lat_ptr += dl
-            tdel = t + drawn
-            held = self.seq_hold & (tdel < self.seq_last)
-            tdel = np.where(held, self.seq_last, tdel)
-            self.seq_last = np.where(dl & self.seq_hold, tdel, self.seq_last)
-            idx = np.flatnonzero(dl)
-            due = _due_steps(k, tdel[idx], self.dt)
-            keep = due <= n
-            self.schedule[due[keep], seq[idx[keep]]] = k
-
-    def deliver(self, k: int) -> np.ndarray:
-        """Phase 2: the newest send step delivered so far per slot (-1: none)."""
-        np.maximum(self.store, self.schedule[k], out=self.store)
-        return self.store
-
-    # ------------------------------------------------------------ statistics
-    def stats(self, slot: int) -> LinkStats:
-        """``Link.stats()`` of one slot, from the recorded outcomes (all slots at once, once)."""
-        if self._stats is None:
-            self._finish()
-        return self._stats[slot]
-
-    def _finish(self) -> None:
-        n1, N = self.n + 1, self.N
-        times = self.times
-        self._stats = {}
-        out = self.outcome
-        counts = [np.count_nonzero(out == code, axis=0).tolist()
-                  for code in (OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS)]
-        hist = _burst_hists(out)
-        chunk = max(1, 1_500_000 // n1)
-        cols = np.arange(n1)
-        for s0 in range(0, N, chunk):
-            s1 = min(N, s0 + chunk)
-            S = s1 - s0
-            dl = np.ascontiguousarray((out[:, s0:s1] == OUT_DELIVERED).T)
-            m = dl.sum(axis=1)
-            fill = cols < m[:, None]
-            # the drawn latency of the j-th delivered packet: the constant, or the j-th sample
-            drawn = np.where(fill, self.lat_const[s0:s1, None], math.nan)
-            rows = self.seq_row[s0:s1]
-            sq = np.flatnonzero(rows >= 0)
-            if sq.size:
-                drawn[sq] = np.where(fill[sq], self.lat_seq[rows[sq]], math.nan)
-            sent_at = np.full((S, n1), math.nan)
-            sent_at[fill] = times[np.nonzero(dl)[1]]
-            tdel = sent_at + drawn
-            hold = np.flatnonzero(~self.reorder[s0:s1])
-            if hold.size:  # held until the previous delivery: a running maximum
-                tdel[hold] = np.maximum.accumulate(tdel[hold], axis=1)
-            applied = tdel - sent_at
-            lat = _summaries(applied, m, LATENCY_KEYS)
-            lat_drawn = _summaries(drawn, m, LATENCY_KEYS)
-            store = np.maximum.accumulate(self.schedule[:, s0:s1], axis=0).T.astype(np.intp)
-            seen = store >= 0
-            m_seen = seen.sum(axis=1)
-            aoi = np.full((S, n1), math.nan)
-            aoi[cols < m_seen[:, None]] = (times[None, :] - times[np.maximum(store, 0)])[seen]
-            age = _summaries(aoi, m_seen, AOI_KEYS)
-            for i in range(S):
-                slot = s0 + i
-                h = hist.get(slot, {})
-                nb = sum(h.values())
-                delivered = counts[0][slot]
-                self._stats[slot] = LinkStats(
-                    sent=n1, delivered=delivered, lost_range=counts[1][slot], lost_outage=counts[2][slot],
-                    lost_loss=counts[3][slot], pdr=delivered / n1 if n1 else None,
-                    burst_hist=dict(sorted(h.items())),
-                    mean_burst_len=sum(k * v for k, v in h.items()) / nb if nb else None,
-                    max_burst_len=max(h) if h else 0,
-                    latency_s=lat[i], latency_drawn_s=lat_drawn[i], aoi_s=age[i])
-
-
-def _burst_hists(outcome: np.ndarray) -> dict[int, dict[int, int]]:
-    """Every slot's burst histogram {length: count} of its lost packets, vectorised."""
-    n1, N = outcome.shape
-    lost = np.ascontiguousarray((outcome != OUT_DELIVERED).T).astype(np.int8)
-    pad = np.zeros((N, 1), dtype=np.int8)
-    edges = np.diff(np.concatenate([pad, lost, pad], axis=1), axis=1)
-    s_slot, s_col = np.nonzero(edges == 1)
-    _, e_col = np.nonzero(edges == -1)
-    width = n1 + 2
-    keys, counts = np.unique(s_slot * width + (e_col - s_col), return_counts=True)
-    hist: dict[int, dict[int, int]] = {}
-    for key, count in zip(keys.tolist(), counts.tolist()):
-        hist.setdefault(key // width, {})[key % width] = count
-    return hist
-
-
-def _summaries(values: np.ndarray, m: np.ndarray, keys: tuple[str, ...]) -> list[dict]:
-    """``summary_exact`` of each row's first ``m`` values (the rest is padding), vectorised:
-    the same sort, the same percentile arithmetic, the same pairwise sum per row (rows of one
-    length summed together)."""
-    S = len(m)
-    out = [dict.fromkeys(keys) for _ in range(S)]
-    some = m > 0
-    if not some.any():
-        return out
-    ordered = np.sort(values, axis=1)  # NaN padding sorts last
-    rows = np.arange(S)
-    last = np.maximum(m - 1, 0)
-    cols: dict[str, list] = {}
-    for k in keys:
-        if k == "mean":
-            mean = np.full(S, math.nan)
-            for length in np.unique(m[some]).tolist():
-                sel = np.flatnonzero(m == length)
-                mean[sel] = np.ascontiguousarray(values[sel, :length]).sum(axis=1) / length
-            cols[k] = mean.tolist()
-        elif k == "max":
-            cols[k] = ordered[rows, last].tolist()
-        else:
-            p = float(k[1:])
-            virtual = last * (p / 100)
-            top = virtual >= last
-            lo_f = np.floor(virtual)
-            lo = np.minimum(lo_f.astype(np.intp), np.maximum(last - 1, 0))
-            a = ordered[rows, lo]
-            b = ordered[rows, np.minimum(lo + 1, last)]
-            gamma = virtual - lo_f
-            diff = b - a
-            with np.errstate(invalid="ignore"):
-                val = np.where(gamma >= 0.5, b - diff * (1 - gamma), a + diff * gamma)
-            cols[k] = np.where(top, ordered[rows, last], val).tolist()
-    for i in np.flatnonzero(some).tolist():
-        out[i] = {k: cols[k][i] for k in keys}
-    return out
-
-
-def percentile_exact(sorted_values: np.ndarray, p: float) -> float:
-    """``np.percentile(values, p)`` (method 'linear') of already sorted values, without its
-    overhead: the same virtual index, the same two-sided interpolation (numpy's ``_lerp``)."""
-    m = len(sorted_values)
-    virtual = (m - 1) * (p / 100)
-    if virtual >= m - 1:
-        return float(sorted_values[-1])
-    lo = math.floor(virtual)
-    a, b = float(sorted_values[lo]), float(sorted_values[lo + 1])
-    gamma = virtual - lo
-    diff = b - a
-    return b - diff * (1 - gamma) if gamma >= 0.5 else a + diff * gamma
-
-
-def summary_exact(values: np.ndarray, keys: tuple[str, ...]) -> dict[str, float | None]:
-    """``channel.link._summary`` of a 1-D array (mean, max, pXX), the same numbers, faster."""
-    if values.size == 0:
-        return {k: None for k in keys}
-    values = np.ascontiguousarray(values, dtype=float)
-    ordered = np.sort(values)
-    out: dict[str, float | None] = {}
-    for k in keys:
-        if k == "mean":
-            out[k] = float(values.mean())
-        elif k == "max":
-            out[k] = float(ordered[-1])
-        else:
-            out[k] = percentile_exact(ordered, float(k[1:]))
-    return out
-
-
-@dataclass
-class BatchLink:
-    """A finished link of one replica: what ``compute_metrics`` needs of a ``channel.link.Link``."""
-
-    model: LinkModel
-    sender: str
-    receiver: str
-    _channel: _Channel
-    _slot: int
-
-    def stats(self) -> LinkStats:
-        return self._channel.stats(self._slot)
 
 
 class Labels(Sequence):
@@ -890,7 +242,7 @@ class _Batch:
                 for r, s in enumerate(self.scenarios):
                     for j, c in enumerate(self.sens):
                         if self.gap_std[r, j] or self.speed_std[r, j]:
-                            z = _rng(s.seed, "sensor", specs[c].id).standard_normal(2 * (n + 1))
+                            z = rng_cached(s.seed, "sensor", specs[c].id).standard_normal(2 * (n + 1))
                             self.noise[:, r, j, :] = z.reshape(n + 1, 2)
         self.recv = [i for i in self.driven if specs[i].v2x is not None]
         self.use_v2x = bool(self.recv and self.links)
@@ -988,7 +340,7 @@ class _Batch:
         started = time.perf_counter()
         R, V, n, dt = self.R, self.V, self.n, self.dt
         n1 = n + 1
-        chan = (_Channel(self.scenarios, self.links, n, dt, self.tx, self.rx, self.times)
+        chan = (ChannelArrays(self.scenarios, self.links, n, dt, self.tx, self.rx, self.times)
                 if self.links else None)
         pos = self._per_vehicle(lambda v: v.initial_position_m)
         spd = self._per_vehicle(lambda v: v.initial_speed_mps)

@@ -15,22 +15,13 @@ import math
 import numpy as np
 import pytest
 
+from channel.arrays import latency_sequence, summaries, summary_exact
 from channel.link import _summary
 from channel.models import LinkModel, latency_sampler
 from channel.seeding import rng_for
 from testbed.common.metrics import compute_metrics
 from testbed.config.scenario import load_scenario
-from testbed.engines.batch import (
-    SOURCE_NAMES,
-    Labels,
-    _summaries,
-    fuse_arrays,
-    latency_sequence,
-    layout_key,
-    run_batch,
-    sense_arrays,
-    summary_exact,
-)
+from testbed.engines.batch import Labels, layout_key, run_batch
 from testbed.engines.inprocess import run_inprocess
 from vehicles import iadm as iadm_model
 from vehicles import idm as idm_model
@@ -38,12 +29,15 @@ from vehicles.exact import pow_exact, tanh_exact, tanh_formula, tanh_formula_is_
 from vehicles.iadm import IADMArrays, IADMParams, iadm_step, iadm_step_arrays
 from vehicles.idm import IDMArrays, IDMParams, idm_step, idm_step_arrays
 from vehicles.perception import (
+    SOURCE_NAMES,
     FusionParams,
     SensorParams,
     SensorReading,
     V2XEstimate,
     V2XParams,
     fuse,
+    fuse_arrays,
+    sense_arrays,
     sense_leader,
 )
 
@@ -207,7 +201,7 @@ def test_vectorised_summaries_equal_summary_exact():
     for i in range(S):
         x[i, :m[i]] = rng.lognormal(-2, 1, m[i])
     for keys in (("mean", "p50", "p99", "max"), ("mean", "p99", "max")):
-        got = _summaries(x, m, keys)
+        got = summaries(x, m, keys)
         for i in range(S):
             assert got[i] == summary_exact(x[i, :m[i]], keys), i
 
