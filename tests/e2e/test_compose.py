@@ -8,7 +8,6 @@ bundled binary is called), and the Dockerfile by parsing its instructions and, w
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from containertools import compose_bin
 
 from testbed.config.scenario import load_scenario
 from testbed.deploy.compose import SCENARIO_PATH, compose_yaml, main
@@ -30,15 +30,6 @@ DOCKERFILE = ROOT / "Dockerfile"
 DEPLOY_DOC = ROOT / "docs" / "deploy.md"
 PROCESSES = {"router", "coordinator", "channel", "recorder"}
 BUILD_TOOLS = re.compile(r"\b(gcc|g\+\+|clang|build-essential|make|cmake|[a-z0-9.+-]+-dev|cargo|rustc)\b")
-
-
-def compose_bin() -> Path:
-    spec = importlib.util.find_spec("compose")
-    assert spec is not None and spec.submodule_search_locations, \
-        "the compose-go package (test extra) is not installed: pip install -e '.[test]'"
-    binary = Path(list(spec.submodule_search_locations)[0]) / "docker-compose"
-    assert binary.is_file() and os.access(binary, os.X_OK), f"no Compose v2 binary at {binary}"
-    return binary
 
 
 def compose_config(*files: Path, cwd: Path, profiles: tuple[str, ...] = (), extra_env: dict | None = None,
@@ -520,10 +511,10 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
     passwords and ACL of ``--secure`` through a real ``testbed router``: the run completes and
     equals the in-process one (the ACL denies by default, so anything a process needs and the
     ACL lacks would stall or fail it)."""
-    from testbed.engines.inprocess import run_inprocess
+    from testbed.bus.zenoh_conf import free_port
     from testbed.common.metrics import compute_metrics
     from testbed.common.rundir import write_run
-    from testbed.bus.zenoh_conf import free_port
+    from testbed.engines.inprocess import run_inprocess
 
     assert main(["paper-platoon", "--set", "duration_s=20", "-o", str(tmp_path / "docker-compose.yml"),
                  "--secure", str(tmp_path)]) == 0
