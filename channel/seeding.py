@@ -1,9 +1,10 @@
 """Deterministic random generators, one per (scenario seed, purpose, names...).
 
-The determinism contract (docs/design.md): every random draw comes from a generator seeded from
-(scenario seed, purpose, sender, receiver) with ``numpy.random.SeedSequence``, never from process
-start order or wall time. Names are hashed to fixed-length words, so ``("ab", "c")`` and
-``("a", "bc")`` never collide, and adding a vehicle never changes another link's stream.
+The determinism contract (docs/channel.md, "Randomness and the determinism contract"): every
+random draw comes from a generator seeded from (scenario seed, purpose, sender, receiver) with
+``numpy.random.SeedSequence``, never from process start order or wall time. Names are hashed to
+fixed-length words, so ``("ab", "c")`` and ``("a", "bc")`` never collide, and adding a vehicle
+never changes another link's stream.
 """
 
 from __future__ import annotations

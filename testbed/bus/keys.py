@@ -8,8 +8,6 @@
 * ``sensor/<vehicle>``: reserved for a separate sensor stream (only the channel may publish here;
   lockstep bundles the reading into the ``rx`` message so a vehicle gets one message per tick);
 * ``truth/<vehicle>``: a vehicle's true state (only the channel subscribes);
-* ``tick``: the coordinator's tick k;
-* ``done/<process>``: a process's acknowledgement of a tick;
 * ``alive/<process>``: liveliness tokens;
 * ``state/<vehicle>``: what a vehicle did at tick k (true state + decision + internals); in
   lockstep it is also the acknowledgement of tick k; the channel publishes it for a ghost (a
@@ -61,14 +59,6 @@ def truth(run: str, vehicle: str = "*") -> str:
 
 def sensor(run: str, vehicle: str = "*") -> str:
     return f"{run_prefix(run)}/sensor/{_chunk(vehicle)}"
-
-
-def tick(run: str) -> str:
-    return f"{run_prefix(run)}/tick"
-
-
-def done(run: str, process: str = "*") -> str:
-    return f"{run_prefix(run)}/done/{_chunk(process)}"
 
 
 def alive(run: str, process: str = "*") -> str:

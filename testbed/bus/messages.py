@@ -173,37 +173,7 @@ def decode_rx(payload, senders: Container[str]) -> Rx | None:
     return _decode(payload, "rx", build)
 
 
-# --- tick, done, ctl ----------------------------------------------------------------------------
-
-def encode_tick(k: int) -> bytes:
-    return _dump({"v": VERSION, "type": "tick", "k": int(k)})
-
-
-def decode_tick(payload) -> int | None:
-    return _decode(payload, "tick", lambda obj: _int(obj, "k"))
-
-
-@dataclass(frozen=True, slots=True)
-class Done:
-    process: str
-    k: int
-    final: bool = False  # the process has written its output file and is about to exit
-
-
-def encode_done(m: Done) -> bytes:
-    return _dump({"v": VERSION, "type": "done", "process": m.process, "k": int(m.k),
-                  "final": bool(m.final)})
-
-
-def decode_done(payload) -> Done | None:
-    def build(obj: dict) -> Done:
-        final = obj.get("final", False)
-        if not isinstance(final, bool):
-            raise _Bad("final")
-        return Done(_str(obj, "process"), _int(obj, "k"), final)
-
-    return _decode(payload, "done", build)
-
+# --- ctl ---------------------------------------------------------------------------------------
 
 def encode_ctl(cmd: str, reason: str = "") -> bytes:
     return _dump({"v": VERSION, "type": "ctl", "cmd": cmd, "reason": reason})

@@ -1,4 +1,4 @@
-"""Zenoh configurations of a run: explicit endpoints, no multicast or gossip scouting (docs/design.md).
+"""Zenoh configurations of a run: explicit endpoints, no multicast or gossip scouting (docs/deploy.md).
 
 Defaults are loopback only: ``testbed run`` hosts the run's router on ``tcp/127.0.0.1:<free port>``
 and every process of the run is a client of that one endpoint. Across hosts (docs/deploy.md) the

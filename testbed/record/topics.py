@@ -185,8 +185,6 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
         return [Record("/run/start", "v2x.Start", 0, payload, 0, obj)]
     if kind == "ctl" and typ == "ctl":
         return [Record("/run/ctl", "v2x.Ctl", ns(last_t_s), payload, 0, obj)]
-    if kind in ("tick", "done"):
-        return []  # implied by the per-step messages (k)
     raise ValueError(f"unexpected {typ!r} on {kind}/{who}")
 
 
