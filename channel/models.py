@@ -50,6 +50,7 @@ __all__ = [
     "gamma_shape_scale",
     "ge_transition_probs",
     "latency_sampler",
+    "latency_sequence",
     "lognormal_mu_sigma",
     "pdr_at",
     "pdr_function",
@@ -337,6 +338,13 @@ class LatencyConstant:
     kind: Literal["constant"] = "constant"
     value_s: NonNegative = 0.1
 
+    def sampler(self):
+        value = float(self.value_s)
+        return lambda rng: value
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        return np.full(count, float(self.value_s))
+
 
 @_config_dataclass
 class LatencyUniform:
@@ -354,6 +362,13 @@ class LatencyUniform:
             raise ValueError(f"high_s: must be >= low_s ({low})")
         return v
 
+    def sampler(self):
+        low, high = float(self.low_s), float(self.high_s)
+        return lambda rng: float(rng.uniform(low, high))
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        return rng.uniform(float(self.low_s), float(self.high_s), count)
+
 
 @_config_dataclass
 class LatencyNormal:
@@ -369,6 +384,25 @@ class LatencyNormal:
     mean_s: NonNegative
     std_s: NonNegative
 
+    def sampler(self):
+        mean, std = float(self.mean_s), float(self.std_s)
+
+        def normal(rng) -> float:
+            while True:
+                x = rng.normal(mean, std)
+                if x >= 0.0:
+                    return float(x)
+
+        return normal
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        mean, std = float(self.mean_s), float(self.std_s)
+        kept = np.empty(0)
+        while kept.size < count:  # the sampler rejects negatives, one normal per attempt
+            draw = rng.normal(mean, std, max(64, 2 * (count - kept.size) + 16))
+            kept = np.concatenate([kept, draw[draw >= 0.0]])
+        return kept[:count]
+
 
 @_config_dataclass
 class LatencyLognormal:
@@ -382,6 +416,14 @@ class LatencyLognormal:
     mean_s: Positive
     std_s: NonNegative
 
+    def sampler(self):
+        mu, sigma = lognormal_mu_sigma(self)
+        return lambda rng: float(rng.lognormal(mu, sigma))
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        mu, sigma = lognormal_mu_sigma(self)
+        return rng.lognormal(mu, sigma, count)
+
 
 @_config_dataclass
 class LatencyGamma:
@@ -393,6 +435,14 @@ class LatencyGamma:
     kind: Literal["gamma"] = "gamma"
     mean_s: Positive
     std_s: Positive
+
+    def sampler(self):
+        shape, scale = gamma_shape_scale(self)
+        return lambda rng: float(rng.gamma(shape, scale))
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        shape, scale = gamma_shape_scale(self)
+        return rng.gamma(shape, scale, count)
 
 
 _MISSING_CELLS = frozenset({"", "na", "nan", "null", "none"})
@@ -502,6 +552,14 @@ class LatencyEmpirical:
         """The samples (s) that draws resample from (a read-only float64 array)."""
         return self._samples  # type: ignore[attr-defined]
 
+    def sampler(self):
+        values = self.samples.tolist()
+        size = len(values)
+        return lambda rng: values[int(rng.integers(size))]
+
+    def sequence(self, rng, count: int) -> np.ndarray:
+        return self.samples[rng.integers(len(self.samples), size=count)].astype(float)
+
 
 LatencyModel = Annotated[
     Union[LatencyConstant, LatencyUniform, LatencyNormal, LatencyLognormal, LatencyGamma,
@@ -523,77 +581,48 @@ def gamma_shape_scale(model: LatencyGamma) -> tuple[float, float]:
     return (mean / std) ** 2, std * std / mean
 
 
+_LATENCY_TYPES = (LatencyConstant, LatencyUniform, LatencyNormal, LatencyLognormal, LatencyGamma,
+                  LatencyEmpirical)
+
+
+def _latency(model):
+    if not isinstance(model, _LATENCY_TYPES):
+        raise TypeError(f"not a latency model: {model!r}")
+    return model
+
+
 def latency_sampler(model):
     """A callable ``f(rng) -> float`` drawing one latency (s) of ``model`` from ``rng``.
 
-    This is exactly what ``draw_latency_s(model, rng)`` (``n=None``) does, and what ``Link`` calls
-    once per delivered packet. Draws consumed per call: constant none; uniform one
-    ``rng.uniform``; normal one ``rng.normal`` per attempt until the value is >= 0; lognormal one
-    ``rng.lognormal``; gamma one ``rng.gamma``; empirical one ``rng.integers``.
+    What ``Link`` calls once per delivered packet (each model's ``sampler()``: the one dispatch on
+    the latency kind). Draws consumed per call: constant none; uniform one ``rng.uniform``; normal
+    one ``rng.normal`` per attempt until the value is >= 0; lognormal one ``rng.lognormal``; gamma
+    one ``rng.gamma``; empirical one ``rng.integers``.
     """
-    if isinstance(model, LatencyConstant):
-        value = float(model.value_s)
-        return lambda rng: value
-    if isinstance(model, LatencyUniform):
-        low, high = float(model.low_s), float(model.high_s)
-        return lambda rng: float(rng.uniform(low, high))
-    if isinstance(model, LatencyNormal):
-        mean, std = float(model.mean_s), float(model.std_s)
+    return _latency(model).sampler()
 
-        def normal(rng) -> float:
-            while True:
-                x = rng.normal(mean, std)
-                if x >= 0.0:
-                    return float(x)
 
-        return normal
-    if isinstance(model, LatencyLognormal):
-        mu, sigma = lognormal_mu_sigma(model)
-        return lambda rng: float(rng.lognormal(mu, sigma))
-    if isinstance(model, LatencyGamma):
-        shape, scale = gamma_shape_scale(model)
-        return lambda rng: float(rng.gamma(shape, scale))
-    if isinstance(model, LatencyEmpirical):
-        samples = model.samples
-        values = samples.tolist()
-        size = len(values)
-        return lambda rng: values[int(rng.integers(size))]
-    raise TypeError(f"not a latency model: {model!r}")
+def latency_sequence(model, rng: np.random.Generator, count: int) -> np.ndarray:
+    """The first ``count`` latencies (s) a ``Link`` with this model draws from a fresh ``rng``, in
+    order, drawn vectorised (each model's ``sequence()``): the same numbers as ``count`` calls of
+    ``latency_sampler(model)``. The truncated normal draws more normals than it keeps, so ``rng``
+    is left in another state than after ``count`` scalar draws.
+    """
+    return _latency(model).sequence(rng, count)
 
 
 def draw_latency_s(model, rng: np.random.Generator, n: Optional[int] = None):
     """Draw latencies (s) from ``model`` with ``rng``.
 
     ``n=None`` returns one Python float (the same draw ``Link`` makes); an integer ``n`` returns a
-    float64 array of shape ``(n,)`` with the same distribution, drawn vectorised (not necessarily
-    the same numbers as ``n`` scalar draws; the truncated normal redraws its negatives in a batch).
+    float64 array of shape ``(n,)``: ``latency_sequence(model, rng, n)``.
     """
     if n is None:
         return latency_sampler(model)(rng)
     n = int(n)
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
-    if isinstance(model, LatencyConstant):
-        return np.full(n, float(model.value_s))
-    if isinstance(model, LatencyUniform):
-        return rng.uniform(float(model.low_s), float(model.high_s), n)
-    if isinstance(model, LatencyNormal):
-        out = rng.normal(float(model.mean_s), float(model.std_s), n)
-        bad = np.flatnonzero(out < 0.0)
-        while bad.size:
-            out[bad] = rng.normal(float(model.mean_s), float(model.std_s), bad.size)
-            bad = bad[out[bad] < 0.0]
-        return out
-    if isinstance(model, LatencyLognormal):
-        mu, sigma = lognormal_mu_sigma(model)
-        return rng.lognormal(mu, sigma, n)
-    if isinstance(model, LatencyGamma):
-        shape, scale = gamma_shape_scale(model)
-        return rng.gamma(shape, scale, n)
-    if isinstance(model, LatencyEmpirical):
-        samples = model.samples
-        return samples[rng.integers(len(samples), size=n)].copy()
-    raise TypeError(f"not a latency model: {model!r}")
+    return latency_sequence(model, rng, n)
 
 
 # --------------------------------------------------------------------------------------------------

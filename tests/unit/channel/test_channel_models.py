@@ -24,6 +24,8 @@ from channel.models import (
     PdrLogistic,
     PdrTable,
     draw_latency_s,
+    latency_sampler,
+    latency_sequence,
     empirical_mean_burst_len,
     gamma_shape_scale,
     ge_transition_probs,
@@ -359,6 +361,26 @@ def test_draw_latency_s_shapes():
         assert (many >= 0.0).all()
         assert draw_latency_s(model, rng, 0).shape == (0,)
     assert draw_latency_s(LatencyLognormal(mean_s=0.1, std_s=0.0), rng) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("latency", [
+    {"kind": "constant", "value_s": 0.3},
+    {"kind": "uniform", "low_s": 0.004, "high_s": 0.2},
+    {"kind": "normal", "mean_s": 0.01, "std_s": 0.05},  # many negatives are redrawn
+    {"kind": "lognormal", "mean_s": 0.1, "std_s": 0.05},
+    {"kind": "gamma", "mean_s": 0.05, "std_s": 0.04},
+    {"kind": "empirical", "samples_s": [0.011, 0.013, 0.012, 0.047, 0.2]},
+])
+def test_vectorised_draws_are_the_links_scalar_draws(latency):
+    # one dispatch on the kind: n draws at once are the numbers n scalar draws (what Link does) give
+    model = LinkModel(latency=latency).latency
+    draw = latency_sampler(model)
+    rng = rng_for(5, "link-latency", "a", "b")
+    expected = np.array([draw(rng) for _ in range(2000)])
+    assert np.array_equal(latency_sequence(model, rng_for(5, "link-latency", "a", "b"), 2000), expected)
+    assert np.array_equal(draw_latency_s(model, rng_for(5, "link-latency", "a", "b"), 2000), expected)
+    with pytest.raises(TypeError):
+        latency_sampler(LinkModel())
 
 
 def test_json_dump_round_trips(tmp_path):
