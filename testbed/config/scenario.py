@@ -12,7 +12,6 @@ import copy
 import dataclasses
 import json
 import typing
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
@@ -25,8 +24,7 @@ from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
 
-from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError
-from testbed.config.yamlsource import load as load_yaml
+from testbed.config.yamlsource import LocatedError, Source, builtins, read_mapping
 
 ROLES = ("scripted", "cav", "human")
 # every registered controller model (vehicles/registry.py) and the scripted profile, by controller.model
@@ -120,8 +118,7 @@ class Scenario(_Strict):
 
 # ---------------------------------------------------------------- loading and overrides
 def builtin_names() -> list[str]:
-    root = resources.files("scenarios")
-    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+    return builtins()
 
 
 def read_raw(source: str) -> tuple[dict, Path | None]:
@@ -132,23 +129,7 @@ def read_raw(source: str) -> tuple[dict, Path | None]:
 
 def read_source(source: str) -> tuple[dict, Path | None, Source]:
     """``read_raw`` and the YAML's ``Source`` (errors name the file and line: testbed/config/yamlsource.py)."""
-    path = Path(source)
-    if path.is_file():
-        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
-    elif source in builtin_names():
-        text, folder = resources.files("scenarios").joinpath(f"{source}.yaml").read_text("utf-8"), None
-        name = f"{source}.yaml (built-in)"
-    else:
-        raise ScenarioError(
-            [f"scenario: {source!r} is neither a file nor a built-in scenario "
-             f"(built-ins: {', '.join(builtin_names())})"]
-        )
-    try:
-        raw, src = load_yaml(text, name)
-    except YamlSyntaxError as exc:
-        raise ScenarioError([f"scenario: {exc.what}"], [exc.where]) from None
-    if not isinstance(raw, dict):
-        raise ScenarioError(["scenario: the top level must be a mapping of fields"], [name])
+    raw, folder, src = read_mapping(source, "scenario", ScenarioError)
     # YAML anchors and merge keys share one object between vehicles: copy them apart so an
     # override of one vehicle never changes another.
     return json.loads(json.dumps(raw, default=str)), folder, src

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -114,6 +116,44 @@ def load(text: str, name: str) -> tuple[Any, Source]:
     finally:
         loader.dispose()
     return data, Source(name, node)
+
+
+def builtins(subdir: str | None = None) -> list[str]:
+    """The names of the built-in YAML files of the ``scenarios`` package (or of its ``subdir``)."""
+    root = resources.files("scenarios")
+    if subdir is not None:
+        root = root.joinpath(subdir)
+    try:
+        return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
+    except (FileNotFoundError, NotADirectoryError):
+        return []
+
+
+def read_mapping(source: str, kind: str, error: type[LocatedError],
+                 subdir: str | None = None) -> tuple[dict, Path | None, Source]:
+    """The top-level mapping of a YAML file, or of a built-in named ``source`` (``builtins(subdir)``),
+    its folder (None for a built-in) and its ``Source``.
+
+    Problems raise ``error`` naming ``kind`` (e.g. ``"scenario"``, ``"sweep"``): neither a file nor
+    a built-in, not YAML (with the file, line and column), a top level that is not a mapping.
+    """
+    path = Path(source)
+    if path.is_file():
+        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
+    elif source in (names := builtins(subdir)):
+        rel = f"{source}.yaml" if subdir is None else f"{subdir}/{source}.yaml"
+        text = resources.files("scenarios").joinpath(rel).read_text("utf-8")
+        folder, name = None, f"{rel} (built-in)"
+    else:
+        raise error([f"{kind}: {source!r} is neither a file nor a built-in {kind} "
+                     f"(built-ins: {', '.join(names) or 'none'})"])
+    try:
+        raw, src = load(text, name)
+    except YamlSyntaxError as exc:
+        raise error([f"{kind}: {exc.what}"], [exc.where]) from None
+    if not isinstance(raw, dict):
+        raise error([f"{kind}: the top level must be a mapping of fields"], [name])
+    return raw, folder, src
 
 
 def _syntax_message(exc: yaml.YAMLError, name: str) -> tuple[str, str]:

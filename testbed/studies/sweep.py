@@ -32,7 +32,6 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from importlib import resources
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -51,8 +50,7 @@ from testbed.config.scenario import (
     scenario_from_raw,
     vehicle_specs,
 )
-from testbed.config.yamlsource import LocatedError, YamlSyntaxError
-from testbed.config.yamlsource import load as load_yaml
+from testbed.config.yamlsource import LocatedError, builtins, read_mapping
 from testbed.studies.sweep_report import check_report, write_report
 from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval, write_atomic
 
@@ -68,11 +66,7 @@ class SweepError(LocatedError):
 
 
 def builtin_sweeps() -> list[str]:
-    root = resources.files("scenarios").joinpath("sweeps")
-    try:
-        return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
-    except (FileNotFoundError, NotADirectoryError):
-        return []
+    return builtins("sweeps")
 
 
 def _loc(loc: tuple) -> str:
@@ -99,21 +93,7 @@ def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
     """The validated sweep spec of a file or a built-in sweep name, and the file's folder.
 
     ``SweepError`` problems name the file and the line (testbed/config/yamlsource.py)."""
-    path = Path(source)
-    if path.is_file():
-        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
-    elif source in builtin_sweeps():
-        text = resources.files("scenarios").joinpath("sweeps", f"{source}.yaml").read_text("utf-8")
-        folder, name = None, f"sweeps/{source}.yaml (built-in)"
-    else:
-        raise SweepError([(f"sweep: {source!r} is neither a file nor a built-in sweep "
-                           f"(built-ins: {', '.join(builtin_sweeps()) or 'none'})")])
-    try:
-        raw, src = load_yaml(text, name)
-    except YamlSyntaxError as exc:
-        raise SweepError([f"sweep: {exc.what}"], [exc.where]) from None
-    if not isinstance(raw, dict):
-        raise SweepError(["sweep: the top level must be a mapping of fields"], [name])
+    raw, folder, src = read_mapping(source, "sweep", SweepError, subdir="sweeps")
     try:
         return _validate_sweep(raw), folder
     except SweepError as exc:
