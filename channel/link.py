@@ -30,7 +30,7 @@ from __future__ import annotations
 import heapq
 import math
 from bisect import bisect_right
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Optional
 
 import numpy as np
@@ -388,6 +388,15 @@ class Link:
             latency_drawn_s=_summary(self._latency_drawn, LATENCY_KEYS),
             aoi_s=_summary(self._aoi, AOI_KEYS),
         )
+
+
+def link_stats_to_wire(st: LinkStats) -> dict[str, Any]:
+    """A ``LinkStats`` in its wire form (the final ``channel/stats`` of the channel process and of a
+    recording): its fields as a dict, ``burst_hist`` as ``[[length, count], ...]`` by length; the
+    inverse of ``link_stats_from_wire``."""
+    d = asdict(st)
+    d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
+    return d
 
 
 def link_stats_from_wire(d: dict[str, Any]) -> LinkStats:

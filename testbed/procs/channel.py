@@ -34,14 +34,13 @@ dropped and counted by reason. It publishes its link counters on ``channel/stats
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import heapq
 from collections import Counter, deque
 
 import zenoh
 
-from channel.link import DUE_EPS_S
+from channel.link import DUE_EPS_S, link_stats_to_wire
 from channel.seeding import rng_for
 from testbed.bus import keys
 from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_ctl, decode_start, decode_state, decode_truth,
@@ -58,12 +57,6 @@ SENSOR_DEADLINE_STEPS = 0.25
 PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded this long before they are due
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
 
-
-
-def stats_dict(link) -> dict:
-    d = dataclasses.asdict(link.stats())
-    d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
-    return d
 
 
 def main(opts: ProcOptions) -> int:
@@ -94,7 +87,7 @@ def main(opts: ProcOptions) -> int:
         """The final stats in full (``LinkStats``); the periodic ones carry only the O(1) counters
         (``Link.counts()``: sent, delivered, losses by reason, PDR), since the latency quantiles
         over a whole run cost far too much to recompute every few seconds."""
-        stat = stats_dict if final else (lambda link: link.counts())
+        stat = (lambda link: link_stats_to_wire(link.stats())) if final else (lambda link: link.counts())
         return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)} for (a, b), link in links.items()],
                             dict(sorted(dropped.items())), k=k, final=final,
                             extra={"ghosts": {vid: g["from_k"] for vid, g in ghosts.items()}})

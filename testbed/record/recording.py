@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+from channel.link import link_stats_to_wire
 from testbed.bus.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
                                   encode_stats, encode_summary, encode_truth)
 from testbed.config.scenario import time_at
@@ -88,14 +89,6 @@ class Recording:
             self.mcap.close()
 
 
-def _stats_dict(link) -> dict:
-    import dataclasses
-
-    d = dataclasses.asdict(link.stats())
-    d["burst_hist"] = [[int(k), int(v)] for k, v in sorted(d["burst_hist"].items())]
-    return d
-
-
 class InprocessObserver:
     """``run_inprocess(s, observer=...)``: records each step as the processes would have published it."""
 
@@ -110,7 +103,7 @@ class InprocessObserver:
 
     def _stats(self, k: int, final: bool) -> bytes:
         # as the channel process does: O(1) counters periodically, the full LinkStats at the end
-        stat = _stats_dict if final else (lambda link: link.counts())
+        stat = (lambda link: link_stats_to_wire(link.stats())) if final else (lambda link: link.counts())
         return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)}
                              for (a, b), link in self.links.items()], {}, k=k, final=final, extra={"ghosts": {}})
 

@@ -160,7 +160,7 @@ def test_every_layer_is_a_package_that_says_what_it_may_import():
      "testbed.engines.lockstep:{n}: imports upward: testbed.procs.coordinator (layer 6) from layer 4"),
     ("vehicles.idm", "from testbed.config import scenario\n",
      "vehicles.idm:{n}: the pure core imports testbed.config.scenario"),
-    ("testbed.procs.coordinator", "from testbed.procs.channel import stats_dict\n",
+    ("testbed.procs.coordinator", "from testbed.procs.channel import STATS_EVERY_S\n",
      "testbed.procs.coordinator:{n}: a process imports another process: testbed.procs.channel"),
     ("testbed.engines.batch", "from channel.link import _summary\n",
      "testbed.engines.batch:{n} imports private _summary from channel.link"),

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from channel.link import Link, LinkStats
+from channel.link import Link, LinkStats, link_stats_from_wire, link_stats_to_wire
 from channel.models import (
     DropsBernoulli,
     DropsEmpirical,
@@ -298,6 +298,20 @@ def test_stats_hand_checked_example():
         return x is None or type(x) in (int, float)
 
     assert plain(j)
+
+
+def test_stats_wire_form_round_trips():
+    # the hand-checked link above: runs [3, 4], [6], [8, 9] -> burst_hist [[1, 1], [2, 2]] on the wire
+    link = Link(LinkModel(range_m=100.0, outages_s=((0.25, 0.45),)), seed=0, sender="a", receiver="b")
+    for i in range(10):
+        link.send(i, gen_time_s=i / 10, distance_m=500.0 if i in {6, 8, 9} else 10.0)
+    link.pop_due(1.5)
+    st = link.stats()
+    wire = link_stats_to_wire(st)
+    assert wire["burst_hist"] == [[1, 1], [2, 2]]
+    assert (wire["sent"], wire["delivered"], wire["lost_range"], wire["lost_outage"]) == (10, 5, 3, 2)
+    assert json.loads(json.dumps(wire)) == wire
+    assert link_stats_from_wire(wire) == st
 
 
 def test_stats_hold_back_and_empty_link():
