@@ -115,9 +115,9 @@ def write_result(out_dir: Path, name: str, *, quick: bool, figures: dict, goals:
         "argv": sys.argv,
     }
     path = out_dir / f"{name}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_clean(data), indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    from testbed.common.rundir import write_text_atomic
+
+    write_text_atomic(path, json.dumps(_clean(data), indent=2) + "\n")
     return path
 
 

@@ -1,5 +1,6 @@
 """The run directory of docs/interface.md: scenario.yaml, metrics.json, trajectories.csv; and the
-atomic JSON write of the status files every runner leaves in ``procs/`` (``write_json_atomic``)."""
+atomic writes (``write_text_atomic``, ``write_json_atomic``) of every file another process or a
+crash may catch half-written: the status files in ``procs/``, the scenario, a sweep's outputs."""
 
 from __future__ import annotations
 
@@ -81,8 +82,16 @@ def write_run(result: RunResult, metrics: dict, out: Path) -> Path:
     return out
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` via a rename: a reader sees the old file or the whole new
+    one, never a part. The temporary file (``.<name>.<pid>.tmp`` beside it) is this process's own,
+    so two processes writing the same file never write into one temporary."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write ``data`` (NaN/inf allowed: an internal file read back by Python) via a rename."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data), encoding="utf-8")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data))

@@ -40,7 +40,7 @@ import zenoh
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config
-from testbed.common.rundir import write_json_atomic
+from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.config.scenario import Scenario, dump_yaml, vehicle_specs
 
 READY_TIMEOUT_S = 60.0
@@ -94,9 +94,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     out = Path(out)
     procs_dir = out / "procs"
     procs_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out / "scenario.yaml.tmp"
-    tmp.write_text(dump_yaml(s), encoding="utf-8")
-    os.replace(tmp, out / "scenario.yaml")
+    write_text_atomic(out / "scenario.yaml", dump_yaml(s))
     run_id = run_id or new_run_id(s)
     max_wall_s = max_wall_s or default_max_wall_s(s, mode)
     deadline = time.monotonic() + max_wall_s

@@ -40,7 +40,7 @@ from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                                   encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
-from testbed.common.rundir import write_json_atomic
+from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
 from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, sense
@@ -73,9 +73,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                   "or --run-id, or remove the old run (compose: docker compose down -v)")
         return 2
     (out / "procs").mkdir(parents=True, exist_ok=True)
-    tmp = out / "scenario.yaml.tmp"  # atomically: the other processes may be reading it
-    tmp.write_text(dump_yaml(s), encoding="utf-8")
-    tmp.replace(out / "scenario.yaml")
+    write_text_atomic(out / "scenario.yaml", dump_yaml(s))  # atomically: the other processes may be reading it
     run_id, mode = opts.run_id, opts.mode
     specs = vehicle_specs(s)
     vids = [v.id for v in specs]

@@ -50,9 +50,10 @@ from testbed.config.scenario import (
     scenario_from_raw,
     vehicle_specs,
 )
+from testbed.common.rundir import write_text_atomic
 from testbed.config.yamlsource import LocatedError, builtins, read_mapping
 from testbed.studies.sweep_report import check_report, write_report
-from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval, write_atomic
+from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
@@ -490,7 +491,7 @@ def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], di
         labels = [_csv_text(c.labels[d]) for d in dims]
         for row in rows_by_cell[c.cell_id]:
             w.writerow([c.cell_id, *labels, row["seed"], *(_csv_text(row.get(k)) for k in columns)])
-    write_atomic(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------- summary statistics
@@ -580,7 +581,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         nonlocal computed
         for res in results:
             c = by_id[res["cell_id"]]
-            write_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
+            write_text_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
                 {"cell_id": c.cell_id, "labels": c.labels, "seeds": seeds, "rows": res["rows"]},
                 allow_nan=False))
             rows_by_cell[c.cell_id] = res["rows"]
@@ -616,7 +617,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
         "definitions": DEFINITIONS,
     }
-    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(spec, summary, out, run_s=run_s, computed_cells=computed)
     wall = time.perf_counter() - started
     log(f"sweep {spec.name}: {total_runs} runs ({computed} cells computed now) in {wall:.1f} s; "

@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from testbed.studies.sweep_spec import (DEFINITIONS, Z95, HeatmapSpec, LineSpec, SweepSpec, label_text, wilson_interval,
-                                        write_atomic)
+from testbed.common.rundir import write_text_atomic
+from testbed.studies.sweep_spec import (DEFINITIONS, Z95, HeatmapSpec, LineSpec, SweepSpec, label_text,
+                                        wilson_interval)
 
 
 @dataclass(frozen=True)
@@ -397,4 +398,4 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
         text += ["", "## Skipped (infeasible) cells", ""]
         text += [f"- {label_text(c['labels'])}: {'; '.join(c['problems'])}" for c in summary["skipped"]]
     text += ["", "Definitions: " + "; ".join(f"`{k}`: {v}" for k, v in DEFINITIONS.items()) + ".", ""]
-    write_atomic(out / "report.md", "\n".join(text))
+    write_text_atomic(out / "report.md", "\n".join(text))

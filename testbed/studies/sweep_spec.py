@@ -1,14 +1,13 @@
 """The sweep file (docs/sweeps.md) as pydantic models, and what the sweep (testbed/studies/sweep.py)
 and its report (testbed/studies/sweep_report.py) both use: the statistics' definitions, the Wilson
-interval, a cell's label text, the atomic write of an output file. Below both, so neither imports
-the other's internals and the report does not import the sweep.
+interval, a cell's label text (their outputs are written with testbed/common/rundir.py's
+write_text_atomic). Below both, so neither imports the other's internals and the report does not
+import the sweep.
 """
 
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -113,7 +112,3 @@ def label_text(labels: dict) -> str:
     return "{" + ", ".join(f"{k}={v}" for k, v in labels.items()) + "}"
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
