@@ -11,7 +11,7 @@ whose delivery time has come. The checks, in order (docs/channel.md has the form
 Randomness comes only from two generators, so a link's draws depend only on (seed, sender,
 receiver) and on the sequence of ``send`` calls, never on other links or on the process:
 
-* ``rng_for(seed, "link-loss", sender, receiver)``: the drop model. It is read as a stream of
+* ``rng_for(seed, Purpose.LINK_LOSS, sender, receiver)``: the drop model. It is read as a stream of
   uniform doubles ``u_1, u_2, ...`` (``u_k`` is the k-th value of ``Generator.random``; they are
   fetched in blocks, which yields the same values). Packets lost to range or outage consume
   nothing and do not step the drop model. Per packet that reaches the drop model:
@@ -21,7 +21,7 @@ receiver) and on the sequence of ``send`` calls, never on other links or on the 
   empirical: none while a burst is running or for the packet right after it (forced delivery);
   otherwise one ``u`` (a burst starts iff ``u < q``) and, if a burst starts, one more ``u`` for its
   length (the first table entry whose cumulative probability exceeds ``u``).
-* ``rng_for(seed, "link-latency", sender, receiver)``: exactly one latency sample per delivered
+* ``rng_for(seed, Purpose.LINK_LATENCY, sender, receiver)``: exactly one latency sample per delivered
   packet, drawn at ``send`` time with ``channel.models.latency_sampler``.
 """
 
@@ -46,7 +46,7 @@ from channel.models import (
     latency_sampler,
     pdr_function,
 )
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 
 __all__ = ["DUE_EPS_S", "Link", "LinkStats"]
 
@@ -255,7 +255,7 @@ class Link:
         self._reorder = bool(model.reorder)
         pdr = pdr_function(model.pdr)
         constant_pdr = model.pdr.kind == "constant"
-        uniforms = _Uniforms(rng_for(seed, "link-loss", sender, receiver))
+        uniforms = _Uniforms(rng_for(seed, Purpose.LINK_LOSS, sender, receiver))
         drops = model.drops
         if isinstance(drops, DropsBernoulli):
             self._drops = _BernoulliDrops(uniforms, pdr)
@@ -265,7 +265,7 @@ class Link:
             self._drops = _EmpiricalDrops(uniforms, pdr, drops, constant_pdr)
         else:  # pragma: no cover - LinkModel validation forbids this
             raise TypeError(f"unknown drop model {drops!r}")
-        self._lat_rng = rng_for(seed, "link-latency", sender, receiver)
+        self._lat_rng = rng_for(seed, Purpose.LINK_LATENCY, sender, receiver)
         self._draw_latency = latency_sampler(model.latency)
 
         # (delivery time, send sequence number, payload, generation time)

@@ -10,10 +10,24 @@ never changes another link's stream.
 from __future__ import annotations
 
 import hashlib
+from enum import StrEnum
 
 import numpy as np
 
 _WORDS_PER_NAME = 4
+
+
+class Purpose(StrEnum):
+    """The purposes of the engines' random streams (``rng_for(seed, Purpose.SENSOR, id)``).
+
+    Each string is hashed into its stream's seed: renaming one changes every draw of that stream
+    in every engine (tests/fingerprints.json), so the strings are fixed here, once.
+    """
+
+    LINK_LOSS = "link-loss"  # per link (sender, receiver): the drop model's uniforms
+    LINK_LATENCY = "link-latency"  # per link (sender, receiver): one latency per delivered packet
+    SENSOR = "sensor"  # per vehicle: the sensor's noise, two normals per step
+    SENSOR_TAKEOVER = "sensor-takeover"  # per vehicle: the coordinator's sensor emulation after a loss
 
 
 def name_words(name: str) -> tuple[int, ...]:

@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 
 from channel.link import Link
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 from testbed.common.result import RunResult, VehicleTrace, record, true_leaders
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
@@ -70,7 +70,7 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
     links = make_links(s, specs)
     inbound = {v.id: [(key, link) for key, link in links.items() if key[1] == v.id] for v in specs}
     outbound = {v.id: [(key, link) for key, link in links.items() if key[0] == v.id] for v in specs}
-    rngs = {v.id: rng_for(s.seed, "sensor", v.id) for v in specs if v.sensor is not None}
+    rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in specs if v.sensor is not None}
     traces = {v.id: VehicleTrace() for v in specs}
     times: list[float] = []
     for k in range(n + 1):

@@ -3,7 +3,7 @@
 It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>`` and applies the channel library per
 directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`` objects
 ``make_links`` builds for the in-process engine) and the sensor emulation (``sense`` with
-``rng_for(seed, "sensor", id)``).
+``rng_for(seed, Purpose.SENSOR, id)``).
 
 * lockstep: for tick k, once it holds the truth of every vehicle and the beacon of every connected
   vehicle for k, it runs the engine's phases 1-3 exactly as testbed/engines/inprocess.py does (senders in
@@ -41,7 +41,7 @@ from collections import Counter, deque
 import zenoh
 
 from channel.link import DUE_EPS_S, link_stats_to_wire
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_ctl, decode_start, decode_state, decode_truth,
                                   encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
@@ -71,7 +71,7 @@ def main(opts: ProcOptions) -> int:
     links = make_links(s, specs)
     inbound = {v.id: [(key, link) for key, link in links.items() if key[1] == v.id] for v in specs}
     outbound = {v.id: [(key, link) for key, link in links.items() if key[0] == v.id] for v in specs}
-    rngs = {v.id: rng_for(s.seed, "sensor", v.id) for v in specs if v.sensor is not None}
+    rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in specs if v.sensor is not None}
     dropped: Counter = Counter()
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()

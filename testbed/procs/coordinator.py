@@ -11,7 +11,7 @@
 3. Watches every process's liveliness token: a lost process is reported at once (an event on
    ``events`` with the detection time, a line on stderr). A lost vehicle goes on as the channel's
    ghost; a lost channel means no V2X any more, and the coordinator takes over the sensor
-   emulation (``rng_for(seed, "sensor-takeover", id)``; in real time at each step's slot) so every
+   emulation (``rng_for(seed, Purpose.SENSOR_TAKEOVER, id)``; in real time at each step's slot) so every
    CAV drives on its sensor. A double fault (the channel and a vehicle both lost, in either order):
    the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from channel.link import finished_links
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
@@ -92,7 +92,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     events: list[Event] = []
     alive: set[str] = set()
     t0_holder = {"t0": None}
-    takeover_rngs = {v.id: rng_for(s.seed, "sensor-takeover", v.id) for v in specs if v.sensor is not None}
+    takeover_rngs = {v.id: rng_for(s.seed, Purpose.SENSOR_TAKEOVER, v.id) for v in specs if v.sensor is not None}
 
     def cb(kind: str):
         def callback(sample: zenoh.Sample) -> None:

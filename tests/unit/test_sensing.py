@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 from testbed.config.scenario import load_scenario, vehicle_specs
 from testbed.engines.inprocess import Sensing, run_inprocess, sense
 from vehicles.kinematics import KinState
@@ -27,8 +27,8 @@ def _same_readings(specs, positions, speeds, seed: int) -> int:
     sensing = Sensing(specs, states)
     detected = 0
     for o in specs:
-        want = sense(o, specs, states, rng_for(seed, "sensor", o.id))
-        got = sensing.reading(o, rng_for(seed, "sensor", o.id))
+        want = sense(o, specs, states, rng_for(seed, Purpose.SENSOR, o.id))
+        got = sensing.reading(o, rng_for(seed, Purpose.SENSOR, o.id))
         assert (got.detected, got.gap_m, got.speed_mps) == (want.detected, want.gap_m, want.speed_mps) or (
             math.isnan(want.gap_m) and math.isnan(got.gap_m)), (o.id, got, want)
         detected += want.detected

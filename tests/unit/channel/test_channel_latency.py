@@ -20,7 +20,7 @@ from channel.models import (
     draw_latency_s,
     lognormal_mu_sigma,
 )
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 
 ALPHA = 0.001  # KS / chi-square significance level (99.9 %)
 Z = 5.0  # standard errors allowed for sample quantiles
@@ -133,7 +133,7 @@ def test_empirical_latency_resamples_file_samples(tmp_path):
     assert stats.chisquare(counts).pvalue > ALPHA
     assert (counts > 0).all()  # ~67 draws expected per sample: every one of them shows up
     # the documented draw: samples[rng.integers(len(samples))], one per delivered packet
-    rng = rng_for(3, "link-latency", "rsu", "cav1")
+    rng = rng_for(3, Purpose.LINK_LATENCY, "rsu", "cav1")
     assert np.array_equal(lat, samples[[int(rng.integers(samples.size)) for _ in range(N)]])
     # the bimodal shape survives: ~30 % of draws are slow
     assert abs((lat > 0.1).mean() - 0.3) < 5 * math.sqrt(0.3 * 0.7 / N)
@@ -165,7 +165,7 @@ def _simulate(reorder: bool, n: int = 3000, seed: int = 21):
 
 def _drawn_uniform(seed: int, n: int) -> np.ndarray:
     # the documented latency stream: one rng.uniform(low, high) per delivered packet
-    rng = rng_for(seed, "link-latency", "cav1", "cav2")
+    rng = rng_for(seed, Purpose.LINK_LATENCY, "cav1", "cav2")
     return np.array([rng.uniform(0.0, 0.5) for _ in range(n)])
 
 

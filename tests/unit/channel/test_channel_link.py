@@ -27,7 +27,7 @@ from channel.models import (
     PdrLogistic,
     lognormal_mu_sigma,
 )
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -90,6 +90,15 @@ def test_same_seed_same_names_identical():
     assert a == b
     lost = sum(t is None for t in a)
     assert 0 < lost < len(a)  # the trace exercises both outcomes
+
+
+def test_purposes_are_the_strings_every_stream_was_seeded_with():
+    # the strings are hashed into the seeds: any other spelling changes every draw (fingerprints)
+    assert [str(p) for p in Purpose] == ["link-loss", "link-latency", "sensor", "sensor-takeover"]
+    for p in Purpose:
+        assert np.array_equal(rng_for(7, p, "a", "b").random(4), rng_for(7, p.value, "a", "b").random(4))
+    first = rng_for(7, Purpose.LINK_LOSS, "a", "b").random()
+    assert first != rng_for(7, Purpose.LINK_LATENCY, "a", "b").random()
 
 
 def test_different_seed_or_names_give_different_draws():
@@ -175,7 +184,7 @@ def test_bernoulli_draw_order_and_skipped_packets():
     model = LinkModel(range_m=100.0, pdr=PdrConstant(value=pdr), outages_s=((50.0, 60.0),),
                       latency=LatencyConstant(value_s=0.0))
     link = Link(model, seed=9, sender="x", receiver="y")
-    u = iter(rng_for(9, "link-loss", "x", "y").random(n))
+    u = iter(rng_for(9, Purpose.LINK_LOSS, "x", "y").random(n))
     for i in range(n):
         gen, dist = i / 10, (250.0 if i % 7 == 3 else 20.0)
         got = link.send(i, gen_time_s=gen, distance_m=dist)
@@ -191,7 +200,7 @@ def test_gilbert_elliott_draw_order():
     model = LinkModel(drops=DropsGilbertElliott(p_good_to_bad=p, p_bad_to_good=r,
                                                 loss_good=lg, loss_bad=lb))
     link = Link(model, seed=3, sender="x", receiver="y")
-    u = iter(rng_for(3, "link-loss", "x", "y").random(2 * n))
+    u = iter(rng_for(3, Purpose.LINK_LOSS, "x", "y").random(2 * n))
     bad = False
     for i in range(n):
         t = next(u)
@@ -206,7 +215,7 @@ def test_empirical_burst_draw_order():
     model = LinkModel(pdr=PdrConstant(value=pdr),
                       drops=DropsEmpirical(burst_len=lengths, prob=probs))
     link = Link(model, seed=4, sender="x", receiver="y")
-    u = iter(rng_for(4, "link-loss", "x", "y").random(3 * n))
+    u = iter(rng_for(4, Purpose.LINK_LOSS, "x", "y").random(3 * n))
     q = (1 - pdr) / ((1 * 0.6 + 3 * 0.4) * pdr)
     remaining, forced = 0, False
     for i in range(n):
@@ -233,7 +242,7 @@ def test_latency_draw_order_one_per_delivered_packet():
     got = [link.send(i, gen_time_s=0.0, distance_m=20.0 if i % 5 else 500.0) for i in range(4000)]
     delivered = np.array([t for t in got if t is not None])
     mu, sigma = lognormal_mu_sigma(model.latency)
-    expected = rng_for(8, "link-latency", "x", "y").lognormal(mu, sigma, delivered.size)
+    expected = rng_for(8, Purpose.LINK_LATENCY, "x", "y").lognormal(mu, sigma, delivered.size)
     assert np.array_equal(delivered, expected)
 
 
@@ -241,7 +250,7 @@ def test_truncated_normal_draw_order_redraws_negatives():
     model = LinkModel(latency=LatencyNormal(mean_s=0.01, std_s=0.02), reorder=True)
     link = Link(model, seed=2, sender="x", receiver="y")
     got = [link.send(i, gen_time_s=0.0, distance_m=1.0) for i in range(500)]
-    rng = rng_for(2, "link-latency", "x", "y")
+    rng = rng_for(2, Purpose.LINK_LATENCY, "x", "y")
     expected = []
     while len(expected) < 500:
         x = rng.normal(0.01, 0.02)

@@ -32,7 +32,7 @@ from channel.models import (
     lognormal_mu_sigma,
     pdr_at,
 )
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 
 
 def _errors(exc_info) -> list[tuple[tuple, str]]:
@@ -375,10 +375,10 @@ def test_vectorised_draws_are_the_links_scalar_draws(latency):
     # one dispatch on the kind: n draws at once are the numbers n scalar draws (what Link does) give
     model = LinkModel(latency=latency).latency
     draw = latency_sampler(model)
-    rng = rng_for(5, "link-latency", "a", "b")
+    rng = rng_for(5, Purpose.LINK_LATENCY, "a", "b")
     expected = np.array([draw(rng) for _ in range(2000)])
-    assert np.array_equal(latency_sequence(model, rng_for(5, "link-latency", "a", "b"), 2000), expected)
-    assert np.array_equal(draw_latency_s(model, rng_for(5, "link-latency", "a", "b"), 2000), expected)
+    assert np.array_equal(latency_sequence(model, rng_for(5, Purpose.LINK_LATENCY, "a", "b"), 2000), expected)
+    assert np.array_equal(draw_latency_s(model, rng_for(5, Purpose.LINK_LATENCY, "a", "b"), 2000), expected)
     with pytest.raises(TypeError):
         latency_sampler(LinkModel())
 
