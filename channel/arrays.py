@@ -24,22 +24,16 @@ from channel.models import (
     DropsEmpirical,
     DropsGilbertElliott,
     LatencyConstant,
-    LatencyEmpirical,
-    LatencyGamma,
-    LatencyLognormal,
-    LatencyNormal,
-    LatencyUniform,
     LinkModel,
     PdrConstant,
     PdrLogistic,
     PdrTable,
     empirical_burst_start_prob,
     empirical_mean_burst_len,
-    gamma_shape_scale,
     ge_transition_probs,
-    lognormal_mu_sigma,
+    latency_sequence,
 )
-from channel.seeding import name_words
+from channel.seeding import Purpose, name_words
 from vehicles.exact import exp_exact, pymin
 
 OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS = range(4)  # a packet's outcome, per step and slot
@@ -58,30 +52,6 @@ def rng_cached(seed: int, purpose: str, *names: str) -> np.random.Generator:
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy=seed, spawn_key=key)))
-
-
-def latency_sequence(model, rng: np.random.Generator | None, count: int) -> np.ndarray:
-    """The first ``count`` latencies (s) a ``Link`` with this model draws from ``rng``, in order."""
-    if isinstance(model, LatencyConstant):
-        return np.full(count, float(model.value_s))
-    if isinstance(model, LatencyUniform):
-        return rng.uniform(float(model.low_s), float(model.high_s), count)
-    if isinstance(model, LatencyNormal):
-        mean, std = float(model.mean_s), float(model.std_s)
-        kept = np.empty(0)
-        while kept.size < count:  # the scalar sampler rejects negatives, one normal per attempt
-            draw = rng.normal(mean, std, max(64, 2 * (count - kept.size) + 16))
-            kept = np.concatenate([kept, draw[draw >= 0.0]])
-        return kept[:count]
-    if isinstance(model, LatencyLognormal):
-        mu, sigma = lognormal_mu_sigma(model)
-        return rng.lognormal(mu, sigma, count)
-    if isinstance(model, LatencyGamma):
-        shape, scale = gamma_shape_scale(model)
-        return rng.gamma(shape, scale, count)
-    if isinstance(model, LatencyEmpirical):
-        return model.samples[rng.integers(len(model.samples), size=count)].astype(float)
-    raise TypeError(f"not a latency model: {model!r}")
 
 
 class _Pdr:
@@ -288,7 +258,7 @@ class ChannelArrays:
         self.lat_seq = np.empty((len(seq), n + 1))
         for row, i in enumerate(seq.tolist()):
             seed, a, b = names[i]
-            self.lat_seq[row] = latency_sequence(models[i].latency, rng_cached(seed, "link-latency", a, b), n + 1)
+            self.lat_seq[row] = latency_sequence(models[i].latency, rng_cached(seed, Purpose.LINK_LATENCY, a, b), n + 1)
         self.lat_ptr = np.zeros(len(seq), dtype=np.intp)
         self.seq_rows = np.arange(len(seq))
         self.seq_hold = ~self.reorder[seq]
@@ -319,7 +289,7 @@ class ChannelArrays:
             u = np.empty((len(slots), per_packet * (n + 1) + 1))
             for row, i in enumerate(slots):
                 seed, a, b = names[i]
-                rng_cached(seed, "link-loss", a, b).random(out=u[row])
+                rng_cached(seed, Purpose.LINK_LOSS, a, b).random(out=u[row])
             g = _DropGroup(kind, slots, [models[i] for i in slots], u)
             g.all_slots = len(slots) == len(models)
             g.needs_distance = g.needs_pdr and any(not isinstance(models[i].pdr, PdrConstant) for i in slots)

@@ -19,9 +19,9 @@ the same equations in the same floating-point order, so it reproduces the in-pro
 bit on the same seed (the tests ask for 1e-9 relative and get 0):
 
 * every random draw is pre-drawn from the same seeded streams: per link the loss uniforms
-  (``rng_for(seed, "link-loss", s, r)``), the latency samples (``rng_for(seed, "link-latency", s,
-  r)``, the k-th delivered packet gets the k-th sample), per vehicle the sensor noise
-  (``rng_for(seed, "sensor", id)``, two normals per step). numpy's array draws equal the
+  (``rng_for(seed, Purpose.LINK_LOSS, s, r)``), the latency samples (``rng_for(seed,
+  Purpose.LINK_LATENCY, s, r)``, the k-th delivered packet gets the k-th sample), per vehicle the
+  sensor noise (``rng_for(seed, Purpose.SENSOR, id)``, two normals per step). numpy's array draws equal the
   sequential scalar draws for every distribution used (pinned by ``tests/unit/test_batch.py``);
   the truncated normal keeps the non-negative values of the normal stream, which is exactly what
   the scalar rejection loop consumes;
@@ -58,6 +58,7 @@ from channel.models import (
     LatencyConstant,
     PdrConstant,
 )
+from channel.seeding import Purpose
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles import registry
@@ -242,7 +243,7 @@ class _Batch:
                 for r, s in enumerate(self.scenarios):
                     for j, c in enumerate(self.sens):
                         if self.gap_std[r, j] or self.speed_std[r, j]:
-                            z = rng_cached(s.seed, "sensor", specs[c].id).standard_normal(2 * (n + 1))
+                            z = rng_cached(s.seed, Purpose.SENSOR, specs[c].id).standard_normal(2 * (n + 1))
                             self.noise[:, r, j, :] = z.reshape(n + 1, 2)
         self.recv = [i for i in self.driven if specs[i].v2x is not None]
         self.use_v2x = bool(self.recv and self.links)

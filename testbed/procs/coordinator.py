@@ -11,7 +11,7 @@
 3. Watches every process's liveliness token: a lost process is reported at once (an event on
    ``events`` with the detection time, a line on stderr). A lost vehicle goes on as the channel's
    ghost; a lost channel means no V2X any more, and the coordinator takes over the sensor
-   emulation (``rng_for(seed, "sensor-takeover", id)``; in real time at each step's slot) so every
+   emulation (``rng_for(seed, Purpose.SENSOR_TAKEOVER, id)``; in real time at each step's slot) so every
    CAV drives on its sensor. A double fault (the channel and a vehicle both lost, in either order):
    the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
@@ -34,13 +34,13 @@ import numpy as np
 import zenoh
 
 from channel.link import finished_links
-from channel.seeding import rng_for
+from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                                   encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
-from testbed.common.rundir import write_json_atomic
+from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
 from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, sense
@@ -73,9 +73,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                   "or --run-id, or remove the old run (compose: docker compose down -v)")
         return 2
     (out / "procs").mkdir(parents=True, exist_ok=True)
-    tmp = out / "scenario.yaml.tmp"  # atomically: the other processes may be reading it
-    tmp.write_text(dump_yaml(s), encoding="utf-8")
-    tmp.replace(out / "scenario.yaml")
+    write_text_atomic(out / "scenario.yaml", dump_yaml(s))  # atomically: the other processes may be reading it
     run_id, mode = opts.run_id, opts.mode
     specs = vehicle_specs(s)
     vids = [v.id for v in specs]
@@ -94,7 +92,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     events: list[Event] = []
     alive: set[str] = set()
     t0_holder = {"t0": None}
-    takeover_rngs = {v.id: rng_for(s.seed, "sensor-takeover", v.id) for v in specs if v.sensor is not None}
+    takeover_rngs = {v.id: rng_for(s.seed, Purpose.SENSOR_TAKEOVER, v.id) for v in specs if v.sensor is not None}
 
     def cb(kind: str):
         def callback(sample: zenoh.Sample) -> None:

@@ -32,7 +32,6 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from importlib import resources
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -51,10 +50,10 @@ from testbed.config.scenario import (
     scenario_from_raw,
     vehicle_specs,
 )
-from testbed.config.yamlsource import LocatedError, YamlSyntaxError
-from testbed.config.yamlsource import load as load_yaml
+from testbed.common.rundir import write_text_atomic
+from testbed.config.yamlsource import LocatedError, builtins, read_mapping
 from testbed.studies.sweep_report import check_report, write_report
-from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval, write_atomic
+from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
@@ -68,11 +67,7 @@ class SweepError(LocatedError):
 
 
 def builtin_sweeps() -> list[str]:
-    root = resources.files("scenarios").joinpath("sweeps")
-    try:
-        return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".yaml"))
-    except (FileNotFoundError, NotADirectoryError):
-        return []
+    return builtins("sweeps")
 
 
 def _loc(loc: tuple) -> str:
@@ -99,21 +94,7 @@ def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
     """The validated sweep spec of a file or a built-in sweep name, and the file's folder.
 
     ``SweepError`` problems name the file and the line (testbed/config/yamlsource.py)."""
-    path = Path(source)
-    if path.is_file():
-        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
-    elif source in builtin_sweeps():
-        text = resources.files("scenarios").joinpath("sweeps", f"{source}.yaml").read_text("utf-8")
-        folder, name = None, f"sweeps/{source}.yaml (built-in)"
-    else:
-        raise SweepError([(f"sweep: {source!r} is neither a file nor a built-in sweep "
-                           f"(built-ins: {', '.join(builtin_sweeps()) or 'none'})")])
-    try:
-        raw, src = load_yaml(text, name)
-    except YamlSyntaxError as exc:
-        raise SweepError([f"sweep: {exc.what}"], [exc.where]) from None
-    if not isinstance(raw, dict):
-        raise SweepError(["sweep: the top level must be a mapping of fields"], [name])
+    raw, folder, src = read_mapping(source, "sweep", SweepError, subdir="sweeps")
     try:
         return _validate_sweep(raw), folder
     except SweepError as exc:
@@ -510,7 +491,7 @@ def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], di
         labels = [_csv_text(c.labels[d]) for d in dims]
         for row in rows_by_cell[c.cell_id]:
             w.writerow([c.cell_id, *labels, row["seed"], *(_csv_text(row.get(k)) for k in columns)])
-    write_atomic(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------- summary statistics
@@ -600,7 +581,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         nonlocal computed
         for res in results:
             c = by_id[res["cell_id"]]
-            write_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
+            write_text_atomic(out / "cells" / f"{c.cell_id}.json", json.dumps(
                 {"cell_id": c.cell_id, "labels": c.labels, "seeds": seeds, "rows": res["rows"]},
                 allow_nan=False))
             rows_by_cell[c.cell_id] = res["rows"]
@@ -636,7 +617,7 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
         "definitions": DEFINITIONS,
     }
-    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(spec, summary, out, run_s=run_s, computed_cells=computed)
     wall = time.perf_counter() - started
     log(f"sweep {spec.name}: {total_runs} runs ({computed} cells computed now) in {wall:.1f} s; "

@@ -15,10 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from channel.arrays import latency_sequence, summaries, summary_exact
+from channel.arrays import summaries, summary_exact
 from channel.link import _summary
-from channel.models import LinkModel, latency_sampler
-from channel.seeding import rng_for
+from channel.models import LinkModel, latency_sampler, latency_sequence
+from channel.seeding import Purpose, rng_for
 from testbed.common.metrics import compute_metrics
 from testbed.config.scenario import load_scenario
 from testbed.engines.batch import Labels, layout_key, run_batch
@@ -71,9 +71,9 @@ def test_array_draws_equal_sequential_scalar_draws(name, array, scalar):
 
 
 def test_two_normals_per_step_equal_one_array():
-    rng = rng_for(3, "sensor", "cav1")
+    rng = rng_for(3, Purpose.SENSOR, "cav1")
     steps = np.array([rng.standard_normal(2) for _ in range(500)]).ravel()
-    assert np.array_equal(steps, rng_for(3, "sensor", "cav1").standard_normal(1000))
+    assert np.array_equal(steps, rng_for(3, Purpose.SENSOR, "cav1").standard_normal(1000))
 
 
 @pytest.mark.parametrize("latency", [
@@ -87,9 +87,9 @@ def test_two_normals_per_step_equal_one_array():
 def test_latency_sequence_is_what_the_link_draws(latency):
     model = LinkModel(latency=latency).latency
     draw = latency_sampler(model)
-    rng = rng_for(5, "link-latency", "a", "b")
+    rng = rng_for(5, Purpose.LINK_LATENCY, "a", "b")
     expected = np.array([draw(rng) for _ in range(2000)])
-    got = latency_sequence(model, rng_for(5, "link-latency", "a", "b"), 2000)
+    got = latency_sequence(model, rng_for(5, Purpose.LINK_LATENCY, "a", "b"), 2000)
     assert np.array_equal(got, expected)
 
 
