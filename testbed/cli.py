@@ -224,7 +224,8 @@ def _load(args) -> object:
 
 def cmd_validate(args) -> int:
     s = _load(args)
-    print(f"ok: {s.name}: {len(s.vehicles)} vehicles, {s.n_steps} steps of {s.step_s} s")
+    print(f"ok: {s.name}: {len(s.vehicles)} vehicles, {s.n_steps} steps of {s.step_s} s "
+          f"({len(s.vehicles) * (s.n_steps + 1):,} vehicle-steps)")
     return EXIT_OK
 
 

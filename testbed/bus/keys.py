@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import re
 
-PREFIX = "v2x"
 # The services of a run, by the name they take in ``alive/<process>`` and as Zenoh users
-# (testbed/bus/access.py): here, so the launcher names them without importing the processes.
-COORDINATOR, CHANNEL, RECORDER = "coordinator", "channel", "recorder"
+# (testbed/bus/access.py), so the launcher names them without importing the processes; a vehicle
+# id may not be one of them (testbed/config/names.py).
+from testbed.config.names import CHANNEL, COORDINATOR, RECORDER  # noqa: F401
+
+PREFIX = "v2x"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 

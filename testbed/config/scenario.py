@@ -19,12 +19,12 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
+from testbed.config.names import PROCESS_NAMES
+from testbed.config.yamlsource import LocatedError, Source, builtins, read_mapping
 from vehicles import registry
 from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
-
-from testbed.config.yamlsource import LocatedError, Source, builtins, read_mapping
 
 ROLES = ("scripted", "cav", "human")
 # every registered controller model (vehicles/registry.py) and the scripted profile, by controller.model
@@ -342,14 +342,24 @@ def prepare_raw(raw: dict, folder: Path | None) -> dict:
     return out
 
 
+MAX_STEPS = 10_000_000  # duration_s / step_s; more is a mistake (a 1e-9 s step), not an experiment
+
+
 def check_semantics(s: Scenario) -> list[str]:
     problems: list[str] = []
     ids = [v.id for v in s.vehicles]
+    for vid in ids:
+        if vid.lower() in PROCESS_NAMES:
+            problems.append(f"vehicles.{vid}.id: {vid!r} is the name of a process of the run "
+                            f"({', '.join(PROCESS_NAMES)}): choose another id")
     dupes = sorted({i for i in ids if ids.count(i) > 1})
     if dupes:
         problems.append(f"vehicles: duplicate id(s) {', '.join(dupes)}")
     steps = s.duration_s / s.step_s
-    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+    if steps > MAX_STEPS:
+        problems.append(f"duration_s: {s.duration_s:g} s in steps of {s.step_s:g} s is {steps:.3g} steps, more than "
+                        f"{MAX_STEPS:,}: raise step_s or shorten duration_s")
+    elif abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         problems.append(f"duration_s: must be a whole number of step_s ({s.step_s}), got {s.duration_s}")
     for v in s.vehicles:
         scripted = v.controller.model == "scripted"

@@ -105,17 +105,70 @@ def _covers(override: str, path: str) -> bool:
     return len(a) <= len(b) and all(x in ("*", y) for x, y in zip(a, b))
 
 
+# Bounds on what a scenario or sweep file may be (a YAML "alias bomb" of 351 bytes expanded to
+# 1.3 GB when its aliases were written out, and a recursive alias never ended).
+MAX_BYTES = 10 * 2**20
+MAX_VALUES = 1_000_000  # values (scalars, lists, mappings) once every alias is expanded
+MAX_DEPTH = 64  # nesting, once every alias is expanded
+
+
 def load(text: str, name: str) -> tuple[Any, Source]:
-    """The data of YAML ``text`` and its ``Source``; ``YamlSyntaxError`` naming ``name``, line and column."""
+    """The data of YAML ``text`` and its ``Source``; ``YamlSyntaxError`` naming ``name``, line and column.
+
+    Refused, as a ``YamlSyntaxError`` naming the bound, before anything is built: more than
+    ``MAX_BYTES``, and documents that expand (aliases written out) to more than ``MAX_VALUES`` values,
+    nest deeper than ``MAX_DEPTH`` or refer to themselves."""
+    if len(text) > MAX_BYTES:
+        raise YamlSyntaxError(name, f"too large: {len(text):,} characters, at most {MAX_BYTES:,}")
     loader = yaml.SafeLoader(text)
     try:
         node = loader.get_single_node()
+        if node is not None:
+            _check_expansion(node, name)
         data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as exc:
         raise YamlSyntaxError(*_syntax_message(exc, name)) from None
+    except RecursionError:
+        raise YamlSyntaxError(name, f"nested too deeply (at most {MAX_DEPTH} levels)") from None
     finally:
         loader.dispose()
     return data, Source(name, node)
+
+
+def _check_expansion(root: Any, name: str) -> None:
+    """Count the values and the depth of ``root`` with its aliases expanded, on the node graph (each
+    shared node once, so a bomb is measured without being built); ``YamlSyntaxError`` past a bound."""
+    memo: dict[int, tuple[int, int]] = {}  # id(node) -> (values, height) of its expansion
+    open_: set[int] = set()
+
+    def where(node) -> str:
+        return f"{name}:{node.start_mark.line + 1}:{node.start_mark.column + 1}"
+
+    def walk(node, depth: int) -> tuple[int, int]:
+        key = id(node)
+        if key in open_:
+            raise YamlSyntaxError(where(node), "an alias refers to a value that contains it (recursive alias)")
+        if key not in memo:
+            if depth > MAX_DEPTH:
+                raise YamlSyntaxError(where(node), f"nested deeper than {MAX_DEPTH} levels")
+            open_.add(key)
+            kids = [x for pair in node.value for x in pair] if isinstance(node, yaml.MappingNode) else \
+                node.value if isinstance(node, yaml.SequenceNode) else []
+            values, height = 1, 0
+            for kid in kids:
+                n, h = walk(kid, depth + 1)
+                values, height = values + n, max(height, h + 1)
+                if values > MAX_VALUES:
+                    raise YamlSyntaxError(where(node), f"expands to more than {MAX_VALUES:,} values once its "
+                                                       "aliases are written out (an alias bomb?)")
+            open_.discard(key)
+            memo[key] = (values, height)
+        values, height = memo[key]
+        if depth + height > MAX_DEPTH:
+            raise YamlSyntaxError(where(node), f"nested deeper than {MAX_DEPTH} levels once its aliases are expanded")
+        return values, height
+
+    walk(root, 0)
 
 
 def builtins(subdir: str | None = None) -> list[str]:

@@ -41,6 +41,7 @@ from testbed.bus import keys
 from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config
 from testbed.common.rundir import write_json_atomic, write_text_atomic
+from testbed.config.names import LAUNCHER
 from testbed.config.scenario import Scenario, dump_yaml, vehicle_specs
 
 READY_TIMEOUT_S = 60.0
@@ -48,7 +49,6 @@ STEP_TIMEOUT_S = 20.0
 EXIT_TIMEOUT_S = 10.0
 RECORDER_EXIT_TIMEOUT_S = 60.0
 POLL_S = 0.1
-LAUNCHER = "launcher"
 
 
 class LockstepError(RuntimeError):

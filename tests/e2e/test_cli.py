@@ -53,7 +53,7 @@ def without_timing(metrics: dict) -> dict:
 def test_validate_builtin_ok(tmp_path):
     p = cli("validate", "paper-platoon", cwd=tmp_path)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.strip() == "ok: paper-platoon: 5 vehicles, 2000 steps of 0.1 s"
+    assert p.stdout.strip() == "ok: paper-platoon: 5 vehicles, 2000 steps of 0.1 s (10,005 vehicle-steps)"
     assert list(tmp_path.iterdir()) == []  # validate writes nothing
 
 
