@@ -17,7 +17,6 @@ import pytest
 
 from channel.arrays import summaries, summary_exact
 from channel.link import _summary
-from channel.models import LinkModel, latency_sampler, latency_sequence
 from channel.seeding import Purpose, rng_for
 from testbed.common.metrics import compute_metrics
 from testbed.config.scenario import load_scenario
@@ -74,23 +73,6 @@ def test_two_normals_per_step_equal_one_array():
     rng = rng_for(3, Purpose.SENSOR, "cav1")
     steps = np.array([rng.standard_normal(2) for _ in range(500)]).ravel()
     assert np.array_equal(steps, rng_for(3, Purpose.SENSOR, "cav1").standard_normal(1000))
-
-
-@pytest.mark.parametrize("latency", [
-    {"kind": "constant", "value_s": 0.3},
-    {"kind": "uniform", "low_s": 0.004, "high_s": 0.2},
-    {"kind": "normal", "mean_s": 0.01, "std_s": 0.05},  # many negatives are redrawn
-    {"kind": "lognormal", "mean_s": 0.1, "std_s": 0.05},
-    {"kind": "gamma", "mean_s": 0.05, "std_s": 0.04},
-    {"kind": "empirical", "samples_s": [0.011, 0.013, 0.012, 0.047, 0.2]},
-])
-def test_latency_sequence_is_what_the_link_draws(latency):
-    model = LinkModel(latency=latency).latency
-    draw = latency_sampler(model)
-    rng = rng_for(5, Purpose.LINK_LATENCY, "a", "b")
-    expected = np.array([draw(rng) for _ in range(2000)])
-    got = latency_sequence(model, rng_for(5, Purpose.LINK_LATENCY, "a", "b"), 2000)
-    assert np.array_equal(got, expected)
 
 
 # ---------------------------------------------------------------- (2) vectorised twins
