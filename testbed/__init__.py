@@ -12,7 +12,7 @@ of testbed/), in layers; a module imports only from its own layer or a lower one
 6. ``procs``: the single processes of a multi-process run;
 7. ``studies``: paper, readings, sweeps and their reports;
 8. ``deploy``: Docker Compose;
-9. ``cli`` and ``__main__``: the command line, on top of everything.
+9. ``cli``, ``_entry`` (the command's entry point) and ``__main__``: the command line, on top of everything.
 
 This module (``version``) and ``progress`` (progress bars) import nothing of testbed/ and may be
 imported from any layer.

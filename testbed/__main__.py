@@ -14,6 +14,6 @@ _cwd = os.getcwd()
 if _root != _cwd:
     sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _cwd]
 
-from testbed.cli import main  # noqa: E402  (after the path fix on purpose)
+from testbed._entry import main  # noqa: E402  (after the path fix on purpose)
 
 sys.exit(main())

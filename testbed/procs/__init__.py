@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from testbed.common.signals import POLL_S, StopSignal
+from testbed.common.signals import POLL_S, StopSignal, received
 
 STEP_TIMEOUT_S = 30.0  # a process gives up when nothing it waits for comes for this long
 CONNECT_TIMEOUT_S = 30.0
@@ -140,6 +140,8 @@ class ProcOptions:
     def open_session(self) -> zenoh.Session:
         from testbed.bus.zenoh_conf import session_config
 
+        if received() is not None:  # a stop while the process was starting: do not connect at all
+            raise ProcessExit(0, f"stopped by signal {received()} before connecting")
         # retry for a while if the router is not up yet (compose starts services in any order)
         return zenoh.open(session_config("client", connect=self.connect, listen=self.listen,
                                          user=self.user, password=self.password,
@@ -151,6 +153,9 @@ def run_main(name: str, body) -> int:
     try:
         code = body()
     except zenoh.ZError as exc:
+        if received() is not None:  # stopped while connecting: a clean stop, not a failure
+            log(name, f"stopped by signal {received()} while connecting")
+            return 0
         log(name, f"zenoh: {exc}")
         return 1
     except ProcessExit as exc:

@@ -188,7 +188,11 @@ def test_a_second_up_on_the_finished_run_fails_and_keeps_it(project):
     assert up.returncode != 0
     assert "holds a finished run (metrics.json): a run is never overwritten" in up.stdout + up.stderr
     codes = compose.exit_codes()
-    assert codes["coordinator"] == 2 and codes["recorder"] == 2, codes
-    # the others were stopped by compose (SIGTERM) and stopped cleanly
+    assert codes["coordinator"] == 2, codes
+    # The recorder refuses the run directory too (2), unless compose stopped it first (the coordinator's
+    # 2 aborts the project, maybe while the recorder is still importing): then it stops cleanly (0),
+    # as every other service does on compose's SIGTERM, never by the signal (143; testbed._entry).
+    # (Its log line may not reach `up`'s output before the abort, so the code alone is checked.)
+    assert codes["recorder"] in (0, 2), codes
     assert all(c == 0 for name, c in codes.items() if name not in ("coordinator", "recorder")), codes
     assert _hashes(run_dir) == before

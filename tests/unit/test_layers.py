@@ -19,7 +19,7 @@ FIRST_PARTY = ("testbed", "vehicles", "channel")
 # lowest first; the index + 1 is the layer number of testbed/__init__.py's docstring
 LAYERS = ("config", "common", "bus", "engines", "record", "procs", "studies", "deploy")
 BASE = {"testbed", "testbed.progress"}  # import nothing of testbed/; any layer may use them
-TOP = {"testbed.cli", "testbed.__main__"}
+TOP = {"testbed.cli", "testbed.__main__", "testbed._entry"}
 PROCESSES = {f"testbed.procs.{p}" for p in ("vehicle", "channel", "coordinator", "recorder", "router")}
 
 

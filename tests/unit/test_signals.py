@@ -62,3 +62,42 @@ def test_the_viewer_wait_returns_at_once_on_a_signal_caught_before_it():
     stop = StopSignal()  # as the recorder's inbox holds it: a SIGTERM came during rec.close()
     stop.signum = 15
     wait_for_interrupt("the run is over", stop)  # returns; before, a fresh flag waited for a second signal
+
+
+def test_a_signal_before_the_process_installs_its_handler_is_kept_and_ends_it_cleanly():
+    """``testbed._entry`` catches a stop during a process's seconds of imports; the process's own
+    StopSignal takes it over and the process leaves with 0 before connecting (it was exit 143)."""
+    p = _run("""
+        import os, signal
+        from testbed.common.signals import install_early, received, StopSignal
+        install_early()
+        os.kill(os.getpid(), signal.SIGTERM)  # while "importing"
+        print("received", received())
+        from testbed.procs import Inbox, ProcessExit, ProcOptions, run_main
+        inbox = Inbox(max_wall_s=60)
+        inbox.install_signals()
+        print("inbox", inbox.signalled)
+        later = StopSignal().install()  # only the first install takes the early signal over
+        print("later", later.signum)
+        opts = ProcOptions(run_dir="/nonexistent", run_id="r", connect=("tcp/127.0.0.1:1",))
+        print("code", run_main("cav1", lambda: opts.open_session() and 1))
+    """)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split("\n")[:4] == ["received 15", "inbox 15", "later None", "code 0"], p.stdout
+    assert "[cav1] stopped by signal 15 before connecting" in p.stdout + p.stderr
+
+
+def test_the_entry_point_installs_the_early_handler_for_process_roles_only():
+    p = _run("""
+        import signal, sys
+        import testbed._entry as entry
+        import testbed.cli
+        testbed.cli.main = lambda: 0  # the role's work is not the point here
+        for argv in (["testbed", "vehicle"], ["testbed", "run"]):
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            sys.argv = argv
+            entry.main()
+            print(argv[1], signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL)
+    """)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["vehicle", "True", "run", "False"]

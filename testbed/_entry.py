@@ -1,0 +1,23 @@
+"""The ``testbed`` command's entry point (``[project.scripts]`` and ``python -m testbed``).
+
+A process of a run (a compose service, or one started by the launcher) catches SIGINT/SIGTERM before
+anything heavy is imported (``testbed.common.signals.install_early``), so a stop that comes while it
+is still starting is a clean exit 0, as later. Everything else is ``testbed.cli``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+# the roles whose main installs a StopSignal on every path (it takes over an early signal)
+PROCESS_ROLES = frozenset({"vehicle", "channel", "coordinator", "recorder", "router", "viewer"})
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] in PROCESS_ROLES:
+        from testbed.common.signals import install_early
+
+        install_early()
+    from testbed.cli import main as cli_main
+
+    return cli_main()
