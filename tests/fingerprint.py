@@ -1,7 +1,7 @@
 """Fingerprints of every built-in scenario's outputs in every engine, to prove a refactor changes no number.
 
 ``fingerprints.json`` (beside this file) holds, per built-in scenario, the SHA-256 of its
-``trajectories.csv``, of its ``metrics.json`` without ``timing`` and ``mode``, and (in-process and
+``trajectories.csv``, of its ``metrics.json`` without ``timing`` and ``mode`` (and the launcher's ``processes`` and ``faults``), and (in-process and
 batch) of its controller internals, as the engines gave them when the file was written.
 the controller internals include which term bound each decision. ``tests/e2e/test_fingerprints.py`` recomputes them in the in-process, batch and lockstep engines
 and compares. Regenerate only for a change that is meant to change numbers, and say so in its
@@ -25,7 +25,7 @@ def _sha(data: bytes) -> str:
 
 
 def metrics_sha(metrics: dict) -> str:
-    kept = {k: v for k, v in metrics.items() if k not in ("timing", "mode")}
+    kept = {k: v for k, v in metrics.items() if k not in ("timing", "mode", "processes", "faults")}
     return _sha(json.dumps(kept, sort_keys=True, allow_nan=False).encode())
 
 

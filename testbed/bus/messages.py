@@ -179,12 +179,16 @@ def encode_ctl(cmd: str, reason: str = "") -> bytes:
     return _dump({"v": VERSION, "type": "ctl", "cmd": cmd, "reason": reason})
 
 
+CTL_COMMANDS = ("stop", "abort")
+
+
 def decode_ctl(payload) -> tuple[str, str] | None:
+    """``(cmd, reason)`` of a valid control message (``cmd`` one of ``CTL_COMMANDS``), else None."""
     obj = _load(payload, "ctl")
     if obj is None:
         return None
     cmd, reason = obj.get("cmd"), obj.get("reason", "")
-    if not isinstance(cmd, str) or not isinstance(reason, str):
+    if cmd not in CTL_COMMANDS or not isinstance(reason, str):
         return None
     return cmd, reason
 

@@ -83,6 +83,21 @@ class ChannelConfig(_Strict):
     links: tuple[LinkOverride, ...] = ()
 
 
+FAULT_ACTIONS = ("kill", "stop", "pause")  # SIGKILL; SIGTERM (a clean early stop); SIGSTOP, SIGCONT after pause_s
+FAULT_TARGETS = ("channel", "recorder")  # and every vehicle id; not the coordinator, which drives the run
+
+
+class Fault(_Strict):
+    """A fault injected on purpose in a multi-process run (docs/reliability.md): part of the
+    experiment, so the run still exits 0; the launcher fires it once the run reaches ``at_s`` and
+    records it in ``metrics.json`` (``processes``). In-process and batch runs have no processes."""
+
+    process: str  # a vehicle id, "channel" or "recorder"
+    action: Literal["kill", "stop", "pause"]
+    at_s: Annotated[float, Field(ge=0, le=1e6)]
+    pause_s: Annotated[float, Field(gt=0, le=3600)] | None = None  # pause only: how long SIGSTOPped
+
+
 class Scenario(_Strict):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
     description: str = ""
@@ -93,6 +108,7 @@ class Scenario(_Strict):
     vehicles: Annotated[list[VehicleConfig], Field(min_length=1, max_length=10_000)]
     metrics: MetricsConfig = MetricsConfig()
     channel: ChannelConfig = ChannelConfig()
+    faults: tuple[Fault, ...] = ()
 
     @property
     def n_steps(self) -> int:
@@ -391,6 +407,18 @@ def check_semantics(s: Scenario) -> list[str]:
         for end in ("sender", "receiver"):
             if getattr(o, end) not in known:
                 problems.append(f"channel.links.{i}.{end}: unknown vehicle {getattr(o, end)!r}")
+    for i, f in enumerate(s.faults):
+        if f.process not in known and f.process not in FAULT_TARGETS:
+            problems.append(f"faults.{i}.process: {f.process!r} is no process a fault can hit (a vehicle: "
+                            f"{', '.join(ids)}; or {', '.join(FAULT_TARGETS)}; the coordinator drives the run)")
+        if f.at_s > s.duration_s:
+            problems.append(f"faults.{i}.at_s: {f.at_s:g} s is after the end of the run ({s.duration_s:g} s)")
+        if (f.action == "pause") != (f.pause_s is not None):
+            problems.append(f"faults.{i}.pause_s: " + ("a pause needs pause_s (how long, in s)" if f.action == "pause"
+                                                       else f"only a pause has pause_s, not a {f.action}"))
+    seen = [(f.process, f.action) for f in s.faults if f.action != "pause"]
+    for proc in sorted({p for p, _ in seen if sum(1 for q, _ in seen if q == p) > 1}):
+        problems.append(f"faults: {proc!r} is killed or stopped more than once")
     return problems
 
 

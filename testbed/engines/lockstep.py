@@ -16,10 +16,11 @@
    to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started.
 
-The run's outcome is the coordinator's: a vehicle that was killed and went on as a ghost does not
-fail the run (its exit status is in ``launcher.json``), nor does a killed recorder (its truncated
-run.mcap is read through the recovery path); a coordinator that fails fails the run, and so does a
-recorder that refuses its arguments (exit 2).
+The exit status tells the truth (``process_outcomes``): the run fails (``LockstepError``, naming
+each process and why) when any process exits non-zero, is killed, does not exit, or stops before
+the end (the coordinator saw it lost), unless a fault the scenario declares (``faults:``, fired
+here by ``_Faults`` at their run time) hit it. A vehicle killed that way goes on as a ghost and the
+run exits 0. ``metrics.json`` gains ``processes`` (every exit code and fault) and ``faults``.
 """
 
 from __future__ import annotations
@@ -140,6 +141,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                                                   stderr=subprocess.STDOUT, env=env)
             coord = children[COORDINATOR]
             progress = _Progress(z, run_id, s, [v for v in vids if v not in external], mode, quiet)
+            faults = _Faults(z, run_id, s, children)
             if on_ready is not None:
                 alive: set[str] = set()
                 ready_by = time.monotonic() + READY_TIMEOUT_S
@@ -171,6 +173,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                         pass
             finally:
                 progress.close()
+                faults.close()
                 if token is not None:
                     token.undeclare()
             rc = coord.wait(timeout=EXIT_TIMEOUT_S)
@@ -183,12 +186,19 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                 except subprocess.TimeoutExpired:
                     codes[name] = None
             info["exit_codes"] = codes
+            info["faults"] = faults.fired
             if rc != 0:
                 raise LockstepError(f"the coordinator exited with status {rc}; its log "
                                     f"({procs_dir / 'coordinator.log'}):\n{_tail(procs_dir / 'coordinator.log')}")
-            stuck = [name for name, c in codes.items() if c is None]
-            if stuck:
-                raise LockstepError(f"processes did not exit after the run: {stuck}")
+            processes = process_outcomes(codes, _lost(procs_dir), faults.fired, external)
+            info["processes"] = processes
+            _add_to_metrics(out, processes, faults.fired)
+            failed = {name: o["why"] for name, o in processes.items() if not o["ok"]}
+            if failed:
+                raise LockstepError("the run did not go as declared (faults the scenario declares are part of "
+                                    "the experiment; these are not):\n" + "\n".join(
+                                        f"  {name}: {why}; its log: {procs_dir / (name + '.log')}"
+                                        for name, why in failed.items()))
     finally:
         reaped = _reap(children)
         info.setdefault("exit_codes", reaped)
@@ -237,6 +247,128 @@ class _Progress:
         for sub in self.subs:
             sub.undeclare()
         self.bar.close()
+
+
+def process_outcomes(codes: dict[str, int | None], lost: dict[str, float], fired: list[dict],
+                     external: tuple[str, ...] = ()) -> dict[str, dict]:
+    """Per process started here: its exit code, the faults it was hit by, ``ok`` and, if not, ``why``.
+
+    A process is ok when it exited 0 and was never lost during the run, or when a fault the scenario
+    declares hit it (whatever became of it is the experiment). Lost, for a process that exited 0: it
+    stopped before the end (a SIGTERM from outside, a forged ``stop``), which the coordinator saw.
+    """
+    hit: dict[str, list[dict]] = {}
+    for f in fired:
+        hit.setdefault(f["process"], []).append(f)
+    out = {}
+    for name, code in codes.items():
+        o: dict = {"exit_code": code, "faults": hit.get(name, []), "ok": True}
+        if name in hit:
+            pass
+        elif code is None:
+            o["why"] = "did not exit after the run (killed by the launcher)"
+        elif code < 0:
+            o["why"] = f"killed by signal {-code} ({_signal_name(-code)})"
+        elif code != 0:
+            o["why"] = f"exited with status {code}"
+        elif name in lost:
+            o["why"] = "stopped before the end of the run (lost; it exited 0)"
+        o["ok"] = "why" not in o
+        out[name] = o
+    for name in external:
+        if name in lost and name not in hit:
+            out[name] = {"exit_code": None, "faults": [], "ok": False, "external": True,
+                         "why": "lost during the run (an external vehicle)"}
+    return out
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return "unknown"
+
+
+def _lost(procs_dir: Path) -> dict[str, float]:
+    try:
+        return dict(json.loads((procs_dir / "coordinator.json").read_text(encoding="utf-8")).get("lost") or {})
+    except (OSError, ValueError):
+        return {}
+
+
+def _add_to_metrics(out: Path, processes: dict, fired: list[dict]) -> None:
+    """``metrics.json`` gains ``processes`` (every process's exit and faults) and ``faults`` (fired)."""
+    path = out / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    metrics["processes"] = processes
+    metrics["faults"] = fired
+    write_json_atomic(path, metrics)
+
+
+class _Faults:
+    """The scenario's ``faults``, fired by this launcher once the run reaches each one's ``at_s``
+    (seen from the vehicles' truth of step k: t_k >= at_s), from the Zenoh callback (``os.kill`` only;
+    a pause's SIGCONT from a timer). ``fired``: what was done, when (run time and wall clock)."""
+
+    def __init__(self, z: zenoh.Session, run_id: str, s: Scenario, children: dict[str, subprocess.Popen]) -> None:
+        self.dt = s.step_s
+        self.children = children
+        self.pending = sorted(enumerate(s.faults), key=lambda x: x[1].at_s)
+        absent = [f.process for _, f in self.pending if f.process not in children]
+        if absent:
+            raise LockstepError(f"faults on {', '.join(sorted(set(absent)))}: not a process this launcher "
+                                "started (an external vehicle?)")
+        self.fired: list[dict] = []
+        self.timers: list[threading.Timer] = []
+        self.lock = threading.Lock()
+        self.sub = z.declare_subscriber(keys.truth(run_id), self._on_truth) if self.pending else None
+
+    def _on_truth(self, sample: zenoh.Sample) -> None:
+        from testbed.bus.messages import decode_truth
+
+        m = decode_truth(sample.payload.to_bytes(), (keys.last(sample.key_expr),))
+        if m is None:
+            return
+        t = m.k * self.dt
+        with self.lock:
+            while self.pending and self.pending[0][1].at_s <= t + 1e-9:
+                i, f = self.pending.pop(0)
+                self._fire(i, f, t)
+
+    def _fire(self, i: int, f, t: float) -> None:
+        p = self.children[f.process]
+        record = {"index": i, "process": f.process, "action": f.action, "at_s": f.at_s, "fired_at_s": t,
+                  "wall_unix_s": time.time(), "pid": p.pid}
+        if f.pause_s is not None:
+            record["pause_s"] = f.pause_s
+        if p.poll() is not None:
+            record["skipped"] = f"the process had already exited ({p.returncode})"
+        else:
+            sig = {"kill": signal.SIGKILL, "stop": signal.SIGTERM, "pause": signal.SIGSTOP}[f.action]
+            os.kill(p.pid, sig)
+            if f.action == "pause":
+                timer = threading.Timer(f.pause_s, self._resume, (p,))
+                timer.daemon = True
+                timer.start()
+                self.timers.append(timer)
+        self.fired.append(record)
+
+    @staticmethod
+    def _resume(p: subprocess.Popen) -> None:
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGCONT)
+
+    def close(self) -> None:
+        if self.sub is not None:
+            self.sub.undeclare()
+            self.sub = None
+        for timer in self.timers:  # a process still paused at the end is resumed, so it can stop
+            if timer.is_alive():
+                timer.cancel()
+                timer.function(*timer.args)
 
 
 def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fatal_only: bool = False) -> bool:

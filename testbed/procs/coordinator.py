@@ -144,9 +144,11 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 lost[who] = wall
                 what = "its ghost drives on (sensor only)" if who in names else (
                     "no V2X any more; every CAV on its sensor" if who == CHANNEL else "")
-                log(NAME, f"process {who} lost at t={sim_now():.2f} s ({(time.time() - wall) * 1e3:.1f} ms "
+                # lockstep: the run time of the tick being waited for (the wall clock says nothing)
+                t_lost = time_at(min(k_now, n), dt) if mode == "lockstep" else sim_now()
+                log(NAME, f"process {who} lost at t={t_lost:.2f} s ({(time.time() - wall) * 1e3:.1f} ms "
                           f"after its token went); {what}")
-                emit(pub_events, "process_lost", who, what, wall=wall)
+                emit(pub_events, "process_lost", who, what, t_s=t_lost, wall=wall)
 
     def truths_at(k: int) -> dict[str, KinState] | None:
         """Every vehicle's true state at t_k, from its state of k-1 (exactly what it integrated)."""

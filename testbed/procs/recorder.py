@@ -23,6 +23,7 @@ import zenoh
 
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
+from testbed.bus.messages import decode_ctl
 from testbed.common.rundir import write_json_atomic
 from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main
 
@@ -116,9 +117,13 @@ def record(opts: ProcOptions, target) -> int:
                 key, payload = item[1]
                 kind, who = bus_kind(key, run_id)
                 rec.bus(kind, who, payload)
+                # only a decoded, valid command ends the recording (any payload on the key did)
                 if kind == "ctl" and ctl_at is None:
-                    ctl_at = time.monotonic()
-                    info["finished"] = "ctl"
+                    if decode_ctl(payload) is None:
+                        info["ctl_ignored"] = info.get("ctl_ignored", 0) + 1  # malformed: counted, dropped
+                    else:
+                        ctl_at = time.monotonic()
+                        info["finished"] = "ctl"
     except ProcessExit as exc:
         info["finished"] = exc.reason
         if exc.code != 0:

@@ -31,6 +31,7 @@ class Steps:
     def __init__(self, scenario) -> None:
         self.specs = vehicle_specs(scenario)
         self.ids = [v.id for v in self.specs]
+        self.known = frozenset(self.ids)
         self.pending: dict[int, dict[str, dict]] = {}
         self.next_k = 0
 
@@ -72,7 +73,9 @@ class EventDeriver:
 
     def _state(self, st: dict) -> list[Record]:
         out = []
-        vid, src = st["vehicle"], st["source"]
+        vid, src, k = st.get("vehicle"), st.get("source"), st.get("k")
+        if vid not in self.steps.known or not isinstance(k, int) or isinstance(k, bool) or k < 0:
+            return out  # a forged or foreign state (recorded as it came, but no events from it)
         prev = self.source.get(vid)
         if prev in V2X_SOURCES and src == "sensor":
             out.append(self._event("fallback_sensor", st["t_s"], vid, f"controller input {prev} -> sensor"))

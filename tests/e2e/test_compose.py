@@ -563,7 +563,7 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
     assert (run_dir / "trajectories.csv").read_bytes() == (ref / "trajectories.csv").read_bytes()
     got, want = (json.loads((d / "metrics.json").read_text()) for d in (run_dir, ref))
     for m in (got, want):
-        m.pop("timing"), m.pop("mode")
+        m.pop("timing"), m.pop("mode"), m.pop("processes", None), m.pop("faults", None)
     assert got == want
     assert json.loads((run_dir / "procs" / "coordinator.json").read_text())["dropped"] == \
         {"coordinator": {}, "channel": {}}

@@ -120,7 +120,10 @@ def test_report_on_the_mcap_equals_the_runs_metrics_json(runs):
     for name in ("lockstep", "inprocess"):
         p = _testbed("report", str(runs[name] / "run.mcap"), "--json")
         assert p.returncode == 0, p.stderr
-        assert json.loads(p.stdout) == json.loads((runs[name] / "metrics.json").read_text())
+        metrics = json.loads((runs[name] / "metrics.json").read_text())
+        if name == "lockstep":  # the launcher's account of its processes, added after the recording ended
+            assert metrics.pop("faults") == [] and all(o["ok"] for o in metrics.pop("processes").values())
+        assert json.loads(p.stdout) == metrics
         assert "equal to the run's metrics.json" in p.stderr
     p = _testbed("report", str(runs["lockstep"]))
     assert p.returncode == 0 and "paper-platoon (lockstep" in p.stdout
@@ -157,7 +160,7 @@ def test_recording_does_not_change_the_numbers(runs):
     assert (runs["norerun"] / "run.mcap").is_file() and not (runs["norerun"] / "run.rrd").exists()
     c = json.loads((runs["lockstep"] / "metrics.json").read_text())
     assert c.pop("mode") == "lockstep" and a.pop("mode") == "inprocess"
-    c.pop("timing")
+    c.pop("timing"), c.pop("processes"), c.pop("faults")  # the launcher's account of its processes
     assert a == c
 
 
@@ -182,36 +185,14 @@ def _recorder_pid(run_id: str) -> int:
 
 
 def test_a_killed_recorder_leaves_files_that_report_and_replay_read(tmp_path):
-    zenoh = pytest.importorskip("zenoh")
-    from testbed.bus import keys
     from testbed.engines.lockstep import run_lockstep
-    from testbed.bus.messages import decode_state
-    from testbed.bus.zenoh_conf import client_config
 
-    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
-    killed: dict = {}
-    sessions = []
-
-    def on_ready(run_id: str, endpoint: str) -> None:
-        pid = _recorder_pid(run_id)
-        z = zenoh.open(client_config(endpoint))
-        sessions.append(z)
-
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is not None and m.k >= 150 and "k" not in killed:
-                killed["k"] = m.k
-                os.kill(pid, signal.SIGKILL)
-
-        killed["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
-
+    # a declared fault (the scenario's faults): the run exits 0 without its recorder from 15 s on
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}", "faults=[{process: recorder, action: kill, at_s: 15}]"])
     out = tmp_path / "killed-recorder"
-    try:
-        m = run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S, rerun="save")
-    finally:
-        killed.get("sub") and killed["sub"].undeclare()
-        for z in sessions:
-            z.close()
+    m = run_lockstep(s, out, max_wall_s=RUN_TIMEOUT_S, rerun="save")
+    killed = {"k": round(m["faults"][0]["fired_at_s"] / s.step_s)}
+    assert m["processes"]["recorder"]["exit_code"] == -signal.SIGKILL and m["processes"]["recorder"]["ok"]
     assert "k" in killed and m["platoon"]["collisions"] == 0  # the run went on without its recorder
     assert json.loads((out / "procs" / "launcher.json").read_text())["exit_codes"]["recorder"] == -signal.SIGKILL
     p = _testbed("report", str(out / "run.mcap"), "--json")

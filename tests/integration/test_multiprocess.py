@@ -36,7 +36,7 @@ from testbed.bus.messages import decode_state  # noqa: E402
 from testbed.bus.zenoh_conf import client_config  # noqa: E402
 from testbed.common.metrics import compute_metrics  # noqa: E402
 from testbed.common.rundir import write_run  # noqa: E402
-from testbed.config.scenario import load_scenario  # noqa: E402
+from testbed.config.scenario import Fault, load_scenario  # noqa: E402
 from testbed.engines.inprocess import run_inprocess  # noqa: E402
 from testbed.engines.lockstep import LockstepError, run_lockstep, run_multiprocess  # noqa: E402
 
@@ -90,6 +90,7 @@ def same_run(a: Path, b: Path, mode: str = "lockstep") -> None:
     mb = json.loads((b / "metrics.json").read_text())
     assert ma.pop("mode") == "inprocess" and mb.pop("mode") == mode
     ma.pop("timing"), mb.pop("timing")
+    assert mb.pop("faults") == [] and all(o["ok"] for o in mb.pop("processes").values())  # the launcher's
     assert ma == mb
 
 
@@ -271,19 +272,28 @@ def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict, then: tuple
     return on_ready, sessions
 
 
+def _process_of(flag: str) -> str:
+    return flag.removeprefix("--id ").removeprefix("testbed ")
+
+
 def run_and_kill(s, out: Path, *, victim: str, k_kill: int, flag: str, mode: str = "lockstep",
                  max_wall_s: float = RUN_TIMEOUT_S, then: tuple = ()):
-    """Run ``s`` (lockstep or realtime), SIGKILL the process with ``flag`` at ``victim``'s state of
-    ``k_kill`` (and the ``then`` ones after it); (metrics, kill info, process_lost events). Our
-    session is closed on every path."""
-    killed: dict = {}
-    on_ready, sessions = _kill_at_tick(victim, k_kill, flag, killed, then)
-    try:
-        m = run_multiprocess(s, out, mode=mode, on_ready=on_ready, max_wall_s=max_wall_s)
-    finally:
-        killed.get("sub") and killed["sub"].undeclare()
-        for z in sessions:
-            z.close()
+    """Run ``s`` (lockstep or realtime) with a declared fault (the scenario's ``faults``): SIGKILL the
+    process with ``flag`` (``--id cav2``, ``testbed channel``) once the run reaches tick ``k_kill`` (and
+    the ``then`` ``(victim, k, flag)`` ones after it); (metrics, kill info, process_lost events). The
+    run exits 0: the faults are part of it. ``victim`` is kept for the call sites' reading only."""
+    plans = [(victim, k_kill, flag), *then]
+    faults = tuple(Fault(process=_process_of(f), action="kill", at_s=k * s.step_s) for _, k, f in plans)
+    m = run_multiprocess(s.model_copy(update={"faults": faults}), out, mode=mode, max_wall_s=max_wall_s)
+    fired = m["faults"]
+    assert [f["process"] for f in fired] == [f.process for f in faults], fired
+    for f in fired:
+        assert m["processes"][f["process"]]["exit_code"] == -signal.SIGKILL and m["processes"][f["process"]]["ok"]
+    assert all(o["ok"] for o in m["processes"].values()), m["processes"]
+    kills = [{"flag": flag_, "wall": f["wall_unix_s"], "k": round(f["fired_at_s"] / s.step_s)}
+             for (_, _, flag_), f in zip(plans, fired)]
+    run_id = json.loads((out / "procs" / "launcher.json").read_text())["run_id"]
+    killed = {"run": run_id, "kills": kills, "wall": kills[0]["wall"], "k": kills[0]["k"]}
     lost = [e for e in events_of(out) if e["kind"] == "process_lost"]
     return m, killed, lost
 

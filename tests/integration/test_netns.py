@@ -245,4 +245,5 @@ def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
     m_out = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     assert (m_ref.pop("mode"), m_out.pop("mode")) == ("inprocess", "lockstep")
     m_ref.pop("timing"), m_out.pop("timing")
+    m_out.pop("processes", None), m_out.pop("faults", None)  # a launcher's account of its processes
     assert m_ref == m_out
