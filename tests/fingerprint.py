@@ -38,9 +38,21 @@ def trajectories_sha(result) -> str:
         return _sha(path.read_bytes())
 
 
+# The internals recorded when this file was first written (IADM's and IDM's). Every built-in's
+# internals are recorded for every vehicle (NaN where its model is not the vehicle's), so a column
+# of a model registered since counts only where it holds a number: a new model moves no old entry.
+V1_KEYS = ("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps", "v_acc_mps", "v_dec_mps", "a_comf_mps2",
+           "b_comf_mps2")
+
+
+def _counted(key: str, values) -> bool:
+    return key in V1_KEYS or any(x == x for x in values)
+
+
 def internals_sha(result) -> str:
     rows = {vid: {"bound": [str(b) for b in tr.bound],
-                  **{k: [repr(float(x)) for x in list(v)] for k, v in sorted(tr.internals.items())}}
+                  **{k: [repr(float(x)) for x in list(v)] for k, v in sorted(tr.internals.items())
+                     if _counted(k, v)}}
             for vid, tr in result.traces.items()}
     return _sha(json.dumps(rows, sort_keys=True).encode())
 

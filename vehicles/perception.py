@@ -82,6 +82,7 @@ class V2XEstimate:
     gap_m: float
     speed_mps: float
     age_s: float
+    accel_mps2: float = 0.0  # the sender's acceleration as its beacon carries it (not extrapolated)
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,7 +158,8 @@ def v2x_estimate(
             continue
         gap = position - beacon.length_m - own_position_m
         if gap <= v2x.range_m and (best is None or gap < best.gap_m):
-            best = V2XEstimate(sender=beacon.sender, gap_m=gap, speed_mps=speed, age_s=age)
+            best = V2XEstimate(sender=beacon.sender, gap_m=gap, speed_mps=speed, age_s=age,
+                               accel_mps2=beacon.accel_mps2)
     return best
 
 

@@ -25,6 +25,17 @@ on float arrays (``has_leader`` False where the scalar gets ``None``) and return
 ``bound`` as codes into ``bounds``; ``arrays(rows)`` turns a 2-D list of params (replicas x
 vehicles) into what ``step_arrays`` takes (``field_arrays`` does the usual part).
 
+The optional extension, for models that need more than the gap and the speeds (IDM and IADM
+declare nothing and keep the plain contract): ``inputs`` names extra inputs out of
+``EXTRA_INPUTS``, ``memory`` declares a per-vehicle memory, a tuple of (name, initial float) carried
+from one step to the next. A model that declares either takes one more argument, ``extra``: a dict
+holding each declared input and ``"memory"`` (the tuple of the memory's values: floats in ``step``,
+(replicas x vehicles) arrays in ``step_arrays``), and returns the new memory too (``terms.memory``,
+a tuple of floats; ``out["memory"]``, a tuple of arrays). The engines keep the memory between
+steps, starting from ``initial_memory()``. ``fallback`` names the internal (1.0 or 0.0) that says the
+controller runs degraded (CACC on its ACC law without fresh V2X, ...): the recording derives
+``controller_fallback`` / ``controller_resume`` events from its changes.
+
 Pure: no Zenoh, Rerun, MCAP or YAML.
 """
 
@@ -41,6 +52,15 @@ import numpy as np
 BUILTIN = ("vehicles.iadm", "vehicles.idm")  # imported first, in this order (the recording's key order)
 ENTRY_POINTS = "v2x_testbed.controllers"
 
+# What a model may declare in ``inputs`` (scalar form: a float or a bool; array form: arrays).
+EXTRA_INPUTS = {
+    "accel_mps2": "own acceleration over the last step, (v_k - v_{k-1}) / dt (0 at the start)",
+    "leader_accel_mps2": "the acceleration the V2X beacon of the vehicle followed carries (nan where "
+                         "v2x_fresh is False)",
+    "v2x_fresh": "the controller follows a vehicle it has a fresh beacon of: a V2X estimate within the "
+                 "timeout that fusion keeps (no sensed vehicle clearly closer)",
+}
+
 
 @dataclass(frozen=True)
 class ControllerModel:
@@ -54,6 +74,17 @@ class ControllerModel:
     internals: tuple[str, ...]  # the terms recorded each step (floats), besides 'bound'
     bounds: tuple[str, ...]  # what may bind a decision: the values of the scalar's bound
     summary: str = ""  # one line for help texts and docs
+    inputs: tuple[str, ...] = ()  # extra inputs, out of EXTRA_INPUTS (the extension: module docstring)
+    memory: tuple[tuple[str, float], ...] = ()  # per-vehicle memory: (name, initial value)
+    fallback: str | None = None  # the internal that is 1.0 while the controller runs degraded
+
+    @property
+    def extended(self) -> bool:
+        """Whether ``step`` / ``step_arrays`` take the ``extra`` argument."""
+        return bool(self.inputs or self.memory)
+
+    def initial_memory(self) -> tuple[float, ...]:
+        return tuple(float(v) for _, v in self.memory)
 
     def __post_init__(self) -> None:
         tag = getattr(self.params, "__dataclass_fields__", {}).get("model")
@@ -61,6 +92,11 @@ class ControllerModel:
             raise ValueError(f"controller {self.name!r}: its params need a field model = {self.name!r}")
         if "bound" in self.internals or len(set(self.internals)) != len(self.internals):
             raise ValueError(f"controller {self.name!r}: internals must be distinct and not 'bound'")
+        unknown = [x for x in self.inputs if x not in EXTRA_INPUTS]
+        if unknown:
+            raise ValueError(f"controller {self.name!r}: unknown inputs {unknown} (known: {', '.join(EXTRA_INPUTS)})")
+        if self.fallback is not None and self.fallback not in self.internals:
+            raise ValueError(f"controller {self.name!r}: its fallback must be one of its internals")
 
 
 _MODELS: dict[str, ControllerModel] = {}
@@ -123,6 +159,11 @@ def internal_keys() -> tuple[str, ...]:
 def bound_names() -> tuple[str, ...]:
     """Every model's bound names, in registration order, each once."""
     return _union(m.bounds for m in models())
+
+
+def fallback_keys() -> tuple[str, ...]:
+    """The internals that flag a degraded controller (``ControllerModel.fallback``), each once."""
+    return _union((m.fallback,) for m in models() if m.fallback is not None)
 
 
 def field_arrays(params: Sequence[Sequence[object]]) -> dict[str, np.ndarray]:

@@ -20,6 +20,7 @@ from vehicles.perception import (
     LeaderInput,
     SensorParams,
     SensorReading,
+    V2XEstimate,
     V2XParams,
     fuse,
     v2x_estimate,
@@ -50,6 +51,32 @@ class Decision:
     speed_next_mps: float
     leader: LeaderInput
     internals: dict  # the controller's terms, for the recorder (floats and the bound term)
+    memory: tuple = ()  # the controller's memory for the next step (registry: ControllerModel.memory)
+
+
+def initial_memory(spec: VehicleSpec) -> tuple:
+    """The controller memory a vehicle starts with (empty for models without one)."""
+    c = spec.controller
+    return () if isinstance(c, ScriptedParams) else registry.get(c.model).initial_memory()
+
+
+def v2x_fresh(reading: SensorReading, estimate: V2XEstimate | None, fusion: FusionParams) -> bool:
+    """Whether the controller follows a vehicle it has a fresh beacon of: an estimate that ``fuse``
+    keeps (not dropped because the sensor sees a vehicle clearly closer than the V2X one)."""
+    return estimate is not None and not (
+        reading.detected and reading.gap_m < estimate.gap_m - fusion.association_tol_m)
+
+
+def extra_inputs(model, state: KinState, reading: SensorReading, estimate: V2XEstimate | None,
+                 fusion: FusionParams, memory: tuple) -> dict:
+    """The declared extra inputs of an extended model (``registry.EXTRA_INPUTS``) and its memory."""
+    fresh = v2x_fresh(reading, estimate, fusion)
+    values = {
+        "accel_mps2": state.accel_mps2,
+        "leader_accel_mps2": estimate.accel_mps2 if fresh else float("nan"),
+        "v2x_fresh": fresh,
+    }
+    return {**{key: values[key] for key in model.inputs}, "memory": memory}
 
 
 def decide(
@@ -59,8 +86,10 @@ def decide(
     dt_s: float,
     reading: SensorReading,
     beacons: Mapping[str, Beacon],
+    memory: tuple | None = None,
 ) -> Decision:
-    """The vehicle's speed at ``t_s + dt_s`` from what it perceives at ``t_s``."""
+    """The vehicle's speed at ``t_s + dt_s`` from what it perceives at ``t_s``; ``memory`` is the
+    controller's memory (``Decision.memory`` of the step before; None: ``initial_memory``)."""
     c = spec.controller
     if isinstance(c, ScriptedParams):
         speed = scripted_speed_mps(t_s + dt_s, spec.initial_speed_mps, c.profile)
@@ -70,12 +99,19 @@ def decide(
     )
     leader = fuse(reading, estimate, sensor=spec.sensor, v2x=spec.v2x, fusion=spec.fusion)
     model = registry.get(c.model)
-    terms = model.step(state.speed_mps, leader.s_fgap_m, leader.speed_mps, c, dt_s)
+    if model.extended:
+        memory = model.initial_memory() if memory is None else memory
+        extra = extra_inputs(model, state, reading, estimate, spec.fusion, memory)
+        terms = model.step(state.speed_mps, leader.s_fgap_m, leader.speed_mps, c, dt_s, extra)
+        memory = terms.memory
+    else:
+        terms = model.step(state.speed_mps, leader.s_fgap_m, leader.speed_mps, c, dt_s)
+        memory = ()
     internals = {key: getattr(terms, key) for key in model.internals}
     internals["bound"] = terms.bound
     if estimate is not None:
         internals["v2x_age_s"] = estimate.age_s
-    return Decision(terms.speed_next_mps, leader, internals)
+    return Decision(terms.speed_next_mps, leader, internals, memory)
 
 
 def beacon_of(spec: VehicleSpec, state: KinState, seq: int, t_s: float) -> Beacon:

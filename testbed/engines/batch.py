@@ -217,6 +217,7 @@ class _Batch:
                 params = model.arrays(_distinct([[sp[i].controller for i in cols] for sp in self.all_specs]))
                 codes = np.array([BOUND_NAMES.index(b) for b in model.bounds], np.int8)
                 self.controllers.append((model, cols, params, codes))
+        self.need_leader_accel = any("leader_accel_mps2" in m.inputs for m, *_ in self.controllers)
         times_next = [t + self.dt for t in self.times.tolist()]
         self.script_speed = {c: _unique_profile_speeds(scenarios, c, times_next) for c in self.scripted}
 
@@ -335,7 +336,23 @@ class _Batch:
             j = g.argmin(axis=2)  # the first minimum: ties go to the link listed first
             link = np.take_along_axis(self.inbound_flat, j[:, :, None], axis=2)[:, :, 0]
         est_speed = speed.ravel().take(link, mode="clip")
+        if self.need_leader_accel:  # the beacon's acceleration as it carries it (V2XEstimate.accel_mps2)
+            self.est_accel = ba.ravel().take(link, mode="clip")
         return est_gap < math.inf, est_gap, est_speed
+
+    def _extra(self, model, idx, cols, acc, sensed, rd_gap, est_ok, est_gap, est_accel_d) -> dict:
+        """``vehicles.vehicle.extra_inputs`` for one extended model's columns (without the memory)."""
+        out = {}
+        if "accel_mps2" in model.inputs:
+            out["accel_mps2"] = acc[:, cols]
+        if "v2x_fresh" in model.inputs or "leader_accel_mps2" in model.inputs:
+            with np.errstate(invalid="ignore"):  # vehicles.vehicle.v2x_fresh: what fuse_arrays keeps
+                fresh = est_ok[:, idx] & ~(sensed[:, idx] & (rd_gap[:, idx] < est_gap[:, idx] - self.assoc[:, idx]))
+            if "v2x_fresh" in model.inputs:
+                out["v2x_fresh"] = fresh
+            if "leader_accel_mps2" in model.inputs:
+                out["leader_accel_mps2"] = np.where(fresh, est_accel_d[:, idx], math.nan)
+        return out
 
     def run(self) -> list[RunResult]:
         started = time.perf_counter()
@@ -369,8 +386,12 @@ class _Batch:
         recv_d = _ix([pos_in_d[c] for c in self.recv])
         sens_all = self.sens == self.driven
         recv_all = self.recv == self.driven
-        ctrl = [(_ix(cols), _ix([pos_in_d[c] for c in cols]), model.step_arrays, params, codes)
+        ctrl = [(_ix(cols), _ix([pos_in_d[c] for c in cols]), model.step_arrays, params, codes, model)
                 for model, cols, params, codes in self.controllers]
+        # the memory of each extended model's vehicles (registry: ControllerModel.memory), (R, cols)
+        memory = {model.name: tuple(np.full((R, len(cols)), v) for v in model.initial_memory())
+                  for model, cols, _, _ in self.controllers if model.extended}
+        est_accel_d = np.full((R, nd), math.nan) if self.need_leader_accel else None
         use_v2x = chan is not None and self.use_v2x
         if use_v2x:
             ring = np.empty((self.ring_depth, 3, R, V))
@@ -437,6 +458,8 @@ class _Batch:
                         e_ok, e_gap, e_spd = self._v2x(t, store, pos, ring)
                         est_ok, est_gap, est_spd = ((e_ok, e_gap, e_spd) if recv_all
                                                     else _in_columns((R, nd), recv_d, e_ok, e_gap, e_spd))
+                        if self.need_leader_accel:
+                            est_accel_d[:, recv_d] = self.est_accel
                     else:
                         est_ok, est_gap, est_spd = _nothing((R, nd))
                     s_fgap, l_speed, has, src = fuse_arrays(
@@ -444,12 +467,18 @@ class _Batch:
                         assoc_tol_m=self.assoc, cap_m=self.cap, free_gap_m=self.free_gap,
                         any_sensor_first=self.any_sensor_first, any_min=self.any_min)
                 b_src[kb][:, d_ix] = src
-                for cols, idx, step, p, codes in ctrl:
+                for cols, idx, step, p, codes, model in ctrl:
                     if isinstance(idx, slice) and idx == slice(0, nd):  # every driven vehicle
                         fg, ls, hs = s_fgap, l_speed, has
                     else:
                         fg, ls, hs = s_fgap[:, idx], l_speed[:, idx], has[:, idx]
-                    terms = step(np.ascontiguousarray(spd[:, cols]), fg, ls, hs, p, dt)
+                    if model.extended:
+                        extra = self._extra(model, idx, cols, acc, sensed, rd_gap, est_ok, est_gap, est_accel_d)
+                        extra["memory"] = memory[model.name]
+                        terms = step(np.ascontiguousarray(spd[:, cols]), fg, ls, hs, p, dt, extra)
+                        memory[model.name] = terms["memory"]
+                    else:
+                        terms = step(np.ascontiguousarray(spd[:, cols]), fg, ls, hs, p, dt)
                     nxt[:, cols] = terms["speed_next_mps"]
                     b_bound[kb][:, cols] = codes[terms["bound"]]
                     for key, bk in b_int.items():

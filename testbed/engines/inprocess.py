@@ -25,7 +25,7 @@ from testbed.common.result import RunResult, VehicleTrace, record, true_leaders
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, Beacon, newest_beacons, sense_leader
-from vehicles.vehicle import VehicleSpec, beacon_of, decide
+from vehicles.vehicle import VehicleSpec, beacon_of, decide, initial_memory
 
 
 def make_links(s: Scenario, specs: list[VehicleSpec]) -> dict[tuple[str, str], Link]:
@@ -72,6 +72,7 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
     outbound = {v.id: [(key, link) for key, link in links.items() if key[0] == v.id] for v in specs}
     rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in specs if v.sensor is not None}
     traces = {v.id: VehicleTrace() for v in specs}
+    memory = {v.id: initial_memory(v) for v in specs}  # each controller's memory between steps
     times: list[float] = []
     for k in range(n + 1):
         t = time_at(k, dt)
@@ -96,7 +97,9 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
         sensing = Sensing(specs, states)
         for spec in specs:  # 3. sense, 4. decide on the same snapshot
             readings[spec.id] = sensing.reading(spec, rngs.get(spec.id))
-            decisions[spec.id] = decide(spec, states[spec.id], t, dt, readings[spec.id], stores[spec.id])
+            decisions[spec.id] = decide(spec, states[spec.id], t, dt, readings[spec.id], stores[spec.id],
+                                        memory[spec.id])
+            memory[spec.id] = decisions[spec.id].memory
         for spec in specs:
             record(traces[spec.id], states[spec.id], decisions[spec.id], leaders[spec.id], dt)
         if observer is not None:

@@ -43,23 +43,58 @@ def _inputs(n: int, seed: int):
     leader[equal] = speed[equal] + rng.uniform(-0.05, 0.05, equal.sum())
     leader = np.maximum(leader, 0.0)
     speed[rng.random(n) < 0.05] = 0.0
+    near = rng.random(n) < 0.08  # near a 1 s time gap at 25 m/s: the fine gap modes of SUMO's ACC/CACC
+    speed[near], leader[near] = 25.0, 25.0 + rng.uniform(-0.1, 0.1, near.sum())
+    gap[near] = rng.uniform(24.5, 27.5, near.sum())
     has = rng.random(n) < 0.85
     gap[~has] = np.where(rng.random((~has).sum()) < 0.5, np.inf, 250.0)
     return speed, gap, leader, has
 
 
-def _scalar(model, params, speed, gap, leader, has) -> list[tuple]:
+def _extra(model, n: int, start: int = 0) -> dict:
+    """Random extra inputs and memory of an extended model (registry.EXTRA_INPUTS), as arrays: the
+    entries start..start+n of one fixed draw, so element i is the same whatever the slice."""
+    rng = np.random.default_rng(3)
+    N = 4096
+    values = {"accel_mps2": rng.uniform(-5, 3, N), "v2x_fresh": rng.random(N) < 0.6,
+              "leader_accel_mps2": rng.uniform(-5, 3, N)}
+    values["leader_accel_mps2"][~values["v2x_fresh"]] = np.nan  # as the engines give it
+    out = {key: values[key][start:start + n] for key in model.inputs}
+    out["memory"] = tuple((np.where(rng.random(N) < 0.5, 0.0, 1.0) if init in (0.0, 1.0) else
+                           rng.uniform(-1, 1, N))[start:start + n] for _, init in model.memory)
+    return out
+
+
+def _scalar_extra(ex: dict, i: int) -> dict:
+    return {k: (tuple(float(m[i]) for m in v) if k == "memory" else v[i].item()) for k, v in ex.items()}
+
+
+def _scalar(model, params, speed, gap, leader, has, start: int = 0) -> list[tuple]:
     out = []
+    ex = _extra(model, len(speed), start) if model.extended else None
     for i in range(len(speed)):
-        t = model.step(float(speed[i]), float(gap[i]), float(leader[i]) if has[i] else None, params, DT)
-        out.append((t.speed_next_mps, t.bound, *(getattr(t, k) for k in model.internals)))
+        args = (float(speed[i]), float(gap[i]), float(leader[i]) if has[i] else None, params, DT)
+        if ex is None:
+            t, mem = model.step(*args), ()
+        else:
+            t = model.step(*args, _scalar_extra(ex, i))
+            mem = t.memory
+        out.append((t.speed_next_mps, t.bound, *(getattr(t, k) for k in model.internals), *mem))
     return out
 
 
 def _arrays(model, rows, speed, gap, leader, has) -> list[tuple]:
-    got = model.step_arrays(speed[None], gap[None], leader[None], has[None], model.arrays(rows), DT)
+    args = (speed[None], gap[None], leader[None], has[None], model.arrays(rows), DT)
+    if model.extended:
+        ex = {k: (tuple(m[None] for m in v) if k == "memory" else v[None])
+              for k, v in _extra(model, len(speed)).items()}
+        got = model.step_arrays(*args, ex)
+        mem = got["memory"]
+    else:
+        got, mem = model.step_arrays(*args), ()
     return [(float(got["speed_next_mps"][0, i]), model.bounds[got["bound"][0, i]],
-             *(float(got[k][0, i]) for k in model.internals)) for i in range(len(speed))]
+             *(float(got[k][0, i]) for k in model.internals), *(float(m[0, i]) for m in mem))
+            for i in range(len(speed))]
 
 
 def _same(a: list[tuple], b: list[tuple]) -> bool:
@@ -110,8 +145,14 @@ def test_the_builtin_models_are_registered_in_order():
 def test_a_scalar_step_returns_what_the_model_declares(model):
     speed, gap, leader, has = _inputs(300, 1)
     seen = set()
+    ex = _extra(model, 300) if model.extended else None
     for i in range(300):
-        t = model.step(float(speed[i]), float(gap[i]), float(leader[i]) if has[i] else None, model.params(), DT)
+        args = (float(speed[i]), float(gap[i]), float(leader[i]) if has[i] else None, model.params(), DT)
+        if ex is None:
+            t = model.step(*args)
+        else:
+            t = model.step(*args, _scalar_extra(ex, i))
+            assert len(t.memory) == len(model.memory) and all(isinstance(m, float) for m in t.memory)
         assert t.bound in model.bounds
         seen.add(t.bound)
         for key in model.internals:
@@ -196,7 +237,7 @@ def test_the_array_step_equals_the_scalar_step_on_random_params(model):
     def check(params_set):
         rows = [[params_set[i % len(params_set)] for i in range(len(speed))]]
         scalar = [row for i, p in enumerate(rows[0])
-                  for row in _scalar(model, p, speed[i:i + 1], gap[i:i + 1], leader[i:i + 1], has[i:i + 1])]
+                  for row in _scalar(model, p, speed[i:i + 1], gap[i:i + 1], leader[i:i + 1], has[i:i + 1], i)]
         assert _same(scalar, _arrays(model, rows, speed, gap, leader, has))
 
     check()
