@@ -46,6 +46,9 @@ def _inputs(n: int, seed: int):
     near = rng.random(n) < 0.08  # near a 1 s time gap at 25 m/s: the fine gap modes of SUMO's ACC/CACC
     speed[near], leader[near] = 25.0, 25.0 + rng.uniform(-0.1, 0.1, near.sum())
     gap[near] = rng.uniform(24.5, 27.5, near.sum())
+    tight = rng.random(n) < 0.06  # a slower car under a metre past SUMO's minGap: SUMO's safety cap binds
+    speed[tight] = rng.uniform(4, 9, tight.sum())
+    leader[tight], gap[tight] = speed[tight] * rng.uniform(0.2, 0.9, tight.sum()), rng.uniform(2.6, 3.3, tight.sum())
     has = rng.random(n) < 0.85
     gap[~has] = np.where(rng.random((~has).sum()) < 0.5, np.inf, 250.0)
     return speed, gap, leader, has
