@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-BUILTIN = ("vehicles.iadm", "vehicles.idm", "vehicles.acc", "vehicles.cacc")  # imported first, in this order (the recording's key order)
+BUILTIN = ("vehicles.iadm", "vehicles.idm", "vehicles.acc", "vehicles.cacc", "vehicles.ploeg")  # imported first, in this order (the recording's key order)
 ENTRY_POINTS = "v2x_testbed.controllers"
 
 # What a model may declare in ``inputs`` (scalar form: a float or a bool; array form: arrays).
