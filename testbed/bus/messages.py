@@ -314,7 +314,8 @@ def decode_start(payload) -> tuple[float, str] | None:
 
 
 EVENT_KINDS = ("process_lost", "process_ready", "collision", "fallback_sensor", "fallback_v2x",
-               "burst_start", "burst_end", "takeover", "run_start", "run_end", "clock_offset")
+               "burst_start", "burst_end", "takeover", "run_start", "run_end", "clock_offset",
+               "controller_fallback", "controller_resume")
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,9 @@
   positions, as the coordinator and the in-process engine compute them).
 * ``EventDeriver`` turns the stream into events (``testbed.bus.messages.Event`` kinds):
   ``fallback_sensor`` / ``fallback_v2x`` when a vehicle's controller input goes from V2X (or fused)
-  to its sensor and back; ``burst_start`` / ``burst_end`` when a link's delivered sequence numbers
+  to its sensor and back; ``controller_fallback`` / ``controller_resume`` when a controller's
+  degraded-mode flag (``registry.fallback_keys()``: CACC on its ACC law, Ploeg degraded, without
+  fresh V2X from the predecessor) goes to 1 and back to 0; ``burst_start`` / ``burst_end`` when a link's delivered sequence numbers
   jump (the first lost beacon's generation time starts the burst, the next delivered one ends it;
   a beacon overtaken by a later one shows as a burst that the late one does not undo);
   ``collision`` the first step a vehicle's true gap is <= 0.
@@ -20,6 +22,7 @@ from testbed.bus.messages import Event, encode_event
 from testbed.common.result import true_leaders
 from testbed.config.scenario import time_at, vehicle_specs
 from testbed.record.topics import Record, ns
+from vehicles import registry
 from vehicles.kinematics import KinState
 
 V2X_SOURCES = ("v2x", "fused")
@@ -59,6 +62,8 @@ class EventDeriver:
         self.source: dict[str, str] = {}
         self.max_seq: dict[tuple[str, str], int] = {}
         self.collided: set[str] = set()
+        self.fallback_keys = registry.fallback_keys()
+        self.degraded: dict[str, bool] = {}
 
     def _event(self, kind: str, t_s: float, subject: str, detail: str) -> Record:
         return Record("/events", "v2x.Event", ns(t_s), encode_event(Event(kind, t_s, time.time(), subject, detail)))
@@ -79,6 +84,14 @@ class EventDeriver:
         elif prev == "sensor" and src in V2X_SOURCES:
             out.append(self._event("fallback_v2x", st["t_s"], vid, f"controller input sensor -> {src}"))
         self.source[vid] = src
+        if self.fallback_keys:
+            internals = st.get("internals") or {}
+            now = any(internals.get(key) == 1.0 for key in self.fallback_keys)
+            if now != self.degraded.get(vid, False):
+                kind = "controller_fallback" if now else "controller_resume"
+                out.append(self._event(kind, st["t_s"], vid, "no fresh V2X from the predecessor" if now
+                                       else "fresh V2X from the predecessor again"))
+            self.degraded[vid] = now
         for k, _states, leaders in self.steps.add(st):
             for who, (ahead, gap, _) in leaders.items():
                 if ahead is not None and gap <= 0 and who not in self.collided:
