@@ -40,6 +40,19 @@ def _env(home: str) -> dict:
     return dict(os.environ, SUMO_HOME=home)
 
 
+def write_lane(folder: Path, home: str, *, length_m: float, speed_mps: float = 40.0) -> Path:
+    """``lane.net.xml`` in ``folder``: one straight single-lane edge ``e`` of ``length_m`` (netconvert)."""
+    (folder / "lane.nod.xml").write_text(
+        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{length_m:.1f}" y="0"/></nodes>\n')
+    (folder / "lane.edg.xml").write_text(
+        f'<edges><edge id="e" from="a" to="b" numLanes="1" speed="{speed_mps:g}"/></edges>\n')
+    subprocess.run([str(Path(home) / "bin" / "netconvert"), "--node-files", "lane.nod.xml",
+                    "--edge-files", "lane.edg.xml", "-o", "lane.net.xml", "--no-turnarounds", "true",
+                    "--no-warnings", "true"],
+                   cwd=folder, env=_env(home), check=True, capture_output=True, timeout=120)
+    return folder / "lane.net.xml"
+
+
 def build(n: int, folder: Path, home: str, *, duration_s: float, step_s: float) -> Path:
     """Net, routes and a .sumocfg for ``n`` vehicles on one lane; returns the config path."""
     from vehicles.idm import IDMParams
@@ -47,14 +60,7 @@ def build(n: int, folder: Path, home: str, *, duration_s: float, step_s: float) 
     p = IDMParams()
     spacing = spacing_m("idm")
     length = (n - 1) * spacing + 25.0 * duration_s + 1000.0  # nobody reaches the end
-    (folder / "lane.nod.xml").write_text(
-        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{length:.1f}" y="0"/></nodes>\n')
-    (folder / "lane.edg.xml").write_text(
-        '<edges><edge id="e" from="a" to="b" numLanes="1" speed="40"/></edges>\n')
-    subprocess.run([str(Path(home) / "bin" / "netconvert"), "--node-files", "lane.nod.xml",
-                    "--edge-files", "lane.edg.xml", "-o", "lane.net.xml", "--no-turnarounds", "true",
-                    "--no-warnings", "true"],
-                   cwd=folder, env=_env(home), check=True, capture_output=True, timeout=120)
+    write_lane(folder, home, length_m=length)
     common = (f'carFollowModel="IDM" accel="{p.max_accel_mps2}" decel="{p.max_decel_mps2}" '
               f'emergencyDecel="9" tau="{p.time_headway_s}" minGap="{p.standstill_gap_m}" '
               f'delta="{p.accel_exponent}" length="{LENGTH_M}" speedFactor="1" speedDev="0" sigma="0"')
