@@ -51,15 +51,16 @@ def _desired_speed_mps(controller) -> float:
 
 
 def write_routes(s: Scenario, folder: Path, model: str, tau_s: float, params: dict | None,
-                 leader_model: str | None = None) -> Path:
-    """``platoon.rou.xml``: one vType per vehicle (its length and desired speed), SUMO's ``model``."""
+                 leader_model: str | None = None, step_s: float | None = None) -> Path:
+    """``platoon.rou.xml``: one vType per vehicle (its length and desired speed), SUMO's ``model``,
+    deciding every ``step_s`` (the scenario's by default)."""
     specs = vehicle_specs(s)
     lines = ["<routes>", '  <route id="r" edges="e"/>']
     for v in specs:
         scripted = v.role == "scripted"
         attrs = {
             "id": f"t_{v.id}", "carFollowModel": (leader_model or model) if scripted else model,
-            "tau": float(tau_s), "length": float(v.length_m), "actionStepLength": float(s.step_s),
+            "tau": float(tau_s), "length": float(v.length_m), "actionStepLength": float(step_s or s.step_s),
             "sigma": 0.0, "speedFactor": 1.0, "speedDev": 0.0,
             "maxSpeed": LANE_SPEED_MPS if scripted else _desired_speed_mps(v.controller),
         }
@@ -114,7 +115,7 @@ def sumo_platoon(s: Scenario, model: str, tau_s: float, params: dict | None = No
     with tempfile.TemporaryDirectory(prefix="sumo-platoon-") as tmp:
         folder = Path(tmp)
         net = write_lane(folder, home, length_m=lane_m, speed_mps=LANE_SPEED_MPS)
-        routes = write_routes(s, folder, model, tau_s, params, leader_model)
+        routes = write_routes(s, folder, model, tau_s, params, leader_model, dt)
         libsumo.start([
             str(Path(home) / "bin" / "sumo"), "-n", str(net), "-r", str(routes),
             "--begin", "0", "--step-length", f"{dt:.17g}",
