@@ -47,5 +47,5 @@ def test_readme_setup_commands_are_the_ci_command():
     commands = [line for line in setup.splitlines() if line.strip() and not line.lstrip().startswith("#")]
     assert commands[1:] == ["bash .ci/run"], commands  # the second set-up command is what CI runs
     assert commands[0].endswith(".venv/bin/testbed run paper-platoon --mode lockstep --rerun none")
-    assert "pip install -q -e '.[test]'" in ci
+    assert "pip install -q -e '.[test,bench]'" in ci  # bench: SUMO for tests/e2e/test_sumo_reference.py
     assert ".venv/bin/python -m pytest -q  " in ci and ".venv/bin/python -m pytest -q -m container" in ci

@@ -102,6 +102,14 @@ def within(report: dict, bound: dict = BOUND) -> list[str]:
 
 
 # ---------------------------------------------------------------- SUMO's own runs are sane
+def test_the_reference_is_sumo_1_28():
+    """The bounds and facts here are SUMO 1.28's (the bench extra asks for >= 1.20): another
+    release is another reference, to be checked before the versions are moved."""
+    from importlib import metadata
+
+    assert (metadata.version("eclipse-sumo"), metadata.version("libsumo")) == ("1.28.0", "1.28.0")
+
+
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("tau", TAUS_S)
 def test_scripted_vehicle_follows_its_profile_exactly(runs, scenario, model, tau):
