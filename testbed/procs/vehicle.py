@@ -13,23 +13,27 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
   the sensor reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this
   step, counted). Each state carries the step's lateness against its slot and its busy time; the
   final one carries the applied - drawn latency of every beacon received.
+
+A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
+not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
+logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topics
+``truth``, ``tx`` and ``state``; ``main`` is the thin Zenoh adapter around it.
 """
 
 from __future__ import annotations
 
 import math
-import time
-
 
 from testbed.bus import keys
-from testbed.bus.messages import (State, Truth, decode_ctl, decode_delivery, decode_rx, decode_sensor, decode_start,
+from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
                                   encode_beacon, encode_state, encode_truth)
 from testbed.common.result import INTERNAL_KEYS, VehicleTrace, record
-from testbed.config.scenario import time_at, vehicle_specs
-from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
+from testbed.config.scenario import Scenario, time_at, vehicle_specs
+from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
+from testbed.procs.busio import Bus, Item, ZenohBus, feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, newest_beacons
-from vehicles.vehicle import beacon_of, decide
+from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide
 
 NO_LEADER = (None, math.nan, math.nan)
 SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
@@ -41,180 +45,217 @@ def state_of(vehicle_id: str, k: int, t: float, trace: VehicleTrace, **kw) -> St
                  trace.source[-1], trace.bound[-1], {key: trace.internals[key][-1] for key in INTERNAL_KEYS}, **kw)
 
 
-def main(opts: ProcOptions, vehicle_id: str) -> int:
-    name = vehicle_id
-    s = opts.load_scenario()
-    specs = vehicle_specs(s)
-    by_id = {v.id: v for v in specs}
-    if vehicle_id not in by_id:
-        log(name, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(by_id)})")
-        return 2
-    spec = by_id[vehicle_id]
-    senders = frozenset(by_id)
-    dt, n = s.step_s, s.n_steps
-    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
-    inbox.install_signals()
-    dropped = 0
-    early: dict[tuple[str, int], object] = {}
+class VehicleSteps:
+    """What both modes share: the vehicle's true state, its record, its beacon store, the count of
+    dropped inputs, and the publishing of truth, beacon and state."""
 
-    def on_ctl(payload: bytes) -> None:
-        nonlocal dropped
-        msg = decode_ctl(payload)
-        if msg is None:
-            dropped += 1
-        elif msg[0] == "stop":
-            raise ProcessExit(0, f"stopped by the coordinator: {msg[1]}")
-        else:
-            raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
+    def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
+                 integration: str) -> None:
+        self.spec = spec
+        self.senders = senders  # the vehicles whose beacons may come in
+        self.step_s, self.n_steps, self.integration = step_s, n_steps, integration
+        self.state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
+        self.trace = VehicleTrace()
+        self.store: dict = {}  # the newest beacon per sender
+        self.dropped = 0
 
-    def wait_for(kind: str, k: int):
-        """Lockstep: the ``start`` (k = 0) or the ``rx`` of tick k; anything else is sorted or dropped."""
-        nonlocal dropped
-        if (kind, k) in early:
-            return early.pop((kind, k))
+    @classmethod
+    def for_scenario(cls, s: Scenario, vehicle_id: str):
+        """The steps of vehicle ``vehicle_id`` of ``s`` (KeyError if there is none)."""
+        by_id = {v.id: v for v in vehicle_specs(s)}
+        return cls(by_id[vehicle_id], frozenset(by_id), s.step_s, s.n_steps, s.integration)
+
+    def take_ctl(self, payload: bytes) -> None:
+        if not on_ctl(payload):
+            self.dropped += 1
+
+    def send(self, bus: Bus, k: int) -> float:
+        """Publish the truth at t_k and, if connected, the beacon of step k; returns t_k."""
+        t = time_at(k, self.step_s)
+        st = self.state
+        bus.put("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))
+        if self.spec.connected:
+            bus.put("tx", encode_beacon(beacon_of(self.spec, st, k, t)))
+        return t
+
+    def decide(self, t: float, reading) -> Decision:
+        """Decide on ``reading`` and the beacon store at t, and record the step."""
+        decision = decide(self.spec, self.state, t, self.step_s, reading, self.store)
+        record(self.trace, self.state, decision, NO_LEADER, self.step_s)
+        return decision
+
+    def advance(self, k: int, decision: Decision) -> None:
+        """Integrate to t_{k+1} (not after the last step)."""
+        if k < self.n_steps:
+            self.state = integrate(self.state, decision.speed_next_mps, self.step_s, self.integration)
+
+
+class Lockstep(VehicleSteps):
+    """A vehicle in lockstep: the channel's ``rx`` of step k is the barrier of step k."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.early: dict[tuple[str, int], object] = {}  # messages of a later step, kept until it comes
+
+    def wait_for(self, bus: Bus, kind: str, k: int):
+        """The ``start`` (k = 0) or the ``rx`` of step k; anything else is sorted or dropped."""
+        if (kind, k) in self.early:
+            return self.early.pop((kind, k))
         while True:
-            got_kind, payload, _ = inbox.get(f"{kind} {k}")
+            item = bus.get(f"{kind} {k}")
+            got_kind, payload = item.kind, item.payload
             if got_kind == "ctl":
-                on_ctl(payload)
+                self.take_ctl(payload)
                 continue
             if got_kind == "start":
                 msg, got_k = decode_start(payload), 0
                 if msg is None:
                     got_k = None
             elif got_kind == "rx":
-                msg = decode_rx(payload, senders)
-                if msg is not None and msg.receiver != vehicle_id:
+                msg = decode_rx(payload, self.senders)
+                if msg is not None and msg.receiver != self.spec.id:
                     msg = None
                 got_k = None if msg is None else msg.k
             else:
-                dropped += 1  # a real-time message in a lockstep run
+                self.dropped += 1  # a real-time message in a lockstep run
                 continue
             if got_k is None:
-                dropped += 1
+                self.dropped += 1
             elif got_kind == kind and got_k == k:
                 return msg
             elif got_k > k:
-                early[(got_kind, got_k)] = msg
+                self.early[(got_kind, got_k)] = msg
             else:
-                dropped += 1  # a duplicate or a stale message
+                self.dropped += 1  # a duplicate or a stale message
 
-    state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
-    trace = VehicleTrace()
+    def step(self, bus: Bus, k: int) -> None:
+        """Step k: truth and beacon out, the channel's ``rx`` of k in, decide, ``state`` out, integrate."""
+        t = self.send(bus, k)
+        rx = self.wait_for(bus, "rx", k)
+        if rx.beacons:
+            self.store = newest_beacons(self.store, rx.beacons)
+        decision = self.decide(t, rx.reading)
+        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=k == self.n_steps,
+                                               speed_next_mps=decision.speed_next_mps)))
+        self.advance(k, decision)
 
-    def lockstep(pub_truth, pub_tx, pub_state) -> int:
-        nonlocal state
-        store: dict = {}
-        wait_for("start", 0)
-        for k in range(n + 1):  # the channel's rx of k is the barrier: no tick message per step
-            t = time_at(k, dt)
-            pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
-            if spec.connected:
-                pub_tx.put(encode_beacon(beacon_of(spec, state, k, t)))
-            rx = wait_for("rx", k)
-            if rx.beacons:
-                store = newest_beacons(store, rx.beacons)
-            decision = decide(spec, state, t, dt, rx.reading, store)
-            record(trace, state, decision, NO_LEADER, dt)
-            pub_state.put(encode_state(state_of(vehicle_id, k, t, trace, final=k == n,
-                                                speed_next_mps=decision.speed_next_mps)))
-            if k < n:
-                state = integrate(state, decision.speed_next_mps, dt, s.integration)
-        log(name, f"done: {n + 1} steps, {dropped} messages dropped")
-        inbox.wait_stop(decode_ctl)
+    def run(self, bus: Bus) -> int:
+        """The whole run: the coordinator's start, every step, then the wait for its stop."""
+        self.wait_for(bus, "start", 0)
+        for k in range(self.n_steps + 1):  # the channel's rx of k is the barrier: no tick message per step
+            self.step(bus, k)
+        log(self.spec.id, f"done: {self.n_steps + 1} steps, {self.dropped} messages dropped")
+        wait_stop(bus)
         return 0
 
-    def realtime(pub_truth, pub_tx, pub_state) -> int:
-        nonlocal state, dropped
-        store: dict = {}
-        errors: dict[str, list[float]] = {}
-        readings: dict[int, object] = {}
-        t0 = None
-        missed_sensor = 0
-        lates: list[float] = []
 
-        def take(item) -> None:
-            """Sort one inbox item (real time)."""
-            nonlocal dropped, t0
-            kind, payload, arrived = item
-            if kind == "ctl":
-                on_ctl(payload)
-            elif kind == "rx":
-                m = decode_delivery(payload, senders)
-                if m is None or m.receiver != vehicle_id:
-                    dropped += 1
-                    return
-                store.update(newest_beacons(store, m.beacons))
-                if t0 is not None:
-                    for beacon, drawn in zip(m.beacons, m.drawn_latency_s):
-                        applied = arrived - (t0 + beacon.gen_time_s)
-                        errors.setdefault(beacon.sender, []).append(applied - drawn)
-            elif kind == "sensor":
-                m = decode_sensor(payload)
-                if m is None or m[0] != vehicle_id:
-                    dropped += 1
-                else:
-                    readings[m[1]] = m[2]
-            elif kind == "start":
-                m = decode_start(payload)
-                if m is None:
-                    dropped += 1
-                elif t0 is None:
-                    t0 = m[0]
+class Realtime(VehicleSteps):
+    """A vehicle in real time: step k at the wall-clock slot ``t0 + t_k``; beacons stored as they come."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
+        self.errors: dict[str, list[float]] = {}  # per sender: applied - drawn latency of each beacon
+        self.readings: dict[int, object] = {}  # sensor readings by step, not yet used
+        self.missed_sensor = 0
+        self.lates: list[float] = []  # per step: how late it began against its slot
+
+    def take(self, item: Item) -> None:
+        """Sort one inbox item."""
+        kind, payload = item.kind, item.payload
+        if kind == "ctl":
+            self.take_ctl(payload)
+        elif kind == "rx":
+            m = decode_delivery(payload, self.senders)
+            if m is None or m.receiver != self.spec.id:
+                self.dropped += 1
+                return
+            self.store.update(newest_beacons(self.store, m.beacons))
+            if self.t0 is not None:
+                for beacon, drawn in zip(m.beacons, m.drawn_latency_s):
+                    applied = item.arrived_unix_s - (self.t0 + beacon.gen_time_s)
+                    self.errors.setdefault(beacon.sender, []).append(applied - drawn)
+        elif kind == "sensor":
+            m = decode_sensor(payload)
+            if m is None or m[0] != self.spec.id:
+                self.dropped += 1
             else:
-                dropped += 1
+                self.readings[m[1]] = m[2]
+        elif kind == "start":
+            m = decode_start(payload)
+            if m is None:
+                self.dropped += 1
+            elif self.t0 is None:
+                self.t0 = m[0]
+        else:
+            self.dropped += 1
 
-        while t0 is None:
-            take(inbox.get("the coordinator's start"))
-        for k in range(n + 1):
-            slot = t0 + time_at(k, dt)
-            while True:  # until the slot: keep sorting what comes in
-                item = inbox.get_until(slot - 0.002, f"step {k}")
+    def step(self, bus: Bus, k: int) -> None:
+        """Step k: sort what comes in until its slot, truth and beacon out, wait for its sensor
+        reading (up to ``SENSOR_WAIT_STEPS``), decide, ``state`` out, integrate."""
+        dt = self.step_s
+        slot = self.t0 + time_at(k, dt)
+        while True:  # until the slot: keep sorting what comes in
+            item = bus.get_until(slot - 0.002, f"step {k}")
+            if item is None:
+                break
+            self.take(item)
+        bus.sleep_until(slot)
+        began = bus.now()
+        self.lates.append(began - slot)
+        t = self.send(bus, k)
+        if self.spec.sensor is not None and self.spec.role != "scripted":
+            wait_end = slot + SENSOR_WAIT_STEPS * dt
+            while k not in self.readings:
+                item = bus.get_until(wait_end, f"sensor reading {k}")
                 if item is None:
+                    self.missed_sensor += 1
                     break
-                take(item)
-            sleep_until(slot)
-            began = time.time()
-            lates.append(began - slot)
-            t = time_at(k, dt)
-            pub_truth.put(encode_truth(Truth(vehicle_id, k, state.position_m, state.speed_mps, state.accel_mps2)))
-            if spec.connected:
-                pub_tx.put(encode_beacon(beacon_of(spec, state, k, t)))
-            if spec.sensor is not None and spec.role != "scripted":
-                wait_end = slot + SENSOR_WAIT_STEPS * dt
-                while k not in readings:
-                    item = inbox.get_until(wait_end, f"sensor reading {k}")
-                    if item is None:
-                        missed_sensor += 1
-                        break
-                    take(item)
-            reading = readings.pop(k, NO_READING)
-            for old in [j for j in readings if j < k]:
-                del readings[old]
-            decision = decide(spec, state, t, dt, reading, store)
-            record(trace, state, decision, NO_LEADER, dt)
-            final = k == n
-            pub_state.put(encode_state(state_of(
-                vehicle_id, k, t, trace, lateness_s=began - slot, busy_s=time.time() - began, final=final,
-                latency_errors=errors if final else None, speed_next_mps=decision.speed_next_mps)))
-            if k < n:
-                state = integrate(state, decision.speed_next_mps, dt, s.integration)
-        log(name, f"done: {n + 1} real-time steps, {dropped} messages dropped, "
-                  f"{missed_sensor} sensor readings late or missing; step lateness p50 "
-                  f"{sorted(lates)[len(lates) // 2] * 1e3:.3f} ms, max {max(lates) * 1e3:.3f} ms")
-        inbox.wait_stop(decode_ctl)
+                self.take(item)
+        reading = self.readings.pop(k, NO_READING)
+        for old in [j for j in self.readings if j < k]:
+            del self.readings[old]
+        decision = self.decide(t, reading)
+        final = k == self.n_steps
+        bus.put("state", encode_state(state_of(
+            self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
+            latency_errors=self.errors if final else None, speed_next_mps=decision.speed_next_mps)))
+        self.advance(k, decision)
+
+    def run(self, bus: Bus) -> int:
+        """The whole run: wait for the coordinator's start, every step on its slot, then the wait for its stop."""
+        while self.t0 is None:
+            self.take(bus.get("the coordinator's start"))
+        for k in range(self.n_steps + 1):
+            self.step(bus, k)
+        lates = self.lates
+        log(self.spec.id, f"done: {self.n_steps + 1} real-time steps, {self.dropped} messages dropped, "
+                          f"{self.missed_sensor} sensor readings late or missing; step lateness p50 "
+                          f"{sorted(lates)[len(lates) // 2] * 1e3:.3f} ms, max {max(lates) * 1e3:.3f} ms")
+        wait_stop(bus)
         return 0
+
+
+def main(opts: ProcOptions, vehicle_id: str) -> int:
+    s = opts.load_scenario()
+    ids = [v.id for v in vehicle_specs(s)]
+    if vehicle_id not in ids:
+        log(vehicle_id, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(ids)})")
+        return 2
+    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_scenario(s, vehicle_id)
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
+    inbox.install_signals()
 
     def body() -> int:
         with opts.open_session() as session, \
-                session.declare_subscriber(keys.start(opts.run_id), inbox.feeder("start")), \
-                session.declare_subscriber(keys.rx(opts.run_id, vehicle_id), inbox.feeder("rx")), \
-                session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), inbox.feeder("sensor")), \
-                session.declare_subscriber(keys.ctl(opts.run_id), inbox.feeder("ctl")), \
+                session.declare_subscriber(keys.start(opts.run_id), feeder(inbox, "start")), \
+                session.declare_subscriber(keys.rx(opts.run_id, vehicle_id), feeder(inbox, "rx")), \
+                session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), feeder(inbox, "sensor")), \
+                session.declare_subscriber(keys.ctl(opts.run_id), feeder(inbox, "ctl")), \
                 publisher(session, keys.truth(opts.run_id, vehicle_id)) as pub_truth, \
                 publisher(session, keys.tx(opts.run_id, vehicle_id)) as pub_tx, \
                 publisher(session, keys.state(opts.run_id, vehicle_id)) as pub_state, \
                 session.liveliness().declare_token(keys.alive(opts.run_id, vehicle_id)):
-            loop = realtime if opts.mode == "realtime" else lockstep
-            return loop(pub_truth, pub_tx, pub_state)
+            return steps.run(ZenohBus(inbox, {"truth": pub_truth, "tx": pub_tx, "state": pub_state}))
 
-    return run_main(name, body)
+    return run_main(vehicle_id, body)

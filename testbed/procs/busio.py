@@ -1,0 +1,131 @@
+"""The bus a process's step logic talks to, and its Zenoh adapter.
+
+The step logic of ``testbed vehicle`` and ``testbed channel`` sees only a ``Bus``: ``put(topic,
+payload)`` on one of its publishers and the next inbox ``Item`` (with a deadline), plus the wall
+clock it runs on. ``ZenohBus`` is that bus over a Zenoh session (publishers declared by the
+process, an ``Inbox`` fed by its subscribers); a unit test gives the same logic a fake one.
+
+A topic is the part of a publisher's key after ``v2x/<run>/`` (``truth/<id>``, ``rx/<id>``,
+``channel/stats``); the process maps each to its key with ``testbed.bus.keys``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import zenoh
+
+from testbed.bus import keys
+from testbed.bus.messages import decode_ctl
+from testbed.procs import Inbox, ProcessExit, sleep_until
+
+STOP_WAIT_S = 10.0  # after its last step a process waits this long for the coordinator's stop
+
+
+@dataclass(frozen=True, slots=True)
+class Item:
+    """One message taken in: its subscription's ``kind`` (``rx``, ``ctl``, ``gone``, ...), the last
+    chunk of its key (the sender / vehicle / process), its payload and its wall-clock arrival."""
+
+    kind: str
+    key: str
+    payload: bytes
+    arrived_unix_s: float
+
+
+class Bus(Protocol):
+    """What a process's step logic needs of the bus: publish, take in, the wall clock."""
+
+    def put(self, topic: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``topic`` (reliable, blocking)."""
+
+    def get(self, what: str) -> Item:
+        """The next item; raises ProcessExit on a signal, a dead parent or a timeout."""
+
+    def get_until(self, wall_unix_s: float, what: str) -> Item | None:
+        """The next item, or None once the wall clock reaches ``wall_unix_s``."""
+
+    def check(self, what: str) -> None:
+        """Raise ProcessExit on a signal, the wall-clock limit or a dead parent."""
+
+    def now(self) -> float:
+        """The wall clock (Unix seconds)."""
+
+    def sleep_until(self, wall_unix_s: float) -> None:
+        """Return once the wall clock reads ``wall_unix_s``."""
+
+
+class ZenohBus:
+    """The ``Bus`` of a process: its publishers by topic and an ``Inbox`` its subscribers feed
+    (through ``feeder``/``gone_feeder``)."""
+
+    def __init__(self, inbox: Inbox, publishers: dict[str, zenoh.Publisher]) -> None:
+        self.inbox = inbox
+        self.publishers = publishers
+
+    def put(self, topic: str, payload: bytes) -> None:
+        self.publishers[topic].put(payload)
+
+    def get(self, what: str) -> Item:
+        return self.inbox.get(what)
+
+    def get_until(self, wall_unix_s: float, what: str) -> Item | None:
+        return self.inbox.get_until(wall_unix_s, what)
+
+    def check(self, what: str) -> None:
+        self.inbox.check(what)
+
+    def now(self) -> float:
+        return time.time()
+
+    def sleep_until(self, wall_unix_s: float) -> None:
+        sleep_until(wall_unix_s)
+
+
+def feeder(inbox: Inbox, kind: str):
+    """A Zenoh subscriber callback putting each sample on ``inbox`` as an ``Item`` of ``kind``."""
+    q = inbox.q
+
+    def callback(sample: zenoh.Sample) -> None:
+        q.put(Item(kind, keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    return callback
+
+
+def gone_feeder(inbox: Inbox):
+    """A liveliness subscriber callback: a token that goes is a ``gone`` item naming its process."""
+    q = inbox.q
+
+    def callback(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            q.put(Item("gone", keys.last(sample.key_expr), b"", time.time()))
+
+    return callback
+
+
+def on_ctl(payload: bytes) -> bool:
+    """A ``ctl`` message during the run: raises ProcessExit (0 on ``stop``, 1 on anything else, an
+    abort); False if it does not decode (the caller counts it as dropped)."""
+    msg = decode_ctl(payload)
+    if msg is None:
+        return False
+    if msg[0] == "stop":
+        raise ProcessExit(0, f"stopped by the coordinator: {msg[1]}")
+    raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
+
+
+def wait_stop(bus: Bus, timeout_s: float = STOP_WAIT_S) -> None:
+    """After the last step: keep the session (and the liveliness token) until the coordinator's
+    ``ctl`` stop, so the coordinator has every message before it sees the token go. Raises
+    ProcessExit(0) on stop or a signal (1 on an abort); returns after ``timeout_s`` without one."""
+    end = bus.now() + timeout_s
+    while True:
+        item = bus.get_until(end, "the coordinator's stop")
+        if item is None:
+            return
+        if item.kind == "ctl":
+            msg = decode_ctl(item.payload)
+            if msg is not None:
+                raise ProcessExit(0 if msg[0] == "stop" else 1, f"{msg[0]} from the coordinator: {msg[1]}")
