@@ -29,25 +29,29 @@ come twice: the coordinator keeps the first).
 Anything on its inputs that does not decode (bad bytes/JSON, wrong version or type, missing field,
 NaN/inf, unknown sender, key and payload naming different vehicles, a stale or duplicate tick) is
 dropped and counted by reason. It publishes its link counters on ``channel/stats`` every
-``STATS_EVERY_S`` of simulated time and the full link stats after the last step, then exits 0.
+``STATS_EVERY_S`` of simulated time and the full link stats after the last step, then waits for
+the coordinator's ``ctl``: a stop ends it with 0, an abort with 1.
+
+The step logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the
+topics ``rx/<id>``, ``sensor/<id>``, ``state/<id>`` and ``channel/stats``; its inbox items are the
+``truth``, ``tx``, ``start``, ``ctl``, ``state`` (lockstep) messages and ``gone`` (a vehicle's
+liveliness token went); ``main`` is the thin Zenoh adapter around it.
 """
 
 from __future__ import annotations
 
-import time
 import heapq
 from collections import Counter, deque
-
-import zenoh
 
 from channel.link import DUE_EPS_S, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_ctl, decode_start, decode_state, decode_truth,
+from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
                                   encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
-from testbed.config.scenario import time_at, vehicle_specs
+from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
-from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main, sleep_until
+from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
+from testbed.procs.busio import Bus, Item, ZenohBus, feeder, gone_feeder, on_ctl, wait_stop
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles.kinematics import KinState, integrate
 
@@ -56,331 +60,369 @@ STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
 PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded this long before they are due
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
+STATS = "channel/stats"  # the topic of the link stats
 
+
+class ChannelSteps:
+    """What both modes share: the links (built as the in-process engine builds them), the sensor
+    RNGs, the drop counters by reason, the lost vehicles and their ghosts."""
+
+    def __init__(self, s: Scenario) -> None:
+        self.specs = vehicle_specs(s)
+        self.by_id = {v.id: v for v in self.specs}
+        self.ids = [v.id for v in self.specs]
+        self.names = frozenset(self.ids)
+        self.connected = [v.id for v in self.specs if v.connected]
+        self.step_s, self.n_steps, self.integration = s.step_s, s.n_steps, s.integration
+        self.links = make_links(s, self.specs)
+        self.inbound = {v.id: [(key, link) for key, link in self.links.items() if key[1] == v.id] for v in self.specs}
+        self.outbound = {v.id: [(key, link) for key, link in self.links.items() if key[0] == v.id] for v in self.specs}
+        self.rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in self.specs if v.sensor is not None}
+        self.dropped: Counter = Counter()
+        self.lost: set[str] = set()
+        self.ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k", "k"}
+        self.stats_every = max(1, round(STATS_EVERY_S / s.step_s))
+        self.link_order = {key: i for i, key in enumerate(self.links)}
+
+    def stats_payload(self, k: int, final: bool) -> bytes:
+        """The final stats in full (``LinkStats``); the periodic ones carry only the O(1) counters
+        (``Link.counts()``: sent, delivered, losses by reason, PDR), since the latency quantiles
+        over a whole run cost far too much to recompute every few seconds."""
+        stat = (lambda link: link_stats_to_wire(link.stats())) if final else (lambda link: link.counts())
+        return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)} for (a, b), link in self.links.items()],
+                            dict(sorted(self.dropped.items())), k=k, final=final,
+                            extra={"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}})
+
+    def take_ctl(self, payload: bytes) -> None:
+        if not on_ctl(payload):
+            self.dropped["ctl_malformed"] += 1
+
+    def step_ghost(self, bus: Bus, vid: str, k: int, reading) -> None:
+        """Decide and integrate lost vehicle ``vid`` up to step k (its own controller on ``reading``,
+        no V2X), publishing each of its states; a ghost taken over a step behind catches up."""
+        g = self.ghosts[vid]
+        while g["k"] <= k:
+            kk, st = g["k"], g["state"]
+            m = ghost_state(g["spec"], st, kk, self.step_s, self.n_steps, reading)
+            bus.put(f"state/{vid}", encode_state(m))
+            if kk < self.n_steps:
+                g["state"] = integrate(st, m.speed_next_mps, self.step_s, self.integration)
+            g["k"] = kk + 1
+
+
+# --- lockstep -------------------------------------------------------------------------------------
+class Lockstep(ChannelSteps):
+    """The channel in lockstep: tick k runs once every live vehicle's truth (and beacon) of k is in."""
+
+    def __init__(self, s: Scenario) -> None:
+        super().__init__(s)
+        self.truths: dict[int, dict] = {}  # by tick, by vehicle
+        self.beacons: dict[int, dict] = {}  # by tick, by sender
+        self.k_done = -1
+        self.gone: dict[str, float] = {}  # token gone, grace running: {id: wall time}
+        self.state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
+        self.readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
+
+    def take(self, bus: Bus, item: Item, k_now: int) -> None:
+        """Sort one inbox item while waiting for tick ``k_now``."""
+        kind, key_last, payload = item.kind, item.key, item.payload
+        if kind == "ctl":
+            self.take_ctl(payload)
+        elif kind == "gone":
+            if key_last in self.names and key_last not in self.lost:
+                self.gone.setdefault(key_last, bus.now())  # lost for good after GONE_GRACE_S
+        elif kind == "state":
+            if key_last in self.names:  # decoded only if the vehicle is lost
+                self.state_history.setdefault(key_last, deque(maxlen=4)).append(payload)
+        elif kind == "truth":
+            m = decode_truth(payload, self.names)
+            if m is None or m.vehicle != key_last:
+                self.dropped["truth_malformed"] += 1
+            elif m.k < k_now or m.vehicle in self.truths.get(m.k, ()):
+                self.dropped["truth_stale_or_duplicate"] += 1
+            else:
+                self.truths.setdefault(m.k, {})[m.vehicle] = m
+        elif kind == "tx":
+            b = decode_beacon(payload, self.names)
+            if b is None or b.sender != key_last or b.sender not in self.connected:
+                self.dropped["tx_malformed"] += 1
+            elif b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
+                self.dropped["tx_stale_or_duplicate"] += 1
+            else:
+                self.beacons.setdefault(b.seq, {})[b.sender] = b
+        elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
+            self.dropped[f"{kind}_unexpected"] += 1
+
+    def lose(self, bus: Bus, vid: str) -> None:
+        """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state."""
+        self.lost.add(vid)
+        last = None
+        for raw in reversed(self.state_history.get(vid, ())):
+            m = decode_state(raw, self.names)
+            if m is not None and m.vehicle == vid and m.by == "vehicle" and (last is None or m.k > last.k):
+                last = m
+        spec = self.by_id[vid]
+        if last is None:
+            from_k, st = 0, KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
+        else:
+            from_k = last.k + 1
+            prev = KinState(last.position_m, last.speed_mps, 0.0)
+            st = integrate(prev, last.speed_next_mps, self.step_s, self.integration)
+        self.ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k, "k": from_k}
+        log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+        k_done = self.k_done
+        if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
+            self.step_ghost(bus, vid, k_done, self.readings_k.get(vid, (k_done, None))[1])
+
+    def wait_tick(self, bus: Bus, k: int) -> None:
+        """Take in items until every live vehicle's truth and every live connected vehicle's beacon
+        of tick k are in; a vehicle whose token went is lost once its grace is out."""
+        while True:
+            for vid, at in list(self.gone.items()):
+                if bus.now() >= at + GONE_GRACE_S:
+                    del self.gone[vid]
+                    self.lose(bus, vid)
+            live = [vid for vid in self.ids if vid not in self.lost]
+            have_t = self.truths.get(k, {})
+            have_b = self.beacons.get(k, {})
+            if all(vid in have_t for vid in live) and all(
+                    vid in have_b for vid in self.connected if vid not in self.lost):
+                return
+            if self.gone:  # a vehicle's token went: wait out the grace for its last messages in flight
+                item = bus.get_until(min(self.gone.values()) + GONE_GRACE_S, f"truth and tx of tick {k}")
+                if item is None:
+                    continue
+            else:
+                item = bus.get(f"truth and tx of tick {k}")
+            self.take(bus, item, k)
+
+    def step(self, bus: Bus, k: int) -> None:
+        """Tick k: wait for its inputs, then the engine's phases 1-3 and one ``rx`` per live vehicle
+        (a ghost is stepped instead); the periodic stats."""
+        t = time_at(k, self.step_s)
+        bus.check(f"stepping tick {k}")  # with every vehicle a ghost nothing below waits on the inbox
+        self.wait_tick(bus, k)
+        got_truth = self.truths.pop(k, {})
+        got_tx = self.beacons.pop(k, {})
+        states = {}
+        for vid in self.ids:
+            if vid in self.ghosts and vid not in got_truth:
+                states[vid] = self.ghosts[vid]["state"]
+            else:
+                m = got_truth[vid]
+                states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
+        for spec in self.specs:  # 1. tx (the engine's order)
+            if spec.connected and spec.id in got_tx:
+                beacon = got_tx[spec.id]
+                for (_, rxid), link in self.outbound[spec.id]:
+                    distance = abs(states[rxid].position_m - beacon.position_m)
+                    link.send(beacon, gen_time_s=t, distance_m=distance)
+        delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
+                     for spec in self.specs}  # 2. deliver
+        sensing = Sensing(self.specs, states)
+        for spec in self.specs:  # 3. sense, then hand over
+            reading = sensing.reading(spec, self.rngs.get(spec.id))
+            self.readings_k[spec.id] = (k, reading)
+            if spec.id in self.ghosts and self.ghosts[spec.id]["from_k"] <= k:
+                self.step_ghost(bus, spec.id, k, reading)
+            elif spec.id not in self.lost:
+                bus.put(f"rx/{spec.id}", encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
+        self.k_done = k
+        if k % self.stats_every == 0 and k < self.n_steps:
+            bus.put(STATS, self.stats_payload(k, final=False))
+
+    def run(self, bus: Bus) -> int:
+        """Every tick, the final stats, then the wait for the coordinator's stop."""
+        n = self.n_steps
+        for k in range(n + 1):
+            self.step(bus, k)
+        bus.put(STATS, self.stats_payload(n, final=True))
+        log(NAME, f"done: {n + 1} steps, dropped {dict(self.dropped)}, ghosts {sorted(self.ghosts)}")
+        wait_stop(bus)
+        return 0
+
+
+# --- real time ------------------------------------------------------------------------------------
+class Realtime(ChannelSteps):
+    """The channel in real time: beacons into their links as they come, deliveries at their due
+    wall time, the sensor readings of each step once its truths are in (or at a deadline)."""
+
+    def __init__(self, s: Scenario) -> None:
+        super().__init__(s)
+        self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
+        self.latest: dict[str, tuple[int, KinState]] = {}  # the newest truth of each vehicle, with its step
+        self.sensor_k = 0  # the next step whose sensor readings are due
+        self.hop_s = 0.0  # one-hop transport latency: the lower envelope of the beacons' inbound hops
+        self.hops: deque = deque(maxlen=HOP_WINDOW)
+        self.due_heap: list[tuple[float, tuple[str, str]]] = []  # (delivery time, link) of every pending packet
+        self.next_stats = STATS_EVERY_S
+
+    def take(self, item: Item) -> None:
+        """Sort one inbox item: a beacon goes into its links at once."""
+        kind, key_last, payload = item.kind, item.key, item.payload
+        names, lost, latest = self.names, self.lost, self.latest
+        if kind == "ctl":
+            self.take_ctl(payload)
+        elif kind == "gone":
+            if key_last in names and key_last not in lost:
+                lost.add(key_last)
+                if key_last in latest:
+                    k_last, st = latest[key_last]
+                    self.ghosts[key_last] = {"spec": ghost_spec(self.by_id[key_last]), "state": st,
+                                             "from_k": k_last, "k": k_last}
+                    log(NAME, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
+                else:
+                    log(NAME, f"vehicle {key_last} lost before its first step: taken off the road")
+        elif kind == "start":
+            m = decode_start(payload)
+            if m is None:
+                self.dropped["start_malformed"] += 1
+            elif self.t0 is None:
+                self.t0 = m[0]
+        elif kind == "truth":
+            m = decode_truth(payload, names)
+            if m is None or m.vehicle != key_last:
+                self.dropped["truth_malformed"] += 1
+            elif m.vehicle not in lost and (m.vehicle not in latest or m.k > latest[m.vehicle][0]):
+                latest[m.vehicle] = (m.k, KinState(m.position_m, m.speed_mps, m.accel_mps2))
+            else:
+                self.dropped["truth_stale_or_duplicate"] += 1
+        elif kind == "tx":
+            b = decode_beacon(payload, names)
+            if b is None or b.sender != key_last or b.sender not in self.connected or self.t0 is None:
+                self.dropped["tx_malformed"] += 1
+                return
+            # the smallest recent inbound hop is the transport alone (no sender lateness, no
+            # queueing here): the outbound hop to the receiver costs about as much
+            self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
+            self.hop_s = min(self.hops)
+            for (_, rxid), link in self.outbound[b.sender]:
+                if rxid in lost:
+                    continue
+                # the receiver's newest truth (none yet at the very start: distance 0)
+                distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
+                box = [b, None]
+                due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
+                if due_s is not None:
+                    box[1] = due_s - b.gen_time_s
+                    heapq.heappush(self.due_heap, (due_s, (b.sender, rxid)))
+        elif kind == "state":
+            pass  # recorded by the coordinator
+        else:
+            self.dropped[f"{kind}_unexpected"] += 1
+
+    def deliver_next(self, bus: Bus) -> None:
+        """The packets of the earliest due time: taken off their links and encoded now (up to
+        PREPARE_S ahead), published at the due time less the transport's hop. Doing the work
+        ahead keeps this thread free at the due time, when every vehicle's new messages come in
+        (their arrival times, and so the hop estimate, are taken by the callbacks under the GIL)."""
+        due_heap = self.due_heap
+        target = due_heap[0][0]
+        ready = set()
+        while due_heap and due_heap[0][0] <= target + DUE_EPS_S:
+            ready.add(heapq.heappop(due_heap)[1])
+        due: dict[str, list] = {}
+        for key in sorted(ready, key=self.link_order.__getitem__):  # the links' own order
+            due.setdefault(key[1], []).extend(self.links[key].pop_due(target + DUE_EPS_S))
+        out = [(f"rx/{b}", encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got))))
+               for b, got in due.items() if got and b not in self.lost]  # one message per receiver
+        publish_at = self.t0 + target - self.hop_s
+        while (item := bus.get_until(publish_at - 0.0005, "channel input")) is not None:
+            self.take(item)  # a packet due by then is delivered right after these
+        bus.sleep_until(publish_at)
+        for topic, payload in out:
+            bus.put(topic, payload)
+
+    def sense(self, bus: Bus, all_in: bool) -> None:
+        """The sensor readings of step ``sensor_k`` from the newest truths (a ghost's state where
+        its own stepping put it), published on ``sensor/<id>``; a ghost is stepped on its reading."""
+        sensor_k = self.sensor_k
+        for vid, g in self.ghosts.items():  # a ghost is where its own stepping put it
+            if g["k"] <= sensor_k:
+                self.latest[vid] = (sensor_k, g["state"])
+        states = {vid: st for vid, (_, st) in self.latest.items()}
+        present = [spec for spec in self.specs if spec.id in states]
+        sensing = Sensing(present, states)
+        for spec in present:
+            reading = sensing.reading(spec, self.rngs.get(spec.id))
+            if spec.id in self.ghosts:
+                self.step_ghost(bus, spec.id, sensor_k, reading)
+            else:
+                bus.put(f"sensor/{spec.id}", encode_sensor(spec.id, sensor_k, reading))
+        self.sensor_k = sensor_k + 1
+        if not all_in:
+            self.dropped["sensor_step_with_late_truths"] += 1
+
+    def end_unix_s(self) -> float:
+        """The wall time the run ends: a step after the last slot."""
+        return self.t0 + time_at(self.n_steps, self.step_s) + self.step_s
+
+    def turn(self, bus: Bus) -> bool:
+        """One turn of the loop: take one item (or none by the next deadline), deliver what is
+        due, sense the step whose truths are in (or whose deadline passed), the periodic stats.
+        False once the run's end is reached."""
+        t0, dt = self.t0, self.step_s
+        now = bus.now()
+        end = self.end_unix_s()
+        if now >= end:
+            return False
+        due_heap = self.due_heap
+        next_due = t0 + due_heap[0][0] - self.hop_s if due_heap else end
+        sensor_deadline = t0 + time_at(self.sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
+        item = bus.get_until(min(next_due - PREPARE_S, sensor_deadline, end), "channel input")
+        if item is not None:
+            self.take(item)
+        if due_heap and bus.now() >= t0 + due_heap[0][0] - self.hop_s - PREPARE_S:
+            self.deliver_next(bus)
+        sensor_k = self.sensor_k
+        all_in = all(self.latest.get(vid, (-1,))[0] >= sensor_k for vid in self.ids if vid not in self.lost)
+        if sensor_k <= self.n_steps and (
+                all_in or bus.now() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
+            self.sense(bus, all_in)
+        if bus.now() - t0 >= self.next_stats:
+            bus.put(STATS, self.stats_payload(self.sensor_k, final=False))
+            self.next_stats += STATS_EVERY_S
+        return True
+
+    def run(self, bus: Bus) -> int:
+        """Wait for the coordinator's start, turn until a step after the last slot, the final
+        stats, then the wait for the coordinator's stop."""
+        while self.t0 is None:
+            self.take(bus.get("the coordinator's start"))
+        while self.turn(bus):
+            pass
+        bus.put(STATS, self.stats_payload(self.n_steps, final=True))
+        log(NAME, f"done: real time, dropped {dict(self.dropped)}, hop latency {self.hop_s * 1e6:.0f} us")
+        wait_stop(bus)
+        return 0
 
 
 def main(opts: ProcOptions) -> int:
     s = opts.load_scenario()
     run_id = opts.run_id
-    specs = vehicle_specs(s)
-    by_id = {v.id: v for v in specs}
-    ids = [v.id for v in specs]
-    names = frozenset(ids)
-    connected = [v.id for v in specs if v.connected]
-    dt, n = s.step_s, s.n_steps
-    links = make_links(s, specs)
-    inbound = {v.id: [(key, link) for key, link in links.items() if key[1] == v.id] for v in specs}
-    outbound = {v.id: [(key, link) for key, link in links.items() if key[0] == v.id] for v in specs}
-    rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in specs if v.sensor is not None}
-    dropped: Counter = Counter()
+    steps = Realtime(s) if opts.mode == "realtime" else Lockstep(s)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
-    lost: set[str] = set()
-    gone: dict[str, float] = {}  # token gone, grace running: {id: wall time}
-    ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k"}
-    state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
-    readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
-    stats_every = max(1, round(STATS_EVERY_S / dt))
-    link_order = {key: i for i, key in enumerate(links)}
-
-    def stats_payload(k: int, final: bool) -> bytes:
-        """The final stats in full (``LinkStats``); the periodic ones carry only the O(1) counters
-        (``Link.counts()``: sent, delivered, losses by reason, PDR), since the latency quantiles
-        over a whole run cost far too much to recompute every few seconds."""
-        stat = (lambda link: link_stats_to_wire(link.stats())) if final else (lambda link: link.counts())
-        return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)} for (a, b), link in links.items()],
-                            dict(sorted(dropped.items())), k=k, final=final,
-                            extra={"ghosts": {vid: g["from_k"] for vid, g in ghosts.items()}})
-
-    def on_ctl(payload: bytes) -> None:
-        msg = decode_ctl(payload)
-        if msg is None:
-            dropped["ctl_malformed"] += 1
-        elif msg[0] == "stop":
-            raise ProcessExit(0, f"stopped by the coordinator: {msg[1]}")
-        else:
-            raise ProcessExit(1, f"run aborted by the coordinator: {msg[1]}")
-
-    def feeder(kind: str):
-        q = inbox.q
-
-        def callback(sample: zenoh.Sample) -> None:
-            q.put((kind, (keys.last(sample.key_expr), sample.payload.to_bytes(), time.time())))
-
-        return callback
-
-    def on_alive(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            inbox.q.put(("gone", (keys.last(sample.key_expr), b"", time.time())))
-
-    def step_ghost(pub_state, vid: str, k: int, reading) -> None:
-        """Decide and integrate lost vehicle ``vid`` up to step k (its own controller on ``reading``,
-        no V2X), publishing each of its states; a ghost taken over a step behind catches up."""
-        g = ghosts[vid]
-        while g["k"] <= k:
-            kk, st = g["k"], g["state"]
-            m = ghost_state(g["spec"], st, kk, dt, n, reading)
-            pub_state[vid].put(encode_state(m))
-            if kk < n:
-                g["state"] = integrate(st, m.speed_next_mps, dt, s.integration)
-            g["k"] = kk + 1
-
-    # --- lockstep -------------------------------------------------------------------------------
-    def lockstep(session, pubs, pub_state, pub_stats) -> int:
-        truths: dict[int, dict] = {}
-        beacons: dict[int, dict] = {}
-        k_done = -1
-
-        def take(kind: str, key_last: str, payload: bytes, k_now: int) -> None:
-            if kind == "ctl":
-                on_ctl(payload)
-            elif kind == "gone":
-                if key_last in names and key_last not in lost:
-                    gone.setdefault(key_last, time.time())  # lost for good after GONE_GRACE_S
-            elif kind == "state":
-                if key_last in names:  # decoded only if the vehicle is lost
-                    state_history.setdefault(key_last, deque(maxlen=4)).append(payload)
-            elif kind == "truth":
-                m = decode_truth(payload, names)
-                if m is None or m.vehicle != key_last:
-                    dropped["truth_malformed"] += 1
-                elif m.k < k_now or m.vehicle in truths.get(m.k, ()):
-                    dropped["truth_stale_or_duplicate"] += 1
-                else:
-                    truths.setdefault(m.k, {})[m.vehicle] = m
-            elif kind == "tx":
-                b = decode_beacon(payload, names)
-                if b is None or b.sender != key_last or b.sender not in connected:
-                    dropped["tx_malformed"] += 1
-                elif b.seq < k_now or b.sender in beacons.get(b.seq, ()):
-                    dropped["tx_stale_or_duplicate"] += 1
-                else:
-                    beacons.setdefault(b.seq, {})[b.sender] = b
-            elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
-                dropped[f"{kind}_unexpected"] += 1
-
-        def lose(vid: str) -> None:
-            """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state."""
-            lost.add(vid)
-            last = None
-            for raw in reversed(state_history.get(vid, ())):
-                m = decode_state(raw, names)
-                if m is not None and m.vehicle == vid and m.by == "vehicle" and (last is None or m.k > last.k):
-                    last = m
-            spec = by_id[vid]
-            if last is None:
-                from_k, st = 0, KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
-            else:
-                from_k = last.k + 1
-                prev = KinState(last.position_m, last.speed_mps, 0.0)
-                st = integrate(prev, last.speed_next_mps, dt, s.integration)
-            ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k, "k": from_k}
-            log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
-            if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
-                step_ghost(pub_state, vid, k_done, readings_k.get(vid, (k_done, None))[1])
-
-        for k in range(n + 1):
-            t = time_at(k, dt)
-            inbox.check(f"stepping tick {k}")  # with every vehicle a ghost nothing below waits on the inbox
-            while True:
-                for vid, at in list(gone.items()):
-                    if time.time() >= at + GONE_GRACE_S:
-                        del gone[vid]
-                        lose(vid)
-                live = [vid for vid in ids if vid not in lost]
-                have_t = truths.get(k, {})
-                have_b = beacons.get(k, {})
-                if all(vid in have_t for vid in live) and all(
-                        vid in have_b for vid in connected if vid not in lost):
-                    break
-                if gone:  # a vehicle's token went: wait out the grace for its last messages in flight
-                    item = inbox.get_until(min(gone.values()) + GONE_GRACE_S, f"truth and tx of tick {k}")
-                    if item is None:
-                        continue
-                    kind, item = item
-                else:
-                    kind, item = inbox.get(f"truth and tx of tick {k}")
-                take(kind, item[0], item[1], k)
-            got_truth = truths.pop(k, {})
-            got_tx = beacons.pop(k, {})
-            states = {}
-            for vid in ids:
-                if vid in ghosts and vid not in got_truth:
-                    states[vid] = ghosts[vid]["state"]
-                else:
-                    m = got_truth[vid]
-                    states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
-            for spec in specs:  # 1. tx (the engine's order)
-                if spec.connected and spec.id in got_tx:
-                    beacon = got_tx[spec.id]
-                    for (_, rxid), link in outbound[spec.id]:
-                        distance = abs(states[rxid].position_m - beacon.position_m)
-                        link.send(beacon, gen_time_s=t, distance_m=distance)
-            delivered = {spec.id: [b for _, link in inbound[spec.id] for b in link.pop_due(t)]
-                         for spec in specs}  # 2. deliver
-            sensing = Sensing(specs, states)
-            for spec in specs:  # 3. sense, then hand over
-                reading = sensing.reading(spec, rngs.get(spec.id))
-                readings_k[spec.id] = (k, reading)
-                if spec.id in ghosts and ghosts[spec.id]["from_k"] <= k:
-                    step_ghost(pub_state, spec.id, k, reading)
-                elif spec.id not in lost:
-                    pubs[spec.id].put(encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
-            k_done = k
-            if k % stats_every == 0 and k < n:
-                pub_stats.put(stats_payload(k, final=False))
-        pub_stats.put(stats_payload(n, final=True))
-        log(NAME, f"done: {n + 1} steps, dropped {dict(dropped)}, ghosts {sorted(ghosts)}")
-        inbox.wait_stop(decode_ctl)
-        return 0
-
-    # --- real time ------------------------------------------------------------------------------
-    def realtime(session, pubs, pub_state, pub_stats) -> int:
-        t0 = None
-        latest: dict[str, tuple[int, KinState]] = {}
-        sensor_k = 0  # the next step whose sensor readings are due
-        hop_s = 0.0  # one-hop transport latency: the lower envelope of the beacons' inbound hops
-        hops: deque = deque(maxlen=HOP_WINDOW)
-        due_heap: list[tuple[float, tuple[str, str]]] = []  # (delivery time, link) of every pending packet
-
-        def take(kind: str, key_last: str, payload: bytes, arrived: float) -> None:
-            nonlocal t0, hop_s
-            if kind == "ctl":
-                on_ctl(payload)
-            elif kind == "gone":
-                if key_last in names and key_last not in lost:
-                    lost.add(key_last)
-                    if key_last in latest:
-                        k_last, st = latest[key_last]
-                        ghosts[key_last] = {"spec": ghost_spec(by_id[key_last]), "state": st, "from_k": k_last,
-                                            "k": k_last}
-                        log(NAME, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
-                    else:
-                        log(NAME, f"vehicle {key_last} lost before its first step: taken off the road")
-            elif kind == "start":
-                m = decode_start(payload)
-                if m is None:
-                    dropped["start_malformed"] += 1
-                elif t0 is None:
-                    t0 = m[0]
-            elif kind == "truth":
-                m = decode_truth(payload, names)
-                if m is None or m.vehicle != key_last:
-                    dropped["truth_malformed"] += 1
-                elif m.vehicle not in lost and (m.vehicle not in latest or m.k > latest[m.vehicle][0]):
-                    latest[m.vehicle] = (m.k, KinState(m.position_m, m.speed_mps, m.accel_mps2))
-                else:
-                    dropped["truth_stale_or_duplicate"] += 1
-            elif kind == "tx":
-                b = decode_beacon(payload, names)
-                if b is None or b.sender != key_last or b.sender not in connected or t0 is None:
-                    dropped["tx_malformed"] += 1
-                    return
-                # the smallest recent inbound hop is the transport alone (no sender lateness, no
-                # queueing here): the outbound hop to the receiver costs about as much
-                hops.append(max(0.0, arrived - (t0 + b.gen_time_s)))
-                hop_s = min(hops)
-                for (_, rxid), link in outbound[b.sender]:
-                    if rxid in lost:
-                        continue
-                    # the receiver's newest truth (none yet at the very start: distance 0)
-                    distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
-                    box = [b, None]
-                    due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
-                    if due_s is not None:
-                        box[1] = due_s - b.gen_time_s
-                        heapq.heappush(due_heap, (due_s, (b.sender, rxid)))
-            elif kind == "state":
-                pass  # recorded by the coordinator
-            else:
-                dropped[f"{kind}_unexpected"] += 1
-
-        while t0 is None:
-            kind, item = inbox.get("the coordinator's start")
-            take(kind, *item)
-        end = t0 + time_at(n, dt) + dt
-        next_stats = STATS_EVERY_S
-
-        def deliver_next() -> None:
-            """The packets of the earliest due time: taken off their links and encoded now (up to
-            PREPARE_S ahead), published at the due time less the transport's hop. Doing the work
-            ahead keeps this thread free at the due time, when every vehicle's new messages come in
-            (their arrival times, and so the hop estimate, are taken by the callbacks under the GIL)."""
-            target = due_heap[0][0]
-            ready = set()
-            while due_heap and due_heap[0][0] <= target + DUE_EPS_S:
-                ready.add(heapq.heappop(due_heap)[1])
-            due: dict[str, list] = {}
-            for key in sorted(ready, key=link_order.__getitem__):  # the links' own order
-                due.setdefault(key[1], []).extend(links[key].pop_due(target + DUE_EPS_S))
-            out = [(pubs[b], encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got))))
-                   for b, got in due.items() if got and b not in lost]  # one message per receiver
-            publish_at = t0 + target - hop_s
-            while (item := inbox.get_until(publish_at - 0.0005, "channel input")) is not None:
-                take(item[0], *item[1])  # a packet due by then is delivered right after these
-            sleep_until(publish_at)
-            for pub, payload in out:
-                pub.put(payload)
-
-        while True:
-            now = time.time()
-            if now >= end:
-                break
-            next_due = t0 + due_heap[0][0] - hop_s if due_heap else end
-            sensor_deadline = t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
-            item = inbox.get_until(min(next_due - PREPARE_S, sensor_deadline, end), "channel input")
-            if item is not None:
-                take(item[0], *item[1])
-            if due_heap and time.time() >= t0 + due_heap[0][0] - hop_s - PREPARE_S:
-                deliver_next()
-            all_in = all(latest.get(vid, (-1,))[0] >= sensor_k for vid in ids if vid not in lost)
-            if sensor_k <= n and (all_in or time.time() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
-                for vid, g in ghosts.items():  # a ghost is where its own stepping put it
-                    if g["k"] <= sensor_k:
-                        latest[vid] = (sensor_k, g["state"])
-                states = {vid: st for vid, (_, st) in latest.items()}
-                present = [spec for spec in specs if spec.id in states]
-                sensing = Sensing(present, states)
-                for spec in present:
-                    reading = sensing.reading(spec, rngs.get(spec.id))
-                    if spec.id in ghosts:
-                        step_ghost(pub_state, spec.id, sensor_k, reading)
-                    else:
-                        session_sensor[spec.id].put(encode_sensor(spec.id, sensor_k, reading))
-                sensor_k += 1
-                if not all_in:
-                    dropped["sensor_step_with_late_truths"] += 1
-            if time.time() - t0 >= next_stats:
-                pub_stats.put(stats_payload(sensor_k, final=False))
-                next_stats += STATS_EVERY_S
-        pub_stats.put(stats_payload(n, final=True))
-        log(NAME, f"done: real time, dropped {dict(dropped)}, hop latency {hop_s * 1e6:.0f} us")
-        inbox.wait_stop(decode_ctl)
-        return 0
-
-    session_sensor: dict = {}
 
     def body() -> int:
         with opts.open_session() as session, \
-                session.declare_subscriber(keys.truth(run_id), feeder("truth")), \
-                session.declare_subscriber(keys.tx(run_id), feeder("tx")), \
-                session.declare_subscriber(keys.start(run_id), feeder("start")), \
-                session.declare_subscriber(keys.ctl(run_id), feeder("ctl")), \
-                session.liveliness().declare_subscriber(keys.alive(run_id), on_alive), \
+                session.declare_subscriber(keys.truth(run_id), feeder(inbox, "truth")), \
+                session.declare_subscriber(keys.tx(run_id), feeder(inbox, "tx")), \
+                session.declare_subscriber(keys.start(run_id), feeder(inbox, "start")), \
+                session.declare_subscriber(keys.ctl(run_id), feeder(inbox, "ctl")), \
+                session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
                 publisher(session, keys.stats(run_id)) as pub_stats, \
                 session.liveliness().declare_token(keys.alive(run_id, NAME)):
             # the vehicles' states only matter to step a lost vehicle as a ghost (lockstep)
-            state_sub = (session.declare_subscriber(keys.state(run_id), feeder("state"))
+            state_sub = (session.declare_subscriber(keys.state(run_id), feeder(inbox, "state"))
                          if opts.mode != "realtime" else None)
-            pubs = {vid: publisher(session, keys.rx(run_id, vid)) for vid in ids}
-            pub_state = {vid: publisher(session, keys.state(run_id, vid)) for vid in ids}
-            session_sensor.update({vid: publisher(session, keys.sensor(run_id, vid)) for vid in ids})
-
+            pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in steps.ids}
+            pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in steps.ids})
+            pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in steps.ids})
             try:
-                loop = realtime if opts.mode == "realtime" else lockstep
-                return loop(session, pubs, pub_state, pub_stats)
+                return steps.run(ZenohBus(inbox, {**pubs, STATS: pub_stats}))
             finally:
-                for p in (*pubs.values(), *pub_state.values(), *session_sensor.values()):
+                for p in pubs.values():
                     p.undeclare()
                 if state_sub is not None:
                     state_sub.undeclare()
