@@ -1,0 +1,76 @@
+"""A ``Bus`` (testbed/procs/busio.py) with no Zenoh, for the unit tests of the processes' step logic.
+
+The test feeds the inbox items (kind, key, payload, wall-clock arrival), in arrival order; the bus
+keeps a simulated wall clock: taking an item moves it to the item's arrival, waiting until a time
+with nothing arrived by then moves it to that time (or, if that time is past, by ``poll_s``, so a
+loop that polls a passed deadline still sees time go on), and sleeping moves it forward.
+Everything put is recorded with the clock at the time.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from testbed.procs import ProcessExit
+from testbed.procs.busio import Item
+
+
+class FakeBus:
+    def __init__(self, now_unix_s: float = 1000.0, poll_s: float = 1e-4) -> None:
+        self.clock = now_unix_s
+        self.poll_s = poll_s
+        self.items: deque[Item] = deque()
+        self.sent: list[tuple[float, str, bytes]] = []  # (clock, topic, payload)
+
+    def feed(self, kind: str, payload: bytes, key: str = "", at_unix_s: float | None = None) -> None:
+        """Queue an item arriving at ``at_unix_s`` (default: the clock now, or the last item's arrival)."""
+        last = self.items[-1].arrived_unix_s if self.items else self.clock
+        at = max(last, self.clock) if at_unix_s is None else at_unix_s
+        assert at >= last, "items are fed in arrival order"
+        self.items.append(Item(kind, key, payload, at))
+
+    def published(self, topic: str) -> list[bytes]:
+        return [payload for _, t, payload in self.sent if t == topic]
+
+    # --- the Bus --------------------------------------------------------------------------------
+    def put(self, topic: str, payload: bytes) -> None:
+        self.sent.append((self.clock, topic, payload))
+
+    def _take(self) -> Item:
+        item = self.items.popleft()
+        self.clock = max(self.clock, item.arrived_unix_s)
+        return item
+
+    def get(self, what: str) -> Item:
+        if not self.items:  # what a process does when nothing comes for its step timeout
+            raise ProcessExit(1, f"nothing left while waiting for {what}")
+        return self._take()
+
+    def get_until(self, wall_unix_s: float, what: str) -> Item | None:
+        if self.items and self.items[0].arrived_unix_s <= wall_unix_s:
+            return self._take()
+        self.clock = wall_unix_s if wall_unix_s > self.clock else self.clock + self.poll_s
+        return None
+
+    def check(self, what: str) -> None:
+        pass
+
+    def now(self) -> float:
+        return self.clock
+
+    def sleep_until(self, wall_unix_s: float) -> None:
+        self.clock = max(self.clock, wall_unix_s)
+
+
+def inprocess_steps(s):
+    """The in-process run of ``s`` and, per step, what a process would have seen of it: a copy of
+    its ``StepView`` (true states, beacons sent, beacons delivered per receiver, sensor readings)."""
+    from testbed.engines.inprocess import StepView, run_inprocess
+
+    views: list[StepView] = []
+
+    def keep(v: StepView) -> None:
+        views.append(StepView(v.k, v.t_s, dict(v.states), list(v.sent), {r: list(b) for r, b in v.delivered.items()},
+                              dict(v.readings), dict(v.decisions), {}, {}))
+
+    return run_inprocess(s, observer=keep), views
