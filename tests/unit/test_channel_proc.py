@@ -9,6 +9,8 @@ its last state; in real time, deliveries and sensor readings go out at their due
 
 from __future__ import annotations
 
+from functools import partial
+
 import orjson
 import pytest
 from fakebus import FakeBus, inprocess_steps
@@ -71,7 +73,7 @@ def test_lockstep_hands_each_vehicle_the_engines_rx_and_ends_with_its_link_stats
         feed_step(bus, view)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=bus.clock + 1.0)
     ch = Lockstep(s)
-    assert run_main(NAME, lambda: ch.run(bus)) == 0
+    assert run_main(NAME, partial(ch.run, bus)) == 0
     for vid in ch.ids:
         got = rx_got(bus, vid, ch.names)
         assert [(m.receiver, m.k) for m in got] == [(vid, k) for k in range(s.n_steps + 1)]
@@ -108,7 +110,7 @@ def test_lockstep_drops_what_is_malformed_stale_or_a_duplicate_by_reason(lossy):
         feed_step(bus, view)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=bus.clock + 1.0)
     ch = Lockstep(s)
-    assert run_main(NAME, lambda: ch.run(bus)) == 0
+    assert run_main(NAME, partial(ch.run, bus)) == 0
     expected = {"truth_malformed": 3, "tx_malformed": 2, "sensor_unexpected": 1, "ctl_malformed": 1,
                 "truth_stale_or_duplicate": 2, "tx_stale_or_duplicate": 2}
     assert ch.dropped == expected and final_stats(bus)["dropped"] == dict(sorted(expected.items()))
@@ -123,7 +125,7 @@ def test_an_abort_from_the_coordinator_ends_the_channel_with_1(lossy):
     feed_step(bus, views[0])
     bus.feed("ctl", encode_ctl("abort", "a vehicle failed"))
     ch = Lockstep(s)
-    assert run_main(NAME, lambda: ch.run(bus)) == 1
+    assert run_main(NAME, partial(ch.run, bus)) == 1
     assert all(len(bus.published(f"rx/{vid}")) == 1 for vid in ch.ids)  # tick 0 went out, then the abort
 
 
@@ -144,7 +146,7 @@ def test_a_lost_vehicle_goes_on_as_a_ghost_from_the_tick_after_its_last_state(lo
         feed_step(bus, view, skip=victim)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=bus.clock + 1.0)
     ch = Lockstep(s)
-    assert run_main(NAME, lambda: ch.run(bus)) == 0
+    assert run_main(NAME, partial(ch.run, bus)) == 0
     ghost = [decode_state(p, ch.names) for p in bus.published(f"state/{victim}")]
     assert [(m.k, m.by) for m in ghost] == [(k, "ghost") for k in range(j, s.n_steps + 1)]
     # it takes over where the vehicle's last decision put it, then drives on its sensor alone
@@ -179,7 +181,7 @@ def test_realtime_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
             bus.feed("tx", encode_beacon(b), b.sender, T0 + view.t_s + hop_s)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
     ch = Realtime(s)
-    assert run_main(NAME, lambda: ch.run(bus)) == 0
+    assert run_main(NAME, partial(ch.run, bus)) == 0
     assert ch.dropped == {"tx_malformed": 1, "start_malformed": 1}
     assert ch.hop_s == pytest.approx(hop_s, abs=1e-9)
     for vid in ch.ids:

@@ -9,6 +9,7 @@ counted; the coordinator's stop ends it with 0, an abort with 1.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import pytest
 from fakebus import FakeBus, inprocess_steps
@@ -60,7 +61,7 @@ def test_lockstep_publishes_the_engines_trajectory_and_stops_with_0(paper):
         bus.feed("rx", rx_of(views, k), VID)
     bus.feed("ctl", encode_ctl("stop", "done"))
     v = Lockstep.for_scenario(s, VID)
-    assert run_main(VID, lambda: v.run(bus)) == 0
+    assert run_main(VID, partial(v.run, bus)) == 0
     trace = result.traces[VID]
     got = states(bus, s)
     assert_trajectory(got, trace, range(s.n_steps + 1))
@@ -118,7 +119,7 @@ def test_an_abort_or_a_stop_from_the_coordinator_ends_the_run(paper):
         bus.feed("rx", rx_of(views, 0))
         bus.feed("ctl", encode_ctl(cmd, "test"))  # mid-run, while waiting for rx 1
         v = Lockstep.for_scenario(s, VID)
-        assert run_main(VID, lambda: v.run(bus)) == code, cmd
+        assert run_main(VID, partial(v.run, bus)) == code, cmd
         assert [decode_state(p, {VID}).k for p in bus.published("state")] == [0]
     with pytest.raises(ProcessExit) as exc:  # an abort after the last step, as the stop would come
         bus = FakeBus()
@@ -163,7 +164,7 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     errors = realtime_inputs(bus, s, views, drawn_s=0.1)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
     v = Realtime.for_scenario(s, VID)
-    assert run_main(VID, lambda: v.run(bus)) == 0
+    assert run_main(VID, partial(v.run, bus)) == 0
     got = states(bus, s)
     assert_trajectory(got, result.traces[VID], range(s.n_steps + 1))
     assert all(m.lateness_s == 0.0 for m in got)  # on its slot; busy while it waited for its sensor reading
