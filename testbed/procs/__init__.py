@@ -1,11 +1,12 @@
 """Layer 6, the single processes of the multi-process runners (``testbed vehicle``, ``testbed
 channel``, ``testbed coordinator``, ``testbed recorder``, ``testbed router``). They may import the
 pure core and every layer below (config, common, bus, engines, record); a process module never
-imports another one: what two of them share lives here or in ``ghost.py``.
+imports another one: what two of them share lives here, in ``busio.py`` or in ``ghost.py``.
 
 Shared plumbing: an inbox fed by Zenoh callbacks (a ``queue.Queue``, so every wait has a timeout),
 signal handling that turns SIGINT/SIGTERM into a clean stop (``testbed.common.signals``), a watch
-on the parent process, and reliable, blocking, express publishers.
+on the parent process, and reliable, blocking, express publishers. ``busio.py``: the ``Bus`` the
+vehicle's and the channel's step logic run over, and its Zenoh adapter.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ class ProcessExit(Exception):
 class Inbox:
     """Items from Zenoh callbacks, with deadlines, signals and a parent watch.
 
-    ``feeder(kind)`` items are ``(kind, payload bytes, wall-clock arrival time)``; callers may put
-    items of their own shape (the channel puts ``(kind, (key, payload, arrival))``).
+    Callers put items of their own shape on ``q`` (the vehicle and the channel ``busio.Item``s,
+    through ``busio.feeder``).
     """
 
     def __init__(self, *, max_wall_s: float, step_timeout_s: float = STEP_TIMEOUT_S) -> None:
@@ -47,14 +48,6 @@ class Inbox:
         self.step_timeout_s = step_timeout_s
         self.parent = os.getppid()
         self.stop = StopSignal()
-
-    def feeder(self, kind: str):
-        q = self.q
-
-        def callback(sample: zenoh.Sample) -> None:
-            q.put((kind, sample.payload.to_bytes(), time.time()))
-
-        return callback
 
     @property
     def signalled(self) -> int | None:
@@ -84,21 +77,6 @@ class Inbox:
                 return self.q.get(timeout=min(left, POLL_S))
             except queue.Empty:
                 continue
-
-    def wait_stop(self, decode_ctl, timeout_s: float = 10.0) -> None:
-        """After the last step: keep the session (and the liveliness token) until the coordinator's
-        ``ctl`` stop, so the coordinator has every message before it sees the token go. Raises
-        ProcessExit(0) on stop or a signal; returns after ``timeout_s`` without one."""
-        end = time.time() + timeout_s
-        while True:
-            item = self.get_until(end, "the coordinator's stop")
-            if item is None:
-                return
-            if item[0] == "ctl":
-                payload = item[1][1] if isinstance(item[1], tuple) else item[1]
-                msg = decode_ctl(payload)
-                if msg is not None:
-                    raise ProcessExit(0 if msg[0] == "stop" else 1, f"{msg[0]} from the coordinator: {msg[1]}")
 
     def get(self, what: str) -> tuple[str, bytes]:
         """The next item; raises ProcessExit on a signal, a dead parent or a timeout."""
