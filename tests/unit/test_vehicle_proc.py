@@ -9,6 +9,7 @@ counted; the coordinator's stop ends it with 0, an abort with 1.
 from __future__ import annotations
 
 import dataclasses
+import math
 from functools import partial
 
 import pytest
@@ -37,8 +38,13 @@ def rx_of(views, k: int, vid: str = VID) -> bytes:
     return encode_rx(Rx(vid, k, tuple(v.delivered[vid]), v.readings[vid]))
 
 
-def states(bus: FakeBus, s):
+def states(bus: FakeBus):
     return [decode_state(p, {VID}) for p in bus.published("state")]
+
+
+def same(a: float, b: float) -> bool:
+    """Equal, or both NaN (an internal not defined at this step)."""
+    return a == b or (math.isnan(a) and math.isnan(b))
 
 
 def assert_trajectory(got, trace, ks):
@@ -48,9 +54,7 @@ def assert_trajectory(got, trace, ks):
         k = m.k
         assert (m.position_m, m.speed_mps, m.accel_mps2, m.source, m.bound) == (
             trace.position_m[k], trace.speed_mps[k], trace.accel_mps2[k], trace.source[k], trace.bound[k]), k
-        assert all(m.internals[key] == trace.internals[key][k] or (m.internals[key] != m.internals[key]
-                                                                   and trace.internals[key][k] != trace.internals[key][k])
-                   for key in trace.internals), k
+        assert all(same(m.internals[key], trace.internals[key][k]) for key in trace.internals), k
 
 
 def test_lockstep_publishes_the_engines_trajectory_and_stops_with_0(paper):
@@ -63,7 +67,7 @@ def test_lockstep_publishes_the_engines_trajectory_and_stops_with_0(paper):
     v = Lockstep.for_scenario(s, VID)
     assert run_main(VID, partial(v.run, bus)) == 0
     trace = result.traces[VID]
-    got = states(bus, s)
+    got = states(bus)
     assert_trajectory(got, trace, range(s.n_steps + 1))
     assert [m.final for m in got] == [False] * s.n_steps + [True]
     assert [m.speed_next_mps for m in got[:-1]] == trace.speed_mps[1:]
@@ -108,7 +112,7 @@ def test_lockstep_drops_what_is_malformed_stale_duplicate_or_not_its_own(paper):
     bus.feed("rx", rx_of(views, 3))
     v.step(bus, 3)
     assert v.dropped == 8 + 2
-    assert_trajectory(states(bus, s), result.traces[VID], range(4))
+    assert_trajectory(states(bus), result.traces[VID], range(4))
 
 
 def test_an_abort_or_a_stop_from_the_coordinator_ends_the_run(paper):
@@ -165,7 +169,7 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
     v = Realtime.for_scenario(s, VID)
     assert run_main(VID, partial(v.run, bus)) == 0
-    got = states(bus, s)
+    got = states(bus)
     assert_trajectory(got, result.traces[VID], range(s.n_steps + 1))
     assert all(m.lateness_s == 0.0 for m in got)  # on its slot; busy while it waited for its sensor reading
     assert [m.busy_s for m in got] == [(T0 + view.t_s + 0.001) - (T0 + view.t_s) for view in views]
@@ -197,7 +201,7 @@ def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not
     for k in range(5):
         v.step(bus, k)
     assert (v.dropped, v.missed_sensor) == (5, 1)
-    got = states(bus, s)
+    got = states(bus)
     assert [m.k for m in got] == list(range(5))
     # step 3 waited half a step for its reading, then decided on none; the others on theirs
     state_at = [clock for clock, topic, _ in bus.sent if topic == "state"]
