@@ -103,7 +103,7 @@ class ChannelSteps:
         g = self.ghosts[vid]
         while g["k"] <= k:
             kk, st = g["k"], g["state"]
-            m = ghost_state(g["spec"], st, kk, self.step_s, self.n_steps, reading)
+            m = ghost_state(g["spec"], st, kk, self.step_s, self.n_steps, reading, g.setdefault("memory", {}))
             bus.put(f"state/{vid}", encode_state(m))
             if kk < self.n_steps:
                 g["state"] = integrate(st, m.speed_next_mps, self.step_s, self.integration)

@@ -93,6 +93,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     alive: set[str] = set()
     t0_holder = {"t0": None}
     takeover_rngs = {v.id: rng_for(s.seed, Purpose.SENSOR_TAKEOVER, v.id) for v in specs if v.sensor is not None}
+    ghost_memories: dict = {}  # the controller memory of each ghost the coordinator steps
 
     def cb(kind: str):
         def callback(sample: zenoh.Sample) -> None:
@@ -314,7 +315,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 if k_read != kg:
                     reading = sense(spec, specs, snap, takeover_rngs.get(vid))
                     handed[vid] = (kg, reading)
-                m = ghost_state(ghost_spec(spec), snap[vid], kg, dt, n, reading)
+                m = ghost_state(ghost_spec(spec), snap[vid], kg, dt, n, reading, ghost_memories)
                 key = keys.state(run_id, vid)
                 if key not in rx_pubs:
                     rx_pubs[key] = publisher(session, key, remote_only=True)

@@ -25,12 +25,16 @@ def ghost_spec(spec):
     return dataclasses.replace(spec, connected=False, v2x=None)
 
 
-def ghost_state(spec, st: KinState, k: int, dt: float, n: int, reading) -> State:
+def ghost_state(spec, st: KinState, k: int, dt: float, n: int, reading, memories: dict | None = None) -> State:
     """One step of a lost vehicle (``spec`` from ``ghost_spec``) at step k from its true state
     ``st``: its own controller on ``reading`` (None: nothing read), no V2X; the ``state`` message
-    (``by: ghost``) with the speed it decided for k + 1."""
+    (``by: ghost``) with the speed it decided for k + 1. ``memories``: the ghosts' controller memories
+    by id, kept here from step to step; a ghost starts from its model's initial memory (the lost
+    process's own memory is gone with it)."""
     t = time_at(k, dt)
-    decision = decide(spec, st, t, dt, NO_READING if reading is None else reading, {})
+    memories = {} if memories is None else memories
+    decision = decide(spec, st, t, dt, NO_READING if reading is None else reading, {}, memories.get(spec.id))
+    memories[spec.id] = decision.memory
     return State(spec.id, k, t, st.position_m, st.speed_mps, (decision.speed_next_mps - st.speed_mps) / dt,
                  decision.leader.source, decision.internals.get("bound", ""),
                  {key: decision.internals.get(key, float("nan")) for key in INTERNAL_KEYS}, by="ghost",

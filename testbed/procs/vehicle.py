@@ -33,7 +33,7 @@ from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, newest_beacons
-from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide
+from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide, initial_memory
 
 NO_LEADER = (None, math.nan, math.nan)
 SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
@@ -57,6 +57,7 @@ class VehicleSteps:
         self.state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
         self.trace = VehicleTrace()
         self.store: dict = {}  # the newest beacon per sender
+        self.memory = initial_memory(spec)  # the controller's memory (modes, filters), step to step
         self.dropped = 0
 
     @classmethod
@@ -80,7 +81,8 @@ class VehicleSteps:
 
     def decide(self, t: float, reading) -> Decision:
         """Decide on ``reading`` and the beacon store at t, and record the step."""
-        decision = decide(self.spec, self.state, t, self.step_s, reading, self.store)
+        decision = decide(self.spec, self.state, t, self.step_s, reading, self.store, self.memory)
+        self.memory = decision.memory
         record(self.trace, self.state, decision, NO_LEADER, self.step_s)
         return decision
 

@@ -27,15 +27,7 @@ def test_inprocess_and_batch_give_the_recorded_numbers(name):
     assert compute(name) == RECORDED[name]
 
 
-# testbed/procs/ do not carry a controller's memory between steps yet (vehicles.vehicle.decide's
-# memory=, docs/adding-a-model.md): there Ploeg's controller state restarts every step. Strict: it
-# fails once the processes keep the memory, and then this goes.
-NO_MEMORY_IN_PROCS = {"ploeg-platoon"}
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(
-    strict=True, reason="the vehicle processes do not keep the controller memory yet"))
-    if n in NO_MEMORY_IN_PROCS else n for n in sorted(RECORDED)])
+@pytest.mark.parametrize("name", sorted(RECORDED))
 def test_lockstep_gives_the_recorded_numbers(name, tmp_path):
     run_multiprocess(load_scenario(name), tmp_path / "run", mode="lockstep", rerun="none")
     want = RECORDED[name]["inprocess"]
