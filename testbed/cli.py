@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="metrics of a finished run (a run directory or an .mcap)")
     rep.add_argument("run", type=Path, help="a run directory or a run.mcap")
     rep.add_argument("--json", action="store_true", help="print the metrics.json")
+    rec = sub.add_parser("recover", help="make a cut-short run readable: run.mcap rewritten with its summary, "
+                                         "trajectories and metrics (complete: false) from the recording")
+    rec.add_argument("run", type=Path, help="a run directory")
     rpl = sub.add_parser("replay", help="replay a recording (.mcap) into the Rerun viewer")
     rpl.add_argument("mcap", type=Path, help="a run.mcap")
     how = rpl.add_mutually_exclusive_group()
@@ -274,11 +277,13 @@ def _run(args, s, out: Path, target) -> int:
                                        external=tuple(args.external), rerun=target.value(), quiet=args.quiet)
         except LockstepError as exc:
             print(f"testbed run: {args.mode} run failed: {exc}", file=sys.stderr)
+            _salvage(out)
             return EXIT_FAILED
         except KeyboardInterrupt:  # SIGINT / SIGTERM: a clean stop (every child stopped and reaped)
             print(f"testbed run: {args.mode} run stopped by a signal; every process was stopped "
                   f"(exit codes in {out / 'procs' / 'launcher.json'})", file=sys.stderr)
             return EXIT_OK
+        _salvage(out)  # a recorder killed by a declared fault left run.mcap without its summary
         wall_s = metrics["timing"]["wall_s"]
     else:
         metrics, wall_s = run_recorded_inprocess(s, Path(out), target)
@@ -288,6 +293,33 @@ def _run(args, s, out: Path, target) -> int:
           f"min gap {p['min_gap_m'] if p['min_gap_m'] is None else round(p['min_gap_m'], 3)} m; "
           f"collisions {p['collisions']}")
     print(f"run directory: {out}")
+    return EXIT_OK
+
+
+def _salvage(out: Path) -> None:
+    """After a multi-process run: ``testbed recover`` if its recording or run directory needs it."""
+    from testbed.record.recover import needs_recovery, recover_run
+    from testbed.record.report import ReportError
+
+    try:
+        if needs_recovery(out):
+            for note in recover_run(out).notes:
+                print(f"testbed run: recovered: {note}", file=sys.stderr)
+    except (ReportError, OSError, ValueError) as exc:
+        print(f"testbed run: the recording could not be recovered: {exc}", file=sys.stderr)
+
+
+def cmd_recover(args) -> int:
+    from testbed.record.recover import recover_run
+    from testbed.record.report import ReportError
+
+    try:
+        rec = recover_run(args.run)
+    except (ReportError, OSError) as exc:
+        print(f"testbed recover: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for note in rec.notes:
+        print(note)
     return EXIT_OK
 
 
@@ -385,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     handler = {"run": cmd_run, "validate": cmd_validate, "paper": cmd_paper, "vehicle": cmd_process,
                "channel": cmd_process, "coordinator": cmd_process, "recorder": cmd_process, "router": cmd_router,
                "viewer": cmd_viewer,
-               "compose": _cmd_compose, "sweep": _cmd_sweep, "report": cmd_report, "replay": cmd_replay}[args.command]
+               "compose": _cmd_compose, "sweep": _cmd_sweep, "report": cmd_report, "recover": cmd_recover, "replay": cmd_replay}[args.command]
     try:
         return handler(args)
     except ScenarioError as exc:

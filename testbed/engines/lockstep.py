@@ -177,6 +177,10 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                 if token is not None:
                     token.undeclare()
             rc = coord.wait(timeout=EXIT_TIMEOUT_S)
+            if rc != 0:  # at once: the others would wait for a coordinator that is gone (reaped below)
+                raise LockstepError(f"the coordinator exited with status {rc}"
+                                    f"{f' (killed by signal {-rc}, {_signal_name(-rc)})' if rc < 0 else ''}; its log "
+                                    f"({procs_dir / 'coordinator.log'}):\n{_tail(procs_dir / 'coordinator.log')}")
             exit_deadline = time.monotonic() + EXIT_TIMEOUT_S
             codes = {}
             for name, p in children.items():
@@ -187,9 +191,6 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                     codes[name] = None
             info["exit_codes"] = codes
             info["faults"] = faults.fired
-            if rc != 0:
-                raise LockstepError(f"the coordinator exited with status {rc}; its log "
-                                    f"({procs_dir / 'coordinator.log'}):\n{_tail(procs_dir / 'coordinator.log')}")
             processes = process_outcomes(codes, _lost(procs_dir), faults.fired, external)
             info["processes"] = processes
             _add_to_metrics(out, processes, faults.fired)

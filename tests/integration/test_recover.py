@@ -1,0 +1,100 @@
+"""A cut-short run made readable (issue #19, "recordings survive"; testbed/record/recover.py).
+
+* a recorder killed by a declared fault: ``testbed run`` exits 0 and leaves a run.mcap that the
+  standard MCAP reader opens (rewritten with its summary), the truncated original kept beside it;
+* a coordinator killed from outside: the run fails within seconds (not after a readiness timeout),
+  every other process stops cleanly, and ``testbed recover`` rebuilds trajectories.csv and
+  metrics.json (``complete: false``) up to the last recorded step, saying how much was lost.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+from proctools import procs_with
+
+from testbed.bus import keys
+from testbed.bus.messages import decode_state
+from testbed.bus.zenoh_conf import client_config
+from testbed.config.scenario import load_scenario
+from testbed.engines.lockstep import LockstepError, run_multiprocess
+
+IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
+
+
+def _testbed(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "testbed", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def _summary_counts(path: Path) -> dict[str, int]:
+    with path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    return {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+
+
+def test_a_recorder_killed_by_a_declared_fault_leaves_a_standard_mcap(tmp_path):
+    out = tmp_path / "run"
+    p = _testbed("run", "paper-platoon", "--mode", "lockstep", "--duration-s", "40", "--rerun", "none",
+                 "--set", "faults=[{process: recorder, action: kill, at_s: 20}]", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "recovered:" in p.stderr and "run.truncated.mcap" in p.stderr, p.stderr
+    counts = _summary_counts(out / "run.mcap")  # the standard reader: a summary section
+    assert 0 < counts["/truth/cav1"] < 401  # up to the kill (20 s of 40), not to the end
+    assert (out / "run.truncated.mcap").is_file()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["processes"]["recorder"]["exit_code"] == -signal.SIGKILL and m["processes"]["recorder"]["ok"]
+    again = _testbed("recover", str(out))
+    assert again.returncode == 0 and "nothing to recover" in again.stdout
+
+
+def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=60"])
+    out = tmp_path / "run"
+    t: dict = {}
+    sessions: list = []
+
+    def on_ready(run_id: str, endpoint: str) -> None:  # SIGKILL the coordinator once cav4's state 200 is seen
+        t["run"] = run_id
+        pid = next(p for p in procs_with(run_id) if b"testbed\0coordinator\0" in Path(f"/proc/{p}/cmdline").read_bytes())
+        z = zenoh.open(client_config(endpoint))
+        sessions.append(z)
+
+        def on_state(sample) -> None:
+            m = decode_state(sample.payload.to_bytes(), set(IDS))
+            if m is not None and m.k >= 200 and "kill" not in t:
+                t["kill"] = time.monotonic()
+                os.kill(pid, signal.SIGKILL)
+
+        t["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
+
+    try:
+        with pytest.raises(LockstepError, match="killed by signal 9"):
+            run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180)
+        t["raised"] = time.monotonic()
+    finally:
+        t.get("sub") and t["sub"].undeclare()
+        for z in sessions:
+            z.close()
+    assert t["raised"] - t["kill"] < 3.0, t["raised"] - t["kill"]  # reaping included; not a 60 s timeout
+    codes = json.loads((out / "procs" / "launcher.json").read_text())["exit_codes"]
+    assert codes["coordinator"] == -signal.SIGKILL
+    assert all(codes[name] == 0 for name in ("channel", "recorder", *IDS)), codes  # stopped cleanly
+    assert procs_with(t["run"]) == []
+    assert not (out / "metrics.json").exists()
+    p = _testbed("recover", str(out))
+    assert p.returncode == 0, p.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and m["n_steps"] == 601 and 200 <= m["steps_recorded"] < 601, m["steps_recorded"]
+    rows = (out / "trajectories.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5 * m["steps_recorded"]
+    assert f"steps 0..{m['steps_recorded'] - 1} of 0..600" in p.stdout
