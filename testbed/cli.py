@@ -420,6 +420,14 @@ def main(argv: list[str] | None = None) -> int:
                "compose": _cmd_compose, "sweep": _cmd_sweep, "report": cmd_report, "recover": cmd_recover, "replay": cmd_replay}[args.command]
     try:
         return handler(args)
+    except OSError as exc:
+        from testbed.common.rundir import disk_full
+
+        message = disk_full(exc, getattr(args, "out", None))
+        if message is None:
+            raise
+        print(f"testbed {args.command}: {message}", file=sys.stderr)
+        return EXIT_FAILED
     except ScenarioError as exc:
         print("scenario error:", file=sys.stderr)
         for problem in exc.lines():

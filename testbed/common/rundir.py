@@ -95,3 +95,23 @@ def write_text_atomic(path: Path, text: str) -> None:
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write ``data`` (NaN/inf allowed: an internal file read back by Python) via a rename."""
     write_text_atomic(path, json.dumps(data))
+
+
+def disk_full(exc: OSError, where: Path | str | None) -> str | None:
+    """The message for a full disk (or quota) while writing a run, naming the path and the free
+    space; None for any other error."""
+    import errno
+    import shutil
+
+    if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+        return None
+    path = Path(exc.filename or where or ".")
+    probe = next((q for q in (path, *path.parents) if q.exists()), Path("."))
+    try:
+        usage = shutil.disk_usage(probe)
+        space = f"{usage.free / 2**20:.1f} MiB free of {usage.total / 2**20:.1f} MiB"
+    except OSError:
+        space = "free space unknown"
+    return (f"no space left on the device writing {path} ({space}): the files written so far are kept; "
+            f"free some space, then `testbed recover {where or path.parent}` makes the recording readable")
+

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import zenoh
 
+from testbed.common.rundir import disk_full
 from testbed.common.signals import POLL_S, StopSignal, received
 
 STEP_TIMEOUT_S = 30.0  # a process gives up when nothing it waits for comes for this long
@@ -126,10 +127,17 @@ class ProcOptions:
                                          connect_timeout_ms=int(1000 * min(CONNECT_TIMEOUT_S, self.max_wall_s))))
 
 
-def run_main(name: str, body) -> int:
-    """Run ``body()`` (returns the exit code) turning Zenoh errors and ProcessExit into exit codes."""
+def run_main(name: str, body, run_dir: Path | None = None) -> int:
+    """Run ``body()`` (returns the exit code) turning Zenoh errors, ProcessExit and a full disk
+    (writing into ``run_dir``) into exit codes."""
     try:
         code = body()
+    except OSError as exc:
+        message = disk_full(exc, run_dir)
+        if message is None:
+            raise
+        log(name, message)
+        return 1
     except zenoh.ZError as exc:
         if received() is not None:  # stopped while connecting: a clean stop, not a failure
             log(name, f"stopped by signal {received()} while connecting")

@@ -61,7 +61,7 @@ class RunFailed(Exception):
 
 
 def main(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
-    return run_main(NAME, lambda: coordinate(opts, expect))
+    return run_main(NAME, lambda: coordinate(opts, expect), Path(opts.run_dir))
 
 
 def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:

@@ -42,7 +42,7 @@ def main(opts: ProcOptions, rerun: str) -> int:
     except ValueError as exc:
         log(NAME, str(exc))
         return 2
-    return run_main(NAME, lambda: record(opts, target))
+    return run_main(NAME, lambda: record(opts, target), Path(opts.run_dir))
 
 
 def record(opts: ProcOptions, target) -> int:
