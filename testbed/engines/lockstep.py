@@ -200,6 +200,9 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                                     "the experiment; these are not):\n" + "\n".join(
                                         f"  {name}: {why}; its log: {procs_dir / (name + '.log')}"
                                         for name, why in failed.items()))
+    except LockstepError as exc:  # when it was seen, before the reaping (the recorder may drain for seconds)
+        info["failure"] = {"wall_unix_s": time.time(), "why": str(exc)[:1000]}
+        raise
     finally:
         reaped = _reap(children)
         info.setdefault("exit_codes", reaped)
@@ -401,10 +404,20 @@ def _open_router() -> tuple[zenoh.Session, str]:
 
 
 def _reap(children: dict[str, subprocess.Popen]) -> dict[str, int | None]:
-    """Terminate (SIGTERM: each stops cleanly) what still runs, kill what will not stop; exit codes."""
-    for p in children.values():
-        if p.poll() is None:
+    """Terminate (SIGTERM: each stops cleanly) what still runs, kill what will not stop; exit codes.
+    Once the coordinator is gone the recorder closes the recording by itself, after writing what it
+    has queued (seconds behind when busy): it gets up to ``RECORDER_EXIT_TIMEOUT_S`` for that first."""
+    coord, rec = children.get(COORDINATOR), children.get(RECORDER)
+    for name, p in children.items():
+        if p.poll() is None and name != RECORDER:
             p.terminate()
+    if rec is not None and rec.poll() is None and coord is not None and coord.poll() is not None:
+        try:
+            rec.wait(timeout=RECORDER_EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pass
+    if rec is not None and rec.poll() is None:
+        rec.terminate()
     end = time.monotonic() + EXIT_TIMEOUT_S
     for p in children.values():
         try:

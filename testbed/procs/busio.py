@@ -18,6 +18,7 @@ from typing import Protocol
 import zenoh
 
 from testbed.bus import keys
+from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import decode_ctl
 from testbed.procs import Inbox, ProcessExit, sleep_until
 
@@ -105,6 +106,13 @@ def gone_feeder(inbox: Inbox):
     return callback
 
 
+def check_coordinator(item: Item) -> None:
+    """A ``gone`` item of the coordinator during the run: ProcessExit(1) at once (nobody drives the
+    run any more), instead of waiting for the step timeout."""
+    if item.kind == "gone" and item.key == COORDINATOR:
+        raise ProcessExit(1, "the coordinator is gone: the run cannot go on")
+
+
 def on_ctl(payload: bytes) -> bool:
     """A ``ctl`` message during the run: raises ProcessExit (0 on ``stop``, 1 on anything else, an
     abort); False if it does not decode (the caller counts it as dropped)."""
@@ -125,6 +133,8 @@ def wait_stop(bus: Bus, timeout_s: float = STOP_WAIT_S) -> None:
         item = bus.get_until(end, "the coordinator's stop")
         if item is None:
             return
+        if item.kind == "gone" and item.key == COORDINATOR:
+            raise ProcessExit(0, "the coordinator is gone after the last step")
         if item.kind == "ctl":
             msg = decode_ctl(item.payload)
             if msg is not None:

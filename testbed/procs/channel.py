@@ -51,7 +51,7 @@ from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_start, dec
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
-from testbed.procs.busio import Bus, Item, ZenohBus, feeder, gone_feeder, on_ctl, wait_stop
+from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles.kinematics import KinState, integrate
 
@@ -126,6 +126,7 @@ class Lockstep(ChannelSteps):
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
         kind, key_last, payload = item.kind, item.key, item.payload
+        check_coordinator(item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":
@@ -261,6 +262,7 @@ class Realtime(ChannelSteps):
         """Sort one inbox item: a beacon goes into its links at once."""
         kind, key_last, payload = item.kind, item.key, item.payload
         names, lost, latest = self.names, self.lost, self.latest
+        check_coordinator(item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":

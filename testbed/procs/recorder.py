@@ -30,6 +30,7 @@ from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main
 NAME = keys.RECORDER
 NICE = 10
 DRAIN_S = 2.0  # after ctl: keep taking what is still in flight until quiet for QUIET_S, at most this long
+DRAIN_MAX_S = 60.0  # ... and the backlog already queued, at most this long in all
 QUIET_S = 0.2
 POLL_S = 0.25
 
@@ -100,7 +101,11 @@ def record(opts: ProcOptions, target) -> int:
             last_item = time.monotonic()
             while True:
                 now = time.monotonic()
-                if ctl_at is not None and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S):
+                # after the end (ctl) or the coordinator's loss: what is queued here is always written
+                # (a busy recorder is seconds behind); then wait for stragglers until quiet, at most
+                # DRAIN_S, and never more than DRAIN_MAX_S in all
+                if ctl_at is not None and ((q.empty() and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S))
+                                           or now - ctl_at > DRAIN_MAX_S):
                     break
                 item = inbox.get_until(time.time() + (QUIET_S / 2 if ctl_at is not None else POLL_S),
                                        "the run's messages")

@@ -25,12 +25,13 @@ from __future__ import annotations
 import math
 
 from testbed.bus import keys
+from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
                                   encode_beacon, encode_state, encode_truth)
 from testbed.common.result import INTERNAL_KEYS, VehicleTrace, record
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
-from testbed.procs.busio import Bus, Item, ZenohBus, feeder, on_ctl, wait_stop
+from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, newest_beacons
 from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide, initial_memory
@@ -106,6 +107,7 @@ class Lockstep(VehicleSteps):
         while True:
             item = bus.get(f"{kind} {k}")
             got_kind, payload = item.kind, item.payload
+            check_coordinator(item)
             if got_kind == "ctl":
                 self.take_ctl(payload)
                 continue
@@ -165,6 +167,7 @@ class Realtime(VehicleSteps):
     def take(self, item: Item) -> None:
         """Sort one inbox item."""
         kind, payload = item.kind, item.payload
+        check_coordinator(item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "rx":
@@ -254,6 +257,7 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 session.declare_subscriber(keys.rx(opts.run_id, vehicle_id), feeder(inbox, "rx")), \
                 session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), feeder(inbox, "sensor")), \
                 session.declare_subscriber(keys.ctl(opts.run_id), feeder(inbox, "ctl")), \
+                session.liveliness().declare_subscriber(keys.alive(opts.run_id, COORDINATOR), gone_feeder(inbox)), \
                 publisher(session, keys.truth(opts.run_id, vehicle_id)) as pub_truth, \
                 publisher(session, keys.tx(opts.run_id, vehicle_id)) as pub_tx, \
                 publisher(session, keys.state(opts.run_id, vehicle_id)) as pub_state, \

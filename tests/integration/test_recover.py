@@ -3,7 +3,7 @@
 * a recorder killed by a declared fault: ``testbed run`` exits 0 and leaves a run.mcap that the
   standard MCAP reader opens (rewritten with its summary), the truncated original kept beside it;
 * a coordinator killed from outside: the run fails within seconds (not after a readiness timeout),
-  every other process stops cleanly, and ``testbed recover`` rebuilds trajectories.csv and
+  every other process stops cleanly (by itself, on the coordinator's liveliness token), and ``testbed recover`` rebuilds trajectories.csv and
   metrics.json (``complete: false``) up to the last recorded step, saying how much was lost.
 """
 
@@ -72,7 +72,7 @@ def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp
         def on_state(sample) -> None:
             m = decode_state(sample.payload.to_bytes(), set(IDS))
             if m is not None and m.k >= 200 and "kill" not in t:
-                t["kill"] = time.monotonic()
+                t["kill"], t["kill_unix_s"] = time.monotonic(), time.time()
                 os.kill(pid, signal.SIGKILL)
 
         t["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
@@ -85,10 +85,17 @@ def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp
         t.get("sub") and t["sub"].undeclare()
         for z in sessions:
             z.close()
-    assert t["raised"] - t["kill"] < 3.0, t["raised"] - t["kill"]  # reaping included; not a 60 s timeout
-    codes = json.loads((out / "procs" / "launcher.json").read_text())["exit_codes"]
+    launcher = json.loads((out / "procs" / "launcher.json").read_text())
+    seen_s = launcher["failure"]["wall_unix_s"] - t["kill_unix_s"]
+    assert 0.0 <= seen_s < 1.0, seen_s  # reported within 1 s (it was a 60 s readiness timeout, then 10 s)
+    assert t["raised"] - t["kill"] < 70.0  # and the recorder wrote what it had queued before it closed
+    codes = launcher["exit_codes"]
     assert codes["coordinator"] == -signal.SIGKILL
-    assert all(codes[name] == 0 for name in ("channel", "recorder", *IDS)), codes  # stopped cleanly
+    assert codes["recorder"] == 0, codes  # it closed the recording: "the coordinator is gone"
+    for name in ("channel", *IDS):  # each left by itself on the coordinator's loss (1: the run could not
+        log = (out / "procs" / f"{name}.log").read_text()  # go on), or was stopped by the launcher first (0)
+        assert (codes[name] == 1 and "the coordinator is gone: the run cannot go on" in log) or codes[name] == 0, \
+            (name, codes[name], log[-500:])
     assert procs_with(t["run"]) == []
     assert not (out / "metrics.json").exists()
     p = _testbed("recover", str(out))
