@@ -105,3 +105,35 @@ def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp
     rows = (out / "trajectories.csv").read_text().splitlines()
     assert len(rows) == 1 + 5 * m["steps_recorded"]
     assert f"steps 0..{m['steps_recorded'] - 1} of 0..600" in p.stdout
+
+
+def test_a_whole_run_killed_leaves_a_recording_that_recover_makes_readable(tmp_path):
+    """SIGKILL of the launcher and every process of the run at once (the process group)."""
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "lockstep",
+                            "--rerun", "none", "--out", str(out)], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not ((out / "run.mcap").is_file()
+                                                   and (out / "run.mcap").stat().st_size > 200_000):
+            time.sleep(0.1)  # polling a file's size: no readiness signal says "some steps recorded"
+        assert (out / "run.mcap").is_file(), "the run never started recording"
+    finally:
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while procs_with(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.1)  # the group's children may take a moment to be reaped by init
+    assert procs_with(str(out)) == []
+    with (out / "run.mcap").open("rb") as fh:  # what a killed writer leaves: no summary (or no footer)
+        try:
+            opened = make_reader(fh).get_summary() is not None
+        except Exception:  # noqa: BLE001 - the standard reader refuses the truncated file
+            opened = False
+    assert not opened
+    p = _testbed("recover", str(out))
+    assert p.returncode == 0, p.stderr
+    assert _summary_counts(out / "run.mcap")["/truth/cav1"] > 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and 0 < m["steps_recorded"] < 2001
