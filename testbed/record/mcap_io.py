@@ -58,6 +58,11 @@ class McapWriter:
                             publish_time=r.t_ns, sequence=r.sequence)
         self.counts[r.topic] = self.counts.get(r.topic, 0) + 1
 
+    def flush(self) -> None:
+        """Close the chunk in progress now."""
+        self._w.flush()
+        self._last_flush = time.monotonic()
+
     def maybe_flush(self) -> None:
         """Close the chunk in progress if it is older than ``flush_every_s`` (crash safety)."""
         now = time.monotonic()

@@ -60,6 +60,7 @@ class Recording:
             attach(rec, target, run_dir / RRD_NAME)
             self.sink = RerunSink(rec, scenario)
         self.put(scenario_record(scenario, run_id, mode))
+        self.mcap.flush()  # the scenario on disk at once: a recording killed at any time can be recovered
 
     def put(self, r: Record) -> None:
         self.mcap.write(r)
