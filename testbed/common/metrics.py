@@ -8,6 +8,8 @@ Definitions (docs/model.md, "Metrics"):
   speed error; 'equilibrium' g_j - (s^0 + v_j dt), the distance from IADM's dynamic equilibrium gap.
 - jerk: the difference of the per-step acceleration, from ``metrics.jerk_from_s`` on.
 - TTC: gap / (v - v_leader) where the vehicle closes in; None if it never does.
+- time below a TTC threshold (``ttc_exposure_s``, the time exposed TTC of Minderhoud & Bovy 2001):
+  the samples whose TTC is below the threshold, or whose gap is <= 0 (a collision), times dt.
 - string stability: over ``stability_window_s``, each platoon vehicle's peak |v(t) - v(t_start)|
   divided by that of the vehicle ahead of it at t_start; stable if no ratio exceeds 1.
 """
@@ -22,6 +24,7 @@ from testbed.common.result import RunResult, as_arrays
 from vehicles.perception import SOURCES
 
 STABILITY_TOL = 1e-9
+TTC_THRESHOLD_S = 3.0  # the sweep's "time-to-collision below 3 s"
 
 
 def _f(x) -> float | None:
@@ -40,13 +43,40 @@ def jerk_mps3(accel: np.ndarray, dt: float) -> np.ndarray:
     return np.diff(accel) / dt
 
 
+def ttc_s(gap_m: np.ndarray, speed_mps: np.ndarray, leader_speed_mps: np.ndarray) -> np.ndarray:
+    """Time to collision per sample: gap / (v - v_leader) where the gap is positive and the vehicle
+    closes in, inf elsewhere (no leader: a nan gap)."""
+    has_gap = np.isfinite(gap_m)
+    closing = speed_mps - leader_speed_mps
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(has_gap & (closing > 0) & (gap_m > 0), gap_m / closing, np.inf)
+
+
+def ttc_exposure_s(gap_m: np.ndarray, speed_mps: np.ndarray, leader_speed_mps: np.ndarray, dt_s: float,
+                   threshold_s: float = TTC_THRESHOLD_S) -> float:
+    """Time with TTC below ``threshold_s`` (a gap <= 0 counts as TTC 0): the count of such samples
+    times ``dt_s``."""
+    exposed = (ttc_s(gap_m, speed_mps, leader_speed_mps) < threshold_s) | (np.isfinite(gap_m) & (gap_m <= 0))
+    return float(np.count_nonzero(exposed)) * dt_s
+
+
+def peak_deviation_mps(speed_mps: np.ndarray) -> float:
+    """The largest |v(t) - v(t_0)| of a speed series (t_0 its first sample)."""
+    return float(np.abs(speed_mps - speed_mps[0]).max())
+
+
+def peak_ratio(peak_mps: float, peak_ahead_mps: float) -> float:
+    """A vehicle's peak speed deviation over the one ahead of it: 0 / 0 is 0, x / 0 is inf."""
+    if peak_ahead_mps > 0:
+        return peak_mps / peak_ahead_mps
+    return 0.0 if peak_mps == 0 else math.inf
+
+
 def vehicle_metrics(trace, arr: dict[str, np.ndarray], times: np.ndarray, dt: float,
                     jerk_from_s: float) -> dict:
     gap = arr["gap_m"]
     has_gap = np.isfinite(gap)
-    closing = arr["speed_mps"] - arr["leader_speed_mps"]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ttc = np.where(has_gap & (closing > 0) & (gap > 0), gap / closing, np.inf)
+    ttc = ttc_s(gap, arr["speed_mps"], arr["leader_speed_mps"])
     j_mask = times[1:] >= jerk_from_s - 1e-9
     jerk = jerk_mps3(arr["accel_mps2"], dt)[j_mask]
     counts = {src: 0 for src in SOURCES}
@@ -78,20 +108,32 @@ def string_stability(result: RunResult, arrays, times: np.ndarray) -> dict:
     leaders_at_start = {vid: tr.leader[start] for vid, tr in result.traces.items()}
 
     def peak(vid: str) -> float:
-        v = arrays[vid]["speed_mps"][mask]
-        return float(np.abs(v - v[0]).max())
+        return peak_deviation_mps(arrays[vid]["speed_mps"][mask])
 
     ratios = []
     for vid in s.platoon:
         ahead = leaders_at_start.get(vid)
         if ahead is None:
             continue
-        p_ahead = peak(ahead)
-        ratios.append(peak(vid) / p_ahead if p_ahead > 0 else (0.0 if peak(vid) == 0 else math.inf))
+        ratios.append(peak_ratio(peak(vid), peak(ahead)))
     return {
         "speed_peak_ratio": [_f(r) for r in ratios],
         "stable": bool(all(r <= 1 + STABILITY_TOL for r in ratios)),
     }
+
+
+def platoon_ttc_exposure_s(result: RunResult, threshold_s: float = TTC_THRESHOLD_S) -> float:
+    """``ttc_exposure_s`` summed over the platoon's vehicles (vehicle-seconds)."""
+    arrays = as_arrays(result)
+    return sum(ttc_exposure_s(arrays[v]["gap_m"], arrays[v]["speed_mps"], arrays[v]["leader_speed_mps"],
+                              result.scenario.step_s, threshold_s) for v in result.scenario.platoon)
+
+
+def worst_peak_ratio(ratios: list[float | None]) -> float | None:
+    """The largest of ``string_stability``'s ratios; None if there is none or one is None (inf)."""
+    if not ratios or any(r is None for r in ratios):
+        return None
+    return max(ratios)
 
 
 def compute_metrics(result: RunResult) -> dict:
