@@ -52,7 +52,7 @@ from testbed.config.scenario import (
 )
 from testbed.common.rundir import write_text_atomic
 from testbed.config.yamlsource import LocatedError, builtins, read_mapping
-from testbed.studies.sweep_report import check_report, write_report
+from testbed.studies.sweep_report import check_report, report_layout, write_report
 from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -353,7 +353,7 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
     This is what a worker process (or a Dask worker) runs: pure computation, no file I/O."""
     from testbed.engines.batch import run_batch
     from testbed.engines.inprocess import run_inprocess
-    from testbed.common.metrics import compute_metrics
+    from testbed.common.metrics import compute_metrics, platoon_ttc_exposure_s, worst_peak_ratio
 
     scenarios, owners = [], []
     for i, c in enumerate(cells):
@@ -371,6 +371,8 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
         metrics = compute_metrics(res)
         row = {"seed": s.seed, **flatten({k: v for k, v in metrics.items() if k not in ("mode", "timing")})}
         row["sensor_fallback_share"] = sensor_fallback_share(s, metrics)
+        row["ttc_below_3s_s"] = platoon_ttc_exposure_s(res)
+        row["max_speed_peak_ratio"] = worst_peak_ratio(metrics["platoon"]["string_stability"]["speed_peak_ratio"])
         out[i]["rows"].append(row)
     return out
 
@@ -512,6 +514,7 @@ def cell_summary(c: Cell, rows: list[dict]) -> dict:
     jerk = [r.get("platoon.max_abs_jerk_mps3") for r in rows]
     jerk = [j for j in jerk if j is not None]
     stable = [r.get("platoon.string_stability.stable") for r in rows]
+    ratios = [r["max_speed_peak_ratio"] for r in rows if r.get("max_speed_peak_ratio") is not None]
     return {
         "cell": c.cell_id,
         "labels": c.labels,
@@ -525,8 +528,28 @@ def cell_summary(c: Cell, rows: list[dict]) -> dict:
         "gap_error_l1": _mean_std([r.get("platoon.gap_error_l1") for r in rows]),
         "max_abs_jerk_mps3": {"max": max(jerk) if jerk else None, **_mean_std(jerk)},
         "sensor_fallback_share": _mean_std([r.get("sensor_fallback_share") for r in rows]),
+        "ttc_below_3s_s": _mean_std([r.get("ttc_below_3s_s") for r in rows]),
+        "max_speed_peak_ratio": {"max": max(ratios) if ratios else None, **_mean_std(ratios),
+                                 "unbounded_runs": sum(1 for r in rows if "max_speed_peak_ratio" in r
+                                                    and r["max_speed_peak_ratio"] is None)},
         "string_stable_rate": (sum(1 for s in stable if s) / n) if n else None,
     }
+
+
+def pooled_summaries(cells: list[Cell], rows_by_cell: dict[str, list[dict]], by: list[str]) -> list[dict]:
+    """``cell_summary`` of the runs of every cell that shares the values of ``by``, one per combination
+    (in cell order), labelled by ``by`` alone, with the count of cells pooled."""
+    groups: dict[str, tuple[dict, list[Cell]]] = {}
+    for c in cells:
+        labels = {d: c.labels[d] for d in by}
+        groups.setdefault(json.dumps(labels), (labels, []))[1].append(c)
+    out = []
+    for labels, members in groups.values():
+        rows = [r for c in members for r in rows_by_cell[c.cell_id]]
+        cs = cell_summary(Cell(labels, []), rows)
+        del cs["cell"], cs["overrides"]
+        out.append({**cs, "cells": len(members)})
+    return out
 
 
 # ---------------------------------------------------------------- the command
@@ -617,6 +640,11 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
         "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
         "definitions": DEFINITIONS,
     }
+    compare, _, _ = report_layout(spec, summary["dims"])
+    if spec.report.overview is not None and compare is not None:
+        by = [compare, spec.report.overview.x]
+        summary["pooled"] = {"by": by, "over": [d for d in dims if d not in by],
+                             "cells": pooled_summaries(cells, rows_by_cell, by)}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(spec, summary, out, run_s=run_s, computed_cells=computed)
     wall = time.perf_counter() - started

@@ -5,6 +5,8 @@ Split from testbed/studies/sweep.py, which runs the sweep and calls ``write_repo
 
 from __future__ import annotations
 
+import csv
+import io
 import itertools
 import json
 import math
@@ -15,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from testbed.common.rundir import write_text_atomic
-from testbed.studies.sweep_spec import (DEFINITIONS, Z95, HeatmapSpec, LineSpec, SweepSpec, label_text,
-                                        wilson_interval)
+from testbed.studies.sweep_spec import (DEFINITIONS, Z95, HeatmapSpec, LineSpec, OverviewSpec, SweepSpec,
+                                        label_text, wilson_interval)
 
 
 @dataclass(frozen=True)
@@ -33,10 +35,12 @@ PLOT_METRICS = {
     "min_gap_m": PlotMetric("min gap (m)", False),
     "max_abs_jerk_mps3": PlotMetric("max |jerk| (m/s3)", True),
     "sensor_fallback_share": PlotMetric("share of time on sensor fallback", True),
+    "ttc_below_3s_s": PlotMetric("time with TTC < 3 s (vehicle-s)", True),
+    "max_speed_peak_ratio": PlotMetric("largest peak speed deviation ratio", True),
     "string_stable_rate": PlotMetric("string-stable share of runs", False),
 }
-FINDINGS_METRICS = ("collision_rate", "speed_error_l1", "min_gap_m", "max_abs_jerk_mps3",
-                    "sensor_fallback_share")
+FINDINGS_METRICS = ("collision_rate", "speed_error_l1", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio",
+                    "max_abs_jerk_mps3", "sensor_fallback_share")
 
 
 def metric_value(cs: dict, name: str) -> tuple[float | None, float | None, float | None]:
@@ -100,7 +104,17 @@ def check_report(spec: SweepSpec, dims: list[str]) -> list[str]:
         for name in names:
             if name not in dims:
                 problems.append(f"{where}: no dimension {name!r} (dimensions: {', '.join(dims)})")
-    for where, spec_part in (("report.heatmap.metrics", r.heatmap), ("report.line.metrics", r.line)):
+    if r.overview is not None:
+        if r.overview.x not in dims:
+            problems.append(f"report.overview: no dimension {r.overview.x!r} (dimensions: {', '.join(dims)})")
+        paths = [g.path for g in spec.grid]
+        if r.compare is None and not any(p.endswith("controller.model") for p in paths):
+            problems.append("report.overview: needs report.compare (no dimension sets controller.model)")
+        elif r.overview.x == (r.compare or next((g.name or g.path for g in spec.grid
+                                                 if g.path.endswith("controller.model")), None)):
+            problems.append("report.overview: x is the compared dimension")
+    for where, spec_part in (("report.heatmap.metrics", r.heatmap), ("report.line.metrics", r.line),
+                             ("report.overview.metrics", r.overview)):
         for m in (spec_part.metrics if spec_part else []):
             if m not in PLOT_METRICS:
                 problems.append(f"{where}: unknown metric {m!r} (allowed: {', '.join(PLOT_METRICS)})")
@@ -238,6 +252,100 @@ def _plot_lines(line: LineSpec, dims, summaries, out: Path, plt) -> list[str]:
     return names
 
 
+def overview_table(overview: OverviewSpec, compare: str, dims: dict[str, list], pooled: list[dict]) -> list[dict]:
+    """The overview figure's data: per metric, per value of ``compare``, per ``x`` the pooled value
+    with its 95 % interval and the runs and cells behind it (points without a value left out)."""
+    table = _lookup(pooled)
+    rows = []
+    for metric in overview.metrics:
+        for h in dims[compare]:
+            for xv in dims[overview.x]:
+                cs = _find(table, {compare: h, overview.x: xv})
+                if cs is None:
+                    continue
+                v, lo, hi = metric_value(cs, metric)
+                if v is None:
+                    continue
+                rows.append({"metric": metric, compare: h, overview.x: xv, "value": v, "ci95_low": lo,
+                             "ci95_high": hi, "runs": cs["runs"], "cells": cs["cells"]})
+    return rows
+
+
+def _csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()} for r in rows)
+    return buf.getvalue()
+
+
+def _plot_overview(overview: OverviewSpec, compare: str, rows: list[dict], over: list[str], out: Path,
+                   plt) -> tuple[str, str]:
+    """One panel per metric, one line per value of ``compare``; drawn from ``rows`` alone, which
+    are written beside it as CSV."""
+    base = _safe_name(f"overview_{compare}_vs_{overview.x}")
+    n = len(overview.metrics)
+    ncols = min(n, 2)
+    nrows = math.ceil(n / ncols)
+    fig, axes = plt.subplots(nrows, ncols, squeeze=False, sharex=True, figsize=(5.2 * ncols, 3.4 * nrows + 0.6))
+    for k, metric in enumerate(overview.metrics):
+        ax = axes[k // ncols][k % ncols]
+        hues = list(dict.fromkeys(r[compare] for r in rows if r["metric"] == metric))
+        for h in hues:
+            pts = sorted((float(r[overview.x]), r["value"], r["ci95_low"], r["ci95_high"]) for r in rows
+                         if r["metric"] == metric and r[compare] == h)
+            x, v, lo, hi = (np.array(a, dtype=float) for a in zip(*pts))
+            ax.plot(x, v, marker="o", ms=3, label=str(h))
+            ax.fill_between(x, lo, hi, alpha=0.2)
+        if metric == "max_speed_peak_ratio":
+            ax.axhline(1.0, color="grey", lw=0.8, ls="--")  # above 1 the disturbance grows
+        ax.set_title(PLOT_METRICS[metric].label, fontsize=10)
+        ax.set_ylabel(PLOT_METRICS[metric].label, fontsize=8)
+        ax.grid(alpha=0.3)
+        if k // ncols == nrows - 1:
+            ax.set_xlabel(overview.x)
+    for k in range(n, nrows * ncols):
+        axes[k // ncols][k % ncols].set_visible(False)
+    handles, labels_ = axes[0][0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels_, loc="upper right", title=compare)
+    fig.suptitle(f"{compare} against {overview.x}: mean with 95 % band, runs pooled over "
+                 + (", ".join(over) if over else "nothing"), fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.9, 0.95))
+    fig.savefig(out / f"{base}.png", dpi=90)
+    plt.close(fig)
+    write_text_atomic(out / f"{base}.csv", _csv(rows))
+    return f"{base}.png", f"{base}.csv"
+
+
+def _overview_text(overview: OverviewSpec, compare: str, dims: dict[str, list], rows: list[dict],
+                   over: list[str]) -> list[str]:
+    """The overview's numbers as one markdown table per metric (rows: compared values, columns: x)."""
+    text = []
+    xs = dims[overview.x]
+    by = {(r["metric"], json.dumps(r[compare]), json.dumps(r[overview.x])): r for r in rows}
+    for metric in overview.metrics:
+        text += [f"**{PLOT_METRICS[metric].label}** (mean [95 %]; runs pooled over {', '.join(over)})", "",
+                 f"| {compare} | " + " | ".join(f"{overview.x}={x}" for x in xs) + " |",
+                 "|" + "---|" * (len(xs) + 1)]
+        for h in dims[compare]:
+            cells = []
+            for x in xs:
+                r = by.get((metric, json.dumps(h), json.dumps(x)))
+                cells.append("n/a" if r is None else
+                             f"{_fmt(r['value'])} [{_fmt(r['ci95_low'])}, {_fmt(r['ci95_high'])}]")
+            text.append(f"| {h} | " + " | ".join(cells) + " |")
+        text.append("")
+    counts = {}
+    for r in rows:
+        counts.setdefault(r[overview.x], set()).add((r["runs"], r["cells"]))
+    text.append("Runs (cells) per point: " + "; ".join(
+        f"{overview.x}={x}: " + ", ".join(f"{n} ({c})" for n, c in sorted(counts[x])) for x in xs if x in counts)
+        + ".")
+    return text
+
+
 def _pairs(summaries: list[dict], compare: str, a: Any, b: Any):
     """Cells of ``a`` and ``b`` that agree on every other dimension."""
     table = _lookup(summaries)
@@ -263,6 +371,8 @@ def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
                  + (f"; {len(skipped)} cells were skipped as infeasible "
                     f"(e.g. {label_text(skipped[0]['labels'])}: {skipped[0]['problems'][0]})"
                     if skipped else "") + ".")
+    if compare:
+        lines.extend(_per_value_text(summaries, dims, compare))
     if compare and len(dims.get(compare, [])) >= 2:
         a = dims[compare][0]
         for b in dims[compare][1:]:
@@ -270,7 +380,8 @@ def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
     numeric = [d for d, vals in dims.items() if len(vals) > 1 and all(_is_number(v) for v in vals)]
     groups = dims.get(compare, [None]) if compare else [None]
     for d in numeric:
-        for metric in ("speed_error_l1", "collision_rate", "min_gap_m", "max_abs_jerk_mps3", "sensor_fallback_share"):
+        for metric in ("speed_error_l1", "collision_rate", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio",
+                       "max_abs_jerk_mps3", "sensor_fallback_share"):
             parts = []
             for g in groups:
                 means = []
@@ -293,11 +404,42 @@ def findings(summaries: list[dict], dims: dict[str, list], compare: str | None,
     return lines
 
 
+def _per_value_text(summaries: list[dict], dims: dict[str, list], compare: str) -> list[str]:
+    """Per value of the compared dimension: its collisions (how many cells, the worst) and its
+    string stability, whichever way they point."""
+    out = []
+    for v in dims.get(compare, []):
+        own = [cs for cs in summaries if cs["labels"].get(compare) == v]
+        if not own:
+            continue
+        runs = sum(cs["runs"] for cs in own)
+        collided = sum(cs["collision_rate"]["collided_runs"] for cs in own)
+        bad = [cs for cs in own if cs["collision_rate"]["collided_runs"] > 0]
+        text = f"**{v}**: {collided} of {runs} runs collided"
+        if bad:
+            worst = max(bad, key=lambda cs: cs["collision_rate"]["value"])
+            text += (f", in {len(bad)} of {len(own)} cells; the most at {_others(worst['labels'], compare)}: "
+                     f"{worst['collision_rate']['collided_runs']} of {worst['runs']} runs")
+        n_stable = sum(round(cs["string_stable_rate"] * cs["runs"]) for cs in own
+                       if cs["string_stable_rate"] is not None)
+        text += f". String stable in {n_stable} of {runs} runs"
+        ratios = [cs["max_speed_peak_ratio"]["max"] for cs in own if cs["max_speed_peak_ratio"]["max"] is not None]
+        if ratios:
+            worst = max(own, key=lambda cs: cs["max_speed_peak_ratio"]["max"] or -math.inf)
+            text += (f"; the largest peak speed deviation ratio is {_fmt(max(ratios))} "
+                     f"(at {_others(worst['labels'], compare)})")
+        unbounded = sum(cs["max_speed_peak_ratio"]["unbounded_runs"] for cs in own)
+        if unbounded:
+            text += f"; {unbounded} runs have a ratio over a zero peak (unbounded)"
+        out.append(text + ".")
+    return out
+
+
 def _identical_text(summaries: list[dict], dims: dict[str, list]) -> list[str]:
     """Values of a dimension that change nothing: every paired cell has the same statistics."""
     out = []
     keys = ("collision_rate", "min_gap_m", "speed_error_l1", "speed_error_l2", "max_abs_jerk_mps3",
-            "sensor_fallback_share")
+            "sensor_fallback_share", "ttc_below_3s_s", "max_speed_peak_ratio")
     for d, values in dims.items():
         for a, b in itertools.pairwise(values):
             pairs = list(_pairs(summaries, d, a, b))
@@ -364,6 +506,12 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
         old.unlink()
     heat_png = _plot_heatmaps(heat, dims, summaries, out, plt) if heat and summaries else []
     line_png = _plot_lines(line, dims, summaries, out, plt) if line and summaries else []
+    for old in out.glob("overview_*.csv"):
+        old.unlink()
+    pooled = summary.get("pooled")
+    overview = spec.report.overview if pooled and compare else None
+    over_rows = overview_table(overview, compare, dims, pooled["cells"]) if overview else []
+    over_files = _plot_overview(overview, compare, over_rows, pooled["over"], out, plt) if over_rows else None
     text = [f"# Sweep `{spec.name}`", ""]
     if spec.description:
         text += [spec.description.strip(), ""]
@@ -374,6 +522,14 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
                                            for d, vals in dims.items()) + ".", "",
              "## Findings", ""]
     text += [f"- {line_}" for line_ in findings(summaries, dims, compare, summary["skipped"])]
+    if over_files:
+        png, data = over_files
+        text += ["", "## Overview", "",
+                 (f"Each metric against `{overview.x}`, one line per `{compare}`, the runs of "
+                  f"{', '.join(f'`{d}`' for d in pooled['over'])} pooled (the statistics of the pooled "
+                  f"runs, as for a cell); the numbers drawn are in [{data}]({data})."), "",
+                 f"![{png}]({png})", ""]
+        text += _overview_text(overview, compare, dims, over_rows, pooled["over"])
     if heat_png:
         text += ["", "## Heatmaps", "", (f"`{heat.y}` (rows) x `{heat.x}` (columns); the colour scale is "
                                          "shared by the panels of one figure."), ""]
@@ -384,8 +540,9 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
         text += [f"![{name}]({name})" for name in line_png]
     text += ["", "## Cells", "",
              "| " + " | ".join(dims) + " | collision rate [95 %] | speed error l1 mean (std) "
-             "| min gap p05 / p50 (m) | max jerk (m/s3) | sensor share |",
-             "|" + "---|" * (len(dims) + 5)]
+             "| min gap p05 / p50 (m) | TTC < 3 s mean (vehicle-s) | max peak ratio | max jerk (m/s3) "
+             "| sensor share |",
+             "|" + "---|" * (len(dims) + 7)]
     for cs in summaries:
         cr = cs["collision_rate"]
         se = cs["speed_error_l1"]
@@ -393,6 +550,7 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
         text.append("| " + " | ".join(str(cs["labels"][d]) for d in dims)
                     + f" | {_fmt(cr['value'])} [{_fmt(cr['ci95'][0])}, {_fmt(cr['ci95'][1])}]"
                     + f" | {_fmt(se['mean'])} ({_fmt(se['std'])}) | {_fmt(mg['p05'])} / {_fmt(mg['p50'])}"
+                    + f" | {_fmt(cs['ttc_below_3s_s']['mean'])} | {_fmt(cs['max_speed_peak_ratio']['max'])}"
                     + f" | {_fmt(cs['max_abs_jerk_mps3']['max'])} | {_fmt(cs['sensor_fallback_share']['mean'])} |")
     if summary["skipped"]:
         text += ["", "## Skipped (infeasible) cells", ""]

@@ -42,9 +42,19 @@ class LineSpec(_Strict):
                                                          "min_gap_m", "sensor_fallback_share"]
 
 
+class OverviewSpec(_Strict):
+    """One figure: each metric against ``x``, one line per value of the compared dimension, the runs
+    of every other dimension pooled."""
+
+    x: str
+    metrics: Annotated[list[str], Field(min_length=1)] = ["collision_rate", "min_gap_m", "ttc_below_3s_s",
+                                                         "max_speed_peak_ratio"]
+
+
 class ReportSpec(_Strict):
     heatmap: HeatmapSpec | None = None
     line: LineSpec | None = None
+    overview: OverviewSpec | None = None  # needs a compared dimension (``compare`` or the controller)
     compare: str | None = None  # the dimension whose values the findings compare (e.g. controller)
 
 
@@ -104,6 +114,13 @@ DEFINITIONS = {
     "max_abs_jerk_mps3": "max, mean and std over runs of platoon.max_abs_jerk_mps3",
     "sensor_fallback_share": "per run: sensor time / decision time summed over the platoon's "
                              "V2X-equipped vehicles; mean and std over runs",
+    "ttc_below_3s_s": "per run: the time with time-to-collision below 3 s (a gap <= 0 counting as 0), "
+                      "summed over the platoon's vehicles (vehicle-seconds; metrics.ttc_exposure_s); "
+                      "mean and std over runs",
+    "max_speed_peak_ratio": "per run: the largest of platoon.string_stability.speed_peak_ratio (each "
+                            "vehicle's peak |v - v(t_start)| in the stability window over its "
+                            "predecessor's; > 1: the disturbance grows); max, mean and std over runs, "
+                            "unbounded_runs: runs with a ratio over a zero peak",
     "string_stable_rate": "share of runs with platoon.string_stability.stable",
 }
 
