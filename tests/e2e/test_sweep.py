@@ -1,7 +1,8 @@
 """End to end: ``testbed sweep`` on reduced grids (docs/sweeps.md).
 
-A reduced grid runs through ``testbed.studies.sweep.main`` (the entry point the CLI wires in): the files it
-writes and the numbers in them, the batch engine against ``--engine inprocess`` (the same bytes),
+A reduced grid (the five controllers, two PDRs, two burst lengths, 25 s) runs through
+``testbed.studies.sweep.main`` (the entry point the CLI wires in): the files it writes and the numbers in
+them, the overview figure's data against the runs, the batch engine against ``--engine inprocess`` (the same bytes),
 resuming an interrupted sweep without redoing finished cells, malformed sweeps (exit 2 naming the
 entry) and a Dask cluster on 127.0.0.1 giving the same results.csv as the local executor.
 """
@@ -18,18 +19,20 @@ from pathlib import Path
 import pytest
 import yaml
 
-from testbed.common.metrics import compute_metrics
+from testbed.common.metrics import compute_metrics, platoon_ttc_exposure_s
 from testbed.config.scenario import load_scenario
 from testbed.engines.inprocess import run_inprocess
 from testbed.studies import sweep
 
 BASE_SET = {"duration_s": 25, "metrics.stability_window_s": [10, 25],
             "channel.drops": {"kind": "gilbert_elliott", "mean_burst_len": 1}}
+MODELS = ["iadm", "idm", "acc", "cacc", "ploeg"]
 GRID = [
-    {"name": "controller", "path": "vehicles.*.controller.model", "values": ["iadm", "idm"]},
+    {"name": "controller", "path": "vehicles.*.controller.model", "values": MODELS},
     {"name": "pdr", "path": "channel.pdr.value", "values": [1.0, 0.4]},
     {"name": "burst", "path": "channel.drops.mean_burst_len", "values": [1, 5]},
-]  # pdr 0.4 x burst 1 is infeasible: 6 cells run, 2 are skipped
+]  # pdr 0.4 x burst 1 is infeasible: 15 cells run, 5 are skipped
+OVERVIEW = {"overview": {"x": "pdr"}}
 
 
 def write_sweep(tmp_path: Path, name="reduced", **fields) -> Path:
@@ -59,9 +62,9 @@ def reduced(tmp_path_factory):
     """One reduced sweep run on two local worker processes (the default executor)."""
     tmp = tmp_path_factory.mktemp("sweep")
     out = tmp / "out"
-    p = cli(str(write_sweep(tmp)), "--out", str(out), "--jobs", "2", cwd=tmp)
+    p = cli(str(write_sweep(tmp, report=OVERVIEW)), "--out", str(out), "--jobs", "2", cwd=tmp)
     assert p.returncode == 0, p.stderr
-    assert "reduced: 100%" in p.stderr and "12/12" in p.stderr  # the progress bar, on stderr
+    assert "reduced: 100%" in p.stderr and "30/30" in p.stderr  # the progress bar, on stderr
     return tmp, out
 
 
@@ -71,12 +74,14 @@ def test_reduced_grid_writes_results_summary_and_report(reduced):
     assert header[:5] == ["cell", "controller", "pdr", "burst", "seed"]
     assert "platoon.speed_error_l1" in header and "channel.links.cav1->cav2.pdr" in header
     assert "timing.wall_s" not in header and "mode" not in header  # same bytes whoever ran it
-    assert len(rows) == 6 * 2
+    assert len(rows) == 15 * 2
     cells = {(r["controller"], r["pdr"], r["burst"]) for r in rows}
-    assert ("iadm", "0.4", "1") not in cells and len(cells) == 6
+    assert ("iadm", "0.4", "1") not in cells and len(cells) == 15
+    assert sorted({r["controller"] for r in rows}) == sorted(MODELS)
+    assert all(sum(r["controller"] == m for r in rows) == 6 for m in MODELS)
     assert sorted({r["seed"] for r in rows}) == ["0", "1"]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["runs"] == 12 and len(summary["cells"]) == 6 and len(summary["skipped"]) == 2
+    assert summary["runs"] == 30 and len(summary["cells"]) == 15 and len(summary["skipped"]) == 5
     assert "infeasible" in summary["skipped"][0]["problems"][0]
     for cs in summary["cells"]:
         cr = cs["collision_rate"]
@@ -87,14 +92,19 @@ def test_reduced_grid_writes_results_summary_and_report(reduced):
         l1 = [float(r["platoon.speed_error_l1"]) for r in rows if r["cell"] == cs["cell"]]
         assert cs["speed_error_l1"]["mean"] == pytest.approx(sum(l1) / 2, rel=1e-12)
         assert cs["speed_error_l1"]["std"] == pytest.approx(abs(l1[0] - l1[1]) / math.sqrt(2), rel=1e-9)
-        for key in ("speed_error_l2", "max_abs_jerk_mps3", "sensor_fallback_share"):
+        for key in ("speed_error_l2", "max_abs_jerk_mps3", "sensor_fallback_share", "ttc_below_3s_s",
+                    "max_speed_peak_ratio"):
             assert cs[key]["mean"] is not None
+        ratios = [float(r["max_speed_peak_ratio"]) for r in rows if r["cell"] == cs["cell"]]
+        assert cs["max_speed_peak_ratio"]["max"] == max(ratios) and cs["max_speed_peak_ratio"]["unbounded_runs"] == 0
     lossy = [cs for cs in summary["cells"] if cs["labels"]["pdr"] == 0.4]
     ideal = [cs for cs in summary["cells"] if cs["labels"]["pdr"] == 1.0]
     assert min(c["sensor_fallback_share"]["mean"] for c in lossy) > 5 * max(
         c["sensor_fallback_share"]["mean"] for c in ideal)
     report = (out / "report.md").read_text()
     assert "## Findings" in report and "iadm" in report and "skipped" in report
+    for m in MODELS:  # a findings line per controller, with its collisions and string stability
+        assert f"- **{m}**: 0 of 6 runs collided. String stable in " in report
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert any(p.startswith("heatmap_") for p in pngs) and any(p.startswith("line_") for p in pngs)
     for name in pngs:
@@ -112,6 +122,20 @@ def test_results_equal_a_single_inprocess_run(reduced):
     assert float(row["platoon.min_gap_m"]) == m["platoon"]["min_gap_m"]
     assert int(row["channel.links.cav1->cav2.delivered"]) == m["channel"]["links"]["cav1->cav2"]["delivered"]
     assert float(row["vehicles.cav3.time_by_source_s.sensor"]) == m["vehicles"]["cav3"]["time_by_source_s"]["sensor"]
+
+
+@pytest.mark.parametrize("model", ["acc", "cacc", "ploeg"])
+def test_new_models_rows_equal_a_single_inprocess_run(reduced, model):
+    _, out = reduced
+    _, rows = read_csv(out / "results.csv")
+    row = next(r for r in rows if (r["controller"], r["pdr"], r["burst"], r["seed"]) == (model, "0.4", "5", "0"))
+    overrides = [f"{k}={json.dumps(v)}" for k, v in BASE_SET.items()] + [
+        f"vehicles.*.controller.model={model}", "channel.pdr.value=0.4", "channel.drops.mean_burst_len=5", "seed=0"]
+    res = run_inprocess(load_scenario("paper-perturbation", overrides))
+    m = compute_metrics(res)
+    assert float(row["platoon.min_gap_m"]) == m["platoon"]["min_gap_m"]
+    assert float(row["ttc_below_3s_s"]) == platoon_ttc_exposure_s(res)
+    assert float(row["max_speed_peak_ratio"]) == max(m["platoon"]["string_stability"]["speed_peak_ratio"])
 
 
 def test_inprocess_engine_gives_the_same_bytes(reduced, tmp_path):
@@ -138,7 +162,7 @@ def test_interrupted_sweep_resumes_without_redoing_finished_cells(tmp_path, monk
     assert sweep.main([str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 1
     done = {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*.json")}
     first = [c for chunk in calls for c in chunk]
-    assert sorted(done) == sorted(f"{c}.json" for c in first) and 0 < len(done) < 6
+    assert sorted(done) == sorted(f"{c}.json" for c in first) and 0 < len(done) < 15
     assert not (out / "results.csv").exists()
 
     calls.clear()
@@ -146,11 +170,11 @@ def test_interrupted_sweep_resumes_without_redoing_finished_cells(tmp_path, monk
                                                                     real(cells, engine))[1])
     assert sweep.main([str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
     again = [c for chunk in calls for c in chunk]
-    assert len(again) == 6 - len(done) and not set(again) & set(first)
+    assert len(again) == 15 - len(done) and not set(again) & set(first)
     for name, mtime in done.items():
         assert (out / "cells" / name).stat().st_mtime_ns == mtime  # not rewritten
     _, rows = read_csv(out / "results.csv")
-    assert len(rows) == 12
+    assert len(rows) == 30
 
     calls.clear()  # a third run has nothing left to do
     assert sweep.main([str(path), "--out", str(out), "--jobs", "1", "--quiet"]) == 0
@@ -177,6 +201,10 @@ def test_interrupted_sweep_resumes_without_redoing_finished_cells(tmp_path, monk
      "grid[1].values[1]: True: penetration: a share of connected CAVs in [0, 1], got True"),
     ({"scenario": "no-such-scenario"}, "scenario: scenario: 'no-such-scenario' is neither a file"),
     ({"report": {"heatmap": {"x": "burst", "y": "latency"}}}, "report.heatmap: no dimension 'latency'"),
+    ({"report": {"overview": {"x": "latency"}}}, "report.overview: no dimension 'latency'"),
+    ({"report": {"overview": {"x": "controller"}}}, "report.overview: x is the compared dimension"),
+    ({"report": {"overview": {"x": "pdr", "metrics": ["ttc"]}}}, "report.overview.metrics: unknown metric 'ttc'"),
+    ({"grid": GRID[1:], "report": {"overview": {"x": "pdr"}}}, "report.overview: needs report.compare"),
 ])
 def test_malformed_sweep_exits_2_naming_the_entry(tmp_path, capsys, change, expected):
     path = write_sweep(tmp_path, **change)
@@ -192,9 +220,11 @@ def test_module_entry_point_and_builtin_sweep(tmp_path):
     spec, folder = sweep.read_sweep("comm-reliability")
     cells, skipped, _, base = sweep.expand(spec, folder)
     assert base == "paper-perturbation" and spec.seed_list == list(range(20))
-    assert len(cells) == 84 and len(skipped) == 6 and len(cells) * 20 == 1680
+    assert len(cells) == 210 and len(skipped) == 15 and len(cells) * 20 == 4200
     assert {(c.labels["pdr"], c.labels["burst"]) for c in skipped} == {(0.4, 1)}
-    assert {c.labels["controller"] for c in cells} == {"iadm", "idm"}
+    assert [g.values for g in spec.grid][0] == MODELS and {c.labels["controller"] for c in cells} == set(MODELS)
+    assert spec.report.compare == "controller" and spec.report.overview.x == "pdr"
+    assert spec.report.overview.metrics == ["collision_rate", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio"]
 
 
 def test_penetration_and_list_cases(tmp_path):
@@ -249,3 +279,39 @@ def test_dask_cluster_on_loopback_gives_the_same_results(reduced, tmp_path):
             cwd=tmp_path, timeout=180)
     assert p.returncode == 0, p.stderr[-3000:]
     assert (tmp_path / "dask-local" / "results.csv").read_bytes() == (out / "results.csv").read_bytes()
+
+
+def test_overview_figure_has_one_line_per_model_drawn_from_the_runs(reduced):
+    """overview_controller_vs_pdr.csv holds what the figure draws: per metric one line (two PDR points)
+    per controller, each value the statistic of that controller's runs at that PDR, pooled over burst."""
+    _, out = reduced
+    _, runs = read_csv(out / "results.csv")
+    _, points = read_csv(out / "overview_controller_vs_pdr.csv")
+    metrics = ["collision_rate", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio"]
+    assert sorted({p["metric"] for p in points}) == sorted(metrics) and len(points) == 4 * 5 * 2
+    for metric in metrics:
+        lines = {}
+        for p in points:
+            if p["metric"] == metric:
+                lines.setdefault(p["controller"], []).append(p["pdr"])
+        assert sorted(lines) == sorted(MODELS) and all(sorted(x) == ["0.4", "1.0"] for x in lines.values())
+    for p in points:
+        own = [r for r in runs if (r["controller"], r["pdr"]) == (p["controller"], p["pdr"])]
+        assert int(p["runs"]) == len(own) == (2 if p["pdr"] == "0.4" else 4)  # pdr 0.4: burst 5 only
+        assert int(p["cells"]) == len(own) // 2
+        if p["metric"] == "collision_rate":
+            want = sum(int(r["platoon.collisions"]) > 0 for r in own) / len(own)
+        else:
+            column = {"min_gap_m": "platoon.min_gap_m"}.get(p["metric"], p["metric"])
+            want = sum(float(r[column]) for r in own) / len(own)
+        assert float(p["value"]) == pytest.approx(want, rel=1e-12, abs=1e-15), p
+        assert float(p["ci95_low"]) <= float(p["value"]) <= float(p["ci95_high"])
+    # the models differ: IDM keeps the smallest gaps, at PDR 1 by far
+    gaps = {p["controller"]: float(p["value"]) for p in points if (p["metric"], p["pdr"]) == ("min_gap_m", "1.0")}
+    assert min(gaps, key=gaps.get) == "idm" and gaps["idm"] < 0.5 * min(v for m, v in gaps.items() if m != "idm")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pooled"]["by"] == ["controller", "pdr"] and summary["pooled"]["over"] == ["burst"]
+    report = (out / "report.md").read_text()
+    assert "## Overview" in report and "](overview_controller_vs_pdr.png)" in report
+    assert "](overview_controller_vs_pdr.csv)" in report
+    assert (out / "overview_controller_vs_pdr.png").stat().st_size > 5000
