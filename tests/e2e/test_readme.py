@@ -18,8 +18,11 @@ def readme_commands() -> list[str]:
     for block in blocks:
         for line in block.splitlines():
             line = line.split("  #")[0].strip()
-            # `testbed paper` has its own end-to-end test (tests/e2e/test_cli.py)
-            if line.startswith(".venv/bin/testbed ") and not line.startswith(".venv/bin/testbed paper"):
+            # `testbed paper` has its own end-to-end test (tests/e2e/test_cli.py); the built-in sweep
+            # (4,200 runs, minutes) too: tests/e2e/test_sweep.py runs `testbed sweep` on a reduced grid
+            # of its five controllers and expands the built-in
+            if line.startswith(".venv/bin/testbed ") and not line.startswith((".venv/bin/testbed paper",
+                                                                               ".venv/bin/testbed sweep")):
                 cmds.append(line)
     return cmds
 
