@@ -11,6 +11,7 @@ from testbed.config.scenario import ScenarioError, load_scenario
 from testbed.record.viewer import URL_SCHEMES
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+FORCED_MAX_STEPS = 2**63 - 1  # --force: no size limit (max_steps of the scenario)
 MODES = ("inprocess", "lockstep", "realtime")
 NOT_BUILT: dict[str, str] = {}  # commands announced but not built yet (none at present)
 RERUN_HELP = "none|save|spawn|serve|URL"
@@ -34,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, help="run directory (default runs/<scenario>-<timestamp>); must be new "
                                                 "or empty")
     run.add_argument("--force", action="store_true",
-                     help="with --out: replace the older run in that directory (its files are removed first)")
+                     help="with --out: replace the older run in that directory (its files are removed first); "
+                          "and accept a run of more than max_steps steps")
     run.add_argument("--seed", type=int, help="override the scenario seed")
     run.add_argument("--duration-s", type=float, help="override the scenario duration")
     run.add_argument("--connect", metavar="EP",
@@ -50,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "written in every case; docs/recording.md)")
     val = sub.add_parser("validate", help="check a scenario without running it")
     _scenario_args(val)
+    val.add_argument("--force", action="store_true", help="accept a run of more than max_steps steps")
     paper = sub.add_parser("paper", help="reproduce the paper's case study and check its claims")
     paper.add_argument("--out", type=Path, default=Path("runs/paper"))
     paper.add_argument("--quiet", action="store_true",
@@ -218,6 +221,8 @@ def _load(args) -> object:
         overrides.append(f"seed={args.seed}")
     if getattr(args, "duration_s", None) is not None:
         overrides.append(f"duration_s={args.duration_s!r}")
+    if getattr(args, "force", False):  # an absurd size on purpose: the limit goes with scenario.yaml
+        overrides.append(f"max_steps={FORCED_MAX_STEPS}")
     notes: list[str] = []
     scenario = load_scenario(args.scenario, overrides, notes)
     for note in notes:

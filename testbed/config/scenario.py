@@ -109,6 +109,10 @@ class Scenario(_Strict):
     metrics: MetricsConfig = MetricsConfig()
     channel: ChannelConfig = ChannelConfig()
     faults: tuple[Fault, ...] = ()
+    # the largest run accepted (duration_s / step_s): more is a mistake (a 1e-9 s step), not an
+    # experiment, unless raised on purpose (``testbed validate|run --force``); it travels with
+    # scenario.yaml to every process of the run
+    max_steps: Annotated[int, Field(ge=1, le=2**63 - 1)] = 10_000_000
 
     @property
     def n_steps(self) -> int:
@@ -358,7 +362,7 @@ def prepare_raw(raw: dict, folder: Path | None) -> dict:
     return out
 
 
-MAX_STEPS = 10_000_000  # duration_s / step_s; more is a mistake (a 1e-9 s step), not an experiment
+MAX_STEPS = 10_000_000  # the default of Scenario.max_steps
 
 
 def check_semantics(s: Scenario) -> list[str]:
@@ -372,9 +376,10 @@ def check_semantics(s: Scenario) -> list[str]:
     if dupes:
         problems.append(f"vehicles: duplicate id(s) {', '.join(dupes)}")
     steps = s.duration_s / s.step_s
-    if steps > MAX_STEPS:
+    if steps > s.max_steps:
         problems.append(f"duration_s: {s.duration_s:g} s in steps of {s.step_s:g} s is {steps:.3g} steps, more than "
-                        f"{MAX_STEPS:,}: raise step_s or shorten duration_s")
+                        f"{s.max_steps:,} (max_steps): raise step_s or shorten duration_s, or --force "
+                        "(validate, run) if you mean it")
     elif abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         problems.append(f"duration_s: must be a whole number of step_s ({s.step_s}), got {s.duration_s}")
     for v in s.vehicles:

@@ -59,6 +59,24 @@ def test_too_many_steps_are_refused_naming_the_field():
     load_scenario("paper-platoon", ["step_s=0.001"])  # 200,000 steps: fine
 
 
+def test_force_accepts_an_absurd_size_and_the_limit_travels_with_the_scenario(tmp_path):
+    import subprocess
+    import sys
+
+    from testbed.config.scenario import dump_yaml
+
+    cmd = [sys.executable, "-m", "testbed", "validate", "paper-platoon", "--set", "step_s=1e-6"]
+    refused = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and "2e+08 steps, more than 10,000,000 (max_steps)" in refused.stderr
+    assert "--force (validate, run) if you mean it" in refused.stderr
+    forced = subprocess.run([*cmd, "--force"], capture_output=True, text=True, timeout=60)
+    assert forced.returncode == 0, forced.stderr
+    assert "200000000 steps" in forced.stdout and "1,000,000,005 vehicle-steps" in forced.stdout, forced.stdout
+    s = load_scenario("paper-platoon", ["step_s=1e-6", f"max_steps={2**63 - 1}"])
+    (tmp_path / "scenario.yaml").write_text(dump_yaml(s))  # what every process of the run re-reads
+    assert load_scenario(str(tmp_path / "scenario.yaml")).max_steps == 2**63 - 1
+
+
 @pytest.mark.parametrize("name", PROCESS_NAMES)
 def test_a_vehicle_may_not_take_a_process_name(name):
     with pytest.raises(ScenarioError) as exc:
