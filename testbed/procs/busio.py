@@ -106,11 +106,21 @@ def gone_feeder(inbox: Inbox):
     return callback
 
 
-def check_coordinator(item: Item) -> None:
-    """A ``gone`` item of the coordinator during the run: ProcessExit(1) at once (nobody drives the
-    run any more), instead of waiting for the step timeout."""
-    if item.kind == "gone" and item.key == COORDINATOR:
-        raise ProcessExit(1, "the coordinator is gone: the run cannot go on")
+COORDINATOR_GRACE_S = 0.2  # after its token went: how long a ``ctl`` it sent before may still come
+
+
+def check_coordinator(bus: Bus, item: Item) -> None:
+    """A ``gone`` item of the coordinator during the run: nobody drives the run any more, so leave
+    at once instead of waiting for the step timeout. A token's loss and the data sent before it take
+    different paths, so its last ``ctl`` (a stop on a signal: exit 0) may come just after: it gets
+    ``COORDINATOR_GRACE_S``; without one, ProcessExit(1)."""
+    if item.kind != "gone" or item.key != COORDINATOR:
+        return
+    end = bus.now() + COORDINATOR_GRACE_S
+    while (late := bus.get_until(end, "the coordinator's last control message")) is not None:
+        if late.kind == "ctl":
+            on_ctl(late.payload)  # raises on a valid one
+    raise ProcessExit(1, "the coordinator is gone: the run cannot go on")
 
 
 def on_ctl(payload: bytes) -> bool:

@@ -126,7 +126,7 @@ class Lockstep(ChannelSteps):
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
         kind, key_last, payload = item.kind, item.key, item.payload
-        check_coordinator(item)
+        check_coordinator(bus, item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":
@@ -258,11 +258,11 @@ class Realtime(ChannelSteps):
         self.due_heap: list[tuple[float, tuple[str, str]]] = []  # (delivery time, link) of every pending packet
         self.next_stats = STATS_EVERY_S
 
-    def take(self, item: Item) -> None:
+    def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item: a beacon goes into its links at once."""
         kind, key_last, payload = item.kind, item.key, item.payload
         names, lost, latest = self.names, self.lost, self.latest
-        check_coordinator(item)
+        check_coordinator(bus, item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":
@@ -330,7 +330,7 @@ class Realtime(ChannelSteps):
                for b, got in due.items() if got and b not in self.lost]  # one message per receiver
         publish_at = self.t0 + target - self.hop_s
         while (item := bus.get_until(publish_at - 0.0005, "channel input")) is not None:
-            self.take(item)  # a packet due by then is delivered right after these
+            self.take(bus, item)  # a packet due by then is delivered right after these
         bus.sleep_until(publish_at)
         for topic, payload in out:
             bus.put(topic, payload)
@@ -373,7 +373,7 @@ class Realtime(ChannelSteps):
         sensor_deadline = t0 + time_at(self.sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
         item = bus.get_until(min(next_due - PREPARE_S, sensor_deadline, end), "channel input")
         if item is not None:
-            self.take(item)
+            self.take(bus, item)
         if due_heap and bus.now() >= t0 + due_heap[0][0] - self.hop_s - PREPARE_S:
             self.deliver_next(bus)
         sensor_k = self.sensor_k
@@ -390,7 +390,7 @@ class Realtime(ChannelSteps):
         """Wait for the coordinator's start, turn until a step after the last slot, the final
         stats, then the wait for the coordinator's stop."""
         while self.t0 is None:
-            self.take(bus.get("the coordinator's start"))
+            self.take(bus, bus.get("the coordinator's start"))
         while self.turn(bus):
             pass
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))

@@ -123,11 +123,11 @@ def record(opts: ProcOptions, target) -> int:
                 kind, who = bus_kind(key, run_id)
                 rec.bus(kind, who, payload)
                 # only a decoded, valid command ends the recording (any payload on the key did)
-                if kind == "ctl" and ctl_at is None:
+                if kind == "ctl" and info.get("finished") != "ctl":
                     if decode_ctl(payload) is None:
                         info["ctl_ignored"] = info.get("ctl_ignored", 0) + 1  # malformed: counted, dropped
-                    else:
-                        ctl_at = time.monotonic()
+                    else:  # (also after the coordinator's token went: the two take different paths)
+                        ctl_at = ctl_at or time.monotonic()
                         info["finished"] = "ctl"
     except ProcessExit as exc:
         info["finished"] = exc.reason

@@ -107,7 +107,7 @@ class Lockstep(VehicleSteps):
         while True:
             item = bus.get(f"{kind} {k}")
             got_kind, payload = item.kind, item.payload
-            check_coordinator(item)
+            check_coordinator(bus, item)
             if got_kind == "ctl":
                 self.take_ctl(payload)
                 continue
@@ -164,10 +164,10 @@ class Realtime(VehicleSteps):
         self.missed_sensor = 0
         self.lates: list[float] = []  # per step: how late it began against its slot
 
-    def take(self, item: Item) -> None:
+    def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item."""
         kind, payload = item.kind, item.payload
-        check_coordinator(item)
+        check_coordinator(bus, item)
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "rx":
@@ -204,7 +204,7 @@ class Realtime(VehicleSteps):
             item = bus.get_until(slot - 0.002, f"step {k}")
             if item is None:
                 break
-            self.take(item)
+            self.take(bus, item)
         bus.sleep_until(slot)
         began = bus.now()
         self.lates.append(began - slot)
@@ -216,7 +216,7 @@ class Realtime(VehicleSteps):
                 if item is None:
                     self.missed_sensor += 1
                     break
-                self.take(item)
+                self.take(bus, item)
         reading = self.readings.pop(k, NO_READING)
         for old in [j for j in self.readings if j < k]:
             del self.readings[old]
@@ -230,7 +230,7 @@ class Realtime(VehicleSteps):
     def run(self, bus: Bus) -> int:
         """The whole run: wait for the coordinator's start, every step on its slot, then the wait for its stop."""
         while self.t0 is None:
-            self.take(bus.get("the coordinator's start"))
+            self.take(bus, bus.get("the coordinator's start"))
         for k in range(self.n_steps + 1):
             self.step(bus, k)
         lates = self.lates

@@ -496,8 +496,9 @@ def test_double_fault_the_coordinator_steps_the_lost_vehicle_once_the_channel_is
     k_vehicle = killed["kills"][want.index("cav2")]["k"]
     k_channel = killed["kills"][want.index("channel")]["k"]
     # the coordinator takes cav2 over from its newest state: after the vehicle's (channel first) or
-    # after the channel's ghost's (vehicle first)
-    assert max(k_vehicle, k_channel) <= by_coordinator["cav2"] <= max(k_vehicle, k_channel) + 3
+    # after the channel's ghost's (vehicle first); a fault fires at the first truth of its step, when
+    # the victim may still be a step behind
+    assert max(k_vehicle, k_channel) - 1 <= by_coordinator["cav2"] <= max(k_vehicle, k_channel) + 3
     if order == "vehicle-first":
         assert info["ghosts"]["cav2"] <= k_vehicle + 2  # the channel's ghost came first
     assert procs_with(killed["run"]) == []

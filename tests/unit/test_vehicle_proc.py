@@ -196,7 +196,7 @@ def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not
     realtime_inputs(bus, s, views[:5], drawn_s=0.1, skip_sensor=3)
     v = Realtime.for_scenario(s, VID)
     while v.t0 is None:
-        v.take(bus.get("start"))
+        v.take(bus, bus.get("start"))
     assert v.t0 == T0 and v.dropped == 1
     for k in range(5):
         v.step(bus, k)
