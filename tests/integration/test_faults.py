@@ -31,6 +31,8 @@ from testbed.config.scenario import Fault, ScenarioError, load_scenario
 from testbed.engines.inprocess import run_inprocess
 from testbed.engines.lockstep import LockstepError, run_multiprocess
 
+pytestmark = pytest.mark.faults  # run by .ci/run (pytest -m faults), not in the default suite
+
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
 
 

@@ -28,6 +28,8 @@ from testbed.bus.zenoh_conf import client_config
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import LockstepError, run_multiprocess
 
+pytestmark = pytest.mark.faults  # run by .ci/run (pytest -m faults), not in the default suite
+
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
 
 
