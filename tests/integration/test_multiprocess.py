@@ -8,7 +8,8 @@
   ``tx`` and ``state`` keys by a foreign session change nothing and are counted;
 * a vehicle killed with SIGKILL is reported within 100 ms, goes on as a ghost, its follower falls
   back to its sensor and nothing collides; a killed channel leaves every CAV on its sensor, no
-  collision; the single processes have the same entry shape;
+  collision (these fault tests, and the double faults, are marked ``faults``: ``pytest -m faults``,
+  run by .ci/run after the default suite); the single processes have the same entry shape;
 * no process of a run is left behind (scan of /proc for the run id; tests/conftest.py checks the
   whole suite).
 """
@@ -302,6 +303,7 @@ def sources_after(got: list[dict], vehicle: str, t_s: float) -> list[str]:
     return [r["source"] for r in got if r["vehicle"] == vehicle and float(r["t_s"]) > t_s]
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=60"])
     out = tmp_path / "killed-vehicle"
@@ -325,6 +327,7 @@ def test_killed_vehicle_is_reported_and_its_follower_falls_back_to_its_sensor(tm
     assert procs_with(killed["run"]) == []
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     s = load_scenario("paper-platoon")
     out = tmp_path / "killed-channel"
@@ -340,6 +343,7 @@ def test_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     assert procs_with(killed["run"]) == []
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_a_failing_coordinator_fails_the_run_clearly(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=30"])
     killed: dict = {}
@@ -432,6 +436,7 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     assert procs_with(str(out)) == []
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=15"])
     out = tmp_path / "realtime-killed"
@@ -448,6 +453,7 @@ def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
     assert procs_with(killed["run"]) == []
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     s = load_scenario("paper-platoon", ["duration_s=15"])
     out = tmp_path / "realtime-killed-channel"
@@ -465,6 +471,7 @@ def test_realtime_killed_channel_leaves_every_cav_on_its_sensor(tmp_path):
     assert procs_with(killed["run"]) == []
 
 
+@pytest.mark.faults  # a double fault (pytest -m faults; .ci/run runs them)
 @pytest.mark.parametrize("mode, order", [("lockstep", "channel-first"), ("lockstep", "vehicle-first"),
                                          ("realtime", "channel-first")])
 def test_double_fault_the_coordinator_steps_the_lost_vehicle_once_the_channel_is_gone(tmp_path, mode, order):
