@@ -266,24 +266,27 @@ def process_outcomes(codes: dict[str, int | None], lost: dict[str, float], fired
         hit.setdefault(f["process"], []).append(f)
     out = {}
     for name, code in codes.items():
-        o: dict = {"exit_code": code, "faults": hit.get(name, []), "ok": True}
-        if name in hit:
-            pass
-        elif code is None:
-            o["why"] = "did not exit after the run (killed by the launcher)"
-        elif code < 0:
-            o["why"] = f"killed by signal {-code} ({_signal_name(-code)})"
-        elif code != 0:
-            o["why"] = f"exited with status {code}"
-        elif name in lost:
-            o["why"] = "stopped before the end of the run (lost; it exited 0)"
-        o["ok"] = "why" not in o
-        out[name] = o
+        why = None if name in hit else _why_failed(code, name in lost)
+        out[name] = {"exit_code": code, "faults": hit.get(name, []), "ok": why is None,
+                     **({} if why is None else {"why": why})}
     for name in external:
         if name in lost and name not in hit:
             out[name] = {"exit_code": None, "faults": [], "ok": False, "external": True,
                          "why": "lost during the run (an external vehicle)"}
     return out
+
+
+def _why_failed(code: int | None, lost: bool) -> str | None:
+    """Why a process not hit by a declared fault did not go as it should (None: it did)."""
+    if code is None:
+        return "did not exit after the run (killed by the launcher)"
+    if code < 0:
+        return f"killed by signal {-code} ({_signal_name(-code)})"
+    if code != 0:
+        return f"exited with status {code}"
+    if lost:
+        return "stopped before the end of the run (lost; it exited 0)"
+    return None
 
 
 def _signal_name(signum: int) -> str:
