@@ -400,6 +400,13 @@ def test_run_joins_an_existing_router_with_connect(tmp_path):
         router.stderr.close()
 
 
+def _default_signals() -> None:
+    """The run gets SIGINT/SIGTERM's default dispositions: a test started in the background of a
+    non-interactive shell inherits SIGINT ignored (POSIX), which the run rightly keeps."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     from testbed.bus.zenoh_conf import free_port
@@ -412,7 +419,8 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     sub = z.declare_subscriber("v2x/*/state/cav4", lambda sample: ticking.set())  # readiness: states flow
     run = subprocess.Popen([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "lockstep",
                             "--connect", f"tcp/127.0.0.1:{port}", "--rerun", "none", "--out", str(out)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=_default_signals)
     try:
         assert ticking.wait(timeout=60), "the run never started"
         run.send_signal(sig)
