@@ -159,6 +159,14 @@ def _ms(x) -> str:
     return _num(None if x is None else 1000.0 * x, ".1f", " ms")
 
 
+def _ratio_range(ratios: list) -> str:
+    """'lo-hi' of string-stability ratios; a None ratio is infinite (x / 0: a vehicle ahead that never moved)."""
+    finite = [r for r in ratios if r is not None]
+    lo = f"{min(finite):.3f}" if finite else "inf"
+    hi = "inf" if len(finite) < len(ratios) else f"{max(finite):.3f}"
+    return f"{lo}-{hi}"
+
+
 def summary_lines(m: dict) -> list[str]:
     """The metrics of a run for a person: rounded, with units (``--json`` gives every digit)."""
     p = m["platoon"]
@@ -170,7 +178,7 @@ def summary_lines(m: dict) -> list[str]:
              f"  min gap {_num(p['min_gap_m'], '.2f', ' m')}; collisions {p['collisions']}; "
              f"max |jerk| {p['max_abs_jerk_mps3']:.3f} m/s^3; string stable "
              f"{'yes' if p['string_stability']['stable'] else 'no'}"
-             + (f" (speed peak ratios {min(ratios):.3f}-{max(ratios):.3f})" if ratios else ""),
+             + (f" (speed peak ratios {_ratio_range(ratios)})" if ratios else ""),
              f"{'vehicle':<10} {'min gap':>9} {'min TTC':>9} {'max |a|':>12} {'max |jerk|':>12}  "
              "time on v2x / sensor / fused / free"]
     for vid, v in m["vehicles"].items():
