@@ -98,6 +98,24 @@ class Fault(_Strict):
     pause_s: Annotated[float, Field(gt=0, le=3600)] | None = None  # pause only: how long SIGSTOPped
 
 
+class TimingConfig(_Strict):
+    """Real-time fidelity limits (docs/multiprocess.md, "Timing fidelity"): a realtime run whose
+    figures exceed any of them is marked ``timing_degraded`` in metrics.json (a warning; exit 3
+    under ``testbed run --strict-timing``). ``null`` leaves a figure unchecked. Virtual-time modes
+    (inprocess, lockstep, batch) have no timing verdict and ignore this section.
+
+    Defaults: 1 ms of step jitter and of applied-latency error is 1 % of the paper's 100 ms delay
+    (the goal figures of issue 13); at most 0.1 % of vehicle steps overrun their step (the goal at
+    100 vehicles); at most 1 % of deliveries late (the share the p99 limits already allow above
+    their limit).
+    """
+
+    max_step_jitter_p99_s: Annotated[float, Field(gt=0, le=60)] | None = 1e-3  # p99 |step start - slot|
+    max_latency_error_p99_s: Annotated[float, Field(gt=0, le=60)] | None = 1e-3  # worst link, p99 |applied - drawn|
+    max_step_overrun_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-3  # of vehicle steps
+    max_late_delivery_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2  # of delivered beacons
+
+
 class Scenario(_Strict):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
     description: str = ""
@@ -109,6 +127,7 @@ class Scenario(_Strict):
     metrics: MetricsConfig = MetricsConfig()
     channel: ChannelConfig = ChannelConfig()
     faults: tuple[Fault, ...] = ()
+    timing: TimingConfig = TimingConfig()  # realtime only: fidelity limits
     # the largest run accepted (duration_s / step_s): more is a mistake (a 1e-9 s step), not an
     # experiment, unless raised on purpose (``testbed validate|run --force``); it travels with
     # scenario.yaml to every process of the run

@@ -90,6 +90,20 @@ SCHEMA_CASES = [
      ["expected a number", "got true"]),
     ("int-for-bool", ["vehicles.cav1.connected=1"], "vehicles.cav1.connected",
      ["expected true or false", "got 1"]),
+    # the realtime fidelity limits (timing:): seconds > 0 and at most 60, fractions in [0, 1]
+    ("timing-jitter-zero", ["timing.max_step_jitter_p99_s=0"], "timing.max_step_jitter_p99_s",
+     ["greater than 0", "got 0"]),
+    ("timing-latency-error-too-large", ["timing.max_latency_error_p99_s=61"], "timing.max_latency_error_p99_s",
+     ["less than or equal to 60", "got 61"]),
+    ("timing-overrun-fraction-above-one", ["timing.max_step_overrun_fraction=1.5"],
+     "timing.max_step_overrun_fraction", ["less than or equal to 1", "got 1.5"]),
+    ("timing-late-fraction-negative", ["timing.max_late_delivery_fraction=-0.1"],
+     "timing.max_late_delivery_fraction", ["greater than or equal to 0", "got -0.1"]),
+    ("timing-string", ["timing.max_step_jitter_p99_s=fast"], "timing.max_step_jitter_p99_s",
+     ["valid number", "'fast'"]),
+    ("timing-bool", ["timing.max_step_overrun_fraction=true"], "timing.max_step_overrun_fraction",
+     ["expected a number", "got true"]),
+    ("timing-unknown-key", ["timing.max_jitter_s=0.001"], "timing.max_jitter_s", ["unknown field"]),
 ]
 
 
