@@ -1,4 +1,5 @@
-"""The ``testbed`` command line (docs/interface.md). Exit status: 0 ok, 1 failed, 2 bad input."""
+"""The ``testbed`` command line (docs/interface.md). Exit status: 0 ok, 1 failed, 2 bad input,
+3 a realtime run whose timing fidelity was degraded, under ``testbed run --strict-timing``."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from testbed.config.scenario import ScenarioError, load_scenario
 from testbed.record.viewer import URL_SCHEMES
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_TIMING_DEGRADED = 3  # testbed run --strict-timing: a realtime run marked timing_degraded
 FORCED_MAX_STEPS = 2**63 - 1  # --force: no size limit (max_steps of the scenario)
 MODES = ("inprocess", "lockstep", "realtime")
 NOT_BUILT: dict[str, str] = {}  # commands announced but not built yet (none at present)
@@ -46,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "host plays it (repeatable)")
     run.add_argument("--quiet", action="store_true",
                      help="lockstep/realtime: no progress line (none is shown when stderr is not a terminal)")
+    run.add_argument("--strict-timing", action="store_true",
+                     help=f"realtime: exit {EXIT_TIMING_DEGRADED} (not 0) when the run is marked timing_degraded "
+                          "(a figure over the scenario's timing: limits; docs/multiprocess.md, \"Timing "
+                          "fidelity\"); without it such a run warns and exits 0. No effect in virtual-time modes")
     run.add_argument("--rerun", default="save", metavar=RERUN_HELP,
                      help="Rerun: save run.rrd (default), spawn a viewer, serve the web viewer on 127.0.0.1, "
                           "connect to a viewer's URL (rerun+http://HOST:PORT/proxy), or none (run.mcap is "
@@ -298,6 +304,30 @@ def _run(args, s, out: Path, target) -> int:
           f"min gap {p['min_gap_m'] if p['min_gap_m'] is None else round(p['min_gap_m'], 3)} m; "
           f"collisions {p['collisions']}")
     print(f"run directory: {out}")
+    return _timing_verdict(args, metrics)
+
+
+def _timing_verdict(args, metrics: dict) -> int:
+    """A realtime run's fidelity line (stdout) and a WARNING per exceeded limit (stderr); the exit
+    status: ``EXIT_TIMING_DEGRADED`` for a degraded run under ``--strict-timing``, else 0."""
+    from testbed.record.report import fidelity_line, timing_warnings
+
+    line = fidelity_line(metrics)
+    if line is None:
+        if args.strict_timing:
+            print(f"note: --strict-timing: a {args.mode} run runs in virtual time and has no timing verdict",
+                  file=sys.stderr)
+        return EXIT_OK
+    print(line, flush=True)
+    for warning in timing_warnings(metrics):
+        print(warning, file=sys.stderr)
+    if metrics.get("timing_degraded"):
+        if args.strict_timing:
+            print(f"testbed run: timing degraded under --strict-timing: exit {EXIT_TIMING_DEGRADED}", file=sys.stderr)
+            return EXIT_TIMING_DEGRADED
+        print("testbed run: timing degraded: the emulation's own timing errors exceed the scenario's timing: "
+              "limits, so this run's results carry noise the channel did not draw (metrics.json "
+              f"timing_violations; --strict-timing exits {EXIT_TIMING_DEGRADED})", file=sys.stderr)
     return EXIT_OK
 
 

@@ -16,10 +16,12 @@ Definitions (docs/model.md, "Metrics"):
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
 
+from channel.link import finished_links
 from testbed.common.result import RunResult, as_arrays
 from vehicles.perception import SOURCES
 
@@ -189,3 +191,66 @@ def compute_metrics(result: RunResult) -> dict:
             **(result.timing or {}),
         },
     }
+
+
+# ---------------------------------------------------------------- real-time fidelity (docs/multiprocess.md)
+# Each checked figure of ``timing`` and the scenario's ``timing`` limit it is held to.
+TIMING_LIMITS = {
+    "step_jitter_p99_s": "max_step_jitter_p99_s",
+    "latency_error_p99_s": "max_latency_error_p99_s",
+    "step_overrun_fraction": "max_step_overrun_fraction",
+    "late_delivery_fraction": "max_late_delivery_fraction",
+}
+
+
+# finished_links takes the receivers' late-delivery counts once the channel and vehicles report them
+# (issue 13, item 2); until then they are not passed and every link's late_deliveries stays unknown.
+_TAKES_LATE = "late_deliveries" in inspect.signature(finished_links).parameters
+
+
+def run_links(items: list[dict], latency_errors: dict[tuple[str, str], list[float]],
+              late_deliveries: dict[tuple[str, str], int]) -> dict:
+    """The links of a finished multi-process run (``channel.link.finished_links``) from the channel's
+    final stats ``items``, with the receivers' latency errors and, where ``finished_links`` takes
+    them, late-delivery counts, both keyed (sender, receiver)."""
+    if _TAKES_LATE:
+        return finished_links(items, latency_errors, late_deliveries=late_deliveries)
+    return finished_links(items, latency_errors)
+
+
+def link_fidelity(links: dict[str, dict]) -> dict:
+    """From metrics.json's ``channel.links``: the worst link's applied-latency error p99 (and which
+    link), and the late deliveries summed over the links that counted them, as a fraction of their
+    delivered beacons. A figure nobody measured is None (no errors measured; no link counted late
+    deliveries, as before the channel reported them)."""
+    errors = {name: link["latency_error_p99_s"] for name, link in links.items()
+              if link.get("latency_error_p99_s") is not None}
+    worst = max(errors, key=errors.get) if errors else None
+    counted = [link for link in links.values() if link.get("late_deliveries") is not None]
+    late = sum(int(link["late_deliveries"]) for link in counted) if counted else None
+    delivered = sum(int(link.get("delivered") or 0) for link in counted)
+    return {
+        "latency_error_p99_s": None if worst is None else errors[worst],
+        "latency_error_worst_link": worst,
+        "late_deliveries": late,
+        "late_delivery_fraction": None if late is None else (late / delivered if delivered else 0.0),
+    }
+
+
+def timing_violations(figures: dict, limits: dict) -> list[dict]:
+    """The figures that exceed their limit, in ``TIMING_LIMITS`` order: ``[{"figure", "value",
+    "limit_name", "limit"}]``. A figure or a limit that is None is not checked; equal to its limit
+    is within it."""
+    out = []
+    for figure, limit_name in TIMING_LIMITS.items():
+        value, limit = figures.get(figure), limits.get(limit_name)
+        if value is not None and limit is not None and value > limit:
+            out.append({"figure": figure, "value": value, "limit_name": limit_name, "limit": limit})
+    return out
+
+
+def violation_text(v: dict) -> str:
+    """One violation for a person: seconds in ms, fractions in %."""
+    def fmt(x: float) -> str:
+        return f"{x * 1e3:.3g} ms" if v["figure"].endswith("_s") else f"{x * 100:.3g} %"
+    return f"{v['figure']} {fmt(v['value'])} exceeds timing.{v['limit_name']} {fmt(v['limit'])}"

@@ -33,12 +33,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from channel.link import finished_links
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                                   encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
+from testbed.common.metrics import run_links
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
@@ -373,7 +373,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                      "subject": e.subject, "detail": e.detail}) + "\n")
 
     def finish(startup_s: float, loop_s: float) -> int:
-        from testbed.common.metrics import compute_metrics
+        from testbed.common.metrics import compute_metrics, link_fidelity, timing_violations, violation_text
         from testbed.common.rundir import write_run
 
         missing = {vid: [k for k in range(n + 1) if k not in states[vid]] for vid in vids}
@@ -400,16 +400,19 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     tr.internals[key].append(m.internals.get(key, math.nan))
         stats_msg = final_stats or last_stats
         errors: dict[tuple[str, str], list[float]] = {}
+        late: dict[tuple[str, str], int] = {}
         for vid in vids:
             last = states[vid][n]
             for sender, xs in (last.latency_errors or {}).items():
                 errors[(sender, vid)] = xs
-        links = finished_links((stats_msg or {}).get("links", []), errors)
+            for sender, count in (getattr(last, "late_deliveries", None) or {}).items():
+                late[(sender, vid)] = count
+        links = run_links((stats_msg or {}).get("links", []), errors, late)
         wall_s = time.perf_counter() - started
         timing = {"startup_s": startup_s, "loop_s": loop_s}
         if mode == "realtime":
-            late = np.array([abs(states[vid][k].lateness_s or 0.0) for vid in vids for k in range(n + 1)
-                             if states[vid][k].by == "vehicle"])
+            lateness = np.array([abs(states[vid][k].lateness_s or 0.0) for vid in vids for k in range(n + 1)
+                                 if states[vid][k].by == "vehicle"])
             busy = np.array([(states[vid][k].lateness_s or 0.0) + (states[vid][k].busy_s or 0.0)
                              for vid in vids for k in range(n + 1) if states[vid][k].by == "vehicle"])
             last_start = max(time_at(n, dt) + (states[vid][n].lateness_s or 0.0) for vid in vids)
@@ -417,8 +420,11 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 # simulated time over the wall time from step 0's slot to the last step's start
                 "realtime_factor": time_at(n, dt) / last_start if last_start > 0 else None,
                 "step_overrun_count": int(np.sum(busy > dt)),
-                "step_jitter_p99_s": float(np.percentile(late, 99)) if late.size else 0.0,
-                "step_jitter_max_s": float(late.max()) if late.size else 0.0,
+                "step_overrun_fraction": float(np.mean(busy > dt)) if busy.size else 0.0,
+                "step_jitter_p99_s": float(np.percentile(lateness, 99)) if lateness.size else 0.0,
+                "step_jitter_max_s": float(lateness.max()) if lateness.size else 0.0,
+                **link_fidelity({f"{a}->{b}": link.stats().to_json() for (a, b), link in links.items()}),
+                "limits": s.timing.model_dump(),
             })
             offsets = clock_offsets(t0_holder["t0"])
             worst = max((abs(o) for o in offsets.values()), default=0.0)
@@ -433,6 +439,12 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         times = [time_at(k, dt) for k in range(n + 1)]
         result = RunResult(s, mode, times, traces, links, wall_s=wall_s, timing=timing, events=events)
         metrics = compute_metrics(result)
+        if mode == "realtime":  # the fidelity verdict (virtual time has none)
+            violations = timing_violations(timing, timing["limits"])
+            metrics["timing_degraded"] = bool(violations)
+            metrics["timing_violations"] = violations
+            for v in violations:
+                log(NAME, f"WARNING: timing degraded: {violation_text(v)}")
         for vid, vm in metrics["vehicles"].items():
             if vm["collided"]:
                 events.append(Event("collision", math.nan if vm["min_gap_m"] is None else _first_collision(

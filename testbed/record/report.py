@@ -7,8 +7,9 @@ From an .mcap the run is rebuilt from what was recorded, not read back from the 
   positions (``true_leaders``, as the coordinator does);
 * the links from the last final ``/channel/stats`` (real time: with the latency errors of the
   vehicles' final states);
-* ``compute_metrics`` on that ``RunResult``; ``mode`` and ``timing`` (wall-clock facts, not in the
-  stream) come from ``/run/summary``.
+* ``compute_metrics`` on that ``RunResult``; ``mode``, ``timing`` and the realtime verdict
+  ``timing_degraded`` / ``timing_violations`` (wall-clock facts, not in the stream) come from
+  ``/run/summary``.
 
 The result is compared with the recorded summary (the run's ``metrics.json``) and the report says
 whether they are equal. A truncated file (a killed recorder) goes the recovery path; if it ends
@@ -25,8 +26,7 @@ from pathlib import Path
 
 import yaml
 
-from channel.link import finished_links
-from testbed.common.metrics import compute_metrics
+from testbed.common.metrics import TIMING_LIMITS, compute_metrics, run_links, violation_text
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.config.scenario import scenario_from_raw, time_at, vehicle_specs
 from testbed.record.mcap_io import read_mcap
@@ -98,11 +98,13 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
             for key in INTERNAL_KEYS:
                 x = m["internals"].get(key)
                 tr.internals[key].append(math.nan if x is None else x)
-    errors = {}
+    errors, late = {}, {}
     for vid in vids:
         for sender, xs in (states[vid].get(n, {}).get("latency_errors") or {}).items():
             errors[(sender, vid)] = xs
-    links = finished_links((final or stats or {}).get("links", []), errors)
+        for sender, count in (states[vid].get(n, {}).get("late_deliveries") or {}).items():
+            late[(sender, vid)] = count
+    links = run_links((final or stats or {}).get("links", []), errors, late)
     mode = (summary or {}).get("mode") or head.get("mode", "unknown")
     times = [time_at(k, s.step_s) for k in range(last + 1)]
     return RunResult(s, mode, times, traces, links), summary, last
@@ -123,6 +125,9 @@ def from_mcap(path: Path) -> Report:
                          f"the metrics are those of steps 0..{last}")
     if summary is not None:
         metrics["timing"] = summary.get("timing", metrics["timing"])
+        for key in ("timing_degraded", "timing_violations"):  # wall-clock facts, like timing
+            if key in summary:
+                metrics[key] = summary[key]
         rep.equal_to_summary = metrics == summary
         if rep.equal_to_summary:
             rep.notes.append("recomputed from the recorded states and channel stats: equal to the run's "
@@ -202,4 +207,43 @@ def summary_lines(m: dict) -> list[str]:
         lines.append(f"wall {timing['wall_s']:.2f} s, {_num(timing.get('realtime_factor'), '.1f', 'x')} real time"
                      + (f", step overruns {timing['step_overrun_count']}, step jitter p99 "
                         f"{_ms(timing.get('step_jitter_p99_s'))}" if "step_overrun_count" in timing else ""))
+    line = fidelity_line(m)
+    if line is not None:
+        lines.append(line)
     return lines
+
+
+def fidelity_line(m: dict) -> str | None:
+    """A realtime run's timing fidelity in one line, each figure with its limit and the verdict
+    (None for a run without a verdict: inprocess, lockstep, or a realtime run from before it)."""
+    if "timing_degraded" not in m:
+        return None
+    t = m["timing"]
+    limits = t.get("limits") or {}
+    bad = {v["figure"] for v in m.get("timing_violations") or []}
+
+    def part(label: str, figure: str, text: str) -> str:
+        limit = limits.get(TIMING_LIMITS[figure])
+        unit_ms = figure.endswith("_s")
+        lim = "unchecked" if limit is None else (_ms(limit) if unit_ms else f"{100 * limit:.3g} %")
+        return f"{label} {text} ({'OVER ' if figure in bad else ''}limit {lim})"
+
+    def pct(x) -> str:
+        return "-" if x is None else f"{100 * x:.3g} %"
+
+    worst = t.get("latency_error_worst_link")
+    parts = [part("step jitter p99", "step_jitter_p99_s", _ms(t.get("step_jitter_p99_s"))),
+             part("overruns", "step_overrun_fraction",
+                  f"{t.get('step_overrun_count')} = {pct(t.get('step_overrun_fraction'))}"),
+             part("latency error p99", "latency_error_p99_s",
+                  _ms(t.get("latency_error_p99_s")) + (f" on {worst}" if worst else "")),
+             part("late deliveries", "late_delivery_fraction",
+                  "not counted" if t.get("late_deliveries") is None
+                  else f"{t['late_deliveries']} = {pct(t.get('late_delivery_fraction'))}")]
+    verdict = "DEGRADED" if m["timing_degraded"] else "ok"
+    return f"timing fidelity {verdict}: " + "; ".join(parts)
+
+
+def timing_warnings(m: dict) -> list[str]:
+    """One WARNING line per exceeded limit of a realtime run (none: within every limit, or no verdict)."""
+    return [f"WARNING: timing degraded: {violation_text(v)}" for v in m.get("timing_violations") or []]
