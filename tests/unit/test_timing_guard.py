@@ -139,3 +139,29 @@ def test_report_summary_shows_the_verdict():
     lines = summary_lines(m)
     assert any("(speed peak ratios 1.000-inf)" in line for line in lines)
     assert lines[-1].startswith("timing fidelity DEGRADED:") and "overruns 2 = 1 % (OVER limit 0.1 %)" in lines[-1]
+
+
+def test_run_links_passes_late_deliveries_only_where_finished_links_takes_them(monkeypatch):
+    from testbed.common import metrics
+
+    calls = []
+    monkeypatch.setattr(metrics, "finished_links", lambda items, errors, **kw: calls.append(kw) or {})
+    late = {("lead", "cav1"): 3}
+    monkeypatch.setattr(metrics, "_TAKES_LATE", False)
+    metrics.run_links([], {}, late)
+    monkeypatch.setattr(metrics, "_TAKES_LATE", True)
+    metrics.run_links([], {}, late)
+    assert calls == [{}, {"late_deliveries": late}]
+
+
+def test_run_links_on_the_channel_library_of_today():
+    from channel.link import LinkStats, link_stats_to_wire
+    from testbed.common.metrics import run_links
+
+    q = {"mean": 0.1, "p50": 0.1, "p99": 0.1, "max": 0.1}
+    st = LinkStats(sent=2, delivered=2, lost_range=0, lost_outage=0, lost_loss=0, pdr=1.0, burst_hist={},
+                   mean_burst_len=None, max_burst_len=0, latency_s=q, latency_drawn_s=q, aoi_s=q)
+    wire = {"sender": "lead", "receiver": "cav1", "stats": link_stats_to_wire(st)}
+    links = run_links([wire], {("lead", "cav1"): [0.001, -0.003]}, {("lead", "cav1"): 1})
+    stats = links[("lead", "cav1")].stats()
+    assert stats.delivered == 2 and stats.latency_error_p99_s == pytest.approx(0.00298)
