@@ -16,7 +16,9 @@
    the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
 4. After the last step it takes the channel's final ``channel/stats``, assembles the same
    ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
-   with ``true_leaders``), writes ``metrics.json``, ``trajectories.csv``, ``events.jsonl`` and
+   with ``true_leaders``), writes ``metrics.json`` (realtime: with its timing fidelity figures and
+   the verdict ``timing_degraded`` / ``timing_violations`` against the scenario's ``timing``
+   limits, docs/multiprocess.md "Timing fidelity"), ``trajectories.csv``, ``events.jsonl`` and
    ``procs/coordinator.json`` (dropped messages, lost processes, timing, clock offsets), publishes
    the metrics on ``summary`` (the recorder keeps them), then ``ctl`` stop.
 """
