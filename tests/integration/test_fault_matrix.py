@@ -6,17 +6,36 @@ fallback exists for each: a ghost, the sensor), and a
 run.mcap the standard MCAP reader opens (after a killed recorder: rewritten by ``testbed recover``,
 which ``testbed run`` calls). Malformed input per process kind is in test_multiprocess.py
 (``test_malformed_payloads_are_dropped_and_counted``) and test_faults.py (control payloads).
+
+The coordinator's row (it cannot be a declared fault: it drives the run) is fired from the test
+through the launcher's ``on_ready`` hook: its SIGKILL is in test_recover.py; here a SIGSTOP of 2 s
+(the run completes, exit 0, nothing lost) and malformed input on each key it takes in (``state/*``,
+``channel/stats``, liveliness ``alive/*``): counted in procs/coordinator.json and dropped, exit 0,
+every step recorded.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
+import threading
+import time
+from pathlib import Path
 
+import orjson
 import pytest
+import zenoh
 from mcap.reader import make_reader
+from proctools import procs_with
+
+from testbed.bus import keys
+from testbed.bus.messages import decode_state
+from testbed.bus.zenoh_conf import client_config
+from testbed.config.scenario import load_scenario
+from testbed.engines.lockstep import run_multiprocess
 
 pytestmark = pytest.mark.faults  # run by .ci/run (pytest -m faults), not in the default suite
 
@@ -60,3 +79,168 @@ def test_a_declared_fault_runs_to_the_end(tmp_path, process, action):
     if process == "cav2" and action == "kill":  # its ghost drove on
         # lost at the tick the coordinator waited for: the one before the truth that fired the fault, or later
         assert [e["subject"] for e in lost] == ["cav2"] and AT_S - 0.1 - 1e-9 <= lost[0]["t_s"] < AT_S + 1.0, lost
+
+
+# --- the coordinator's row -------------------------------------------------------------------------
+# The coordinator drives the run, so a fault on it cannot be declared (``faults:`` refuses it); these
+# cells fire it from the test, through the launcher's ``on_ready`` hook, as test_recover.py kills it.
+
+IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
+PAUSE_S = 2.0
+
+
+def _coordinator_pid(run_id: str) -> int:
+    return next(p for p in procs_with(run_id) if b"testbed\0coordinator\0" in Path(f"/proc/{p}/cmdline").read_bytes())
+
+
+def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
+    """An on_ready hook: ``act(run_id, session)`` once, from the callback of cav4's state of ``k_at``;
+    ``then``: more ``(k, act)``, each once, at cav4's state of k (after the one before)."""
+    steps = [(k_at, act), *then]
+
+    def on_ready(run_id: str, endpoint: str) -> None:
+        z = zenoh.open(client_config(endpoint))
+        sessions.append(z)
+        t["run"] = run_id
+
+        def on_state(sample) -> None:
+            m = decode_state(sample.payload.to_bytes(), set(IDS))
+            if m is not None:
+                t["last"] = (m.k, time.time())
+            if m is None or not steps or m.k < steps[0][0]:
+                return
+            k, do = steps.pop(0)
+            if "fired" not in t:
+                t["fired"], t["fired_unix_s"], t["k"] = time.monotonic(), time.time(), m.k
+            t.setdefault("done", []).append(m.k)
+            do(run_id, z)
+
+        t["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
+
+    return on_ready
+
+
+def _run(s, out: Path, on_ready, sessions: list, t: dict) -> dict:
+    t0 = time.monotonic()
+    try:
+        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180)
+    finally:
+        t["wall_s"] = time.monotonic() - t0
+        t.get("sub") and t["sub"].undeclare()
+        for z in sessions:
+            z.close()
+
+
+def _assert_complete(out: Path, m: dict, n: int) -> None:
+    """Exit 0 of every process, nothing lost, no collision, and a run.mcap the standard reader opens
+    with every step of every vehicle."""
+    assert all(o["ok"] and o["exit_code"] == 0 for o in m["processes"].values()), m["processes"]
+    assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert [e for e in events if e["kind"] == "process_lost"] == []
+    with (out / "run.mcap").open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        truths = sum(1 for _s, c, _m in reader.iter_messages(topics=["/truth/cav4"]))
+    assert truths == n
+
+
+def test_a_coordinator_paused_for_2_s_holds_nothing_up_and_the_run_completes(tmp_path):
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def resume(pid: int) -> None:
+        t["at_resume"] = t["last"]  # the newest state of cav4 when the coordinator goes on
+        os.kill(pid, signal.SIGCONT)
+
+    def pause(run_id: str, _z) -> None:
+        pid = _coordinator_pid(run_id)
+        os.kill(pid, signal.SIGSTOP)
+        timer = threading.Timer(PAUSE_S, resume, (pid,))
+        timer.daemon = True
+        timer.start()
+        t["timer"] = timer
+
+    m = _run(s, out, _at_state(int(AT_S * 10), pause, sessions, t), sessions, t)
+    t["timer"].join()
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    info = json.loads((out / "procs" / "coordinator.json").read_text())
+    assert info["lost"] == {} and info["final_stats"] is True
+    # lockstep's barrier is the channel's: the ticks went on while the coordinator was stopped
+    assert t["at_resume"][0] > t["k"], (t["k"], t["at_resume"])
+    assert m["timing"]["loop_s"] >= PAUSE_S - 0.5  # and the coordinator took them in once it went on
+    print(f"coordinator paused {PAUSE_S} s at tick {t['k']}: cav4 at tick {t['at_resume'][0]} on the resume, "
+          f"its last state {t['last'][1] - t['fired_unix_s']:.2f} s after the pause began; run wall "
+          f"{t['wall_s']:.2f} s, loop {m['timing']['loop_s']:.2f} s")
+
+
+def _stats(**fields) -> bytes:
+    return orjson.dumps({"v": 1, "type": "stats", **fields})
+
+
+# what a foreign session puts on each key the coordinator subscribes to (state/*, channel/stats)
+BAD_STATES = [("cav2", b"\xff\xfe not json"), ("cav2", b'{"v": 1, "type": "state", "vehicle": "cav2"}'),
+              ("cav2", b'{"v": 2, "type": "state"}'), ("ghost9", b'{"v": 1, "type": "state", "vehicle": "ghost9"}'),
+              ("cav2", b'{"v": 1, "type": "state", "vehicle": "cav3", "k": 1}')]
+BAD_STATS = {
+    "undecodable": b"\x00\x01\x02",
+    "no_links": _stats(k=1, final=False, dropped={}),
+    "no_final": _stats(k=1, links=[], dropped={}),
+    "final_not_bool": _stats(k=1, final="yes", links=[], dropped={}),
+    "bad_link_items": _stats(k=1, final=False, links=[1, "x", {"sender": "cav1"}], dropped={}),
+    "bad_final_links": _stats(k=1, final=True, links=[{"sender": "cav1", "receiver": "cav2", "stats": "x"}],
+                              dropped={}),
+}
+
+
+_LAX_STATS = ("testbed.bus.messages.decode_stats checks only links (a list), dropped (a dict) and k: "
+              "{what} decodes, and the coordinator {does}")
+_XFAIL = {
+    "no_final": _LAX_STATS.format(what="a stats message without 'final'", does="crashes on m['final'] (KeyError)"),
+    "final_not_bool": _LAX_STATS.format(what="'final': 'yes'", does="takes it as the final stats, uncounted"),
+    "bad_link_items": _LAX_STATS.format(what="links that are not link objects", does="keeps them, uncounted"),
+    "bad_final_links": _LAX_STATS.format(what="a final one with bad link stats",
+                                         does="crashes in finished_links at the end (ValueError): exit 1"),
+}
+
+
+@pytest.mark.parametrize("what", ["state", *(pytest.param(w, marks=pytest.mark.xfail(strict=True, reason=_XFAIL[w]))
+                                             if w in _XFAIL else w for w in BAD_STATS)])
+def test_malformed_input_to_the_coordinator_is_counted_and_dropped(tmp_path, what):
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+    if what == "state":
+        batch = [(keys.state, who, payload) for who, payload in BAD_STATES]
+    else:
+        batch = [(lambda run, _who: keys.stats(run), "", BAD_STATS[what])]
+
+    def inject(run_id: str, z) -> None:
+        for key, who, payload in batch:
+            z.put(key(run_id, who), payload)
+
+    m = _run(s, out, _at_state(int(AT_S * 10), inject, sessions, t), sessions, t)
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    dropped = json.loads((out / "procs" / "coordinator.json").read_text())["dropped"]["coordinator"]
+    assert sum(dropped.values()) == len(batch), dropped
+    links = m["channel"]["links"]  # the channel's real final stats, not a forged one
+    assert links and all(x["sent"] == DURATION_S * 10 + 1 for x in links.values()), links
+
+
+@pytest.mark.parametrize("name", ["cav2", "channel", "nobody"])
+def test_a_foreign_liveliness_token_that_comes_and_goes_is_no_loss(tmp_path, name):
+    """A foreign session declares ``alive/<name>`` (a vehicle's, the channel's, or nobody's) during the
+    run and undeclares it a tick later: the real process's own token is still there, so nothing is lost."""
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def forge(run_id: str, z) -> None:
+        t["token"] = z.liveliness().declare_token(keys.alive(run_id, name))
+
+    def unforge(_run_id: str, _z) -> None:
+        t["token"].undeclare()
+
+    k = int(AT_S * 10)
+    m = _run(s, out, _at_state(k, forge, sessions, t, then=((k + 20, unforge),)), sessions, t)
+    assert len(t["done"]) == 2  # declared and undeclared while the run went on
+    _assert_complete(out, m, DURATION_S * 10 + 1)
