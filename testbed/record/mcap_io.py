@@ -5,6 +5,17 @@ use; messages go into zstd-compressed chunks of ``CHUNK_BYTES`` and a chunk is a
 ``FLUSH_EVERY_S`` of wall-clock time (``maybe_flush``), so a writer killed with SIGKILL loses at most
 the chunk in progress. ``close`` writes the summary section (statistics, chunk and message indexes).
 
+A full disk: beside the file the writer keeps a space reserve (``run.mcap.reserve``, ``RESERVE_BYTES``,
+preallocated at the start). The mcap ``Writer`` writes into a ``_ReservedFile``, which writes every
+record whole; the first write that meets a full disk (ENOSPC, EDQUOT) deletes the reserve and goes on
+into the space that frees, so the write completes and the ``Writer``'s state (chunk indexes,
+statistics) stays exactly what is on disk. From then on the writer takes no more messages
+(``disk_full``, ``lost`` counts them) and ``close`` finishes the file from the reserve with the
+library's own ``finish``: a file the standard reader opens, with its summary, needing no free space
+afterwards. A reserve that cannot be made at the start (the disk is nearly full already) is a
+warning (``reserve_error``): the writer goes on without one, and a full disk then leaves a file
+without summary for ``testbed recover``.
+
 Reading: ``read_mcap(path)`` gives the records in file order. A complete file is read with the
 indexed reader; a file without a footer or summary (a killed writer) goes the recovery path: a
 sequential pass over the records that stops cleanly at the first incomplete one. ``McapRead.recovered``
@@ -13,6 +24,8 @@ says which path was taken.
 
 from __future__ import annotations
 
+import errno
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,14 +40,97 @@ from testbed.record.topics import Record, schema_bytes
 CHUNK_BYTES = 256 * 1024
 FLUSH_EVERY_S = 1.0
 PROFILE = ""  # no ROS profile: plain JSON messages
+RESERVE_BYTES = 4 * 2**20  # the last chunk (<= CHUNK_BYTES) and a summary of ~10k chunks fit in it
+RESERVE_SUFFIX = ".reserve"
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+_os_write = os.write  # (a test makes the disk full by replacing it)
+
+
+def reserve_path(path: Path) -> Path:
+    """The space reserve kept beside the recording ``path`` while it is written."""
+    return Path(path).with_name(Path(path).name + RESERVE_SUFFIX)
+
+
+class _ReservedFile:
+    """The stream under the mcap ``Writer``: ``write`` puts the whole of its data on disk or raises
+    (a short write goes on, never silently cut), and on the first full disk deletes the reserve and
+    goes on. Not a ``RawIOBase``, so the ``Writer`` does not buffer it: a record the ``Writer`` has
+    written is on disk."""
+
+    def __init__(self, path: Path, reserve_bytes: int) -> None:
+        self.path = Path(path)
+        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # never over a recording
+        self.pos = 0
+        self.reserve: Path | None = None
+        self.reserve_error: str | None = None
+        self.used_reserve_at: int | None = None  # the file offset where the disk was full
+        if reserve_bytes > 0:
+            self._make_reserve(reserve_path(self.path), reserve_bytes)
+
+    def _make_reserve(self, where: Path, nbytes: int) -> None:
+        try:
+            fd = os.open(where, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        except OSError as exc:
+            self.reserve_error = f"{where}: {exc.strerror}"
+            return
+        try:
+            try:
+                os.posix_fallocate(fd, 0, nbytes)
+            except OSError as exc:
+                if exc.errno in DISK_FULL:
+                    raise
+                block = bytes(1 << 16)  # no fallocate on this file system: real blocks, written
+                for off in range(0, nbytes, len(block)):
+                    os.pwrite(fd, block[:nbytes - off], off)
+            self.reserve = where
+        except OSError as exc:
+            self.reserve_error = f"{where}: {exc.strerror}"
+            where.unlink(missing_ok=True)
+        finally:
+            os.close(fd)
+
+    def _release(self) -> bool:
+        """Delete the reserve (once); False if there is none left."""
+        if self.reserve is None:
+            return False
+        self.reserve.unlink(missing_ok=True)
+        self.reserve = None
+        self.used_reserve_at = self.pos
+        return True
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        while view:
+            try:
+                n = _os_write(self.fd, view)
+            except OSError as exc:
+                if exc.errno in DISK_FULL and self._release():
+                    continue
+                raise OSError(exc.errno, exc.strerror, str(self.path)) from None
+            view = view[n:]
+            self.pos += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        os.close(self.fd)
+        if self.reserve is not None:
+            self._release()
 
 
 class McapWriter:
     """A run's ``run.mcap``; ``write(record)`` in any topic order, ``close()`` once at the end."""
 
-    def __init__(self, path: Path, *, chunk_bytes: int = CHUNK_BYTES, flush_every_s: float = FLUSH_EVERY_S) -> None:
+    def __init__(self, path: Path, *, chunk_bytes: int = CHUNK_BYTES, flush_every_s: float = FLUSH_EVERY_S,
+                 reserve_bytes: int = RESERVE_BYTES) -> None:
         self.path = Path(path)
-        self._fh = self.path.open("xb")  # never over an existing recording (FileExistsError)
+        self._fh = _ReservedFile(self.path, reserve_bytes)  # never over an existing recording (FileExistsError)
+        self.reserve_error = self._fh.reserve_error
         self._w = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library="v2x-testbed")
         self._schemas: dict[str, int] = {}
@@ -42,7 +138,13 @@ class McapWriter:
         self._flush_every_s = flush_every_s
         self._last_flush = time.monotonic()
         self.counts: dict[str, int] = {}
+        self.lost = 0  # messages not written: they came after the disk was full
         self.closed = False
+
+    @property
+    def disk_full(self) -> bool:
+        """The disk was full: the reserve is being used; no more messages go in, ``close`` finishes."""
+        return self._fh.used_reserve_at is not None
 
     def _channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
@@ -54,27 +156,35 @@ class McapWriter:
         return cid
 
     def write(self, r: Record) -> None:
+        if self.disk_full or self.closed:
+            self.lost += 1
+            return
         self._w.add_message(self._channel(r.topic, r.schema), log_time=r.t_ns, data=r.data,
                             publish_time=r.t_ns, sequence=r.sequence)
         self.counts[r.topic] = self.counts.get(r.topic, 0) + 1
 
     def flush(self) -> None:
         """Close the chunk in progress now."""
+        if self.disk_full or self.closed:
+            return
         self._w.flush()
         self._last_flush = time.monotonic()
 
     def maybe_flush(self) -> None:
         """Close the chunk in progress if it is older than ``flush_every_s`` (crash safety)."""
         now = time.monotonic()
-        if now - self._last_flush >= self._flush_every_s:
+        if now - self._last_flush >= self._flush_every_s and not (self.disk_full or self.closed):
             self._w.flush()
             self._last_flush = now
 
     def close(self) -> None:
+        """The summary section and footer (from the reserve after a full disk); the reserve is deleted."""
         if not self.closed:
             self.closed = True
-            self._w.finish()
-            self._fh.close()
+            try:
+                self._w.finish()
+            finally:
+                self._fh.close()
 
 
 @dataclass

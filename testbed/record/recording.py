@@ -10,6 +10,7 @@ the ``EventDeriver``, whose events go the same way.
 
 from __future__ import annotations
 
+import errno
 from collections import Counter
 from pathlib import Path
 
@@ -38,7 +39,7 @@ class Recording:
     """
 
     def __init__(self, scenario, run_dir: Path, run_id: str, mode: str, target: RerunTarget = RerunTarget("none"),
-                 *, mcap_path: Path | None = None) -> None:
+                 *, mcap_path: Path | None = None, go_on_when_full: bool = False) -> None:
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         mcap_path = mcap_path or run_dir / MCAP_NAME
@@ -47,10 +48,13 @@ class Recording:
             raise RecordingExists(f"{', '.join(map(str, there))} already exists: a recording is never overwritten "
                                   "(record into a new run directory, or remove the old one)")
         self.dt = scenario.step_s
+        self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)
         self.dropped: Counter = Counter()
         self.last_t_s = 0.0
+        self.steps_seen: dict[str, int] = {}  # per vehicle: 1 + the newest k of its states taken in
+        self.steps_written: dict[str, int] = {}  # ... and of those written (all but after a full disk)
         self.sink = None
         if target.mode != "none":
             from testbed.record.rerun_sink import RerunSink, recording
@@ -63,7 +67,17 @@ class Recording:
         self.mcap.flush()  # the scenario on disk at once: a recording killed at any time can be recovered
 
     def put(self, r: Record) -> None:
+        lost = self.mcap.lost
         self.mcap.write(r)
+        if r.topic.startswith("/state/"):
+            vid = r.topic[len("/state/"):]
+            self.steps_seen[vid] = max(self.steps_seen.get(vid, 0), r.sequence + 1)
+            if self.mcap.lost == lost:
+                self.steps_written[vid] = max(self.steps_written.get(vid, 0), r.sequence + 1)
+        if self.mcap.disk_full and not self.go_on_when_full:
+            self.mcap.close()  # complete, from the reserve
+            raise OSError(errno.ENOSPC, "No space left on device (closed from its space reserve: readable)",
+                          str(self.mcap.path))
         self.last_t_s = max(self.last_t_s, r.t_ns / NS)
         if self.sink is not None:
             self.sink.consume(r)
@@ -81,6 +95,11 @@ class Recording:
         for r in records:
             self.put(r)
         self.mcap.maybe_flush()
+
+    def steps(self) -> tuple[int, int]:
+        """(steps recorded, steps seen): of the vehicle furthest behind, 1 + its newest state's k."""
+        seen = min(self.steps_seen.values(), default=0)
+        return min((self.steps_written.get(vid, 0) for vid in self.steps_seen), default=0), seen
 
     def close(self) -> None:
         try:

@@ -81,3 +81,97 @@ def test_a_truncated_file_is_read_through_the_recovery_path(tmp_path):
             assert 0 < len(seqs) < 1000  # the chunks before the cut
         else:
             assert len(seqs) == 1000  # only the trailing message index is cut
+
+
+def _full_disk_after(monkeypatch, nbytes: int) -> dict:
+    """Writes into run.mcap succeed until ``nbytes`` of it are written, then ENOSPC (a short write at
+    the limit, as the kernel does), until the reserve is deleted; then the disk has room again."""
+    import errno
+    import os
+
+    from testbed.record import mcap_io
+
+    state = {"written": 0, "full_hits": 0, "released": False}
+
+    def write(fd, data):
+        if not state["released"]:
+            room = nbytes - state["written"]
+            if room <= 0:
+                state["full_hits"] += 1
+                raise OSError(errno.ENOSPC, "No space left on device")
+            data = data[:room]
+        n = os.write(fd, data)
+        state["written"] += n
+        return n
+
+    real_release = mcap_io._ReservedFile._release
+
+    def release(self):
+        ok = real_release(self)
+        state["released"] = state["released"] or ok
+        return ok
+
+    monkeypatch.setattr(mcap_io, "_os_write", write)
+    monkeypatch.setattr(mcap_io._ReservedFile, "_release", release)
+    return state
+
+
+def test_a_full_disk_is_finished_from_the_reserve_into_a_standard_file(tmp_path, monkeypatch):
+    from testbed.record.mcap_io import reserve_path
+
+    path = tmp_path / "run.mcap"
+    w = McapWriter(path, chunk_bytes=2048, reserve_bytes=1 << 20)
+    assert reserve_path(path).stat().st_size == 1 << 20 and w.reserve_error is None
+    state = _full_disk_after(monkeypatch, 20_000)
+    k = 0
+    while not w.disk_full:
+        w.write(_truth(k))
+        k += 1
+    written = k  # the message whose chunk met the full disk went out whole, from the reserve
+    for j in range(k, k + 50):
+        w.write(_truth(j))  # after the full disk: refused, counted
+    w.close()
+    assert state["full_hits"] == 1 and not reserve_path(path).exists() and w.lost == 50
+    with path.open("rb") as fh:
+        reader = mcap_reader.make_reader(fh)
+        assert reader.get_summary().statistics.message_count == written
+        seqs = [m.sequence for _s, _c, m in reader.iter_messages()]
+    assert seqs == list(range(written))
+
+
+def test_without_room_for_a_reserve_the_writer_goes_on_and_says_so(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    def no_room(fd, offset, length):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", no_room)
+    path = tmp_path / "run.mcap"
+    w = McapWriter(path, reserve_bytes=1 << 20)
+    assert w.reserve_error and "No space left" in w.reserve_error
+    w.write(_truth(0))
+    w.close()
+    assert not (tmp_path / "run.mcap.reserve").exists()
+    assert read_mcap(path).records[0].sequence == 0
+
+
+def test_an_inprocess_recording_on_a_full_disk_fails_and_leaves_a_standard_file(tmp_path, monkeypatch):
+    import errno
+
+    from testbed.bus.messages import encode_truth
+    from testbed.config.scenario import load_scenario
+    from testbed.record.recording import Recording
+
+    rec = Recording(load_scenario("paper-platoon"), tmp_path, "r", "inprocess")
+    _full_disk_after(monkeypatch, 30_000)
+    rec.mcap._flush_every_s = 0.0  # noqa: SLF001 - a chunk per message: the disk fills quickly
+    with pytest.raises(OSError) as exc:
+        for k in range(100_000):
+            rec.bus("truth", "cav1", encode_truth(Truth("cav1", k, 10.0 * k, 25.0, 0.0)))
+    assert exc.value.errno == errno.ENOSPC and exc.value.filename == str(tmp_path / "run.mcap")
+    rec.close()
+    with (tmp_path / "run.mcap").open("rb") as fh:
+        reader = mcap_reader.make_reader(fh)
+        assert reader.get_summary() is not None
+        assert sum(1 for _ in reader.iter_messages()) == reader.get_summary().statistics.message_count > 1
