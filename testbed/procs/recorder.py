@@ -11,6 +11,12 @@ draining what is still in flight: at most ``DRAIN_S``), on SIGINT/SIGTERM, or at
 (summary section) and the Rerun sinks, writes ``procs/recorder.json`` (messages per topic, dropped
 payloads, backlog) and exits 0 (1 only for a wall-clock limit or a lost launcher). With
 ``--rerun serve`` it keeps the web viewer up after the run until SIGINT/SIGTERM.
+
+A full disk: the MCAP writer keeps a space reserve beside run.mcap (testbed/record/mcap_io.py); when
+the disk is full the recorder closes run.mcap at once from that reserve (a complete file with its
+summary, which any MCAP reader opens), goes on taking the run's messages only to count the steps it
+could not record, and at the end exits 1 saying how many steps of the run run.mcap holds
+(``disk_full`` in recorder.json).
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import zenoh
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import decode_ctl
-from testbed.common.rundir import write_json_atomic
+from testbed.common.rundir import disk_full, write_json_atomic
 from testbed.procs import Inbox, ProcessExit, ProcOptions, log, run_main
 
 NAME = keys.RECORDER
@@ -79,12 +85,16 @@ def record(opts: ProcOptions, target) -> int:
     info: dict = {"run_id": run_id, "mode": opts.mode, "rerun": target.mode}
     backlog_max = 0
     try:
-        rec = Recording(s, run_dir, run_id, opts.mode, target)
+        rec = Recording(s, run_dir, run_id, opts.mode, target, go_on_when_full=True)
     except RecordingExists as exc:
         log(NAME, str(exc))
         if viewer is not None:
             viewer.close()
         return 2
+    if rec.mcap.reserve_error:
+        info["reserve_error"] = rec.mcap.reserve_error
+        log(NAME, f"WARNING: no space reserve for run.mcap ({rec.mcap.reserve_error}): a full disk will leave it "
+                  "without its summary, for `testbed recover`")
     try:
         with opts.open_session() as session, session.declare_subscriber(keys.everything(run_id), on_sample), \
                 session.liveliness().declare_subscriber(keys.alive(run_id, COORDINATOR), on_coordinator), \
@@ -122,6 +132,8 @@ def record(opts: ProcOptions, target) -> int:
                 key, payload = item[1]
                 kind, who = bus_kind(key, run_id)
                 rec.bus(kind, who, payload)
+                if rec.mcap.disk_full and "disk_full" not in info:
+                    info["disk_full"] = close_on_full_disk(rec, run_dir)
                 # only a decoded, valid command ends the recording (any payload on the key did)
                 if kind == "ctl" and info.get("finished") != "ctl":
                     if decode_ctl(payload) is None:
@@ -137,7 +149,16 @@ def record(opts: ProcOptions, target) -> int:
         rec.close()
         info.update({"messages": dict(sorted(rec.mcap.counts.items())), "dropped": dict(rec.dropped),
                      "backlog_max": backlog_max, "wall_s": time.perf_counter() - started})
-        write_json_atomic(run_dir / "procs" / "recorder.json", info)
+        if "disk_full" in info:
+            recorded, seen = rec.steps()
+            info["disk_full"].update({"steps_recorded": recorded, "steps_seen": seen, "n_steps": s.n_steps + 1,
+                                      "messages_lost": rec.mcap.lost})
+        try:
+            write_json_atomic(run_dir / "procs" / "recorder.json", info)
+        except OSError as exc:
+            if disk_full(exc, run_dir) is None or "disk_full" not in info:
+                raise
+            log(NAME, f"procs/recorder.json not written: {exc.strerror}")
         log(NAME, f"done: {sum(rec.mcap.counts.values())} messages on {len(rec.mcap.counts)} topics, "
                   f"dropped {dict(rec.dropped) or 'none'}, backlog max {backlog_max}")
         if viewer is not None:
@@ -147,4 +168,27 @@ def record(opts: ProcOptions, target) -> int:
                                        inbox.stop)
             finally:
                 viewer.close()
+    if "disk_full" in info:
+        d = info["disk_full"]
+        raise ProcessExit(1, f"{d['message']}; it holds steps 0..{d['steps_recorded'] - 1} of the "
+                             f"{d['steps_seen']} steps seen ({d['n_steps']} in the scenario): "
+                             f"{d['steps_seen'] - d['steps_recorded']} step(s) and {d['messages_lost']} "
+                             "message(s) not recorded")
     return 0
+
+
+def close_on_full_disk(rec, run_dir: Path) -> dict:
+    """The disk is full: finish run.mcap now, from its reserve (before anything else takes the space)."""
+    import shutil
+
+    rec.mcap.close()
+    recorded, seen = rec.steps()
+    try:
+        usage = shutil.disk_usage(run_dir)
+        space = f"{usage.free / 2**20:.1f} MiB free of {usage.total / 2**20:.1f} MiB after closing it"
+    except OSError:
+        space = "free space unknown"
+    message = (f"no space left on the device writing {rec.mcap.path}: closed it from its space reserve "
+               f"({space}), a complete MCAP file any reader opens")
+    log(NAME, f"{message}; steps 0..{recorded - 1} recorded; the run goes on unrecorded")
+    return {"message": message, "at_step": recorded}
