@@ -134,7 +134,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 dropped["stats_malformed"] += 1
             else:
                 last_stats = m
-                if m["final"]:
+                if m["final"] is True:  # decode_stats checked it is a bool
                     final_stats = m
         elif kind == "alive":
             if who not in alive:
