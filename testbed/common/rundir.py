@@ -1,4 +1,5 @@
-"""The run directory of docs/interface.md: scenario.yaml, metrics.json, trajectories.csv; and the
+"""The run directory of docs/interface.md: scenario.yaml, metrics.json, trajectories.csv and their tidy
+Parquet tables (testbed/common/tables.py); and the
 atomic writes (``write_text_atomic``, ``write_json_atomic``) of every file another process or a
 crash may catch half-written: the status files in ``procs/``, the scenario, a sweep's outputs."""
 
@@ -79,6 +80,9 @@ def write_run(result: RunResult, metrics: dict, out: Path) -> Path:
     (out / "scenario.yaml").write_text(dump_yaml(result.scenario), encoding="utf-8")
     write_trajectories(result, out / "trajectories.csv")
     write_json(metrics, out / "metrics.json")
+    from testbed.common.tables import write_run_tables  # pyarrow: imported only where a run is written
+
+    write_run_tables(result, metrics, out)
     return out
 
 
