@@ -162,28 +162,34 @@ def _table(columns: dict[str, list], types: dict | None = None):
                      for name, vals in columns.items()})
 
 
-def key_names(keys: list[str], fixed: Iterable[str]) -> dict[str, str]:
-    """Each key column's name in a table whose other columns are ``fixed``: a sweep dimension named
-    like one of them (``vehicle``, ``metric``, ...) gets the prefix ``param.``."""
-    fixed = set(fixed)
-    return {k: (f"param.{k}" if k in fixed else k) for k in keys}
+def param_column(dim: str) -> str:
+    """A sweep dimension's column: its name, or ``param.<name>`` where that is another column of the
+    sweep's tables (``RESERVED``; e.g. a dimension ``pdr`` beside the links' realised ``pdr``)."""
+    return f"param.{dim}" if dim in RESERVED else dim
 
 
 METRICS_COLUMNS = ("vehicle", "metric", "value", "unit")
+LINK_COLUMNS = ("sent", "delivered", "pdr", "mean_burst_len", "max_burst_len", "burst_hist_json", "lost_range",
+                "lost_outage", "lost_loss", "latency_mean_s", "latency_p50_s", "latency_p99_s", "latency_max_s",
+                "aoi_mean_s", "aoi_p99_s", "aoi_max_s", "latency_error_p99_s", "late_deliveries")
+TRAJECTORY_COLUMNS = ("t_s", "step", "vehicle", "position_m", "speed_mps", "accel_mps2", "gap_m",
+                      "leader_speed_mps", "leader", "source", "bound")
+RESERVED = frozenset({"cell_id", "seed", "scenario", "mode", "sender", "receiver", *METRICS_COLUMNS,
+                      *LINK_COLUMNS, *TRAJECTORY_COLUMNS})
 
 
-def metrics_table(runs: list[tuple[dict[str, Any], dict[str, Any]]]):
+def metrics_table(runs: list[tuple[dict[str, Any], dict[str, Any]]], *, keys: list[str] | None = None):
     """The long metrics table of ``runs``: (key columns of the run, its flat metrics row) each; one
-    row per run x metric (vehicle null) and per run x vehicle x metric, in the row's key order."""
+    row per run x metric (vehicle null) and per run x vehicle x metric, in the row's key order.
+    ``keys``: the key columns (default: those of the first run; give them for an empty table)."""
     import pyarrow as pa
 
-    keys = list(runs[0][0]) if runs else []
-    names = key_names(keys, METRICS_COLUMNS)
-    cols: dict[str, list] = {names[k]: [] for k in keys} | {c: [] for c in METRICS_COLUMNS}
+    keys = keys if keys is not None else (list(runs[0][0]) if runs else [])
+    cols: dict[str, list] = {k: [] for k in keys} | {c: [] for c in METRICS_COLUMNS}
     for run_keys, flat in runs:
         for vehicle, metric, value in metric_items(flat):
             for k in keys:
-                cols[names[k]].append(run_keys[k])
+                cols[k].append(run_keys[k])
             cols["vehicle"].append(vehicle)
             cols["metric"].append(metric)
             cols["value"].append(value)
@@ -192,24 +198,23 @@ def metrics_table(runs: list[tuple[dict[str, Any], dict[str, Any]]]):
                          "unit": pa.string()})
 
 
-def links_table(runs: list[tuple[dict[str, Any], dict[str, Any]]]):
+def links_table(runs: list[tuple[dict[str, Any], dict[str, Any]]], *, keys: list[str] | None = None):
     """One row per run x link: the run's key columns, sender, receiver, then the link's statistics
     (``link_column`` names; a statistic one run lacks is null there)."""
     import pyarrow as pa
 
-    keys = list(runs[0][0]) if runs else []
+    keys = keys if keys is not None else (list(runs[0][0]) if runs else [])
     stats: list[tuple[dict, str, str, dict]] = []
     columns: dict[str, None] = {}
     for run_keys, flat in runs:
         for (sender, receiver), values in link_items(flat).items():
             stats.append((run_keys, sender, receiver, values))
             columns.update(dict.fromkeys(values))
-    names = key_names(keys, ("sender", "receiver", *columns))
-    cols: dict[str, list] = {names[k]: [r[0][k] for r in stats] for k in keys}
+    cols: dict[str, list] = {k: [r[0][k] for r in stats] for k in keys}
     cols["sender"] = [r[1] for r in stats]
     cols["receiver"] = [r[2] for r in stats]
-    for c in columns:
-        cols[c] = [r[3].get(c) for r in stats]
+    for c in columns:  # a statistic named like a key column (one new in channel/link.py): link.<name>
+        cols[f"link.{c}" if c in cols else c] = [r[3].get(c) for r in stats]
     return _table(cols, {"sender": pa.string(), "receiver": pa.string(), "pdr": pa.float64()})
 
 

@@ -10,6 +10,9 @@ default (``testbed.engines.batch``: the replicas of a chunk are stepped together
 * ``results.csv``: one row per run: the cell, its labels, the seed and the metrics of
   ``metrics.json`` flattened (``timing`` and ``mode`` left out, so the file is the same whatever
   executor or engine produced it);
+* ``metrics.parquet`` and ``links.parquet``: the same runs as tidy tables (testbed/common/tables.py,
+  docs/recording.md "Tables"): one row per run x (vehicle x) metric, one per run x link; the
+  statistics below and the report are computed from ``metrics.parquet``;
 * ``summary.json``: per cell, the collision rate with its Wilson 95 % interval, min-gap quantiles,
   speed-error l1/l2 mean and spread, max jerk and the share of time on sensor fallback;
 * ``report.md`` with heatmaps and line plots (PNG files beside it) and a generated text of findings.
@@ -51,6 +54,7 @@ from testbed.config.scenario import (
     vehicle_specs,
 )
 from testbed.common.rundir import write_text_atomic
+from testbed.common.tables import LINKS_FILE, METRICS_FILE, flatten, param_column
 from testbed.config.yamlsource import LocatedError, builtins, read_mapping
 from testbed.studies.sweep_report import check_report, report_layout, write_report
 from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval
@@ -324,20 +328,6 @@ def cell_id(s: Scenario, seeds: list[int]) -> str:
 
 
 # ---------------------------------------------------------------- running (in the workers)
-def flatten(metrics: dict, prefix: str = "") -> dict[str, Any]:
-    """metrics.json as one flat row: nested keys joined by '.', lists and histograms as JSON text."""
-    out: dict[str, Any] = {}
-    for key, value in metrics.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict) and key != "burst_hist":
-            out.update(flatten(value, name + "."))
-        elif isinstance(value, (list, dict)):
-            out[name] = json.dumps(value, separators=(",", ":"))
-        else:
-            out[name] = value
-    return out
-
-
 def sensor_fallback_share(s: Scenario, metrics: dict) -> float | None:
     """Share of the decision time of the platoon's V2X-equipped vehicles spent on the sensor."""
     specs = {v.id: v for v in vehicle_specs(s)}
@@ -496,6 +486,38 @@ def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], di
     write_text_atomic(path, buf.getvalue())
 
 
+def _table_runs(cells: list[Cell], rows_by_cell: dict[str, list[dict]], dims: list[str]):
+    """(key columns, flat row) per run: cell_id, one column per dimension (``param_column``), seed."""
+    return [({"cell_id": c.cell_id, **{param_column(d): c.labels[d] for d in dims}, "seed": row["seed"]}, row)
+            for c in cells for row in rows_by_cell[c.cell_id]]
+
+
+def write_tables(cells: list[Cell], rows_by_cell: dict[str, list[dict]], dims: list[str], out: Path) -> None:
+    """metrics.parquet and links.parquet of every run (no per-run trajectories: a sweep's workers
+    keep no per-step lists)."""
+    from testbed.common.tables import links_table, metrics_table, write_parquet
+
+    runs, keys = _table_runs(cells, rows_by_cell, dims), ["cell_id", *map(param_column, dims), "seed"]
+    write_parquet(metrics_table(runs, keys=keys), out / METRICS_FILE)
+    write_parquet(links_table(runs, keys=keys), out / LINKS_FILE)
+
+
+def read_rows(path: Path, cells: list[Cell]) -> dict[str, list[dict]]:
+    """Each cell's runs as metric rows ({"seed", flat metric key: value}) read back from the sweep's
+    metrics.parquet, in the cell's seed order."""
+    import pyarrow.parquet as pq
+
+    from testbed.common.tables import read_metric_rows
+
+    if not cells:
+        return {}
+    table = pq.read_table(path)
+    keys = [c for c in table.column_names if c not in ("vehicle", "metric", "value", "unit")]
+    i_cell, i_seed = keys.index("cell_id"), keys.index("seed")
+    by_run = {(run[i_cell], run[i_seed]): row for run, row in read_metric_rows(table).items()}
+    return {c.cell_id: [{"seed": seed, **by_run.get((c.cell_id, seed), {})} for seed in c.seeds] for c in cells}
+
+
 # ---------------------------------------------------------------- summary statistics
 def _mean_std(values: list[float]) -> dict[str, float | None]:
     vals = np.asarray([v for v in values if v is not None], dtype=float)
@@ -631,6 +653,8 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
     bar.close()
     dims = list(cells[0].labels) if cells else []
     write_results_csv(cells, rows_by_cell, dims, out / "results.csv")
+    write_tables(cells, rows_by_cell, dims, out)
+    rows_by_cell = read_rows(out / METRICS_FILE, cells)  # the statistics and the report read the table
     summaries = [cell_summary(c, rows_by_cell[c.cell_id]) for c in cells]
     run_s = time.perf_counter() - started
     summary = {
