@@ -35,10 +35,8 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Le, params
 from vehicles.exact import pymax, pymin
 from vehicles.registry import ControllerModel, field_arrays, register
 
@@ -46,29 +44,29 @@ NUMERICAL_EPS = 0.001  # SUMO's NUMERICAL_EPS (config.h.cmake)
 EMERGENCY_DECEL_AMPLIFIER = 1.2  # SUMO's (MSCFModel.h:35)
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class ACCParams:
     """SUMO's ACC; defaults are SUMO's (``MSCFModel_ACC.cpp`` and a passenger vType); SUMO's names in comments."""
 
     model: Literal["acc"] = "acc"
-    time_gap_s: Annotated[float, Field(ge=0.1, le=5)] = 1.0  # tau
-    desired_speed_mps: Annotated[float, Field(ge=0.1, le=60)] = 25.0  # v_des: the lane's speed limit
-    max_speed_mps: Annotated[float, Field(ge=0.1, le=70)] = 55.55  # maxSpeed (passenger: 200 km/h)
-    min_gap_m: Annotated[float, Field(ge=0, le=20)] = 2.5  # minGap
-    max_accel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 2.6  # accel
-    max_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 4.5  # decel (b)
-    emergency_decel_mps2: Annotated[float, Field(ge=0.01, le=30)] = 9.0  # emergencyDecel
-    leader_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 4.5  # the leader's apparentDecel (predMaxDecel)
-    speed_control_gain: Annotated[float, Field(ge=-10, le=0)] = -0.4  # speedControlGain
-    gap_closing_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.8  # gapClosingControlGainSpeed
-    gap_closing_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.04  # gapClosingControlGainSpace
-    gap_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.07  # gapControlGainSpeed
-    gap_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.23  # gapControlGainSpace
-    collision_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.23  # collisionAvoidanceGainSpeed
-    collision_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.8  # collisionAvoidanceGainSpace
-    speed_control_above_m: Annotated[float, Field(ge=0, le=1000)] = 120.0  # GAP_THRESHOLD_SPEEDCTRL (fixed in SUMO)
-    gap_control_below_m: Annotated[float, Field(ge=0, le=1000)] = 100.0  # GAP_THRESHOLD_GAPCTRL (fixed in SUMO)
-    emergency_override_mps: Annotated[float, Field(ge=0, le=50)] = 2.0  # collisionAvoidanceOverride
+    time_gap_s: Annotated[float, Ge(0.1), Le(5)] = 1.0  # tau
+    desired_speed_mps: Annotated[float, Ge(0.1), Le(60)] = 25.0  # v_des: the lane's speed limit
+    max_speed_mps: Annotated[float, Ge(0.1), Le(70)] = 55.55  # maxSpeed (passenger: 200 km/h)
+    min_gap_m: Annotated[float, Ge(0), Le(20)] = 2.5  # minGap
+    max_accel_mps2: Annotated[float, Ge(0.01), Le(20)] = 2.6  # accel
+    max_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 4.5  # decel (b)
+    emergency_decel_mps2: Annotated[float, Ge(0.01), Le(30)] = 9.0  # emergencyDecel
+    leader_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 4.5  # the leader's apparentDecel (predMaxDecel)
+    speed_control_gain: Annotated[float, Ge(-10), Le(0)] = -0.4  # speedControlGain
+    gap_closing_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.8  # gapClosingControlGainSpeed
+    gap_closing_gain_space: Annotated[float, Ge(0), Le(10)] = 0.04  # gapClosingControlGainSpace
+    gap_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.07  # gapControlGainSpeed
+    gap_gain_space: Annotated[float, Ge(0), Le(10)] = 0.23  # gapControlGainSpace
+    collision_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.23  # collisionAvoidanceGainSpeed
+    collision_gain_space: Annotated[float, Ge(0), Le(10)] = 0.8  # collisionAvoidanceGainSpace
+    speed_control_above_m: Annotated[float, Ge(0), Le(1000)] = 120.0  # GAP_THRESHOLD_SPEEDCTRL (fixed in SUMO)
+    gap_control_below_m: Annotated[float, Ge(0), Le(1000)] = 100.0  # GAP_THRESHOLD_GAPCTRL (fixed in SUMO)
+    emergency_override_mps: Annotated[float, Ge(0), Le(50)] = 2.0  # collisionAvoidanceOverride
     # Alternatives (docs/model.md): "none" drops Xiao 2018's margin d0 (SUMO before 1.16).
     gap_margin: Literal["xiao2018", "none"] = "xiao2018"
     safety_cap: Literal["sumo", "none"] = "sumo"

@@ -37,10 +37,8 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Le, params
 from vehicles.acc import BOUNDS as ACC_BOUNDS
 from vehicles.acc import (
     LIMIT,
@@ -61,40 +59,40 @@ ACC_GAINS = ("gap_closing_gain_speed", "gap_closing_gain_space", "gap_gain_speed
              "gap_gain_space", "collision_gain_speed", "collision_gain_space")
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class CACCParams:
     """SUMO's CACC; defaults are SUMO's (``MSCFModel_CACC.cpp``, the ACC fallback's ``MSCFModel_ACC.cpp``,
     a passenger vType); SUMO's names in comments."""
 
     model: Literal["cacc"] = "cacc"
-    time_gap_s: Annotated[float, Field(ge=0.1, le=5)] = 1.0  # tau
-    desired_speed_mps: Annotated[float, Field(ge=0.1, le=60)] = 25.0  # the lane's vehicle max speed
-    max_speed_mps: Annotated[float, Field(ge=0.1, le=70)] = 55.55  # maxSpeed
-    min_gap_m: Annotated[float, Field(ge=0, le=20)] = 2.5  # minGap
-    max_accel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 2.6  # accel
-    max_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 4.5  # decel
-    emergency_decel_mps2: Annotated[float, Field(ge=0.01, le=30)] = 9.0  # emergencyDecel
-    leader_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 4.5  # the leader's apparentDecel
-    speed_control_gain: Annotated[float, Field(ge=-10, le=0)] = -0.4  # speedControlGainCACC
-    gap_closing_gain_gap: Annotated[float, Field(ge=0, le=2)] = 0.005  # gapClosingControlGainGap
-    gap_closing_gain_gap_dot: Annotated[float, Field(ge=0, le=2)] = 0.05  # gapClosingControlGainGapDot
-    gap_gain_gap: Annotated[float, Field(ge=0, le=2)] = 0.45  # gapControlGainGap
-    gap_gain_gap_dot: Annotated[float, Field(ge=0, le=2)] = 0.0125  # gapControlGainGapDot
-    collision_gain_gap: Annotated[float, Field(ge=0, le=2)] = 0.45  # collisionAvoidanceGainGap
-    collision_gain_gap_dot: Annotated[float, Field(ge=0, le=2)] = 0.05  # collisionAvoidanceGainGapDot
-    speed_control_min_gap_m: Annotated[float, Field(ge=0, le=100)] = 1.66  # speedControlMinGap
-    speed_control_time_gap_s: Annotated[float, Field(ge=0, le=20)] = 2.0  # fixed in SUMO
-    gap_control_time_gap_s: Annotated[float, Field(ge=0, le=20)] = 1.5  # fixed in SUMO
-    emergency_override_mps: Annotated[float, Field(ge=0, le=50)] = 2.0  # collisionAvoidanceOverride
-    acc_time_gap_s: Annotated[float, Field(ge=0.1, le=5)] = 1.0  # headwayTimeCACCToACC
+    time_gap_s: Annotated[float, Ge(0.1), Le(5)] = 1.0  # tau
+    desired_speed_mps: Annotated[float, Ge(0.1), Le(60)] = 25.0  # the lane's vehicle max speed
+    max_speed_mps: Annotated[float, Ge(0.1), Le(70)] = 55.55  # maxSpeed
+    min_gap_m: Annotated[float, Ge(0), Le(20)] = 2.5  # minGap
+    max_accel_mps2: Annotated[float, Ge(0.01), Le(20)] = 2.6  # accel
+    max_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 4.5  # decel
+    emergency_decel_mps2: Annotated[float, Ge(0.01), Le(30)] = 9.0  # emergencyDecel
+    leader_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 4.5  # the leader's apparentDecel
+    speed_control_gain: Annotated[float, Ge(-10), Le(0)] = -0.4  # speedControlGainCACC
+    gap_closing_gain_gap: Annotated[float, Ge(0), Le(2)] = 0.005  # gapClosingControlGainGap
+    gap_closing_gain_gap_dot: Annotated[float, Ge(0), Le(2)] = 0.05  # gapClosingControlGainGapDot
+    gap_gain_gap: Annotated[float, Ge(0), Le(2)] = 0.45  # gapControlGainGap
+    gap_gain_gap_dot: Annotated[float, Ge(0), Le(2)] = 0.0125  # gapControlGainGapDot
+    collision_gain_gap: Annotated[float, Ge(0), Le(2)] = 0.45  # collisionAvoidanceGainGap
+    collision_gain_gap_dot: Annotated[float, Ge(0), Le(2)] = 0.05  # collisionAvoidanceGainGapDot
+    speed_control_min_gap_m: Annotated[float, Ge(0), Le(100)] = 1.66  # speedControlMinGap
+    speed_control_time_gap_s: Annotated[float, Ge(0), Le(20)] = 2.0  # fixed in SUMO
+    gap_control_time_gap_s: Annotated[float, Ge(0), Le(20)] = 1.5  # fixed in SUMO
+    emergency_override_mps: Annotated[float, Ge(0), Le(50)] = 2.0  # collisionAvoidanceOverride
+    acc_time_gap_s: Annotated[float, Ge(0.1), Le(5)] = 1.0  # headwayTimeCACCToACC
     # the ACC fallback's gains (SUMO's ACC attributes of the same vType; ACC's defaults). Its speed
     # control (gap2pred > 100 m while CACC is in gap control: above 66 m/s) keeps ACC's -0.4.
-    acc_gap_closing_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.8
-    acc_gap_closing_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.04
-    acc_gap_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.07
-    acc_gap_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.23
-    acc_collision_gain_speed: Annotated[float, Field(ge=0, le=10)] = 0.23
-    acc_collision_gain_space: Annotated[float, Field(ge=0, le=10)] = 0.8
+    acc_gap_closing_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.8
+    acc_gap_closing_gain_space: Annotated[float, Ge(0), Le(10)] = 0.04
+    acc_gap_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.07
+    acc_gap_gain_space: Annotated[float, Ge(0), Le(10)] = 0.23
+    acc_collision_gain_speed: Annotated[float, Ge(0), Le(10)] = 0.23
+    acc_collision_gain_space: Annotated[float, Ge(0), Le(10)] = 0.8
     safety_cap: Literal["sumo", "none"] = "sumo"
 
 

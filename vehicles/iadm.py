@@ -15,29 +15,27 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Gt, Le, params
 from vehicles.exact import pymax, pymin, tanh_exact
 from vehicles.registry import ControllerModel, field_arrays, register
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class IADMParams:
     """IADM parameters (Table 1); symbols of the paper in the comments."""
 
     model: Literal["iadm"] = "iadm"
-    max_accel_mps2: Annotated[float, Field(gt=0, le=20)] = 1.5  # a^max, eq. 16
-    max_decel_mps2: Annotated[float, Field(gt=0, le=20)] = 1.5  # |b^max|, eq. 17 (Table 1: -1.5)
-    aggressiveness: Annotated[float, Field(gt=0, le=100)] = 1.0  # k, eqs. 16-17
-    standstill_gap_m: Annotated[float, Field(ge=0, le=100)] = 2.0  # s^0, eq. 15 (Table 2's value)
-    free_flow_speed_mps: Annotated[float, Field(gt=0, le=100)] = 25.0  # v^freeflow, eq. 11
+    max_accel_mps2: Annotated[float, Gt(0), Le(20)] = 1.5  # a^max, eq. 16
+    max_decel_mps2: Annotated[float, Gt(0), Le(20)] = 1.5  # |b^max|, eq. 17 (Table 1: -1.5)
+    aggressiveness: Annotated[float, Gt(0), Le(100)] = 1.0  # k, eqs. 16-17
+    standstill_gap_m: Annotated[float, Ge(0), Le(100)] = 2.0  # s^0, eq. 15 (Table 2's value)
+    free_flow_speed_mps: Annotated[float, Gt(0), Le(100)] = 25.0  # v^freeflow, eq. 11
     # Alternatives for the paper's ambiguities (docs/model.md):
     decel_sign: Literal["negative", "positive"] = "negative"  # sign of b^comf in eq. 13
     negative_radicand: Literal["zero", "ignore"] = "zero"  # eq. 13 when its radicand < 0
     decel_limit: Literal["none", "b_max"] = "none"  # is v(t+dt) >= v(t) - b^max dt enforced?
-    speed_equal_tol_mps: Annotated[float, Field(ge=0, le=10)] = 0.0  # eq. 16a/16b switch
+    speed_equal_tol_mps: Annotated[float, Ge(0), Le(10)] = 0.0  # eq. 16a/16b switch
     constrained_when: Literal["detected", "dec_binding"] = "detected"  # v^fspeed, eq. after 1
 
 

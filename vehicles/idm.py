@@ -11,15 +11,13 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Gt, Le, params
 from vehicles.exact import filled, pow_exact, pymax
 from vehicles.registry import ControllerModel, field_arrays, register
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class IDMParams:
     """IDM parameters; defaults are the paper's Table 2."""
 
@@ -27,15 +25,15 @@ class IDMParams:
     # Lower bounds well above 0: eq. 30 divides by 2 sqrt(a b) and eq. 32 by v0 and s^fgap, so values
     # near 0 (1e-300) made the step overflow (OverflowError) instead of running (found by
     # tests/unit/test_registry.py's property test).
-    max_accel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 1.5  # a (a^max in eq. 29)
-    max_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 1.5  # b (b^max, "comfortable braking")
-    standstill_gap_m: Annotated[float, Field(ge=0, le=100)] = 2.0  # s^0
-    free_flow_speed_mps: Annotated[float, Field(ge=0.1, le=100)] = 25.0  # v^freeflow (v^splim)
-    time_headway_s: Annotated[float, Field(ge=0, le=10)] = 0.1  # T
-    accel_exponent: Annotated[float, Field(gt=0, le=20)] = 4.0  # delta
+    max_accel_mps2: Annotated[float, Ge(0.01), Le(20)] = 1.5  # a (a^max in eq. 29)
+    max_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 1.5  # b (b^max, "comfortable braking")
+    standstill_gap_m: Annotated[float, Ge(0), Le(100)] = 2.0  # s^0
+    free_flow_speed_mps: Annotated[float, Ge(0.1), Le(100)] = 25.0  # v^freeflow (v^splim)
+    time_headway_s: Annotated[float, Ge(0), Le(10)] = 0.1  # T
+    accel_exponent: Annotated[float, Gt(0), Le(20)] = 4.0  # delta
     # Alternatives (docs/model.md): IDM's braking is unbounded as written.
     decel_limit: Literal["none", "b_max"] = "none"
-    min_gap_m: Annotated[float, Field(ge=0.001, le=1)] = 0.01  # floor of s^fgap in eq. 32's ratio
+    min_gap_m: Annotated[float, Ge(0.001), Le(1)] = 0.01  # floor of s^fgap in eq. 32's ratio
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,41 +19,39 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Gt, Le, params
 from vehicles.exact import pymin
 
 SOURCES = ("v2x", "sensor", "fused", "free")
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class SensorParams:
     """On-board range sensor (radar)."""
 
-    range_m: Annotated[float, Field(gt=0, le=10_000)] = 150.0  # s^sens
-    gap_noise_std_m: Annotated[float, Field(ge=0, le=100)] = 0.0
-    speed_noise_std_mps: Annotated[float, Field(ge=0, le=100)] = 0.0
+    range_m: Annotated[float, Gt(0), Le(10_000)] = 150.0  # s^sens
+    gap_noise_std_m: Annotated[float, Ge(0), Le(100)] = 0.0
+    speed_noise_std_mps: Annotated[float, Ge(0), Le(100)] = 0.0
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class V2XParams:
     """V2X receiver of a connected vehicle."""
 
-    range_m: Annotated[float, Field(gt=0, le=10_000)] = 300.0  # s^comm
-    timeout_s: Annotated[float, Field(gt=0, le=60)] = 0.5  # a beacon older than this is ignored
+    range_m: Annotated[float, Gt(0), Le(10_000)] = 300.0  # s^comm
+    timeout_s: Annotated[float, Gt(0), Le(60)] = 0.5  # a beacon older than this is ignored
     extrapolation: Literal["none", "constant_speed", "constant_accel"] = "constant_speed"
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class FusionParams:
     """How sensor and V2X are combined into the controller input (docs/model.md)."""
 
     policy: Literal["v2x_first", "sensor_first", "min"] = "v2x_first"
     free_gap: Literal["min_range", "max_range", "infinite"] = "min_range"  # eq. 1 vs eqs. 3-10
     # A sensed vehicle this much closer than the V2X one is a different (non-connected) vehicle.
-    association_tol_m: Annotated[float, Field(ge=0, le=1000)] = 2.0
+    association_tol_m: Annotated[float, Ge(0), Le(1000)] = 2.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,33 +30,31 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Le, params
 from vehicles.exact import pymax, pymin
 from vehicles.registry import ControllerModel, field_arrays, register
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class PloegParams:
     """Ploeg et al. 2011's gains and time gap (the paper's experiments); the rest is documented choices."""
 
     model: Literal["ploeg"] = "ploeg"
-    time_gap_s: Annotated[float, Field(ge=0.05, le=5)] = 0.7  # h
-    standstill_gap_m: Annotated[float, Field(ge=0, le=20)] = 2.0  # r (Plexe's 2 m; the paper's r)
-    kp_per_s2: Annotated[float, Field(ge=0, le=10)] = 0.2  # k_p
-    kd_per_s: Annotated[float, Field(ge=0, le=10)] = 0.7  # k_d
-    actuator_lag_s: Annotated[float, Field(ge=0, le=2)] = 0.1  # tau (the paper's vehicles)
+    time_gap_s: Annotated[float, Ge(0.05), Le(5)] = 0.7  # h
+    standstill_gap_m: Annotated[float, Ge(0), Le(20)] = 2.0  # r (Plexe's 2 m; the paper's r)
+    kp_per_s2: Annotated[float, Ge(0), Le(10)] = 0.2  # k_p
+    kd_per_s: Annotated[float, Ge(0), Le(10)] = 0.7  # k_d
+    actuator_lag_s: Annotated[float, Ge(0), Le(2)] = 0.1  # tau (the paper's vehicles)
     lag: Literal["exact", "euler"] = "exact"  # the lag's discretisation
-    desired_speed_mps: Annotated[float, Field(ge=0.1, le=60)] = 25.0  # v_des of the cruise controller
-    cruise_gain_per_s: Annotated[float, Field(ge=0.01, le=10)] = 1.0  # k_cc (Plexe's ccKp)
-    max_accel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 2.5
-    max_decel_mps2: Annotated[float, Field(ge=0.01, le=20)] = 4.0
+    desired_speed_mps: Annotated[float, Ge(0.1), Le(60)] = 25.0  # v_des of the cruise controller
+    cruise_gain_per_s: Annotated[float, Ge(0.01), Le(10)] = 1.0  # k_cc (Plexe's ccKp)
+    max_accel_mps2: Annotated[float, Ge(0.01), Le(20)] = 2.5
+    max_decel_mps2: Annotated[float, Ge(0.01), Le(20)] = 4.0
     # degradation without fresh V2X from the predecessor (Ploeg et al. 2015)
-    degraded_time_gap_s: Annotated[float, Field(ge=0.05, le=10)] = 1.5
+    degraded_time_gap_s: Annotated[float, Ge(0.05), Le(10)] = 1.5
     degraded_leader_accel: Literal["sensor_estimate", "zero"] = "sensor_estimate"
-    estimate_filter_s: Annotated[float, Field(ge=0, le=10)] = 0.5  # first-order low pass of the estimate
+    estimate_filter_s: Annotated[float, Ge(0), Le(10)] = 0.5  # first-order low pass of the estimate
 
 
 @dataclass(frozen=True, slots=True)

@@ -67,7 +67,7 @@ class ControllerModel:
     """One registered car-following model (see the module docstring for the contract)."""
 
     name: str  # the scenario's controller.model
-    params: type  # its parameters: a frozen (pydantic) dataclass with model: Literal[name]
+    params: type  # its parameters: a frozen dataclass (vehicles._config.params) with model: Literal[name]
     step: Callable[..., Any]
     arrays: Callable[[Sequence[Sequence[Any]]], Any]
     step_arrays: Callable[..., dict]

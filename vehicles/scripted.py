@@ -4,22 +4,20 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
-from pydantic.dataclasses import dataclass as pdataclass
 
-from vehicles._config import STRICT
+from vehicles._config import Ge, Gt, Le, params
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class Ramp:
     """From ``start_s`` on, change speed at ``accel_mps2`` (magnitude) until ``target_mps``, then hold."""
 
-    start_s: Annotated[float, Field(ge=0)]
-    target_mps: Annotated[float, Field(ge=0, le=100)]
-    accel_mps2: Annotated[float, Field(gt=0, le=20)]
+    start_s: Annotated[float, Ge(0)]
+    target_mps: Annotated[float, Ge(0), Le(100)]
+    accel_mps2: Annotated[float, Gt(0), Le(20)]
 
 
-@pdataclass(frozen=True, config=STRICT)
+@params
 class ScriptedParams:
     """A vehicle that follows ``profile`` from its initial speed, ignoring everything around it."""
 

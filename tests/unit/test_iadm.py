@@ -130,6 +130,8 @@ def test_dynamic_equilibrium_is_a_fixed_point():
 def test_params_are_validated(field, value):
     from pydantic import ValidationError
 
+    from vehicles._config import checked
+
     with pytest.raises(ValidationError) as err:
-        IADMParams(**{field: value})
+        checked(IADMParams, **{field: value})
     assert field in str(err.value)

@@ -120,7 +120,12 @@ def _bounds_of(field) -> tuple[float, float, bool, bool]:
 
 
 def _fields(model) -> dict:
-    return {name: f for name, f in model.params.__pydantic_fields__.items() if name != "model"}
+    """Every params field but the tag, as pydantic reads it (annotation, constraints, default)."""
+    from pydantic.fields import FieldInfo
+
+    hints = typing.get_type_hints(model.params, include_extras=True)
+    return {f.name: FieldInfo.from_annotated_attribute(hints[f.name], f.default)
+            for f in dataclasses.fields(model.params) if f.name != "model"}
 
 
 def _other_value(field):
