@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-import numpy as np
+from vehicles._numpy import np
 
 from vehicles._config import Ge, Le, params
 from vehicles.exact import pymax, pymin

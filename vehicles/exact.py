@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import math
 
-import numpy as np
+from vehicles._numpy import np
 
 def pymin(a, b):
     """Python's ``min(a, b)`` elementwise: ``b`` only if ``b < a`` (ties and NaN keep ``a``)."""

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-import numpy as np
+from vehicles._numpy import np
 
 from vehicles._config import Ge, Gt, Le, params
 from vehicles.exact import filled, pow_exact, pymax

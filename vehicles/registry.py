@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
-import numpy as np
+from vehicles._numpy import np
 
 BUILTIN = ("vehicles.iadm", "vehicles.idm", "vehicles.acc", "vehicles.cacc", "vehicles.ploeg")  # imported first, in this order (the recording's key order)
 ENTRY_POINTS = "v2x_testbed.controllers"
