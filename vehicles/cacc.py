@@ -36,9 +36,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vehicles._numpy import np
-
 from vehicles._config import Ge, Le, params
+from vehicles._numpy import np
 from vehicles.acc import BOUNDS as ACC_BOUNDS
 from vehicles.acc import (
     LIMIT,

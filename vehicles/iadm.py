@@ -14,9 +14,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vehicles._numpy import np
-
 from vehicles._config import Ge, Gt, Le, params
+from vehicles._numpy import np
 from vehicles.exact import pymax, pymin, tanh_exact
 from vehicles.registry import ControllerModel, field_arrays, register
 

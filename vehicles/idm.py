@@ -10,9 +10,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vehicles._numpy import np
-
 from vehicles._config import Ge, Gt, Le, params
+from vehicles._numpy import np
 from vehicles.exact import filled, pow_exact, pymax
 from vehicles.registry import ControllerModel, field_arrays, register
 

@@ -18,9 +18,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vehicles._numpy import np
-
 from vehicles._config import Ge, Gt, Le, params
+from vehicles._numpy import np
 from vehicles.exact import pymin
 
 SOURCES = ("v2x", "sensor", "fused", "free")

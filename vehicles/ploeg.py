@@ -29,9 +29,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
-from vehicles._numpy import np
-
 from vehicles._config import Ge, Le, params
+from vehicles._numpy import np
 from vehicles.exact import pymax, pymin
 from vehicles.registry import ControllerModel, field_arrays, register
 
