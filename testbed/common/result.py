@@ -1,37 +1,24 @@
 """The shared vocabulary of every engine (in-process, batch, lockstep) and process: what a run
-records per vehicle and step (``VehicleTrace``, ``INTERNAL_KEYS``), what a run returns
-(``RunResult``), the true leaders of a snapshot, and the helpers that fill and read traces.
+records per vehicle and step (``VehicleTrace``, ``INTERNAL_KEYS`` and ``record``, which live in
+``testbed.common.trace`` so a vehicle process needs nothing else of this module), what a run returns
+(``RunResult``), the true leaders of a snapshot, and the helpers that read traces.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from channel.link import Link
-from testbed.config.scenario import Scenario
-from vehicles import registry
-from vehicles.kinematics import KinState
-from vehicles.vehicle import VehicleSpec
+from testbed.common.trace import INTERNAL_KEYS, VehicleTrace, record  # noqa: F401  (re-exported)
 
-INTERNAL_KEYS = registry.internal_keys()  # every registered controller's internals, each once
-
-
-@dataclass
-class VehicleTrace:
-    """Per-step record of one vehicle, one entry per decision step k = 0..N."""
-
-    position_m: list[float] = field(default_factory=list)
-    speed_mps: list[float] = field(default_factory=list)
-    accel_mps2: list[float] = field(default_factory=list)  # the decision at t_k: (v_{k+1} - v_k)/dt
-    gap_m: list[float] = field(default_factory=list)  # true bumper-to-bumper gap (nan: none ahead)
-    leader: list[str | None] = field(default_factory=list)  # true vehicle ahead
-    leader_speed_mps: list[float] = field(default_factory=list)  # its true speed (nan: none)
-    source: list[str] = field(default_factory=list)  # controller input source
-    bound: list[str] = field(default_factory=list)  # which term bound the decision (the model's bounds)
-    internals: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in INTERNAL_KEYS})
+if TYPE_CHECKING:
+    from channel.link import Link
+    from testbed.config.scenario import Scenario
+    from vehicles.kinematics import KinState
+    from vehicles.vehicle import VehicleSpec
 
 
 @dataclass
@@ -58,19 +45,6 @@ def true_leaders(specs: list[VehicleSpec], states: dict[str, KinState]):
         else:
             out[spec.id] = (None, math.nan, math.nan)
     return out
-
-
-def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) -> None:
-    trace.position_m.append(state.position_m)
-    trace.speed_mps.append(state.speed_mps)
-    trace.accel_mps2.append((decision.speed_next_mps - state.speed_mps) / dt)
-    trace.leader.append(leader[0])
-    trace.gap_m.append(leader[1])
-    trace.leader_speed_mps.append(leader[2])
-    trace.source.append(decision.leader.source)
-    trace.bound.append(decision.internals.get("bound", ""))
-    for key in INTERNAL_KEYS:
-        trace.internals[key].append(decision.internals.get(key, math.nan))
 
 
 def as_arrays(result: RunResult) -> dict[str, dict[str, np.ndarray]]:

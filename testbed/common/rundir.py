@@ -10,9 +10,10 @@ import math
 import os
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from testbed.common.result import RunResult
-from testbed.config.scenario import dump_yaml
+if TYPE_CHECKING:  # not imported at run time: every process uses the atomic writes and disk_full
+    from testbed.common.result import RunResult
 
 TRAJECTORY_COLUMNS = ("t_s", "vehicle", "position_m", "speed_mps", "accel_mps2", "gap_m", "source")
 
@@ -76,6 +77,8 @@ def write_json(data: dict, path: Path) -> None:
 
 def write_run(result: RunResult, metrics: dict, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
+    from testbed.config.scenario import dump_yaml
+
     (out / "scenario.yaml").write_text(dump_yaml(result.scenario), encoding="utf-8")
     write_trajectories(result, out / "trajectories.csv")
     write_json(metrics, out / "metrics.json")
