@@ -8,8 +8,6 @@ import os
 import sys
 from pathlib import Path
 
-from testbed.config.scenario import ScenarioError, load_scenario
-from testbed.record.viewer import URL_SCHEMES
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_TIMING_DEGRADED = 3  # testbed run --strict-timing: a realtime run marked timing_degraded
@@ -25,12 +23,21 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                    help="override a scenario field by dotted path (vehicles by id), repeatable")
 
 
-def build_parser() -> argparse.ArgumentParser:
+# the single processes' subcommands (``_process_parsers``): their parser is built without the others',
+# which import the sweep and compose modules (pydantic models), so a vehicle process stays lean
+PROCESS_COMMANDS = frozenset({"vehicle", "channel", "coordinator", "recorder", "viewer", "router"})
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; for a ``command`` of ``PROCESS_COMMANDS``, only the processes' subcommands."""
     from testbed import version
 
     parser = argparse.ArgumentParser(prog="testbed", description="V2X platoon testbed (IADM / IDM)")
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
+    if command in PROCESS_COMMANDS:
+        _process_parsers(sub)
+        return parser
     run = sub.add_parser("run", help="run one scenario and write its run directory")
     _scenario_args(run)
     run.add_argument("--mode", choices=MODES, default="inprocess")
@@ -104,6 +111,8 @@ def _process_parsers(sub) -> None:
         _process_args(sp)
         if name == "vehicle":
             sp.add_argument("--id", dest="vehicle_id", required=True, help="the vehicle's id in the scenario")
+            sp.add_argument("--plan", type=Path, help="the run's plan (testbed run writes RUN_DIR/procs/plan.json): "
+                                                      "the vehicle reads it instead of the scenario")
         if name == "coordinator":
             sp.add_argument("--expect", action="append", default=[], metavar="NAME",
                             help="also wait for this process's liveliness token before starting (repeatable)")
@@ -161,10 +170,12 @@ def _proc_options(args):
         check_endpoint(ep)
     if args.overrides and not args.scenario:
         raise ValueError("--set needs --scenario")
+    if getattr(args, "plan", None) is not None and args.scenario:
+        raise ValueError("--plan and --scenario: give one (the plan is the resolved scenario's)")
     return ProcOptions(run_dir=args.run_dir, run_id=args.run_id, connect=tuple(args.connect),
                        listen=tuple(args.listen), scenario=args.scenario, overrides=tuple(args.overrides),
                        user=args.user, password=args.password, mode=args.mode, max_wall_s=args.max_wall_s,
-                       step_timeout_s=args.step_timeout_s)
+                       step_timeout_s=args.step_timeout_s, plan=getattr(args, "plan", None))
 
 
 def cmd_process(args) -> int:
@@ -229,6 +240,8 @@ def _load(args) -> object:
         overrides.append(f"duration_s={args.duration_s!r}")
     if getattr(args, "force", False):  # an absurd size on purpose: the limit goes with scenario.yaml
         overrides.append(f"max_steps={FORCED_MAX_STEPS}")
+    from testbed.config.scenario import load_scenario
+
     notes: list[str] = []
     scenario = load_scenario(args.scenario, overrides, notes)
     for note in notes:
@@ -427,6 +440,10 @@ def cmd_paper(args) -> int:
 
 def deprecated_rerun_connect(argv: list[str]) -> tuple[list[str], list[str]]:
     """``--rerun connect URL`` (two words, the first form of the flag) -> ``--rerun URL``, with a note."""
+    if "connect" not in argv:
+        return argv, []
+    from testbed.record.viewer import URL_SCHEMES  # urllib and http: not for every process
+
     out, notes, i = [], [], 0
     while i < len(argv):
         if argv[i] == "--rerun" and argv[i + 1:i + 2] == ["connect"] and argv[i + 2:i + 3] \
@@ -444,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     argv, notes = deprecated_rerun_connect(list(sys.argv[1:] if argv is None else argv))
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    parser = build_parser()
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     if args.command in NOT_BUILT:
         print(f"testbed {args.command}: not built yet ({NOT_BUILT[args.command]})", file=sys.stderr)
@@ -463,7 +480,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"testbed {args.command}: {message}", file=sys.stderr)
         return EXIT_FAILED
-    except ScenarioError as exc:
+    except Exception as exc:
+        scenario = sys.modules.get("testbed.config.scenario")  # a ScenarioError needs it imported
+        if scenario is None or not isinstance(exc, scenario.ScenarioError):
+            raise
         print("scenario error:", file=sys.stderr)
         for problem in exc.lines():
             print(f"  {problem}", file=sys.stderr)

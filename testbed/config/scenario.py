@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
 from testbed.config.names import PROCESS_NAMES
+from testbed.config.plan import Plan, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
 from testbed.config.yamlsource import LocatedError, Source, builtins, read_mapping
 from vehicles import registry
 from vehicles.perception import FusionParams, SensorParams, V2XParams
@@ -520,7 +521,8 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
     ]
 
 
-def time_at(step: int, step_s: float) -> float:
-    """Simulation time of step ``step``: computed, never accumulated, so every runner agrees."""
-    return step * step_s
+def plan_of(s: Scenario) -> Plan:
+    """What the vehicle processes of a run of ``s`` need of it, as plain data (testbed/config/plan.py)."""
+    return Plan(name=s.name, step_s=s.step_s, n_steps=s.n_steps, integration=s.integration,
+                vehicles=tuple(vehicle_specs(s)))
 

@@ -2,13 +2,15 @@
 
 ``run_multiprocess(scenario, out, mode=...)``:
 
-1. writes the resolved ``scenario.yaml`` into ``out`` (every process rebuilds the run from it);
+1. writes the resolved ``scenario.yaml`` into ``out`` (every process rebuilds the run from it) and
+   the vehicles' plan, ``out/procs/plan.json`` (testbed/config/plan.py: plain data, so a vehicle
+   process reads it without YAML or pydantic);
 2. hosts the run's Zenoh router in this process on ``tcp/127.0.0.1:<free port>`` (multicast and
    gossip scouting off), or, with ``connect=EP``, joins an existing router as a client instead;
 3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
-   MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>``
-   per vehicle with ``subprocess.Popen`` (never ``fork`` after ``zenoh.open``), logs in
-   ``out/procs/<name>.log``;
+   MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
+   --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
+   ``zenoh.open``), logs in ``out/procs/<name>.log``;
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
@@ -43,7 +45,8 @@ from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config
 from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.config.names import LAUNCHER
-from testbed.config.scenario import Scenario, dump_yaml, vehicle_specs
+from testbed.config.plan import write_plan
+from testbed.config.scenario import Scenario, dump_yaml, plan_of, vehicle_specs
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 20.0
@@ -96,6 +99,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     procs_dir = out / "procs"
     procs_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "scenario.yaml", dump_yaml(s))
+    plan_path = write_plan(plan_of(s), procs_dir / "plan.json")
     run_id = run_id or new_run_id(s)
     max_wall_s = max_wall_s or default_max_wall_s(s, mode)
     deadline = time.monotonic() + max_wall_s
@@ -132,7 +136,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                      CHANNEL: [sys.executable, "-P", "-m", "testbed", "channel", *common],
                      RECORDER: [sys.executable, "-P", "-m", "testbed", "recorder", *common, "--rerun", rerun]}
             for vid in (v for v in vids if v not in external):
-                argvs[vid] = [sys.executable, "-P", "-m", "testbed", "vehicle", *common, "--id", vid]
+                argvs[vid] = [sys.executable, "-P", "-m", "testbed", "vehicle", *common, "--id", vid,
+                              "--plan", str(plan_path)]
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             for name, argv in argvs.items():
                 fh = (procs_dir / f"{name}.log").open("w", encoding="utf-8")

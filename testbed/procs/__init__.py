@@ -101,6 +101,7 @@ class ProcOptions:
     connect: tuple[str, ...]
     listen: tuple[str, ...] = ()
     scenario: str | None = None  # a path or built-in name; None: ``run_dir/scenario.yaml``
+    plan: Path | None = None  # a vehicle's plan (testbed/config/plan.py); None: from the scenario
     overrides: tuple[str, ...] = ()
     user: str | None = None
     password: str | None = None
@@ -115,6 +116,17 @@ class ProcOptions:
         if self.scenario is not None:
             return load_scenario(self.scenario, list(self.overrides))
         return load_scenario(str(Path(self.run_dir) / "scenario.yaml"))
+
+    def load_plan(self):
+        """The run's ``Plan``: read from ``plan`` (the launcher's, plain data: no YAML, no pydantic),
+        else built from the scenario (``load_scenario``: compose, a process started by hand)."""
+        if self.plan is not None:
+            from testbed.config.plan import read_plan
+
+            return read_plan(self.plan)
+        from testbed.config.scenario import plan_of
+
+        return plan_of(self.load_scenario())
 
     def open_session(self) -> zenoh.Session:
         from testbed.bus.zenoh_conf import session_config

@@ -1,0 +1,121 @@
+"""The run's plan: what a vehicle process needs of a scenario, as plain data.
+
+A ``Plan`` holds the scenario's name, its time base (``step_s``, ``n_steps``, ``integration``) and
+every vehicle's ``VehicleSpec`` (the scenario's ``plan_of`` builds it from the validated scenario).
+The launcher writes it beside ``scenario.yaml`` (``procs/plan.json``) and starts each vehicle with
+``--plan``: the vehicle rebuilds its spec with the dataclass constructors, without YAML, pydantic or
+the scenario models (docs/multiprocess.md, "A lean vehicle process"). The values were validated when
+the scenario was loaded; the file keeps them exactly (JSON floats round-trip bit for bit, ``inf`` and
+``nan`` as JSON's ``Infinity`` / ``NaN``).
+
+The file is typed JSON: each dataclass an object with a ``"type"`` (``module:Class``) and its
+``"fields"``; a tuple a list. Only dataclasses of ``vehicles`` or of a registered controller's module
+are built from it. No I/O besides ``write_plan`` / ``read_plan``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from vehicles import registry
+from vehicles.vehicle import VehicleSpec
+
+FORMAT = "v2x-testbed plan 1"
+
+
+class PlanError(ValueError):
+    """A plan file that cannot be read back (another format, a type it may not build)."""
+
+
+def time_at(step: int, step_s: float) -> float:
+    """Simulation time of step ``step``: computed, never accumulated, so every runner agrees."""
+    return step * step_s
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What every vehicle process of a run gets from the scenario."""
+
+    name: str  # the scenario's name
+    step_s: float
+    n_steps: int
+    integration: str  # the kinematics' integration scheme (vehicles.kinematics.integrate)
+    vehicles: tuple[VehicleSpec, ...]
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+    def spec(self, vehicle_id: str) -> VehicleSpec:
+        """The spec of ``vehicle_id`` (KeyError if the plan has no such vehicle)."""
+        for v in self.vehicles:
+            if v.id == vehicle_id:
+                return v
+        raise KeyError(vehicle_id)
+
+
+def _encode(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        cls = type(value)
+        return {"type": f"{cls.__module__}:{cls.__qualname__}",
+                "fields": {f.name: _encode(getattr(value, f.name)) for f in dataclasses.fields(value)}}
+    if isinstance(value, tuple):
+        return [_encode(x) for x in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise PlanError(f"a plan holds dataclasses, tuples, numbers, strings and None, not {type(value).__name__}")
+
+
+def _buildable(module: str) -> bool:
+    return module == "vehicles" or module.startswith("vehicles.") or \
+        module in {m.params.__module__ for m in registry.models()}
+
+
+def _decode(value):
+    if isinstance(value, list):
+        return tuple(_decode(x) for x in value)
+    if isinstance(value, dict):
+        module, _, name = str(value.get("type", "")).partition(":")
+        if not _buildable(module):
+            raise PlanError(f"type {value.get('type')!r}: not a dataclass of vehicles or of a registered controller")
+        cls = importlib.import_module(module)
+        for part in name.split("."):
+            cls = getattr(cls, part, None)
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+            raise PlanError(f"type {value.get('type')!r}: not a dataclass")
+        return cls(**{key: _decode(v) for key, v in value["fields"].items()})
+    return value
+
+
+def dumps(plan: Plan) -> str:
+    body = {"format": FORMAT, "name": plan.name, "step_s": plan.step_s, "n_steps": plan.n_steps,
+            "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles]}
+    return json.dumps(body, indent=1) + "\n"
+
+
+def loads(text: str) -> Plan:
+    data = json.loads(text)
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise PlanError(f"not a plan of format {FORMAT!r}")
+    vehicles = tuple(_decode(v) for v in data["vehicles"])
+    if not all(isinstance(v, VehicleSpec) for v in vehicles):
+        raise PlanError("vehicles: every entry must be a VehicleSpec")
+    return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
+                integration=str(data["integration"]), vehicles=vehicles)
+
+
+def write_plan(plan: Plan, path: Path) -> Path:
+    """Write ``plan`` to ``path`` (whole or not at all: written beside it, then renamed)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(dumps(plan), encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def read_plan(path: Path) -> Plan:
+    return loads(Path(path).read_text(encoding="utf-8"))
