@@ -206,6 +206,26 @@ def _rss_kib(pid: int) -> int | None:
     return None
 
 
+def _mem_kib(pid: int) -> dict[str, int] | None:
+    """VmRSS, PSS and USS of ``pid`` in KiB (``/proc/PID/smaps_rollup``): RSS counts every shared page
+    (the interpreter, zenoh's and numpy's libraries) in full in each process; PSS shares them out
+    among the processes that map them; USS (private clean + dirty) is what this process alone holds,
+    the memory one more vehicle really costs."""
+    rss = _rss_kib(pid)
+    if rss is None:
+        return None
+    out = {"rss": rss}
+    try:
+        lines = Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
+        fields = dict(line.split(":", 1) for line in lines if line[:1].isupper())  # not the address line
+        kib = lambda key: int(fields[key].split()[0])  # noqa: E731
+        out["pss"] = kib("Pss")
+        out["uss"] = kib("Private_Clean") + kib("Private_Dirty")
+    except (OSError, ValueError, KeyError):
+        pass
+    return out
+
+
 def _cmdline(pid: int) -> list[str]:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
@@ -231,20 +251,27 @@ def procs_of_run(run_id: str) -> dict[int, str]:
 
 
 class RssSampler:
-    """Samples VmRSS of every process of run ``run_id`` every ``every_s`` in a thread; keeps the peak."""
+    """Samples VmRSS, PSS and USS (``_mem_kib``) of every process of run ``run_id`` every ``every_s``
+    in a thread; keeps the peak of each per process (``peak_kib``: VmRSS; ``peak_pss_kib``,
+    ``peak_uss_kib``)."""
 
     def __init__(self, run_id: str, every_s: float = 1.0) -> None:
         self.run_id, self.every_s = run_id, every_s
         self.peak_kib: dict[str, int] = {}
+        self.peak_pss_kib: dict[str, int] = {}
+        self.peak_uss_kib: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
     def _loop(self) -> None:
         while not self._stop.is_set():
             for pid, name in procs_of_run(self.run_id).items():
-                kib = _rss_kib(pid)
-                if kib is not None and kib > self.peak_kib.get(name, 0):
-                    self.peak_kib[name] = kib
+                mem = _mem_kib(pid)
+                if mem is None:
+                    continue
+                for key, peaks in (("rss", self.peak_kib), ("pss", self.peak_pss_kib), ("uss", self.peak_uss_kib)):
+                    if key in mem and mem[key] > peaks.get(name, 0):
+                        peaks[name] = mem[key]
             self._stop.wait(self.every_s)
 
     def __enter__(self):
@@ -258,9 +285,16 @@ class RssSampler:
     def summary(self) -> dict:
         veh = sorted(v for k, v in self.peak_kib.items() if k.startswith("vehicle:"))
         mib = lambda kib: round(kib / 1024, 1)  # noqa: E731
+
+        def median(peaks: dict[str, int]):
+            values = sorted(v for k, v in peaks.items() if k.startswith("vehicle:"))
+            return mib(values[len(values) // 2]) if values else None
+
         return {
             "vehicle_rss_mib_median": mib(veh[len(veh) // 2]) if veh else None,
             "vehicle_rss_mib_max": mib(veh[-1]) if veh else None,
+            "vehicle_pss_mib_median": median(self.peak_pss_kib),  # the vehicles' share of shared pages
+            "vehicle_uss_mib_median": median(self.peak_uss_kib),  # what one more vehicle costs
             "vehicle_processes_sampled": len(veh),
             "channel_rss_mib": mib(self.peak_kib["channel"]) if "channel" in self.peak_kib else None,
             "coordinator_rss_mib": mib(self.peak_kib["coordinator"]) if "coordinator" in self.peak_kib else None,
