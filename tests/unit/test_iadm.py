@@ -135,3 +135,11 @@ def test_params_are_validated(field, value):
     with pytest.raises(ValidationError) as err:
         checked(IADMParams, **{field: value})
     assert field in str(err.value)
+
+
+@pytest.mark.parametrize("field,value", [("aggressiveness", 0), ("max_accel_mps2", -1), ("max_accel_mps2", True),
+                                         ("standstill_gap_m", -0.1), ("decel_sign", "up"), ("max_decel_mps2", "1")])
+def test_params_built_by_hand_are_checked_too(field, value):
+    with pytest.raises(ValueError, match=f"IADMParams.{field}: "):
+        IADMParams(**{field: value})
+    assert IADMParams().aggressiveness == 1.0 and IADMParams(aggressiveness=2).aggressiveness == 2
