@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
-import numpy as np
+from vehicles._numpy import np
 
 BUILTIN = ("vehicles.iadm", "vehicles.idm", "vehicles.acc", "vehicles.cacc", "vehicles.ploeg")  # imported first, in this order (the recording's key order)
 ENTRY_POINTS = "v2x_testbed.controllers"
@@ -67,7 +67,7 @@ class ControllerModel:
     """One registered car-following model (see the module docstring for the contract)."""
 
     name: str  # the scenario's controller.model
-    params: type  # its parameters: a frozen (pydantic) dataclass with model: Literal[name]
+    params: type  # its parameters: a frozen dataclass (vehicles._config.params) with model: Literal[name]
     step: Callable[..., Any]
     arrays: Callable[[Sequence[Sequence[Any]]], Any]
     step_arrays: Callable[..., dict]
