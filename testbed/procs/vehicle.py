@@ -28,8 +28,8 @@ from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
                                   encode_beacon, encode_state, encode_truth)
-from testbed.common.result import INTERNAL_KEYS, VehicleTrace, record
-from testbed.config.scenario import Scenario, time_at, vehicle_specs
+from testbed.common.trace import INTERNAL_KEYS, VehicleTrace, record
+from testbed.config.plan import Plan, time_at
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
@@ -62,10 +62,16 @@ class VehicleSteps:
         self.dropped = 0
 
     @classmethod
-    def for_scenario(cls, s: Scenario, vehicle_id: str):
-        """The steps of vehicle ``vehicle_id`` of ``s`` (KeyError if there is none)."""
-        by_id = {v.id: v for v in vehicle_specs(s)}
-        return cls(by_id[vehicle_id], frozenset(by_id), s.step_s, s.n_steps, s.integration)
+    def for_plan(cls, plan: Plan, vehicle_id: str):
+        """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none)."""
+        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration)
+
+    @classmethod
+    def for_scenario(cls, s, vehicle_id: str):
+        """The steps of vehicle ``vehicle_id`` of the scenario ``s`` (KeyError if there is none)."""
+        from testbed.config.scenario import plan_of
+
+        return cls.for_plan(plan_of(s), vehicle_id)
 
     def take_ctl(self, payload: bytes) -> None:
         if not on_ctl(payload):
@@ -242,12 +248,11 @@ class Realtime(VehicleSteps):
 
 
 def main(opts: ProcOptions, vehicle_id: str) -> int:
-    s = opts.load_scenario()
-    ids = [v.id for v in vehicle_specs(s)]
-    if vehicle_id not in ids:
-        log(vehicle_id, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(ids)})")
+    plan = opts.load_plan()  # --plan: plain data (no YAML, no pydantic); else from the scenario
+    if vehicle_id not in plan.ids:
+        log(vehicle_id, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(plan.ids)})")
         return 2
-    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_scenario(s, vehicle_id)
+    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_plan(plan, vehicle_id)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
 
