@@ -1,7 +1,8 @@
 """MCAP out and in: one channel per topic, JSON Schema encoding, zstd chunks, a recovery path.
 
 Writing: ``McapWriter(path)`` registers a schema per message type and a channel per topic on first
-use; messages go into zstd-compressed chunks of ``CHUNK_BYTES`` and a chunk is also closed every
+use (``v2x.*``: JSON Schema and JSON messages; ``foxglove.*``: Foxglove's well-known schema and its
+encoding, protobuf, from testbed/record/foxglove.py); messages go into zstd-compressed chunks of ``CHUNK_BYTES`` and a chunk is also closed every
 ``FLUSH_EVERY_S`` of wall-clock time (``maybe_flush``), so a writer killed with SIGKILL loses at most
 the chunk in progress. ``close`` writes the summary section (statistics, chunk and message indexes).
 
@@ -149,10 +150,16 @@ class McapWriter:
     def _channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            sid = self._schemas.get(schema)
-            if sid is None:
-                sid = self._schemas[schema] = self._w.register_schema(schema, "jsonschema", schema_bytes(schema))
-            cid = self._channels[topic] = self._w.register_channel(topic, "json", sid)
+            got = self._schemas.get(schema)
+            if got is None:
+                if schema.startswith("foxglove."):  # a Foxglove well-known schema (testbed/record/foxglove.py)
+                    from testbed.record.foxglove import schema as well_known
+
+                    encoding, data, message_encoding = well_known(schema)
+                else:
+                    encoding, data, message_encoding = "jsonschema", schema_bytes(schema), "json"
+                got = self._schemas[schema] = (self._w.register_schema(schema, encoding, data), message_encoding)
+            cid = self._channels[topic] = self._w.register_channel(topic, got[1], got[0])
         return cid
 
     def write(self, r: Record) -> None:

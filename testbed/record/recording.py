@@ -5,7 +5,9 @@ the recorder process feeds it from its Zenoh subscription; ``InprocessObserver``
 payloads the processes would have published, built from what ``run_inprocess`` did each step. So an
 in-process run and a lockstep run of the same scenario record the same topics and, for the per-step
 topics, the same bytes. Each record goes to the MCAP file, to the Rerun sink (if any), and through
-the ``EventDeriver``, whose events go the same way.
+the ``EventDeriver``, whose events go the same way; every record, derived events included, also goes
+through ``FoxgloveChannels``, whose Foxglove-native records (SceneUpdate, FrameTransform, Log) go to
+the MCAP file only.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from testbed.bus.messages import (Event, Rx, State, Truth, encode_beacon, encode
                                   encode_stats, encode_summary, encode_truth)
 from testbed.config.scenario import time_at
 from testbed.record.derive import EventDeriver
+from testbed.record.foxglove import FoxgloveChannels
 from testbed.record.mcap_io import McapWriter
 from testbed.record.topics import NS, Record, from_bus, scenario_record
 from testbed.record.viewer import RerunTarget
@@ -51,6 +54,7 @@ class Recording:
         self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)
+        self.foxglove = FoxgloveChannels(scenario)
         self.dropped: Counter = Counter()
         self.last_t_s = 0.0
         self.steps_seen: dict[str, int] = {}  # per vehicle: 1 + the newest k of its states taken in
@@ -81,10 +85,14 @@ class Recording:
         self.last_t_s = max(self.last_t_s, r.t_ns / NS)
         if self.sink is not None:
             self.sink.consume(r)
-        for e in self.deriver.consume(r):
+        derived = self.deriver.consume(r)
+        for e in derived:
             self.mcap.write(e)
             if self.sink is not None:
                 self.sink.consume(e)
+        for x in (r, *derived):
+            for f in self.foxglove.consume(x):
+                self.mcap.write(f)
 
     def bus(self, kind: str, who: str, payload: bytes) -> None:
         try:
@@ -103,6 +111,8 @@ class Recording:
 
     def close(self) -> None:
         try:
+            for f in self.foxglove.finish():  # steps a vehicle's state never came for (real time)
+                self.mcap.write(f)
             if self.sink is not None:
                 self.sink.close()
         finally:
