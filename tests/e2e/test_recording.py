@@ -47,11 +47,15 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 
 
 def mcap_messages(path: Path) -> dict[str, list]:
-    """topic -> [(sequence, log_time, publish_time, data)] with the standard indexed reader."""
+    """topic -> [(sequence, log_time, publish_time, data)] with the standard indexed reader (the data
+    channels: JSON; the Foxglove-native ``/foxglove/*`` channels, protobuf: tests/e2e/test_foxglove.py)."""
     got: dict[str, list] = {}
     with path.open("rb") as fh:
         reader = mcap_reader.make_reader(fh)
         for schema, channel, m in reader.iter_messages():
+            if channel.topic.startswith("/foxglove/"):
+                assert schema.name.startswith("foxglove.") and channel.message_encoding == "protobuf"
+                continue
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
             got.setdefault(channel.topic, []).append((m.sequence, m.log_time, m.publish_time, bytes(m.data)))
     return got
