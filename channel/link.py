@@ -200,7 +200,10 @@ class LinkStats:
     * ``aoi_s``: {mean, p99, max} of the age of information ``now_s - (generation time of the
       newest packet popped so far)`` sampled at each ``pop_due(now_s)`` call once at least one
       packet has been popped (the packets popped by that call count).
-    * ``latency_error_p99_s``: None here; the real-time runner fills it in.
+    * ``latency_error_p99_s``: None here; the real-time runner fills it in (p99 of |applied - due
+      latency| as the receiver measured it).
+    * ``late_deliveries``: None here; the real-time runner fills it in (beacons of this link that
+      reached the receiver after their due time).
     """
 
     sent: int
@@ -216,6 +219,7 @@ class LinkStats:
     latency_drawn_s: dict[str, Optional[float]]
     aoi_s: dict[str, Optional[float]]
     latency_error_p99_s: Optional[float] = field(default=None)
+    late_deliveries: Optional[int] = field(default=None)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict of plain Python numbers (``burst_hist`` keys as strings)."""
@@ -238,6 +242,7 @@ class LinkStats:
             "latency_s": {k: f(self.latency_s[k]) for k in LATENCY_KEYS},
             "aoi_s": {k: f(self.aoi_s[k]) for k in AOI_KEYS},
             "latency_error_p99_s": f(self.latency_error_p99_s),
+            "late_deliveries": None if self.late_deliveries is None else int(self.late_deliveries),
         }
 
 
@@ -270,6 +275,7 @@ class Link:
 
         # (delivery time, send sequence number, payload, generation time)
         self._pending: list[tuple[float, int, Any, float]] = []
+        self.last_drawn_latency_s: Optional[float] = None  # the drawn latency of the last delivered packet
         self._seq = 0
         self._last_delivery_s = -math.inf
         self._newest_popped_gen_s: Optional[float] = None
@@ -314,6 +320,7 @@ class Link:
             return None
 
         drawn = self._draw_latency(self._lat_rng)
+        self.last_drawn_latency_s = drawn
         t = gen_time_s + drawn
         if not self._reorder:
             if t < self._last_delivery_s:
@@ -427,14 +434,19 @@ class FinishedLink:
 
 
 def finished_links(items: list[dict[str, Any]],
-                   latency_errors: dict[tuple[str, str], list[float]]) -> dict[tuple[str, str], FinishedLink]:
+                   latency_errors: dict[tuple[str, str], list[float]],
+                   late_deliveries: Optional[dict[tuple[str, str], int]] = None) -> dict[tuple[str, str], FinishedLink]:
     """The links of a finished multi-process run from the channel's stats ``items`` (wire form), with
-    ``latency_error_p99_s`` filled in (p99 of |applied - drawn|) where the receiver measured errors."""
+    ``latency_error_p99_s`` filled in (p99 of |applied - due latency|) where the receiver measured
+    errors and ``late_deliveries`` where it counted them (both keyed by (sender, receiver))."""
     links = {}
+    late_deliveries = late_deliveries or {}
     for item in items:
         st = link_stats_from_wire(item["stats"])
         key = (item["sender"], item["receiver"])
         if latency_errors.get(key):
             st = replace(st, latency_error_p99_s=float(np.percentile(np.abs(latency_errors[key]), 99)))
+        if late_deliveries.get(key) is not None:
+            st = replace(st, late_deliveries=int(late_deliveries[key]))
         links[key] = FinishedLink(key[0], key[1], st)
     return links

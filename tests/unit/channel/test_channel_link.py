@@ -293,12 +293,12 @@ def test_stats_hand_checked_example():
 
     j = s.to_json()
     assert set(j) == {"sent", "delivered", "pdr", "mean_burst_len", "max_burst_len", "burst_hist",
-                      "lost", "latency_s", "aoi_s", "latency_error_p99_s"}
+                      "lost", "latency_s", "aoi_s", "latency_error_p99_s", "late_deliveries"}
     assert j["burst_hist"] == {"1": 1, "2": 2}
     assert j["lost"] == {"range": 3, "outage": 2, "loss": 0}
     assert set(j["latency_s"]) == {"mean", "p50", "p99", "max"}
     assert set(j["aoi_s"]) == {"mean", "p99", "max"}
-    assert j["latency_error_p99_s"] is None
+    assert j["latency_error_p99_s"] is None and j["late_deliveries"] is None
     assert json.loads(json.dumps(j)) == j
 
     def plain(x):
