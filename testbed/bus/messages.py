@@ -218,8 +218,11 @@ class State:
     ``internals`` the controller's internals (NaN: not defined for this controller). ``by`` is
     ``vehicle`` or ``ghost`` (the channel stepping a vehicle whose process was lost).
     In real time ``lateness_s`` is how late the step started against its wall-clock slot and
-    ``busy_s`` how long it took; ``latency_errors`` (final state only) the applied - drawn latency
-    of every beacon the vehicle received, per sender.
+    ``busy_s`` how long it took; ``latency_errors`` (final state only) the applied - due latency
+    of every beacon the vehicle received, per sender (applied: the wall time it released the beacon
+    to its controller - (t0 + generation time); due: the channel's delivery time - generation time,
+    the drawn latency plus any in-order hold-back); ``late_deliveries`` (final state only) per
+    sender the number of those beacons that came in after their due time (released at once).
     """
 
     vehicle: str
@@ -237,6 +240,7 @@ class State:
     final: bool = False
     latency_errors: dict | None = None
     speed_next_mps: float | None = None  # the decision v(t_k + dt) itself (the next state follows exactly)
+    late_deliveries: dict | None = None
 
 
 STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
@@ -256,6 +260,8 @@ def encode_state(m: State) -> bytes:
         obj["speed_next_mps"] = _f(m.speed_next_mps)
     if m.latency_errors is not None:
         obj["latency_errors"] = {s: [_f(x) for x in xs] for s, xs in m.latency_errors.items()}
+    if m.late_deliveries is not None:
+        obj["late_deliveries"] = {s: int(n) for s, n in m.late_deliveries.items()}
     return _dump(obj)
 
 
@@ -277,6 +283,12 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
                                                  and math.isfinite(x) for x in xs) for xs in errors.values()):
                 raise _Bad("latency_errors")
             errors = {str(s): [float(x) for x in xs] for s, xs in errors.items()}
+        late = obj.get("late_deliveries")
+        if late is not None:
+            if not isinstance(late, dict) or not all(
+                    isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in late.values()):
+                raise _Bad("late_deliveries")
+            late = {str(s): int(n) for s, n in late.items()}
         return State(
             vid, _int(obj, "k"), _float(obj, "t_s"), _float(obj, "position_m"), _float(obj, "speed_mps"),
             _float(obj, "accel_mps2"), source, _str(obj, "bound"),
@@ -285,6 +297,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
             None if obj.get("busy_s") is None else _float(obj, "busy_s"),
             final, errors,
             None if obj.get("speed_next_mps") is None else _float(obj, "speed_next_mps"),
+            late,
         )
 
     return _decode(payload, "state", build)
@@ -349,36 +362,66 @@ def decode_event(payload) -> Event | None:
 
 # --- real time: single deliveries and sensor readings ------------------------------------------------
 
+DELIVERY_TIMINGS = ("receiver", "timed")
+
+
 @dataclass(frozen=True, slots=True)
 class Delivery:
-    """The beacons the channel hands ``receiver`` at one due time (real time), each with its drawn latency.
+    """Beacons the channel hands ``receiver`` (real time), each with its drawn latency and its due time.
 
-    One message per receiver per wake-up, not one per beacon: with N vehicles a step has N (N - 1)
-    beacons but only N receivers, which is what keeps the relay on time.
+    ``due_s[i]`` is beacon i's delivery time on the run's clock (seconds after t0, as its
+    ``gen_time_s``): ``gen_time_s + drawn_latency_s[i]``, later when the link's in-order delivery
+    (``reorder: false``) holds it back behind an earlier packet. ``timing`` says who keeps that
+    time: ``receiver`` (the channel sends a step's beacons as soon as their fate is known, the
+    receiver holds each until ``t0 + due_s``) or ``timed`` (the channel publishes at the due time
+    itself, for receivers that do not hold: the receiver takes a beacon when it comes).
+
+    One message per receiver per step (``receiver``) or per due time (``timed``), not one per
+    beacon: with N vehicles a step has N (N - 1) beacons but only N receivers, which is what keeps
+    the relay on time.
     """
 
     receiver: str
     beacons: tuple[Beacon, ...]
     drawn_latency_s: tuple[float, ...]
+    due_s: tuple[float, ...]
+    timing: str = "receiver"
 
 
 def encode_delivery(m: Delivery) -> bytes:
-    return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver,
+    return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver, "timing": m.timing,
                   "beacons": [_beacon_dict(b) for b in m.beacons],
-                  "drawn_latency_s": [_f(x) for x in m.drawn_latency_s]})
+                  "drawn_latency_s": [_f(x) for x in m.drawn_latency_s], "due_s": [_f(x) for x in m.due_s]})
+
+
+def _floats(obj: dict, key: str, n: int) -> tuple[float, ...]:
+    """The list ``obj[key]`` of ``n`` finite numbers."""
+    xs = obj.get(key)
+    if not isinstance(xs, list) or len(xs) != n:
+        raise _Bad(key)
+    out = []
+    for x in xs:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise _Bad(key)
+        out.append(float(x))
+    return tuple(out)
 
 
 def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
+    """A delivery whose beacons all come from ``senders``, with one drawn latency (>= 0) and one
+    due time (>= generation + drawn latency, to round-off) per beacon, or None."""
     def build(obj: dict) -> Delivery:
-        beacons, drawn = obj.get("beacons"), obj.get("drawn_latency_s")
-        if not isinstance(beacons, list) or not isinstance(drawn, list) or len(beacons) != len(drawn):
-            raise _Bad("beacons/drawn_latency_s")
-        lat = []
-        for x in drawn:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise _Bad("drawn_latency_s")
-            lat.append(float(x))
-        return Delivery(_str(obj, "receiver"), tuple(_beacon_from(b, senders) for b in beacons), tuple(lat))
+        beacons = obj.get("beacons")
+        if not isinstance(beacons, list):
+            raise _Bad("beacons")
+        timing = obj.get("timing")
+        if timing not in DELIVERY_TIMINGS:
+            raise _Bad("timing")
+        bs = tuple(_beacon_from(b, senders) for b in beacons)
+        drawn, due = _floats(obj, "drawn_latency_s", len(bs)), _floats(obj, "due_s", len(bs))
+        if any(lat < 0.0 or d < b.gen_time_s + lat - 1e-9 for b, lat, d in zip(bs, drawn, due)):
+            raise _Bad("due_s")  # due before the beacon could have come
+        return Delivery(_str(obj, "receiver"), bs, drawn, due, timing)
 
     return _decode(payload, "delivery", build)
 

@@ -9,14 +9,32 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
   vehicle for k, it runs the engine's phases 1-3 exactly as testbed/engines/inprocess.py does (senders in
   scenario order, receivers in link order, ``pop_due(t_k)`` per receiver, ``sense`` per vehicle) and
   publishes one ``rx/<id>`` message per vehicle: bit-identical to ``inprocess``.
-* realtime: beacons are fed to their links as they come (generation time = the beacon's t_k) and
-  the beacons due are published on ``rx/<receiver>`` (one message per receiver) at wall time
-  ``t0 + delivery time`` (a heap of due times across links), early by the one-hop
-  transport latency (the smallest inbound hop of the last beacons) so the applied latency matches
-  the drawn one; the packets of a due time are taken off their links and encoded up to
-  ``PREPARE_S`` ahead, so only the publishing is left for the due time; the sensor readings of
-  step k are published on ``sensor/<id>`` once every vehicle's truth of k is in (or a quarter step
-  after the slot, with the newest truths it has).
+* realtime: beacons are fed to their links as they come (generation time = the beacon's t_k), so
+  each packet's fate and due time (``Link.send``: generation + drawn latency, later when
+  ``reorder: false`` holds it back) are known when it is sent. How it reaches its receiver is the
+  channel's ``delivery`` setting (``testbed channel --delivery``):
+
+  - ``receiver`` (default; vehicles on this host): the delivered beacons of step k go out at
+    once on ``rx/<receiver>``, one ``Delivery`` bundle per receiver per step carrying each beacon's
+    due time, when every live connected sender's beacon of k is in, or at the bundle deadline
+    (``BUNDLE_DEADLINE_STEPS`` after the slot, or ``BUNDLE_LEAD_S`` before the step's earliest
+    due time if that is sooner); a beacon of k that comes after its step's bundles went is sent
+    on the next turn. The receiver holds each beacon until ``t0 + due`` on its own clock, so
+    neither the transport's jitter nor this process's scheduling counts against the latency
+    drawn, as long as the bundle arrives before the due time (else the receiver counts the beacon
+    late). The packets are taken off their links (``pop_due(due)``, in due order) once their due
+    time has passed on the run's clock, exactly as the timed delivery does, so the link stats,
+    age of information included, are those of a delivery at the due time.
+  - ``timed`` (receivers that do not hold, e.g. external ones through ``--connect`` on other
+    hosts): the beacons due are published on ``rx/<receiver>`` (one message per receiver) at
+    wall time ``t0 + delivery time`` (a heap of due times across links), early by the one-hop
+    transport latency (the smallest inbound hop of the last beacons) so the applied latency
+    matches the due one; the packets of a due time are taken off their links and encoded up to
+    ``PREPARE_S`` ahead, so only the publishing is left for the due time.
+
+  Either way the sensor readings of step k are published on ``sensor/<id>`` once every
+  vehicle's truth of k is in (or a quarter step after the slot, with the newest truths it has),
+  and a beacon of a step older than its sender's newest is dropped (``tx_stale_or_duplicate``).
 
 Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle is still on the road
 but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
@@ -41,12 +59,13 @@ liveliness token went); ``main`` is the thin Zenoh adapter around it.
 from __future__ import annotations
 
 import heapq
+import math
 from collections import Counter, deque
 
 from channel.link import DUE_EPS_S, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
+from testbed.bus.messages import (DELIVERY_TIMINGS, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
                                   encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
@@ -60,6 +79,8 @@ STATS_EVERY_S = 5.0
 SENSOR_DEADLINE_STEPS = 0.25
 PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded this long before they are due
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
+BUNDLE_DEADLINE_STEPS = 0.25  # receiver timing: a step's bundles go out at the latest this long after its slot
+BUNDLE_LEAD_S = 0.002  # ... or this long before the step's earliest beacon is due, if that is sooner
 STATS = "channel/stats"  # the topic of the link stats
 
 
@@ -245,11 +266,16 @@ class Lockstep(ChannelSteps):
 
 # --- real time ------------------------------------------------------------------------------------
 class Realtime(ChannelSteps):
-    """The channel in real time: beacons into their links as they come, deliveries at their due
-    wall time, the sensor readings of each step once its truths are in (or at a deadline)."""
+    """The channel in real time: beacons into their links as they come; the delivered ones sent to
+    their receivers in one bundle per receiver per step with their due times (``receiver``
+    timing), or published at their due wall time (``timed``); the sensor readings of each step
+    once its truths are in (or at a deadline)."""
 
-    def __init__(self, s: Scenario) -> None:
+    def __init__(self, s: Scenario, delivery: str = "receiver") -> None:
         super().__init__(s)
+        if delivery not in DELIVERY_TIMINGS:
+            raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
+        self.delivery = delivery
         self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
         self.latest: dict[str, tuple[int, KinState]] = {}  # the newest truth of each vehicle, with its step
         self.sensor_k = 0  # the next step whose sensor readings are due
@@ -257,6 +283,11 @@ class Realtime(ChannelSteps):
         self.hops: deque = deque(maxlen=HOP_WINDOW)
         self.due_heap: list[tuple[float, tuple[str, str]]] = []  # (delivery time, link) of every pending packet
         self.next_stats = STATS_EVERY_S
+        self.last_seq: dict[str, int] = {}  # the newest beacon (seq = step) taken in of each sender
+        # receiver timing: per step, per receiver, the delivered beacons not yet sent: (beacon, drawn, due)
+        self.bundles: dict[int, dict[str, list]] = {}
+        self.bundle_first_due: dict[int, float] = {}  # per step: the earliest due time in its bundles
+        self.tx_in: dict[int, set[str]] = {}  # per step: the senders whose beacon of it is in
 
     def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item: a beacon goes into its links at once."""
@@ -290,29 +321,90 @@ class Realtime(ChannelSteps):
             else:
                 self.dropped["truth_stale_or_duplicate"] += 1
         elif kind == "tx":
-            b = decode_beacon(payload, names)
-            if b is None or b.sender != key_last or b.sender not in self.connected or self.t0 is None:
-                self.dropped["tx_malformed"] += 1
-                return
-            # the smallest recent inbound hop is the transport alone (no sender lateness, no
-            # queueing here): the outbound hop to the receiver costs about as much
-            self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
-            self.hop_s = min(self.hops)
-            for (_, rxid), link in self.outbound[b.sender]:
-                if rxid in lost:
-                    continue
-                # the receiver's newest truth (none yet at the very start: distance 0)
-                distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
-                box = [b, None]
-                due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
-                if due_s is not None:
-                    box[1] = due_s - b.gen_time_s
-                    heapq.heappush(self.due_heap, (due_s, (b.sender, rxid)))
+            self.take_tx(item)
         elif kind == "state":
             pass  # recorded by the coordinator
         else:
             self.dropped[f"{kind}_unexpected"] += 1
 
+    def take_tx(self, item: Item) -> None:
+        """A beacon: through each of its sender's links (the fate of the packet is decided now);
+        the delivered ones go into the receivers' bundles of its step (``receiver`` timing) and,
+        either way, onto the due-time heap."""
+        b = decode_beacon(item.payload, self.names)
+        if b is None or b.sender != item.key or b.sender not in self.connected or self.t0 is None:
+            self.dropped["tx_malformed"] += 1
+            return
+        if b.seq <= self.last_seq.get(b.sender, -1):
+            self.dropped["tx_stale_or_duplicate"] += 1
+            return
+        self.last_seq[b.sender] = b.seq
+        # the smallest recent inbound hop is the transport alone (no sender lateness, no
+        # queueing here): the outbound hop to the receiver costs about as much
+        self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
+        self.hop_s = min(self.hops)
+        lost, latest = self.lost, self.latest
+        bundles = self.bundles.setdefault(b.seq, {}) if self.delivery == "receiver" else None
+        for (_, rxid), link in self.outbound[b.sender]:
+            if rxid in lost:
+                continue
+            # the receiver's newest truth (none yet at the very start: distance 0)
+            distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
+            box = [b, 0.0, 0.0]  # the payload on the link: (beacon, drawn latency, due time)
+            due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
+            if due_s is not None:
+                box[1], box[2] = link.last_drawn_latency_s, due_s
+                heapq.heappush(self.due_heap, (due_s, (b.sender, rxid)))
+                if bundles is not None:
+                    bundles.setdefault(rxid, []).append(box)
+                    first = self.bundle_first_due.get(b.seq)
+                    if first is None or due_s < first:
+                        self.bundle_first_due[b.seq] = due_s
+        self.tx_in.setdefault(b.seq, set()).add(b.sender)
+
+    # --- receiver timing: bundles at send time, the links' pops on the run's clock -------------------
+    def bundle_deadline(self, k: int) -> float:
+        """The wall time step k's bundles go out at the latest: ``BUNDLE_DEADLINE_STEPS`` after
+        its slot, or ``BUNDLE_LEAD_S`` before its earliest beacon is due, whichever is first."""
+        t0, first = self.t0, self.bundle_first_due.get(k, math.inf)
+        return min(t0 + time_at(k, self.step_s) + BUNDLE_DEADLINE_STEPS * self.step_s, t0 + first - BUNDLE_LEAD_S)
+
+    def flush_bundles(self, bus: Bus) -> None:
+        """Send each step's bundles (one ``rx/<receiver>`` message per receiver) once every live
+        connected sender's beacon of the step is in, or at the step's bundle deadline; a beacon
+        that comes in after its step's bundles went is sent on the next turn."""
+        if not self.bundles:
+            return
+        now = bus.now()
+        live = [vid for vid in self.connected if vid not in self.lost]
+        for k in sorted(self.bundles):
+            have = self.tx_in.get(k, ())
+            if now < self.bundle_deadline(k) and not all(vid in have for vid in live):
+                continue
+            for rxid, got in self.bundles.pop(k).items():
+                if got and rxid not in self.lost:
+                    bus.put(f"rx/{rxid}", encode_delivery(Delivery(
+                        rxid, tuple(box[0] for box in got), tuple(box[1] for box in got),
+                        tuple(box[2] for box in got), "receiver")))
+            self.bundle_first_due.pop(k, None)
+        k_now = (now - self.t0) / self.step_s
+        for k in [k for k in self.tx_in if k < k_now - 2 and k not in self.bundles]:
+            del self.tx_in[k]  # a straggler of a step this old is sent at once anyway
+
+    def retire(self, now_unix_s: float) -> None:
+        """Take the packets off their links whose due time has passed on the run's clock, in due
+        order, exactly as the timed delivery does at their due times (``pop_due(due)``), so the
+        links' stats (age of information included) are those of a delivery at the due time."""
+        due_heap, limit = self.due_heap, now_unix_s - self.t0
+        while due_heap and due_heap[0][0] <= limit:
+            target = due_heap[0][0]
+            ready = set()
+            while due_heap and due_heap[0][0] <= target + DUE_EPS_S:
+                ready.add(heapq.heappop(due_heap)[1])
+            for key in sorted(ready, key=self.link_order.__getitem__):
+                self.links[key].pop_due(target + DUE_EPS_S)
+
+    # --- timed delivery: the channel publishes at the due time ---------------------------------------
     def deliver_next(self, bus: Bus) -> None:
         """The packets of the earliest due time: taken off their links and encoded now (up to
         PREPARE_S ahead), published at the due time less the transport's hop. Doing the work
@@ -326,7 +418,8 @@ class Realtime(ChannelSteps):
         due: dict[str, list] = {}
         for key in sorted(ready, key=self.link_order.__getitem__):  # the links' own order
             due.setdefault(key[1], []).extend(self.links[key].pop_due(target + DUE_EPS_S))
-        out = [(f"rx/{b}", encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got))))
+        out = [(f"rx/{b}", encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got),
+                                                    tuple(box[2] for box in got), "timed")))
                for b, got in due.items() if got and b not in self.lost]  # one message per receiver
         publish_at = self.t0 + target - self.hop_s
         while (item := bus.get_until(publish_at - 0.0005, "channel input")) is not None:
@@ -359,22 +452,32 @@ class Realtime(ChannelSteps):
         """The wall time the run ends: a step after the last slot."""
         return self.t0 + time_at(self.n_steps, self.step_s) + self.step_s
 
+    def next_wake(self) -> float:
+        """The wall time of the next thing to do besides taking input: a bundle deadline
+        (``receiver``) or the preparation of the next due delivery (``timed``)."""
+        if self.delivery == "receiver":
+            return min((self.bundle_deadline(k) for k in self.bundles), default=math.inf)
+        due_heap = self.due_heap
+        return self.t0 + due_heap[0][0] - self.hop_s - PREPARE_S if due_heap else math.inf
+
     def turn(self, bus: Bus) -> bool:
         """One turn of the loop: take one item (or none by the next deadline), deliver what is
-        due, sense the step whose truths are in (or whose deadline passed), the periodic stats.
-        False once the run's end is reached."""
+        due (``receiver``: send the bundles that are complete or at their deadline; ``timed``:
+        publish the earliest due packets), sense the step whose truths are in (or whose deadline
+        passed), the periodic stats. False once the run's end is reached."""
         t0, dt = self.t0, self.step_s
         now = bus.now()
         end = self.end_unix_s()
         if now >= end:
             return False
-        due_heap = self.due_heap
-        next_due = t0 + due_heap[0][0] - self.hop_s if due_heap else end
         sensor_deadline = t0 + time_at(self.sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
-        item = bus.get_until(min(next_due - PREPARE_S, sensor_deadline, end), "channel input")
+        item = bus.get_until(min(self.next_wake(), sensor_deadline, end), "channel input")
         if item is not None:
             self.take(bus, item)
-        if due_heap and bus.now() >= t0 + due_heap[0][0] - self.hop_s - PREPARE_S:
+        if self.delivery == "receiver":
+            self.flush_bundles(bus)
+            self.retire(bus.now())
+        elif self.due_heap and bus.now() >= t0 + self.due_heap[0][0] - self.hop_s - PREPARE_S:
             self.deliver_next(bus)
         sensor_k = self.sensor_k
         all_in = all(self.latest.get(vid, (-1,))[0] >= sensor_k for vid in self.ids if vid not in self.lost)
@@ -393,16 +496,22 @@ class Realtime(ChannelSteps):
             self.take(bus, bus.get("the coordinator's start"))
         while self.turn(bus):
             pass
+        if self.delivery == "receiver":
+            self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
-        log(NAME, f"done: real time, dropped {dict(self.dropped)}, hop latency {self.hop_s * 1e6:.0f} us")
+        log(NAME, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
+                  f"hop latency {self.hop_s * 1e6:.0f} us")
         wait_stop(bus)
         return 0
 
 
-def main(opts: ProcOptions) -> int:
+def main(opts: ProcOptions, delivery: str = "receiver") -> int:
+    """The channel process; ``delivery`` (real time): ``receiver`` (own-host vehicles hold each
+    beacon until its due time) or ``timed`` (published at the due time, for receivers that do not
+    hold, e.g. external ones on other hosts)."""
     s = opts.load_scenario()
     run_id = opts.run_id
-    steps = Realtime(s) if opts.mode == "realtime" else Lockstep(s)
+    steps = Realtime(s, delivery) if opts.mode == "realtime" else Lockstep(s)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
 

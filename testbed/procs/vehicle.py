@@ -9,10 +9,21 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
   k-1 is done; the channel's ``rx/<id>`` message of k (delivered beacons + sensor reading, sent
   once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier.
 * realtime: step k starts at the wall-clock slot ``t0 + k * step_s`` of the coordinator's ``start``
-  message; beacons arrive one by one on ``rx/<id>`` at their due time and are stored as they come;
-  the sensor reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this
-  step, counted). Each state carries the step's lateness against its slot and its busy time; the
-  final one carries the applied - drawn latency of every beacon received.
+  message. Beacons come on ``rx/<id>`` in ``Delivery`` bundles, each with its due time (the
+  channel's delivery time on the run's clock). With the channel's ``receiver`` timing (the
+  default) a bundle comes as soon as the channel decided its beacons' fates, and each beacon is
+  held in a heap and released at ``t0 + due`` on this process's clock (the inbox wait ends at
+  the next due time or the next slot, whichever is first; the last ``RELEASE_SPIN_S`` are spun
+  for sub-ms precision). With ``timed`` delivery (the channel publishes at the due time) a
+  beacon is released when it comes. A beacon that arrives after its due time is released at
+  once and counted late, per sender. The controller at step k decides on the beacons released
+  with due time <= t_k (+ ``DUE_EPS_S``), as the in-process engine's ``pop_due(t_k)``: one
+  released later, even during step k's wait for its sensor reading, waits for step k + 1. A
+  beacon taken in twice, or carrying this vehicle's own id, is dropped and counted. The sensor
+  reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this step,
+  counted). Each state carries the step's lateness against its slot and its busy time; the
+  final one carries, per sender, the applied - due latency of every beacon (applied: release
+  wall time - (t0 + generation time)) and the number of late ones.
 
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
@@ -22,8 +33,10 @@ logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) 
 
 from __future__ import annotations
 
+import heapq
 import math
 
+from channel.link import DUE_EPS_S
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
@@ -33,11 +46,12 @@ from testbed.config.plan import Plan, time_at
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
-from vehicles.perception import NO_READING, newest_beacons
+from vehicles.perception import NO_READING, Beacon, newest_beacons
 from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide, initial_memory
 
 NO_LEADER = (None, math.nan, math.nan)
 SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
+RELEASE_SPIN_S = 0.0003  # real time: the last stretch before a held beacon's due time is slept by spinning
 
 
 def state_of(vehicle_id: str, k: int, t: float, trace: VehicleTrace, **kw) -> State:
@@ -160,15 +174,60 @@ class Lockstep(VehicleSteps):
 
 
 class Realtime(VehicleSteps):
-    """A vehicle in real time: step k at the wall-clock slot ``t0 + t_k``; beacons stored as they come."""
+    """A vehicle in real time: step k at the wall-clock slot ``t0 + t_k``; each beacon released to
+    the controller at its due instant (``receiver`` timing) or when it comes (``timed``)."""
 
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
         self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
-        self.errors: dict[str, list[float]] = {}  # per sender: applied - drawn latency of each beacon
+        self.errors: dict[str, list[float]] = {}  # per sender: applied - due latency of each beacon
+        self.late: dict[str, int] = {}  # per sender: beacons that came in after their due time
+        self.pending: list[tuple[float, int, Beacon]] = []  # held beacons: (due time, arrival order, beacon)
+        self.released: list[tuple[float, Beacon]] = []  # released, not yet in the store: (due time, beacon)
+        self.seen: set[tuple[str, int]] = set()  # (sender, seq) of every beacon taken in
+        self.n_taken = 0
         self.readings: dict[int, object] = {}  # sensor readings by step, not yet used
         self.missed_sensor = 0
         self.lates: list[float] = []  # per step: how late it began against its slot
+
+    def release(self, beacon: Beacon, due_s: float, now_unix_s: float) -> None:
+        """Beacon (due at ``due_s`` on the run's clock) released at wall time ``now_unix_s``: its
+        applied latency (release - (t0 + generation)) against its due latency is measured; it goes
+        into the store before the first decision at a step time >= its due time."""
+        gen = beacon.gen_time_s
+        self.errors.setdefault(beacon.sender, []).append((now_unix_s - (self.t0 + gen)) - (due_s - gen))
+        self.released.append((due_s, beacon))
+
+    def release_due(self, now_unix_s: float, due_limit_s: float = -math.inf) -> None:
+        """Release every held beacon due by ``now_unix_s`` (wall) or by ``due_limit_s`` (run clock)."""
+        pending, t0 = self.pending, self.t0
+        while pending and (t0 + pending[0][0] <= now_unix_s or pending[0][0] <= due_limit_s):
+            due_s, _, beacon = heapq.heappop(pending)
+            self.release(beacon, due_s, now_unix_s)
+
+    def take_delivery(self, item: Item, now_unix_s: float) -> None:
+        """A delivery taken in at ``now_unix_s``: each new beacon is held until its due time
+        (``receiver`` timing) or released now (``timed``, or already due); one that arrived after
+        its due time is counted late."""
+        m = decode_delivery(item.payload, self.senders)
+        if m is None or m.receiver != self.spec.id or self.t0 is None:
+            self.dropped += 1
+            return
+        t0, arrived = self.t0, item.arrived_unix_s
+        for beacon, due_s in zip(m.beacons, m.due_s):
+            key = (beacon.sender, beacon.seq)
+            if key in self.seen or beacon.sender == self.spec.id:  # a duplicate, or its own beacon: forged
+                self.dropped += 1
+                continue
+            self.seen.add(key)
+            late = self.late.setdefault(beacon.sender, 0)
+            if arrived > t0 + due_s:
+                self.late[beacon.sender] = late + 1
+            if m.timing == "timed" or t0 + due_s <= now_unix_s:
+                self.release(beacon, due_s, now_unix_s)
+            else:
+                heapq.heappush(self.pending, (due_s, self.n_taken, beacon))
+            self.n_taken += 1
 
     def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item."""
@@ -177,15 +236,7 @@ class Realtime(VehicleSteps):
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "rx":
-            m = decode_delivery(payload, self.senders)
-            if m is None or m.receiver != self.spec.id:
-                self.dropped += 1
-                return
-            self.store.update(newest_beacons(self.store, m.beacons))
-            if self.t0 is not None:
-                for beacon, drawn in zip(m.beacons, m.drawn_latency_s):
-                    applied = item.arrived_unix_s - (self.t0 + beacon.gen_time_s)
-                    self.errors.setdefault(beacon.sender, []).append(applied - drawn)
+            self.take_delivery(item, bus.now())
         elif kind == "sensor":
             m = decode_sensor(payload)
             if m is None or m[0] != self.spec.id:
@@ -201,36 +252,63 @@ class Realtime(VehicleSteps):
         else:
             self.dropped += 1
 
+    def pass_until(self, bus: Bus, until_unix_s: float, what: str, done=None) -> bool:
+        """Take items and release held beacons at their due instants until wall time
+        ``until_unix_s`` (False) or until ``done()`` holds (True)."""
+        pending = self.pending
+        while not (done is not None and done()):
+            next_s = self.t0 + pending[0][0] if pending else math.inf
+            wait_to = min(until_unix_s, next_s - RELEASE_SPIN_S)
+            if wait_to > bus.now():
+                item = bus.get_until(wait_to, what)
+                if item is not None:
+                    self.take(bus, item)
+                    continue
+            if next_s - RELEASE_SPIN_S <= bus.now():  # the last stretch spinning: sub-ms precise
+                bus.sleep_until(min(next_s, until_unix_s))
+                self.release_due(bus.now())
+            if bus.now() >= until_unix_s:
+                return False
+        return True
+
+    def absorb(self, t_s: float) -> None:
+        """Into the store: the released beacons due by step time ``t_s`` (the engine's ``pop_due(t_k)``)."""
+        limit = t_s + DUE_EPS_S
+        now = [b for due_s, b in self.released if due_s <= limit]
+        if now:
+            self.store = newest_beacons(self.store, now)
+            self.released = [(due_s, b) for due_s, b in self.released if due_s > limit]
+
     def step(self, bus: Bus, k: int) -> None:
-        """Step k: sort what comes in until its slot, truth and beacon out, wait for its sensor
-        reading (up to ``SENSOR_WAIT_STEPS``), decide, ``state`` out, integrate."""
+        """Step k: sort what comes in (releasing held beacons on time) until its slot, the beacons
+        due by t_k into the store, truth and beacon out, wait for its sensor reading (up to
+        ``SENSOR_WAIT_STEPS``), decide, ``state`` out, integrate."""
         dt = self.step_s
-        slot = self.t0 + time_at(k, dt)
-        while True:  # until the slot: keep sorting what comes in
-            item = bus.get_until(slot - 0.002, f"step {k}")
-            if item is None:
-                break
-            self.take(bus, item)
+        t_k = time_at(k, dt)
+        slot = self.t0 + t_k
+        self.pass_until(bus, slot - 0.002, f"step {k}")
+        while self.pending and self.t0 + self.pending[0][0] < slot:  # due in the last 2 ms
+            bus.sleep_until(self.t0 + self.pending[0][0])
+            self.release_due(bus.now())
         bus.sleep_until(slot)
         began = bus.now()
+        self.release_due(began, t_k + DUE_EPS_S)
         self.lates.append(began - slot)
         t = self.send(bus, k)
         if self.spec.sensor is not None and self.spec.role != "scripted":
-            wait_end = slot + SENSOR_WAIT_STEPS * dt
-            while k not in self.readings:
-                item = bus.get_until(wait_end, f"sensor reading {k}")
-                if item is None:
-                    self.missed_sensor += 1
-                    break
-                self.take(bus, item)
+            if not self.pass_until(bus, slot + SENSOR_WAIT_STEPS * dt, f"sensor reading {k}",
+                                   lambda: k in self.readings):
+                self.missed_sensor += 1
         reading = self.readings.pop(k, NO_READING)
         for old in [j for j in self.readings if j < k]:
             del self.readings[old]
+        self.absorb(t_k)
         decision = self.decide(t, reading)
         final = k == self.n_steps
         bus.put("state", encode_state(state_of(
             self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
-            latency_errors=self.errors if final else None, speed_next_mps=decision.speed_next_mps)))
+            latency_errors=self.errors if final else None, late_deliveries=self.late if final else None,
+            speed_next_mps=decision.speed_next_mps)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:
@@ -241,6 +319,7 @@ class Realtime(VehicleSteps):
             self.step(bus, k)
         lates = self.lates
         log(self.spec.id, f"done: {self.n_steps + 1} real-time steps, {self.dropped} messages dropped, "
+                          f"{sum(self.late.values())} beacons late, "
                           f"{self.missed_sensor} sensor readings late or missing; step lateness p50 "
                           f"{sorted(lates)[len(lates) // 2] * 1e3:.3f} ms, max {max(lates) * 1e3:.3f} ms")
         wait_stop(bus)

@@ -4,7 +4,8 @@ Given the truths and beacons the vehicles of an in-process run sent, the channel
 the ``rx`` of that run (delivered beacons and sensor reading), bit for bit, and ends with the same
 link stats; inputs that do not decode, name the wrong vehicle, or are stale or duplicates are
 dropped and counted by reason; a vehicle whose token goes is stepped as a ghost from the tick after
-its last state; in real time, deliveries and sensor readings go out at their due wall times.
+its last state; in real time (timed delivery), deliveries and sensor readings go out at their due
+wall times (receiver timing: tests/unit/test_receiver_timing.py).
 """
 
 from __future__ import annotations
@@ -166,7 +167,7 @@ def test_a_lost_vehicle_goes_on_as_a_ghost_from_the_tick_after_its_last_state(lo
     assert first == 1000.0 + GONE_GRACE_S
 
 
-def test_realtime_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
+def test_realtime_timed_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
     s = load_scenario("paper-platoon", ["duration_s=2"])  # the ideal link: every beacon, 100 ms
     _, views = inprocess_steps(s)
     hop_s = 0.002
@@ -180,7 +181,7 @@ def test_realtime_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
         for b in view.sent:
             bus.feed("tx", encode_beacon(b), b.sender, T0 + view.t_s + hop_s)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
-    ch = Realtime(s)
+    ch = Realtime(s, "timed")
     assert run_main(NAME, partial(ch.run, bus)) == 0
     assert ch.dropped == {"tx_malformed": 1, "start_malformed": 1}
     assert ch.hop_s == pytest.approx(hop_s, abs=1e-9)
@@ -196,5 +197,6 @@ def test_realtime_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
             due = m.beacons[0].gen_time_s + m.drawn_latency_s[0]
             assert clock == pytest.approx(T0 + due - hop_s, abs=1e-9)
             assert m.drawn_latency_s == pytest.approx((0.1,) * len(m.beacons), abs=1e-12)
+            assert m.timing == "timed" and m.due_s == (due,) * len(m.beacons)
     final = final_stats(bus)
     assert final["dropped"] == {"start_malformed": 1, "tx_malformed": 1}

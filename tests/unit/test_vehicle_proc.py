@@ -145,15 +145,17 @@ def test_lockstep_without_input_times_out_with_1(paper):
 
 
 def realtime_inputs(bus: FakeBus, s, views, drawn_s: float, *, skip_sensor: int | None = None):
-    """What the channel sends in real time: step k's deliveries 10 ms before its slot, its sensor
-    reading 1 ms after; returns the expected latency errors (applied - drawn)."""
+    """What the channel sends in real time with the timed delivery: step k's deliveries 10 ms before
+    its slot, its sensor reading 1 ms after; returns the expected latency errors (applied - due)."""
     errors: dict[str, list[float]] = {}
     for k, v in enumerate(views):
         slot = T0 + v.t_s
         got = v.delivered[VID]
         if got:
             arrived = slot - 0.01
-            bus.feed("rx", encode_delivery(Delivery(VID, tuple(got), (drawn_s,) * len(got))), VID, arrived)
+            due = tuple(b.gen_time_s + drawn_s for b in got)
+            bus.feed("rx", encode_delivery(Delivery(VID, tuple(got), (drawn_s,) * len(got), due, "timed")),
+                     VID, arrived)
             for b in got:
                 errors.setdefault(b.sender, []).append(arrived - (T0 + b.gen_time_s) - drawn_s)
         if k != skip_sensor:
@@ -173,7 +175,9 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     assert_trajectory(got, result.traces[VID], range(s.n_steps + 1))
     assert all(m.lateness_s == 0.0 for m in got)  # on its slot; busy while it waited for its sensor reading
     assert [m.busy_s for m in got] == [(T0 + view.t_s + 0.001) - (T0 + view.t_s) for view in views]
-    assert got[-1].latency_errors == errors and all(m.latency_errors is None for m in got[:-1])
+    assert all(m.latency_errors is None for m in got[:-1])
+    assert {sender: pytest.approx(xs, abs=1e-12) for sender, xs in errors.items()} == got[-1].latency_errors
+    assert got[-1].late_deliveries == {sender: 0 for sender in errors}  # all early: the timed path takes them as they come
     assert errors["lead"][0] == pytest.approx(-0.01, abs=1e-9)  # due 100 ms after, here 90 ms after
     # truth and beacon of step k go out on its slot, its state once its sensor reading is in
     at = {(topic, decode_truth(p, {VID}).k if topic == "truth" else decode_state(p, {VID}).k): clock
@@ -190,7 +194,7 @@ def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not
     bus.feed("start", encode_start(T0, "realtime"))
     bus.feed("start", encode_start(T0 + 5.0, "realtime"))  # a second start changes nothing
     bus.feed("sensor", encode_sensor("cav3", 0, NO_READING))  # another vehicle's
-    bus.feed("rx", encode_delivery(Delivery("cav3", (views[1].sent[0],), (0.1,))))  # another receiver's
+    bus.feed("rx", encode_delivery(Delivery("cav3", (views[1].sent[0],), (0.1,), (0.1,))))  # another receiver's
     bus.feed("rx", b"{")
     bus.feed("truth", b"")  # nothing a vehicle subscribes to
     realtime_inputs(bus, s, views[:5], drawn_s=0.1, skip_sensor=3)
