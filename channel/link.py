@@ -222,12 +222,13 @@ class LinkStats:
     late_deliveries: Optional[int] = field(default=None)
 
     def to_json(self) -> dict[str, Any]:
-        """A JSON-ready dict of plain Python numbers (``burst_hist`` keys as strings)."""
+        """A JSON-ready dict of plain Python numbers (``burst_hist`` keys as strings); ``late_deliveries``
+        only when it is known (a real-time run)."""
 
         def f(x):
             return None if x is None else float(x)
 
-        return {
+        out = {
             "sent": int(self.sent),
             "delivered": int(self.delivered),
             "pdr": f(self.pdr),
@@ -242,8 +243,10 @@ class LinkStats:
             "latency_s": {k: f(self.latency_s[k]) for k in LATENCY_KEYS},
             "aoi_s": {k: f(self.aoi_s[k]) for k in AOI_KEYS},
             "latency_error_p99_s": f(self.latency_error_p99_s),
-            "late_deliveries": None if self.late_deliveries is None else int(self.late_deliveries),
         }
+        if self.late_deliveries is not None:  # a real-time run's: the other runners' metrics stay as they were
+            out["late_deliveries"] = int(self.late_deliveries)
+        return out
 
 
 class Link:

@@ -376,11 +376,15 @@ class Realtime(ChannelSteps):
         if not self.bundles:
             return
         now = bus.now()
-        live = [vid for vid in self.connected if vid not in self.lost]
+        live = None
         for k in sorted(self.bundles):
             have = self.tx_in.get(k, ())
-            if now < self.bundle_deadline(k) and not all(vid in have for vid in live):
-                continue
+            if now < self.bundle_deadline(k):
+                if len(have) < len(self.connected) - len(self.lost):  # cheap: surely not all in yet
+                    continue
+                live = [vid for vid in self.connected if vid not in self.lost] if live is None else live
+                if not all(vid in have for vid in live):
+                    continue
             for rxid, got in self.bundles.pop(k).items():
                 if got and rxid not in self.lost:
                     bus.put(f"rx/{rxid}", encode_delivery(Delivery(

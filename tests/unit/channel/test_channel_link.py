@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -293,12 +294,13 @@ def test_stats_hand_checked_example():
 
     j = s.to_json()
     assert set(j) == {"sent", "delivered", "pdr", "mean_burst_len", "max_burst_len", "burst_hist",
-                      "lost", "latency_s", "aoi_s", "latency_error_p99_s", "late_deliveries"}
+                      "lost", "latency_s", "aoi_s", "latency_error_p99_s"}
     assert j["burst_hist"] == {"1": 1, "2": 2}
     assert j["lost"] == {"range": 3, "outage": 2, "loss": 0}
     assert set(j["latency_s"]) == {"mean", "p50", "p99", "max"}
     assert set(j["aoi_s"]) == {"mean", "p99", "max"}
-    assert j["latency_error_p99_s"] is None and j["late_deliveries"] is None
+    assert j["latency_error_p99_s"] is None
+    assert replace(s, late_deliveries=2).to_json() == {**j, "late_deliveries": 2}  # only when known (real time)
     assert json.loads(json.dumps(j)) == j
 
     def plain(x):
