@@ -16,10 +16,12 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
 
   - ``receiver`` (default; vehicles on this host): the delivered beacons of step k go out at
     once on ``rx/<receiver>``, one ``Delivery`` bundle per receiver per step carrying each beacon's
-    due time, when every live connected sender's beacon of k is in, or at the bundle deadline
-    (``BUNDLE_DEADLINE_STEPS`` after the slot, or ``BUNDLE_LEAD_S`` before the step's earliest
-    due time if that is sooner); a beacon of k that comes after its step's bundles went is sent
-    on the next turn. The receiver holds each beacon until ``t0 + due`` on its own clock, so
+    due time, when every live connected sender's beacon of k is in, or once the input it has
+    taken in reaches the bundle deadline (``BUNDLE_DEADLINE_STEPS`` after the slot, or
+    ``BUNDLE_LEAD_S`` before the step's earliest due time if that is sooner; judged by the
+    arrival times of what it took, so a channel running behind does not split a step into one
+    message per beacon); the beacons of k that come after its bundles went (stragglers) go out
+    together once the inbox is empty. The receiver holds each beacon until ``t0 + due`` on its own clock, so
     neither the transport's jitter nor this process's scheduling counts against the latency
     drawn, as long as the bundle arrives before the due time (else the receiver counts the beacon
     late). The packets are taken off their links (``pop_due(due)``, in due order) once their due
@@ -60,6 +62,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import time
 from collections import Counter, deque
 
 from channel.link import DUE_EPS_S, link_stats_to_wire
@@ -288,6 +291,8 @@ class Realtime(ChannelSteps):
         self.bundles: dict[int, dict[str, list]] = {}
         self.bundle_first_due: dict[int, float] = {}  # per step: the earliest due time in its bundles
         self.tx_in: dict[int, set[str]] = {}  # per step: the senders whose beacon of it is in
+        self.bundle_lag_max_s = 0.0  # the longest a step's bundles went out after its slot
+        self.flushed: set[int] = set()  # the recent steps whose bundles went out (at their deadline)
 
     def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item: a beacon goes into its links at once."""
@@ -369,21 +374,29 @@ class Realtime(ChannelSteps):
         t0, first = self.t0, self.bundle_first_due.get(k, math.inf)
         return min(t0 + time_at(k, self.step_s) + BUNDLE_DEADLINE_STEPS * self.step_s, t0 + first - BUNDLE_LEAD_S)
 
-    def flush_bundles(self, bus: Bus) -> None:
+    def flush_bundles(self, bus: Bus, seen_unix_s: float, idle: bool) -> None:
         """Send each step's bundles (one ``rx/<receiver>`` message per receiver) once every live
-        connected sender's beacon of the step is in, or at the step's bundle deadline; a beacon
-        that comes in after its step's bundles went is sent on the next turn."""
+        connected sender's beacon of the step is in, or once the input taken in reaches the
+        step's bundle deadline (``seen_unix_s``: the arrival of the last item taken, the wall
+        clock when none was waiting), so a channel running behind first takes the beacons that
+        arrived in time, and so does not split a step into one message per beacon. Beacons of a
+        step whose bundles went already (stragglers) go out together once the inbox is empty
+        (``idle``), the step is complete, or their earliest due time is ``BUNDLE_LEAD_S`` away."""
         if not self.bundles:
             return
-        now = bus.now()
+        now, t0 = bus.now(), self.t0
         live = None
         for k in sorted(self.bundles):
             have = self.tx_in.get(k, ())
-            if now < self.bundle_deadline(k):
-                if len(have) < len(self.connected) - len(self.lost):  # cheap: surely not all in yet
-                    continue
+            complete = False
+            if len(have) >= len(self.connected) - len(self.lost):  # cheap: else surely not all in yet
                 live = [vid for vid in self.connected if vid not in self.lost] if live is None else live
-                if not all(vid in have for vid in live):
+                complete = all(vid in have for vid in live)
+            if not complete:
+                if k in self.flushed:
+                    if not idle and seen_unix_s < t0 + self.bundle_first_due.get(k, math.inf) - BUNDLE_LEAD_S:
+                        continue
+                elif seen_unix_s < self.bundle_deadline(k):
                     continue
             for rxid, got in self.bundles.pop(k).items():
                 if got and rxid not in self.lost:
@@ -391,9 +404,12 @@ class Realtime(ChannelSteps):
                         rxid, tuple(box[0] for box in got), tuple(box[1] for box in got),
                         tuple(box[2] for box in got), "receiver")))
             self.bundle_first_due.pop(k, None)
-        k_now = (now - self.t0) / self.step_s
+            self.flushed.add(k)
+            self.bundle_lag_max_s = max(self.bundle_lag_max_s, now - (t0 + time_at(k, self.step_s)))
+        k_now = (now - t0) / self.step_s
         for k in [k for k in self.tx_in if k < k_now - 2 and k not in self.bundles]:
-            del self.tx_in[k]  # a straggler of a step this old is sent at once anyway
+            del self.tx_in[k]  # a straggler of a step this old goes out as one anyway
+            self.flushed.discard(k)
 
     def retire(self, now_unix_s: float) -> None:
         """Take the packets off their links whose due time has passed on the run's clock, in due
@@ -479,7 +495,7 @@ class Realtime(ChannelSteps):
         if item is not None:
             self.take(bus, item)
         if self.delivery == "receiver":
-            self.flush_bundles(bus)
+            self.flush_bundles(bus, bus.now() if item is None else item.arrived_unix_s, item is None)
             self.retire(bus.now())
         elif self.due_heap and bus.now() >= t0 + self.due_heap[0][0] - self.hop_s - PREPARE_S:
             self.deliver_next(bus)
@@ -503,8 +519,9 @@ class Realtime(ChannelSteps):
         if self.delivery == "receiver":
             self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
+        lag = f", bundles at most {self.bundle_lag_max_s * 1e3:.1f} ms after their slot" if self.delivery == "receiver" else ""
         log(NAME, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
-                  f"hop latency {self.hop_s * 1e6:.0f} us")
+                  f"hop latency {self.hop_s * 1e6:.0f} us{lag}, CPU {time.process_time():.2f} s")
         wait_stop(bus)
         return 0
 

@@ -166,11 +166,36 @@ def test_a_bundle_waits_for_a_missing_sender_until_its_deadline_and_a_straggler_
     assert ch.dropped == {"tx_stale_or_duplicate": 1}
     got = deliveries(bus, ch, VID)  # cav2 hears lead, cav1, cav3 and cav4
     of_k = [(clock, m) for clock, m in got if m.beacons[0].seq == k]
-    assert [clock for clock, _ in of_k] == [
-        pytest.approx(slot + channel_proc.BUNDLE_DEADLINE_STEPS * dt, abs=1e-9), straggler]
+    assert [clock for clock, _ in of_k] == [  # the straggler: once nothing else waits in the inbox
+        pytest.approx(slot + channel_proc.BUNDLE_DEADLINE_STEPS * dt, abs=1e-9), pytest.approx(straggler, abs=1e-3)]
     assert sorted(b.sender for b in of_k[0][1].beacons) == ["cav3", "cav4", "lead"]
     assert [b.sender for b in of_k[1][1].beacons] == ["cav1"]
     assert sum(b.sender == "lead" and b.seq == 3 for _, m in got for b in m.beacons) == 1
+
+
+class SlowBus(FakeBus):
+    """A fake bus on which taking an item costs ``cost_s`` of wall time: a channel running behind."""
+
+    cost_s = 0.003
+
+    def _take(self):
+        item = super()._take()
+        self.clock += self.cost_s
+        return item
+
+
+def test_a_channel_running_behind_still_sends_one_bundle_per_step(paper):
+    """Taking a step's ten items costs 30 ms, so its last beacons are taken after the bundle
+    deadline; they arrived before it, so the step still goes out in one bundle per receiver."""
+    s, _, views = paper
+    fast = vehicle_inputs(s, views)
+    bus = SlowBus(now_unix_s=T0 - 1.0)
+    bus.items = fast.items
+    ch = run_channel(s, bus)
+    for vid in ch.ids:
+        got = deliveries(bus, ch, vid)
+        assert sorted(m.beacons[0].seq for _, m in got) == list(range(s.n_steps + 1)), vid  # one per step
+    assert ch.bundle_lag_max_s > channel_proc.BUNDLE_DEADLINE_STEPS * s.step_s  # it did run behind
 
 
 def test_a_short_latency_sends_the_bundle_ahead_of_its_due_time(paper):
