@@ -84,6 +84,7 @@ PREPARE_S = 0.005  # real time: deliveries are taken off their links and encoded
 HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
 BUNDLE_DEADLINE_STEPS = 0.25  # receiver timing: a step's bundles go out at the latest this long after its slot
 BUNDLE_LEAD_S = 0.002  # ... or this long before the step's earliest beacon is due, if that is sooner
+STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: sent once the inbox is idle this long
 STATS = "channel/stats"  # the topic of the link stats
 
 
@@ -381,7 +382,8 @@ class Realtime(ChannelSteps):
         clock when none was waiting), so a channel running behind first takes the beacons that
         arrived in time, and so does not split a step into one message per beacon. Beacons of a
         step whose bundles went already (stragglers) go out together once the inbox is empty
-        (``idle``), the step is complete, or their earliest due time is ``BUNDLE_LEAD_S`` away."""
+        (``idle``: nothing came for ``STRAGGLER_IDLE_S``), the step is complete, or the input reaches a step past the deadline: never
+        one message per beacon, even when the channel runs more than the latency behind."""
         if not self.bundles:
             return
         now, t0 = bus.now(), self.t0
@@ -394,7 +396,7 @@ class Realtime(ChannelSteps):
                 complete = all(vid in have for vid in live)
             if not complete:
                 if k in self.flushed:
-                    if not idle and seen_unix_s < t0 + self.bundle_first_due.get(k, math.inf) - BUNDLE_LEAD_S:
+                    if not idle and seen_unix_s < self.bundle_deadline(k) + self.step_s:
                         continue
                 elif seen_unix_s < self.bundle_deadline(k):
                     continue
@@ -472,11 +474,14 @@ class Realtime(ChannelSteps):
         """The wall time the run ends: a step after the last slot."""
         return self.t0 + time_at(self.n_steps, self.step_s) + self.step_s
 
-    def next_wake(self) -> float:
-        """The wall time of the next thing to do besides taking input: a bundle deadline
-        (``receiver``) or the preparation of the next due delivery (``timed``)."""
+    def next_wake(self, now_unix_s: float) -> float:
+        """The wall time of the next thing to do besides taking input: a bundle deadline, or for
+        stragglers ``STRAGGLER_IDLE_S`` from now (``receiver``); the preparation of the next due
+        delivery (``timed``)."""
         if self.delivery == "receiver":
-            return min((self.bundle_deadline(k) for k in self.bundles), default=math.inf)
+            flushed = self.flushed
+            return min((now_unix_s + STRAGGLER_IDLE_S if k in flushed else self.bundle_deadline(k)
+                        for k in self.bundles), default=math.inf)
         due_heap = self.due_heap
         return self.t0 + due_heap[0][0] - self.hop_s - PREPARE_S if due_heap else math.inf
 
@@ -491,7 +496,7 @@ class Realtime(ChannelSteps):
         if now >= end:
             return False
         sensor_deadline = t0 + time_at(self.sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
-        item = bus.get_until(min(self.next_wake(), sensor_deadline, end), "channel input")
+        item = bus.get_until(min(self.next_wake(now), sensor_deadline, end), "channel input")
         if item is not None:
             self.take(bus, item)
         if self.delivery == "receiver":

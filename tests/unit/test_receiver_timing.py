@@ -198,6 +198,19 @@ def test_a_channel_running_behind_still_sends_one_bundle_per_step(paper):
     assert ch.bundle_lag_max_s > channel_proc.BUNDLE_DEADLINE_STEPS * s.step_s  # it did run behind
 
 
+def test_stragglers_of_a_step_go_out_together(paper):
+    """Two senders' beacons of step 5 come 50 ms late, back to back: after the step's bundle went
+    at its deadline they follow in one more bundle, not one each."""
+    s, _, views = paper
+    k = 5
+    late_at = T0 + k * s.step_s + 0.05
+    bus = SlowBus(now_unix_s=T0 - 1.0)
+    bus.items = vehicle_inputs(s, views, late={("cav1", k): late_at, ("cav3", k): late_at}).items
+    ch = run_channel(s, bus)
+    of_k = [m for _, m in deliveries(bus, ch, VID) if m.beacons[0].seq == k]
+    assert [sorted(b.sender for b in m.beacons) for m in of_k] == [["cav4", "lead"], ["cav1", "cav3"]]
+
+
 def test_a_short_latency_sends_the_bundle_ahead_of_its_due_time(paper):
     s = load_scenario("paper-platoon", ["duration_s=2", "channel.default.latency={kind: constant, value_s: 0.01}"])
     _, views = inprocess_steps(s)
