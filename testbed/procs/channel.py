@@ -293,6 +293,7 @@ class Realtime(ChannelSteps):
         self.bundle_first_due: dict[int, float] = {}  # per step: the earliest due time in its bundles
         self.tx_in: dict[int, set[str]] = {}  # per step: the senders whose beacon of it is in
         self.bundle_lag_max_s = 0.0  # the longest a step's bundles went out after its slot
+        self.bundle_lag_max_k = -1  # ... and which step
         self.flushed: set[int] = set()  # the recent steps whose bundles went out (at their deadline)
 
     def take(self, bus: Bus, item: Item) -> None:
@@ -407,7 +408,9 @@ class Realtime(ChannelSteps):
                         tuple(box[2] for box in got), "receiver")))
             self.bundle_first_due.pop(k, None)
             self.flushed.add(k)
-            self.bundle_lag_max_s = max(self.bundle_lag_max_s, now - (t0 + time_at(k, self.step_s)))
+            lag = now - (t0 + time_at(k, self.step_s))
+            if lag > self.bundle_lag_max_s:
+                self.bundle_lag_max_s, self.bundle_lag_max_k = lag, k
         k_now = (now - t0) / self.step_s
         for k in [k for k in self.tx_in if k < k_now - 2 and k not in self.bundles]:
             del self.tx_in[k]  # a straggler of a step this old goes out as one anyway
@@ -524,7 +527,7 @@ class Realtime(ChannelSteps):
         if self.delivery == "receiver":
             self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
-        lag = f", bundles at most {self.bundle_lag_max_s * 1e3:.1f} ms after their slot" if self.delivery == "receiver" else ""
+        lag = f", bundles at most {self.bundle_lag_max_s * 1e3:.1f} ms after their slot (step {self.bundle_lag_max_k})" if self.delivery == "receiver" else ""
         log(NAME, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
                   f"hop latency {self.hop_s * 1e6:.0f} us{lag}, CPU {time.process_time():.2f} s")
         wait_stop(bus)
