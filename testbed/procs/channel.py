@@ -21,10 +21,10 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
     ``BUNDLE_LEAD_S`` before the step's earliest due time if that is sooner; judged by the
     arrival times of what it took, so a channel running behind does not split a step into one
     message per beacon); the beacons of k that come after its bundles went (stragglers) go out
-    together once the inbox is empty. The receiver holds each beacon until ``t0 + due`` on its own clock, so
-    neither the transport's jitter nor this process's scheduling counts against the latency
-    drawn, as long as the bundle arrives before the due time (else the receiver counts the beacon
-    late). The packets are taken off their links (``pop_due(due)``, in due order) once their due
+    together once the inbox is empty. The receiver holds each beacon until ``t0 + due`` on its
+    own clock, so neither the transport's jitter nor this process's scheduling counts against
+    the latency drawn, as long as the bundle arrives before the due time (else the receiver
+    counts the beacon late). The packets are taken off their links (``pop_due(due)``, in due order) once their due
     time has passed on the run's clock, exactly as the timed delivery does, so the link stats,
     age of information included, are those of a delivery at the due time.
   - ``timed`` (receivers that do not hold, e.g. external ones through ``--connect`` on other
@@ -383,8 +383,9 @@ class Realtime(ChannelSteps):
         clock when none was waiting), so a channel running behind first takes the beacons that
         arrived in time, and so does not split a step into one message per beacon. Beacons of a
         step whose bundles went already (stragglers) go out together once the inbox is empty
-        (``idle``: nothing came for ``STRAGGLER_IDLE_S``), the step is complete, or the input reaches a step past the deadline: never
-        one message per beacon, even when the channel runs more than the latency behind."""
+        (``idle``: nothing came for ``STRAGGLER_IDLE_S``), the step is complete, or the input
+        reaches a step past the deadline: never one message per beacon, even when the channel
+        runs more than the latency behind."""
         if not self.bundles:
             return
         now, t0 = bus.now(), self.t0
