@@ -46,12 +46,11 @@ from channel.models import (
     latency_sampler,
     pdr_function,
 )
+from channel.due import DUE_EPS_S  # ``pop_due(now_s)`` hands over packets due by ``now_s + DUE_EPS_S``
 from channel.seeding import Purpose, rng_for
 
 __all__ = ["DUE_EPS_S", "Link", "LinkStats"]
 
-DUE_EPS_S = 1e-9
-"""``pop_due(now_s)`` hands over packets with delivery time ``<= now_s + DUE_EPS_S``."""
 
 _BLOCK = 256
 

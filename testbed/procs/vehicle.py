@@ -36,7 +36,7 @@ from __future__ import annotations
 import heapq
 import math
 
-from channel.link import DUE_EPS_S
+from channel.due import DUE_EPS_S
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
