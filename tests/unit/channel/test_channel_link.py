@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -299,6 +300,7 @@ def test_stats_hand_checked_example():
     assert set(j["latency_s"]) == {"mean", "p50", "p99", "max"}
     assert set(j["aoi_s"]) == {"mean", "p99", "max"}
     assert j["latency_error_p99_s"] is None
+    assert replace(s, late_deliveries=2).to_json() == {**j, "late_deliveries": 2}  # only when known (real time)
     assert json.loads(json.dumps(j)) == j
 
     def plain(x):
