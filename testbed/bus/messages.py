@@ -312,10 +312,24 @@ def encode_stats(links: list[dict], dropped: dict, *, k: int, final: bool, extra
 
 
 def decode_stats(payload) -> dict | None:
+    """The channel's stats: ``k``, ``final`` (a bool), ``dropped`` (a dict) and ``links``, each an
+    object naming its sender and receiver with a ``stats`` object of at least the ``sent`` and
+    ``delivered`` counts (the final stats' full form is checked by the coordinator, which builds
+    ``LinkStats`` from them: this module stays free of the channel library)."""
     def build(obj: dict) -> dict:
-        if not isinstance(obj.get("links"), list) or not isinstance(obj.get("dropped"), dict):
+        links = obj.get("links")
+        if not isinstance(links, list) or not isinstance(obj.get("dropped"), dict):
             raise _Bad("links/dropped")
+        if not isinstance(obj.get("final"), bool):
+            raise _Bad("final")
         _int(obj, "k")
+        for item in links:
+            if not isinstance(item, dict) or not isinstance(item.get("stats"), dict):
+                raise _Bad("links")
+            _str(item, "sender")
+            _str(item, "receiver")
+            _int(item["stats"], "sent")
+            _int(item["stats"], "delivered")
         return obj
 
     return _decode(payload, "stats", build)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from channel.link import link_stats_from_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL
@@ -130,7 +131,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 arrivals[m.vehicle][m.k] = wall
         elif kind == "stats":
             m = decode_stats(payload)
-            if m is None:
+            if m is None or (m["final"] and not _final_links_ok(m["links"])):
                 dropped["stats_malformed"] += 1
             else:
                 last_stats = m
@@ -461,6 +462,16 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     stop.install()
     with opts.open_session() as session:
         return body(session)
+
+
+def _final_links_ok(items: list[dict]) -> bool:
+    """Whether the final stats' links are each a whole ``LinkStats`` in wire form."""
+    try:
+        for item in items:
+            link_stats_from_wire(item["stats"])
+    except (TypeError, ValueError, KeyError, AttributeError):
+        return False
+    return True
 
 
 def _first_collision(trace: VehicleTrace, times: list[float]) -> float:

@@ -194,19 +194,7 @@ BAD_STATS = {
 }
 
 
-_LAX_STATS = ("testbed.bus.messages.decode_stats checks only links (a list), dropped (a dict) and k: "
-              "{what} decodes, and the coordinator {does}")
-_XFAIL = {
-    "no_final": _LAX_STATS.format(what="a stats message without 'final'", does="crashes on m['final'] (KeyError)"),
-    "final_not_bool": _LAX_STATS.format(what="'final': 'yes'", does="takes it as the final stats, uncounted"),
-    "bad_link_items": _LAX_STATS.format(what="links that are not link objects", does="keeps them, uncounted"),
-    "bad_final_links": _LAX_STATS.format(what="a final one with bad link stats",
-                                         does="crashes in finished_links at the end (ValueError): exit 1"),
-}
-
-
-@pytest.mark.parametrize("what", ["state", *(pytest.param(w, marks=pytest.mark.xfail(strict=True, reason=_XFAIL[w]))
-                                             if w in _XFAIL else w for w in BAD_STATS)])
+@pytest.mark.parametrize("what", ["state", *BAD_STATS])
 def test_malformed_input_to_the_coordinator_is_counted_and_dropped(tmp_path, what):
     s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
     out, sessions, t = tmp_path / "run", [], {}
