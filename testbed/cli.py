@@ -113,6 +113,11 @@ def _process_parsers(sub) -> None:
             sp.add_argument("--id", dest="vehicle_id", required=True, help="the vehicle's id in the scenario")
             sp.add_argument("--plan", type=Path, help="the run's plan (testbed run writes RUN_DIR/procs/plan.json): "
                                                       "the vehicle reads it instead of the scenario")
+        if name == "channel":
+            sp.add_argument("--delivery", choices=("receiver", "timed"), default="receiver",
+                            help="real time: receiver (default: each vehicle holds a beacon until its due time "
+                                 "on its own clock) or timed (the channel publishes at the due time, for "
+                                 "receivers that do not hold, e.g. on other hosts)")
         if name == "coordinator":
             sp.add_argument("--expect", action="append", default=[], metavar="NAME",
                             help="also wait for this process's liveliness token before starting (repeatable)")
@@ -191,7 +196,7 @@ def cmd_process(args) -> int:
     if args.command == "channel":
         from testbed.procs.channel import main as channel_main
 
-        return channel_main(opts)
+        return channel_main(opts, delivery=args.delivery)
     if args.command == "recorder":
         from testbed.procs.recorder import main as recorder_main
 

@@ -16,7 +16,6 @@ Definitions (docs/model.md, "Metrics"):
 
 from __future__ import annotations
 
-import inspect
 import math
 
 import numpy as np
@@ -203,19 +202,12 @@ TIMING_LIMITS = {
 }
 
 
-# finished_links takes the receivers' late-delivery counts once the channel and vehicles report them
-# (issue 13, item 2); until then they are not passed and every link's late_deliveries stays unknown.
-_TAKES_LATE = "late_deliveries" in inspect.signature(finished_links).parameters
-
-
 def run_links(items: list[dict], latency_errors: dict[tuple[str, str], list[float]],
               late_deliveries: dict[tuple[str, str], int]) -> dict:
     """The links of a finished multi-process run (``channel.link.finished_links``) from the channel's
-    final stats ``items``, with the receivers' latency errors and, where ``finished_links`` takes
-    them, late-delivery counts, both keyed (sender, receiver)."""
-    if _TAKES_LATE:
-        return finished_links(items, latency_errors, late_deliveries=late_deliveries)
-    return finished_links(items, latency_errors)
+    final stats ``items``, with the receivers' latency errors and late-delivery counts, both keyed
+    (sender, receiver)."""
+    return finished_links(items, latency_errors, late_deliveries=late_deliveries)
 
 
 def link_fidelity(links: dict[str, dict]) -> dict:

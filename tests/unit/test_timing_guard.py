@@ -141,20 +141,7 @@ def test_report_summary_shows_the_verdict():
     assert lines[-1].startswith("timing fidelity DEGRADED:") and "overruns 2 = 1 % (OVER limit 0.1 %)" in lines[-1]
 
 
-def test_run_links_passes_late_deliveries_only_where_finished_links_takes_them(monkeypatch):
-    from testbed.common import metrics
-
-    calls = []
-    monkeypatch.setattr(metrics, "finished_links", lambda items, errors, **kw: calls.append(kw) or {})
-    late = {("lead", "cav1"): 3}
-    monkeypatch.setattr(metrics, "_TAKES_LATE", False)
-    metrics.run_links([], {}, late)
-    monkeypatch.setattr(metrics, "_TAKES_LATE", True)
-    metrics.run_links([], {}, late)
-    assert calls == [{}, {"late_deliveries": late}]
-
-
-def test_run_links_on_the_channel_library_of_today():
+def test_run_links_carries_latency_errors_and_late_deliveries():
     from channel.link import LinkStats, link_stats_to_wire
     from testbed.common.metrics import run_links
 
@@ -165,3 +152,4 @@ def test_run_links_on_the_channel_library_of_today():
     links = run_links([wire], {("lead", "cav1"): [0.001, -0.003]}, {("lead", "cav1"): 1})
     stats = links[("lead", "cav1")].stats()
     assert stats.delivered == 2 and stats.latency_error_p99_s == pytest.approx(0.00298)
+    assert stats.late_deliveries == 1

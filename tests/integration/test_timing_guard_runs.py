@@ -46,7 +46,8 @@ def assert_complete_run(out: Path) -> None:
 
 
 UNMEETABLE = ["--duration-s", "2", "--set", "timing.max_step_jitter_p99_s=1e-9",
-              "--set", "timing.max_latency_error_p99_s=1e-9", "--set", "timing.max_step_overrun_fraction=1"]
+              "--set", "timing.max_latency_error_p99_s=1e-9", "--set", "timing.max_step_overrun_fraction=1",
+              "--set", "timing.max_late_delivery_fraction=1"]
 
 
 @pytest.mark.parametrize("strict", [False, True], ids=["warn", "strict"])
@@ -57,7 +58,7 @@ def test_unmeetable_limits_mark_the_run_degraded(tmp_path, strict):
     m = metrics_of(out)
     assert m["timing_degraded"] is True
     got = {v["figure"]: v for v in m["timing_violations"]}
-    assert set(got) == {"step_jitter_p99_s", "latency_error_p99_s"}  # overruns <= 100 % always hold
+    assert set(got) == {"step_jitter_p99_s", "latency_error_p99_s"}  # overruns, late deliveries <= 100 % always hold
     assert got["step_jitter_p99_s"]["limit"] == 1e-9
     assert got["step_jitter_p99_s"]["value"] == m["timing"]["step_jitter_p99_s"] > 1e-9
     worst = m["timing"]["latency_error_worst_link"]
