@@ -144,13 +144,19 @@ def _rx_records(obj: dict, dt: float) -> list[Record]:
     return out
 
 
-def _delivery_record(obj: dict) -> Record:
-    """A real-time ``delivery`` (one beacon at its due time, with its drawn latency)."""
-    b = obj["beacon"]
-    t = b["gen_time_s"] + obj["drawn_latency_s"]
-    m = {"v": VERSION, "type": "link_rx", "receiver": obj["receiver"], "sender": b["sender"], "k": None,
-         "t_s": t, "order": 0, "latency_s": obj["drawn_latency_s"], "beacon": b}
-    return Record(f"/rx/{obj['receiver']}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m)
+def _delivery_records(obj: dict) -> list[Record]:
+    """A real-time ``delivery`` bundle: one ``LinkRx`` per beacon, logged at its due time (``due_s``;
+    generation + drawn latency where a bundle has none), with the latency it was delivered with."""
+    beacons, drawn = obj["beacons"], obj["drawn_latency_s"]
+    due = obj.get("due_s") or [b["gen_time_s"] + d for b, d in zip(beacons, drawn)]
+    if not isinstance(beacons, list) or len(drawn) != len(beacons) or len(due) != len(beacons):
+        raise ValueError("a delivery's beacons, drawn latencies and due times differ in number")
+    out = []
+    for order, (b, t) in enumerate(zip(beacons, due)):
+        m = {"v": VERSION, "type": "link_rx", "receiver": obj["receiver"], "sender": b["sender"], "k": None,
+             "t_s": t, "order": order, "latency_s": t - b["gen_time_s"], "beacon": b}
+        out.append(Record(f"/rx/{obj['receiver']}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m))
+    return out
 
 
 def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0) -> list[Record]:
@@ -170,7 +176,7 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
     if kind == "rx" and typ == "rx" and obj["receiver"] == who:
         return _rx_records(obj, dt)
     if kind == "rx" and typ == "delivery" and obj["receiver"] == who:
-        return [_delivery_record(obj)]
+        return _delivery_records(obj)
     if kind == "sensor" and typ == "sensor" and obj["vehicle"] == who:
         return [Record(f"/sensor/{who}", "v2x.Sensor", ns(obj["k"] * dt), payload, obj["k"], obj)]
     if kind == "state" and typ == "state" and obj["vehicle"] == who:

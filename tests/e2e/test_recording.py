@@ -48,7 +48,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 
 def mcap_messages(path: Path) -> dict[str, list]:
     """topic -> [(sequence, log_time, publish_time, data)] with the standard indexed reader (the data
-    channels: JSON; the Foxglove-native ``/foxglove/*`` channels, protobuf: tests/e2e/test_foxglove.py)."""
+    channels: JSON; the Foxglove-native ``/foxglove/*`` channels, protobuf: tests/e2e/test_foxglove_recording.py)."""
     got: dict[str, list] = {}
     with path.open("rb") as fh:
         reader = mcap_reader.make_reader(fh)

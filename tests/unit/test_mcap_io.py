@@ -175,3 +175,17 @@ def test_an_inprocess_recording_on_a_full_disk_fails_and_leaves_a_standard_file(
         reader = mcap_reader.make_reader(fh)
         assert reader.get_summary() is not None
         assert sum(1 for _ in reader.iter_messages()) == reader.get_summary().statistics.message_count > 1
+
+
+def test_a_real_time_delivery_bundle_is_one_link_rx_per_beacon_at_its_due_time():
+    """The recorder's records of a ``delivery`` (it read a single ``beacon`` and dropped every bundle)."""
+    from testbed.bus.messages import Delivery, encode_delivery
+
+    b1 = Beacon("cav1", 10, 1.0, 100.0, 20.0, 0.0, 5.0)
+    b3 = Beacon("cav3", 10, 1.0, 60.0, 19.5, 0.1, 5.0)
+    payload = encode_delivery(Delivery("cav2", (b1, b3), (0.1, 0.05), (1.1, 1.125)))
+    recs = from_bus("rx", "cav2", payload, 0.1)
+    assert [r.topic for r in recs] == ["/rx/cav2/cav1", "/rx/cav2/cav3"]
+    assert [r.t_ns for r in recs] == [1_100_000_000, 1_125_000_000]
+    assert [r.obj()["latency_s"] for r in recs] == pytest.approx([0.1, 0.125])
+    assert [r.obj()["beacon"]["position_m"] for r in recs] == [100.0, 60.0]
