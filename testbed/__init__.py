@@ -12,10 +12,13 @@ of testbed/), in layers; a module imports only from its own layer or a lower one
 6. ``procs``: the single processes of a multi-process run;
 7. ``studies``: paper, readings, sweeps and their reports;
 8. ``deploy``: Docker Compose;
-9. ``cli``, ``_entry`` (the command's entry point) and ``__main__``: the command line, on top of everything.
+9. ``api`` (the Python API: ``run``, ``sweep``, ``load``; docs/api.md), ``cli``, ``_entry`` (the
+   command's entry point) and ``__main__``: the command line, on top of everything.
 
 This module (``version``) and ``progress`` (progress bars) import nothing of testbed/ and may be
-imported from any layer.
+imported from any layer. The API's names are re-exported here on first use (``testbed.run``,
+``testbed.sweep``, ``testbed.load``, ...; ``__getattr__``), so ``import testbed`` stays cheap: a
+vehicle process imports testbed.* without pandas, pyarrow, pydantic or numpy.
 """
 
 from __future__ import annotations
@@ -29,3 +32,20 @@ def version() -> str:
         return metadata.version("v2x-testbed")
     except metadata.PackageNotFoundError:  # a source tree on sys.path that was never installed
         return "0+unknown"
+
+
+# the Python API (testbed/api.py), imported on first use of one of its names
+API_NAMES = frozenset({"run", "sweep", "load", "Run", "Sweep", "RunError"})
+__all__ = ["version", *sorted(API_NAMES)]
+
+
+def __getattr__(name: str):
+    if name in API_NAMES:
+        from testbed import api  # the one upward import: lazy (tests/unit/test_layers.py, LAZY)
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'testbed' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *API_NAMES})

@@ -11,7 +11,6 @@ from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_TIMING_DEGRADED = 3  # testbed run --strict-timing: a realtime run marked timing_degraded
-FORCED_MAX_STEPS = 2**63 - 1  # --force: no size limit (max_steps of the scenario)
 MODES = ("inprocess", "lockstep", "realtime")
 NOT_BUILT: dict[str, str] = {}  # commands announced but not built yet (none at present)
 RERUN_HELP = "none|save|spawn|serve|URL"
@@ -233,20 +232,15 @@ def cmd_router(args) -> int:
 
 
 def _load(args) -> object:
+    """The scenario of ``testbed run`` / ``validate`` (``testbed.api.scenario_of``, notes on stderr)."""
+    from testbed.api import scenario_of
+
     overrides = list(args.overrides)
     if getattr(args, "seed", None) is not None:
         overrides.append(f"seed={args.seed}")
     if getattr(args, "duration_s", None) is not None:
         overrides.append(f"duration_s={args.duration_s!r}")
-    if getattr(args, "force", False):  # an absurd size on purpose: the limit goes with scenario.yaml
-        overrides.append(f"max_steps={FORCED_MAX_STEPS}")
-    from testbed.config.scenario import load_scenario
-
-    notes: list[str] = []
-    scenario = load_scenario(args.scenario, overrides, notes)
-    for note in notes:
-        print(f"note: {note}", file=sys.stderr)
-    return scenario
+    return scenario_of(args.scenario, overrides, force=getattr(args, "force", False))
 
 
 def cmd_validate(args) -> int:
@@ -257,23 +251,20 @@ def cmd_validate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from testbed.record.viewer import RerunTarget, WebViewer, parse_rerun, resolve, wait_for_interrupt
+    """``testbed run``: the steps of ``testbed.api.run`` (scenario, run directory, execute), plus
+    ``--rerun serve``'s web viewer and the summary lines."""
+    from testbed.api import OutDirError, RunError, prepare_run_dir, rerun_target
+    from testbed.record.viewer import RerunTarget, WebViewer, parse_rerun, wait_for_interrupt
 
     try:
-        target = parse_rerun(args.rerun)
+        parse_rerun(args.rerun)
     except ValueError as exc:
         print(f"testbed run: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     s = _load(args)
-    notes: list[str] = []
-    target = resolve(target, notes)
-    for note in notes:
-        print(f"note: {note}", file=sys.stderr)
-    from testbed.common.rundir import OutDirError, default_out, prepare_out
-
-    out = args.out or default_out(s.name)
+    target = rerun_target(args.rerun)
     try:
-        prepare_out(out, force=args.force)
+        out = prepare_run_dir(args.out, s.name, force=args.force)
     except OutDirError as exc:
         print(f"testbed run: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -283,7 +274,11 @@ def cmd_run(args) -> int:
         print(f"Rerun web viewer (127.0.0.1 only): {viewer.url}", flush=True)
         target = RerunTarget("connect", viewer.grpc_url)
     try:
-        code = _run(args, s, out, target)
+        try:
+            code = _run(args, s, out, target)
+        except RunError as exc:
+            print(f"testbed run: {exc}", file=sys.stderr)
+            return EXIT_FAILED
         if viewer is not None and code == EXIT_OK:
             wait_for_interrupt(f"the run is over; the web viewer stays at {viewer.url}")
         return code
@@ -293,24 +288,17 @@ def cmd_run(args) -> int:
 
 
 def _run(args, s, out: Path, target) -> int:
-    if args.mode in ("lockstep", "realtime"):
-        from testbed.engines.lockstep import LockstepError, run_multiprocess
+    from testbed.api import execute
 
-        try:
-            metrics = run_multiprocess(s, out, mode=args.mode, connect=args.connect,
-                                       external=tuple(args.external), rerun=target.value(), quiet=args.quiet)
-        except LockstepError as exc:
-            print(f"testbed run: {args.mode} run failed: {exc}", file=sys.stderr)
-            _salvage(out)
-            return EXIT_FAILED
-        except KeyboardInterrupt:  # SIGINT / SIGTERM: a clean stop (every child stopped and reaped)
-            print(f"testbed run: {args.mode} run stopped by a signal; every process was stopped "
-                  f"(exit codes in {out / 'procs' / 'launcher.json'})", file=sys.stderr)
-            return EXIT_OK
-        _salvage(out)  # a recorder killed by a declared fault left run.mcap without its summary
-        wall_s = metrics["timing"]["wall_s"]
-    else:
-        metrics, wall_s = run_recorded_inprocess(s, Path(out), target)
+    try:
+        metrics, wall_s = execute(s, out, mode=args.mode, target=target, connect=args.connect,
+                                  external=args.external, quiet=args.quiet)
+    except KeyboardInterrupt:  # SIGINT / SIGTERM: a clean stop (every child stopped and reaped)
+        if args.mode == "inprocess":
+            raise
+        print(f"testbed run: {args.mode} run stopped by a signal; every process was stopped "
+              f"(exit codes in {out / 'procs' / 'launcher.json'})", file=sys.stderr)
+        return EXIT_OK
     p = metrics["platoon"]
     print(f"{s.name} ({args.mode}): {s.n_steps} steps in {wall_s:.2f} s; "
           f"speed error l1 {p['speed_error_l1']:.1f} l2 {p['speed_error_l2']:.2f}; "
@@ -344,19 +332,6 @@ def _timing_verdict(args, metrics: dict) -> int:
     return EXIT_OK
 
 
-def _salvage(out: Path) -> None:
-    """After a multi-process run: ``testbed recover`` if its recording or run directory needs it."""
-    from testbed.record.recover import needs_recovery, recover_run
-    from testbed.record.report import ReportError
-
-    try:
-        if needs_recovery(out):
-            for note in recover_run(out).notes:
-                print(f"testbed run: recovered: {note}", file=sys.stderr)
-    except (ReportError, OSError, ValueError) as exc:
-        print(f"testbed run: the recording could not be recovered: {exc}", file=sys.stderr)
-
-
 def cmd_recover(args) -> int:
     from testbed.record.recover import recover_run
     from testbed.record.report import ReportError
@@ -369,26 +344,6 @@ def cmd_recover(args) -> int:
     for note in rec.notes:
         print(note)
     return EXIT_OK
-
-
-def run_recorded_inprocess(s, out: Path, target) -> tuple[dict, float]:
-    """``inprocess`` with its recording: run.mcap always, Rerun per ``target``; the run directory."""
-    from testbed.engines.inprocess import run_inprocess
-    from testbed.common.metrics import compute_metrics
-    from testbed.record.recording import InprocessObserver, Recording
-    from testbed.common.rundir import write_run
-
-    run_id = "".join(c if c.isalnum() or c in "-_." else "-" for c in out.name) or "run"
-    rec = Recording(s, out, run_id, "inprocess", target)
-    try:
-        observer = InprocessObserver(rec, s, run_id)
-        result = run_inprocess(s, observer=observer)
-        metrics = compute_metrics(result)
-        observer.finish(metrics)
-    finally:
-        rec.close()
-    write_run(result, metrics, out)
-    return metrics, result.wall_s
 
 
 def cmd_report(args) -> int:

@@ -94,15 +94,43 @@ def _normalise_grid(raw: dict) -> None:
                 grid[i] = {"path": path, "values": values}
 
 
-def read_sweep(source: str) -> tuple[SweepSpec, Path | None]:
-    """The validated sweep spec of a file or a built-in sweep name, and the file's folder.
+def read_sweep(source: str | dict, *, grid: dict[str, list] | None = None,
+               seeds: int | list[int] | None = None) -> tuple[SweepSpec, Path | None]:
+    """The validated sweep spec of a file, a built-in sweep name or a sweep given as a mapping (the
+    YAML's content), and the file's folder (None for a built-in or a mapping).
 
-    ``SweepError`` problems name the file and the line (testbed/config/yamlsource.py)."""
+    ``grid`` ({dimension name: values}) replaces those dimensions' values, ``seeds`` the seeds
+    (``reduce_sweep``). ``SweepError`` problems name the file and the line (testbed/config/yamlsource.py)."""
+    if isinstance(source, dict):
+        raw = json.loads(json.dumps(source))  # a copy, in plain JSON kinds as from YAML
+        return _validate_sweep(reduce_sweep(raw, grid, seeds)), None
     raw, folder, src = read_mapping(source, "sweep", SweepError, subdir="sweeps")
     try:
-        return _validate_sweep(raw), folder
+        return _validate_sweep(reduce_sweep(raw, grid, seeds)), folder
     except SweepError as exc:
         raise SweepError(exc.problems, src.locate(exc.problems)) from None
+
+
+def reduce_sweep(raw: dict, grid: dict[str, list] | None, seeds: int | list[int] | None) -> dict:
+    """The raw sweep with the values of the dimensions named in ``grid`` (a grid entry's name, or
+    its path where it has none; ``penetration``) replaced, and its seeds replaced by ``seeds``."""
+    if grid:
+        _normalise_grid(raw)
+        entries = raw.get("grid") if isinstance(raw.get("grid"), list) else []
+        names = {(e.get("name") or e.get("path")): e for e in entries if isinstance(e, dict)}
+        if raw.get("penetration") is not None:
+            names.setdefault("penetration", None)
+        for name, values in grid.items():
+            if name not in names:
+                raise SweepError([f"grid: no dimension {name!r} in sweep {raw.get('name')!r} "
+                                  f"(its dimensions: {', '.join(map(str, names)) or 'none'})"])
+            if names[name] is None:
+                raw["penetration"] = list(values)
+            else:
+                names[name]["values"] = list(values)
+    if seeds is not None:
+        raw["seeds"] = seeds if isinstance(seeds, int) else list(seeds)
+    return raw
 
 
 def _validate_sweep(raw: dict) -> SweepSpec:
@@ -583,19 +611,23 @@ class SweepOutcome:
     wall_s: float = 0.0
 
 
-def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, engine: str = "batch",
-              executor=None, quiet: bool = False, runs_per_chunk: int | None = None) -> SweepOutcome:
-    """Validate, expand, run what is not done yet, write the outputs. SweepError on bad input."""
+def run_sweep(source: str | dict, out: Path | None = None, *, jobs: int | None = None, engine: str = "batch",
+              executor=None, quiet: bool = False, runs_per_chunk: int | None = None,
+              grid: dict[str, list] | None = None, seeds: int | list[int] | None = None) -> SweepOutcome:
+    """Validate, expand, run what is not done yet, write the outputs. SweepError on bad input.
+
+    ``source``, ``grid`` and ``seeds`` as ``read_sweep``; ``out`` None: ``runs/sweep-<name>``, or
+    with ``grid`` or ``seeds``, ``runs/sweep-<name>-<digest of them>`` (``default_sweep_out``)."""
     started = time.perf_counter()
     if engine not in ENGINES:
         raise SweepError([f"--engine: {engine!r}: allowed {', '.join(ENGINES)}"])
-    spec, folder = read_sweep(source)
+    spec, folder = read_sweep(source, grid=grid, seeds=seeds)
     cells, skipped, notes, base_name = expand(spec, folder)
     problems = check_report(spec, [dim for dim, _ in _dims(spec)])
     if problems:
         raise SweepError(problems)
     seeds = spec.seed_list
-    out = Path(out) if out is not None else Path("runs") / f"sweep-{spec.name}"
+    out = Path(out) if out is not None else default_sweep_out(spec.name, grid, seeds)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     log = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr))
     for note in notes:
@@ -675,6 +707,17 @@ def run_sweep(source: str, out: Path | None = None, *, jobs: int | None = None, 
     log(f"sweep {spec.name}: {total_runs} runs ({computed} cells computed now) in {wall:.1f} s; "
         f"results in {out}")
     return SweepOutcome(status, out, computed, wall)
+
+
+def default_sweep_out(name: str, grid: dict | None = None, seeds: int | list[int] | None = None) -> Path:
+    """``runs/sweep-<name>``; a reduced sweep (``grid`` or ``seeds`` given) gets a folder of its own,
+    ``runs/sweep-<name>-<8 hex digits of the reduction>``, so it never writes over the full sweep's outputs."""
+    if not grid and seeds is None:
+        return Path("runs") / f"sweep-{name}"
+    text = json.dumps({"grid": {k: list(v) for k, v in (grid or {}).items()},
+                       "seeds": seeds if seeds is None or isinstance(seeds, int) else list(seeds)},
+                      sort_keys=True, default=str)
+    return Path("runs") / f"sweep-{name}-{hashlib.sha256(text.encode('utf-8')).hexdigest()[:8]}"
 
 
 def _dim_values(cells: list[Cell], skipped: list[Cell], dim: str) -> list:

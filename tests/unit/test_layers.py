@@ -19,7 +19,10 @@ FIRST_PARTY = ("testbed", "vehicles", "channel")
 # lowest first; the index + 1 is the layer number of testbed/__init__.py's docstring
 LAYERS = ("config", "common", "bus", "engines", "record", "procs", "studies", "deploy")
 BASE = {"testbed", "testbed.progress"}  # import nothing of testbed/; any layer may use them
-TOP = {"testbed.cli", "testbed.__main__", "testbed._entry"}
+TOP = {"testbed.api", "testbed.cli", "testbed.__main__", "testbed._entry"}
+# the one upward import allowed: ``testbed.run`` and the API's other names are re-exported by
+# testbed/__init__.py's ``__getattr__`` on first use, so ``import testbed`` itself imports nothing
+LAZY = {("testbed", "testbed.api")}
 PROCESSES = {f"testbed.procs.{p}" for p in ("vehicle", "channel", "coordinator", "recorder", "router")}
 
 
@@ -90,7 +93,7 @@ def violations(tree: dict[str, str]) -> list[str]:
                 continue
             if target != module:
                 graph[module].add(target)
-            if layer(target) > layer(module):
+            if layer(target) > layer(module) and (module, target) not in LAZY:
                 problems.append(f"{where}: imports upward: {target} (layer {layer(target)}) "
                                 f"from layer {layer(module)}")
             if module in PROCESSES and target in PROCESSES and target != module:
