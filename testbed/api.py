@@ -39,7 +39,7 @@ if TYPE_CHECKING:  # the heavy imports only for the type checker
     import pyarrow
 
     from testbed.config.scenario import Scenario
-    from testbed.record.viewer import RerunTarget
+    from testbed.record.viewer import RerunTarget, WebViewer
 
 __all__ = ["Run", "Sweep", "RunError", "OutDirError", "run", "sweep", "load", "scenario_of", "prepare_run_dir",
            "execute"]
@@ -147,6 +147,22 @@ class Run(_Tables):
         """run.rrd, the Rerun recording (written with ``rerun="save"`` and the other viewer targets), or None."""
         path = self.path / "run.rrd"
         return path if path.is_file() else None
+
+    def web_viewer(self) -> WebViewer:
+        """The run's recording in the Rerun web viewer, served on 127.0.0.1 (``rerun --serve-web``;
+        no display needed): open its ``url`` in a browser (or an IFrame in a notebook), ``close()``
+        it when done (it is a context manager). A run recorded with ``rerun="none"`` is shown from
+        its run.mcap, converted into a temporary .rrd outside the run directory."""
+        from testbed.record.viewer import WebViewer
+
+        rrd = self.rrd
+        if rrd is None:
+            import tempfile
+
+            from testbed.record.replay import replay
+
+            rrd = replay(self.mcap, save=Path(tempfile.mkdtemp(prefix="testbed-view-")) / "replay.rrd", notes=[])
+        return WebViewer((rrd,))
 
     def __repr__(self) -> str:
         return f"Run({str(self.path)!r})"
