@@ -1,5 +1,6 @@
 """The README's example commands are run, so they cannot drift from the code."""
 
+import os
 import re
 import shlex
 import subprocess
@@ -52,3 +53,21 @@ def test_readme_setup_commands_are_the_ci_command():
     assert commands[0].endswith(".venv/bin/testbed run paper-platoon --mode lockstep --rerun none")
     assert "pip install -q -e '.[test,bench]'" in ci  # bench: SUMO for tests/e2e/test_sumo_reference.py
     assert ".venv/bin/python -m pytest -q  " in ci and ".venv/bin/python -m pytest -q -m container" in ci
+
+
+def readme_python_api() -> str:
+    """The code block of the README's "Python API" section."""
+    text = README.read_text(encoding="utf-8")
+    return re.search(r"## Python API\n.*?```python\n(.*?)```", text, flags=re.S).group(1)
+
+
+def test_readme_python_api_example_runs(tmp_path):
+    """The three lines as a user runs them: in a fresh interpreter, from a folder of their own."""
+    code = readme_python_api()
+    assert len(code.strip().splitlines()) == 3
+    script = code + "assert len(r.metrics) > 0 and len(r.trajectories) == 5 * 201, r\nprint(r.run_dir)\n"
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path,
+                          timeout=120, env={**os.environ, "PYTHONPATH": str(README.parent)})
+    assert proc.returncode == 0, proc.stderr
+    run_dir = tmp_path / proc.stdout.strip().splitlines()[-1]
+    assert run_dir.parent == tmp_path / "runs" and (run_dir / "metrics.parquet").is_file()
