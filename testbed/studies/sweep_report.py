@@ -493,13 +493,28 @@ def _compare_text(summaries, compare, a, b) -> list[str]:
     return out
 
 
+class _Figures:
+    """pyplot's ``subplots`` and ``close`` without pyplot: a ``matplotlib.figure.Figure`` of no
+    backend (``savefig`` draws PNG with Agg). So a report drawn inside a notebook (``testbed.sweep``,
+    docs/api.md) neither switches the kernel's backend to Agg nor shows its figures there."""
+
+    FIGURE_KW = ("figsize", "dpi", "layout", "constrained_layout")
+
+    @classmethod
+    def subplots(cls, nrows: int = 1, ncols: int = 1, **kw):
+        from matplotlib.figure import Figure
+
+        fig = Figure(**{k: kw.pop(k) for k in cls.FIGURE_KW if k in kw})
+        return fig, fig.subplots(nrows, ncols, **kw)
+
+    @staticmethod
+    def close(fig) -> None:
+        """Nothing to do: no pyplot keeps the figure."""
+
+
 def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, computed_cells: int) -> None:
-    """report.md and its PNG files (matplotlib, Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """report.md and its PNG files (matplotlib figures outside pyplot: ``_Figures``)."""
+    plt = _Figures
     dims, summaries = summary["dims"], summary["cells"]
     compare, heat, line = report_layout(spec, dims)
     for old in out.glob("*.png"):
