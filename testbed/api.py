@@ -152,7 +152,10 @@ class Run(_Tables):
         """The run's recording in the Rerun web viewer, served on 127.0.0.1 (``rerun --serve-web``;
         no display needed): open its ``url`` in a browser (or an IFrame in a notebook), ``close()``
         it when done (it is a context manager). A run recorded with ``rerun="none"`` is shown from
-        its run.mcap, converted into a temporary .rrd outside the run directory."""
+        its run.mcap, converted into a temporary .rrd outside the run directory. The viewer is
+        also stopped when the interpreter exits (a notebook's kernel shut down leaves none behind)."""
+        import atexit
+
         from testbed.record.viewer import WebViewer
 
         rrd = self.rrd
@@ -162,7 +165,9 @@ class Run(_Tables):
             from testbed.record.replay import replay
 
             rrd = replay(self.mcap, save=Path(tempfile.mkdtemp(prefix="testbed-view-")) / "replay.rrd", notes=[])
-        return WebViewer((rrd,))
+        viewer = WebViewer((rrd,))
+        atexit.register(viewer.close)  # close() is idempotent: a viewer closed before is left alone
+        return viewer
 
     def __repr__(self) -> str:
         return f"Run({str(self.path)!r})"
