@@ -8,8 +8,8 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 * only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>``; its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
-* each process declares only its own liveliness token ``alive/<name>``; the recorder publishes
-  nothing.
+* each process declares only its own liveliness token ``alive/<name>``; the recorder (and the
+  launcher of ``testbed run``) publishes nothing.
 
 The list denies by default and allows each user exactly its own keys. (Denying the keys a user must
 not publish is not enough: Zenoh applies a rule only when the rule's key expression contains the
@@ -50,9 +50,11 @@ def allowed_keys(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
     return []  # the recorder
 
 
-def acl(run_id: str, vehicle_ids: list[str]) -> dict:
-    """Zenoh's ``access_control`` object for the run."""
-    everyone = users(vehicle_ids)
+def acl(run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = ()) -> dict:
+    """Zenoh's ``access_control`` object for the run. ``extra_users`` (e.g. ``launcher``: the
+    ``testbed run`` that hosts the router and waits for the processes) may observe and declare their
+    own token, and publish nothing."""
+    everyone = [*users(vehicle_ids), *extra_users]
     every_key = [keys.everything(run_id)]
     rules = [
         {"id": "observe", "permission": "allow", "flows": ["ingress", "egress"],

@@ -5,18 +5,26 @@
 1. writes the resolved ``scenario.yaml`` into ``out`` (every process rebuilds the run from it) and
    the vehicles' plan, ``out/procs/plan.json`` (testbed/config/plan.py: plain data, so a vehicle
    process reads it without YAML or pydantic);
-2. hosts the run's Zenoh router in this process on ``tcp/127.0.0.1:<free port>`` (multicast and
-   gossip scouting off), or, with ``connect=EP``, joins an existing router as a client instead;
+2. writes fresh per-run credentials into ``out/secrets`` (0700; files 0600: one Zenoh user and
+   password per process, the router's dictionary and ACL, testbed/bus/credentials.py) and starts
+   the run's Zenoh router, ``python -m testbed.procs.router`` with ``usrpwd`` authentication and that
+   ACL, on ``tcp/127.0.0.1:<free port>`` (multicast and gossip scouting off; its log
+   ``out/procs/router.log``), or, with ``connect=EP``, joins an existing router as a client instead.
+   ``insecure=True``: a router with neither (the bus is open; it says so on stderr). ``procs/bus.json``
+   tells tools where the bus is (endpoint, run id, secure or not; never a password);
 3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
    MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
    --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
-   ``zenoh.open``), logs in ``out/procs/<name>.log``;
+   ``zenoh.open``), logs in ``out/procs/<name>.log``; each gets the path of its own credentials
+   file in ``TESTBED_ZENOH_CREDENTIALS`` (never the password on its command line);
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
 5. waits for every other child to exit (the recorder, which may still be draining its backlog, up
    to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
-   every path, terminates, waits for and if need be kills every child it started.
+   every path, terminates, waits for and if need be kills every child it started, the router last.
+   ``metrics.json`` gains ``processes.router.security``: what the router refused (messages its ACL
+   dropped, sessions without valid credentials; testbed/procs/router.py ``count_denials``).
 
 The exit status tells the truth (``process_outcomes``): the run fails (``LockstepError``, naming
 each process and why) when any process exits non-zero, is killed, does not exit, or stops before
@@ -41,10 +49,11 @@ from pathlib import Path
 import zenoh
 
 from testbed.bus import keys
+from testbed.bus.credentials import ENV_VAR, RunSecrets, read_credentials, write_run_secrets
 from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
-from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config
+from testbed.bus.zenoh_conf import client_config, endpoint, free_port
 from testbed.common.rundir import write_json_atomic, write_text_atomic
-from testbed.config.names import LAUNCHER
+from testbed.config.names import LAUNCHER, ROUTER
 from testbed.config.plan import write_plan
 from testbed.config.scenario import Scenario, dump_yaml, plan_of, vehicle_specs
 
@@ -53,6 +62,10 @@ STEP_TIMEOUT_S = 20.0
 EXIT_TIMEOUT_S = 10.0
 RECORDER_EXIT_TIMEOUT_S = 60.0
 POLL_S = 0.1
+ROUTER_READY_TIMEOUT_S = 30.0
+INSECURE_NOTE = ("testbed run: --insecure: the run's Zenoh bus is OPEN: no authentication, no access control; "
+                 "any process that reaches {ep} can publish as any vehicle, the channel or the coordinator "
+                 "(docs/security.md)")
 
 
 class LockstepError(RuntimeError):
@@ -83,7 +96,7 @@ def run_lockstep(s: Scenario, out: Path, **kw) -> dict:
 def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: str | None = None,
                      connect: str | None = None, max_wall_s: float | None = None,
                      step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = (),
-                     rerun: str = "none", quiet: bool = True) -> dict:
+                     rerun: str = "none", quiet: bool = True, insecure: bool = False) -> dict:
     """Run ``s`` across processes; returns the run's ``metrics.json`` (the coordinator wrote it).
 
     ``rerun``: the recorder's ``--rerun`` value (``none``: run.mcap only; ``save``: also run.rrd;
@@ -94,6 +107,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
     ``quiet=False``: a progress line on a terminal (``testbed.progress.RunProgress``) from one
     vehicle's truth and the channel's periodic stats.
+
+    ``insecure``: host the router without authentication and access control (docs/security.md).
     """
     out = Path(out)
     procs_dir = out / "procs"
@@ -116,6 +131,9 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     children: dict[str, subprocess.Popen] = {}
     logs = []
     info: dict = {"run_id": run_id, "mode": mode}
+    router: subprocess.Popen | None = None
+    run_secrets = None if connect is not None or insecure else \
+        write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,))
     old_term = None
     if threading.current_thread() is threading.main_thread():
         def _term(signum, _frame):
@@ -123,10 +141,15 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
         old_term = signal.signal(signal.SIGTERM, _term)
     try:
         if connect is None:
-            z, ep = _open_router()
+            router, ep = _start_router(procs_dir, run_secrets)
+            if run_secrets is None:
+                print(INSECURE_NOTE.format(ep=ep), file=sys.stderr, flush=True)
         else:
             ep = connect
-            z = zenoh.open(client_config(ep, connect_timeout_ms=10_000))
+        write_json_atomic(procs_dir / "bus.json", {"run_id": run_id, "endpoint": ep, "secure": run_secrets is not None,
+                                                   **({"secrets": str(run_secrets.folder)} if run_secrets else {})})
+        user, password = (None, None) if run_secrets is None else read_credentials(run_secrets.credentials(LAUNCHER))
+        z = zenoh.open(client_config(ep, user=user, password=password, connect_timeout_ms=10_000))
         with z, z.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True):
             child_wall = f"{max_wall_s + 30.0:.1f}"
             common = ["--run-dir", str(out), "--run-id", run_id, "--connect", ep, "--mode", mode,
@@ -139,11 +162,14 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                 argvs[vid] = [sys.executable, "-P", "-m", "testbed", "vehicle", *common, "--id", vid,
                               "--plan", str(plan_path)]
             env = dict(os.environ, PYTHONUNBUFFERED="1")
+            if connect is None:  # a credentials file of the caller's is for another router
+                env.pop(ENV_VAR, None)
             for name, argv in argvs.items():
                 fh = (procs_dir / f"{name}.log").open("w", encoding="utf-8")
                 logs.append(fh)
+                own = {} if run_secrets is None else {ENV_VAR: str(run_secrets.credentials(name))}
                 children[name] = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
-                                                  stderr=subprocess.STDOUT, env=env)
+                                                  stderr=subprocess.STDOUT, env={**env, **own})
             coord = children[COORDINATOR]
             progress = _Progress(z, run_id, s, [v for v in vids if v not in external], mode, quiet)
             faults = _Faults(z, run_id, s, children)
@@ -194,9 +220,16 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                     codes[name] = p.wait(timeout=max(0.1, exit_deadline + extra - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     codes[name] = None
+            security = None
+            if router is not None:  # every process of the run is gone: what the router refused is final
+                codes[ROUTER] = _stop_router(router)
+                security = _security(procs_dir, run_secrets)
             info["exit_codes"] = codes
             info["faults"] = faults.fired
             processes = process_outcomes(codes, _lost(procs_dir), faults.fired, external)
+            if security is not None:
+                processes[ROUTER]["security"] = security
+                _warn_denials(security, procs_dir)
             info["processes"] = processes
             _add_to_metrics(out, processes, faults.fired)
             failed = {name: o["why"] for name, o in processes.items() if not o["ok"]}
@@ -210,6 +243,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
         raise
     finally:
         reaped = _reap(children)
+        if router is not None and router.poll() is None:
+            reaped[ROUTER] = _stop_router(router)
         info.setdefault("exit_codes", reaped)
         for fh in logs:
             fh.close()
@@ -400,15 +435,64 @@ def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fa
     return children[COORDINATOR].poll() is not None
 
 
-def _open_router() -> tuple[zenoh.Session, str]:
-    last = None
+def _start_router(procs_dir: Path, run_secrets: RunSecrets | None) -> tuple[subprocess.Popen, str]:
+    """The run's router as a child process (its Zenoh log, which counts denials, in
+    ``procs/router.log``), once it printed ``router ready``; (process, endpoint)."""
+    log_path = procs_dir / "router.log"
+    auth = [] if run_secrets is None else ["--auth-file", str(run_secrets.users_file), "--acl",
+                                           str(run_secrets.acl_file), "--log-denials"]
+    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}  # the denial count needs our log filter
+    last = "(no log)"
     for _ in range(5):  # the free port may be taken between the probe and the bind
         ep = endpoint(free_port())
-        try:
-            return zenoh.open(router_config(ep)), ep
-        except zenoh.ZError as exc:
-            last = exc
-    raise LockstepError(f"cannot open the run's Zenoh router on 127.0.0.1: {last}")
+        with log_path.open("w", encoding="utf-8") as fh:
+            p = subprocess.Popen([sys.executable, "-P", "-m", "testbed.procs.router", "--listen", ep, *auth],
+                                 stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                 env=dict(env, PYTHONUNBUFFERED="1"))
+        ready_by = time.monotonic() + ROUTER_READY_TIMEOUT_S
+        while time.monotonic() < ready_by:
+            if "router ready on" in log_path.read_text(encoding="utf-8", errors="replace"):
+                return p, ep
+            if p.poll() is not None:
+                break
+            time.sleep(0.02)
+        last = _tail(log_path)
+        if p.poll() is None:
+            _stop_router(p)
+            break
+    raise LockstepError(f"cannot start the run's Zenoh router on 127.0.0.1; its log ({log_path}):\n{last}")
+
+
+def _stop_router(p: subprocess.Popen) -> int | None:
+    if p.poll() is None:
+        p.terminate()
+    try:
+        return p.wait(timeout=EXIT_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.wait(timeout=5)
+
+
+def _security(procs_dir: Path, run_secrets: RunSecrets | None) -> dict:
+    """``processes.router.security`` of metrics.json: how the bus was guarded and what it refused."""
+    if run_secrets is None:
+        return {"bus": "open", "authentication": None, "access_control": None}
+    from testbed.procs.router import count_denials
+
+    try:
+        text = (procs_dir / "router.log").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        text = ""
+    return {"bus": "authenticated", "authentication": "usrpwd", "access_control": "acl",
+            "counted_from": "the router's Zenoh log (procs/router.log)", **count_denials(text)}
+
+
+def _warn_denials(security: dict, procs_dir: Path) -> None:
+    n, m = security.get("denied_messages") or 0, security.get("refused_sessions") or 0
+    if n or m:
+        print(f"testbed run: WARNING: the router refused {n} message(s) its access-control list does not allow "
+              f"and {m} session(s) without valid credentials (metrics.json processes.router.security; "
+              f"{procs_dir / 'router.log'})", file=sys.stderr, flush=True)
 
 
 def _reap(children: dict[str, subprocess.Popen]) -> dict[str, int | None]:

@@ -128,14 +128,28 @@ class ProcOptions:
 
         return plan_of(self.load_scenario())
 
+    def credentials(self) -> tuple[str | None, str | None]:
+        """``--user``/``--password`` if given, else the file ``$TESTBED_ZENOH_CREDENTIALS`` names
+        (``testbed run`` gives each process its own: testbed/bus/credentials.py), else none."""
+        from testbed.bus.credentials import from_environment
+
+        if self.user is not None or self.password is not None:
+            return self.user, self.password
+        try:
+            found = from_environment()
+        except ValueError as exc:
+            raise ProcessExit(2, str(exc)) from None
+        return (None, None) if found is None else found
+
     def open_session(self) -> zenoh.Session:
         from testbed.bus.zenoh_conf import session_config
 
         if received() is not None:  # a stop while the process was starting: do not connect at all
             raise ProcessExit(0, f"stopped by signal {received()} before connecting")
+        user, password = self.credentials()
         # retry for a while if the router is not up yet (compose starts services in any order)
         return zenoh.open(session_config("client", connect=self.connect, listen=self.listen,
-                                         user=self.user, password=self.password,
+                                         user=user, password=password,
                                          connect_timeout_ms=int(1000 * min(CONNECT_TIMEOUT_S, self.max_wall_s))))
 
 

@@ -8,11 +8,19 @@ docs/deploy.md). It prints ``router ready on EP ...`` once listening and runs un
 (exit 0) or ``--max-wall-s``; with ``--run-id RUN`` also until that run is over (``RunWatch``: every
 process of the run that came has left), so that a ``docker compose up``
 whose services all end returns by itself.
+
+With ``log_denials`` (``python -m testbed.procs.router --log-denials``, what ``testbed run``
+starts) the router also logs, through Zenoh's own log on stdout, one ``Msg intercepted!`` line per
+message its access-control list dropped and one line per session refused by ``usrpwd``;
+``count_denials`` reads them back (docs/security.md, "What is counted"). Zenoh 1.10 names the user
+and key of a denial only at the trace level of its ``access_control`` module, which also logs two
+lines for every *permitted* message, so the default counts only.
 """
 
 from __future__ import annotations
 
-import json
+import argparse
+import re
 import sys
 import time
 
@@ -24,6 +32,28 @@ from testbed.common.signals import POLL_S, StopSignal
 from testbed.procs import log
 
 NAME = "router"
+
+# Zenoh's log (RUST_LOG syntax): an ACL drop is ``zenoh::net::routing::interceptor: Msg intercepted!``
+# (trace); a refused handshake is a ``UsrPwd extension`` line of the transport's accept (debug).
+DENIALS_LOG = ("warn,zenoh::net::routing::interceptor=trace,zenoh::net::routing::interceptor::access_control=off,"
+               "zenoh_transport::unicast::establishment::accept=debug")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_INTERCEPTED = "zenoh::net::routing::interceptor: Msg intercepted!"
+_REFUSED = re.compile(r"establishment::accept: UsrPwd extension - (.*?)(?: at /|\.?$)")
+
+
+def count_denials(log_text: str) -> dict:
+    """What the router's log (``log_denials``) says it refused: ``denied_messages`` (publications,
+    declarations and queries its ACL dropped) and ``refused_sessions`` (handshakes without valid
+    credentials; a client retries, so one intruder may count several), with the reasons."""
+    denied, reasons = 0, {}
+    for line in _ANSI.sub("", log_text).splitlines():
+        if _INTERCEPTED in line:
+            denied += 1
+        elif (m := _REFUSED.search(line)) is not None:
+            why = m.group(1).strip().rstrip(".")
+            reasons[why] = reasons.get(why, 0) + 1
+    return {"denied_messages": denied, "refused_sessions": sum(reasons.values()), "refused_reasons": reasons}
 
 
 class RunWatch:
@@ -57,8 +87,10 @@ class RunWatch:
 
 
 def main(*, listen: list[str], connect: list[str] = (), auth_file: str | None = None, acl_file: str | None = None,
-         max_wall_s: float | None = None, run_id: str | None = None) -> int:
+         max_wall_s: float | None = None, run_id: str | None = None, log_denials: bool = False) -> int:
     stop = StopSignal().install()
+    if log_denials:
+        zenoh.init_log_from_env_or(DENIALS_LOG)
     try:
         if run_id is not None:
             keys.alive(run_id)  # a run id that is no key chunk: ValueError, a bad configuration
@@ -91,5 +123,20 @@ def main(*, listen: list[str], connect: list[str] = (), auth_file: str | None = 
     return 0
 
 
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m testbed.procs.router",
+                                description="The run's Zenoh router (what `testbed run` starts; `testbed router` is the "
+                                            "same for compose and multi-host runs).")
+    p.add_argument("--listen", action="append", required=True, metavar="EP")
+    p.add_argument("--connect", action="append", default=[], metavar="EP")
+    p.add_argument("--auth-file")
+    p.add_argument("--acl", dest="acl_file")
+    p.add_argument("--max-wall-s", type=float)
+    p.add_argument("--run-id")
+    p.add_argument("--log-denials", action="store_true",
+                   help="log every message the ACL drops and every refused session (count_denials reads them)")
+    return p
+
+
 if __name__ == "__main__":
-    sys.exit(main(listen=json.loads(sys.argv[1]) if len(sys.argv) > 1 else ["tcp/127.0.0.1:7447"]))
+    sys.exit(main(**vars(_parser().parse_args())))

@@ -1,0 +1,92 @@
+"""The per-run secrets of a multi-process run: one Zenoh user and password per process.
+
+``testbed run --mode lockstep|realtime`` writes them into ``RUN_DIR/secrets/`` (mode 0700) before
+starting anything (docs/security.md):
+
+* ``zenoh-users.txt``: the router's ``usrpwd`` dictionary, one ``user:password`` line per process;
+* ``zenoh-acl.json5``: the router's access-control list (testbed/bus/access.py);
+* ``zenoh-<user>.json``: one process's own credentials, ``{"v": 1, "user": ..., "password": ...}``.
+
+Every file is mode 0600 and created exclusively (an existing one is an error, never overwritten).
+A process gets the path of its own file in ``TESTBED_ZENOH_CREDENTIALS`` (``ENV_VAR``): the password
+is never on a command line (``/proc/PID/cmdline`` is readable by every user), in a log, in
+``scenario.yaml`` or in ``metrics.json``. The folder is the place for later per-run secrets too
+(a run CA, the vehicles' signing keys: issue #17 item 2), each in a file of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+SECRETS_DIR = "secrets"
+USERS_FILE = "zenoh-users.txt"
+ACL_FILE = "zenoh-acl.json5"
+ENV_VAR = "TESTBED_ZENOH_CREDENTIALS"
+PASSWORD_BYTES = 24  # 192 bits from secrets.token_urlsafe
+
+
+@dataclass(frozen=True)
+class RunSecrets:
+    """Where one run's secrets are; ``credentials(user)`` is the file a process is given."""
+
+    folder: Path
+
+    @property
+    def users_file(self) -> Path:
+        return self.folder / USERS_FILE
+
+    @property
+    def acl_file(self) -> Path:
+        return self.folder / ACL_FILE
+
+    def credentials(self, user: str) -> Path:
+        return self.folder / f"zenoh-{user}.json"
+
+
+def _write_private(path: Path, text: str) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    os.chmod(path, 0o600)  # whatever the umask
+
+
+def write_run_secrets(run_dir: Path, run_id: str, vehicle_ids: list[str], *,
+                      extra_users: tuple[str, ...] = ()) -> RunSecrets:
+    """Fresh passwords for every process of the run (and ``extra_users``, e.g. the launcher), the
+    router's dictionary and ACL, in ``run_dir/secrets`` (0700; files 0600)."""
+    from testbed.bus.access import acl, users
+
+    names = [*users(vehicle_ids), *extra_users]
+    folder = Path(run_dir) / SECRETS_DIR
+    folder.mkdir(mode=0o700, exist_ok=True)
+    os.chmod(folder, 0o700)
+    rs = RunSecrets(folder)
+    passwords = {u: secrets.token_urlsafe(PASSWORD_BYTES) for u in names}
+    _write_private(rs.users_file, "".join(f"{u}:{pw}\n" for u, pw in passwords.items()))
+    _write_private(rs.acl_file, json.dumps(acl(run_id, vehicle_ids, extra_users=extra_users), indent=2) + "\n")
+    for u, pw in passwords.items():
+        _write_private(rs.credentials(u), json.dumps({"v": 1, "user": u, "password": pw}) + "\n")
+    return rs
+
+
+def read_credentials(path: str | os.PathLike) -> tuple[str, str]:
+    """``(user, password)`` from a credentials file; ValueError naming the file (never the password)."""
+    try:
+        obj = json.loads(Path(path).read_text(encoding="utf-8"))
+        user, password = obj["user"], obj["password"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"credentials file {path}: not readable as {{\"user\", \"password\"}} "
+                         f"({type(exc).__name__})") from None
+    if not (isinstance(user, str) and isinstance(password, str) and user and password):
+        raise ValueError(f"credentials file {path}: user and password must be non-empty strings")
+    return user, password
+
+
+def from_environment(environ=os.environ) -> tuple[str, str] | None:
+    """The credentials named by ``$TESTBED_ZENOH_CREDENTIALS``, or None when it is unset."""
+    path = environ.get(ENV_VAR)
+    return None if not path else read_credentials(path)
