@@ -141,7 +141,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
         old_term = signal.signal(signal.SIGTERM, _term)
     try:
         if connect is None:
-            router, ep = _start_router(procs_dir, run_secrets)
+            router, ep = _start_router(procs_dir, run_secrets, run_id)
             if run_secrets is None:
                 print(INSECURE_NOTE.format(ep=ep), file=sys.stderr, flush=True)
         else:
@@ -435,9 +435,10 @@ def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fa
     return children[COORDINATOR].poll() is not None
 
 
-def _start_router(procs_dir: Path, run_secrets: RunSecrets | None) -> tuple[subprocess.Popen, str]:
+def _start_router(procs_dir: Path, run_secrets: RunSecrets | None, run_id: str) -> tuple[subprocess.Popen, str]:
     """The run's router as a child process (its Zenoh log, which counts denials, in
-    ``procs/router.log``), once it printed ``router ready``; (process, endpoint)."""
+    ``procs/router.log``), once it printed ``router ready``; (process, endpoint). With ``--run-id``
+    it also leaves by itself once every process of the run has left (should this launcher die)."""
     log_path = procs_dir / "router.log"
     auth = [] if run_secrets is None else ["--auth-file", str(run_secrets.users_file), "--acl",
                                            str(run_secrets.acl_file), "--log-denials"]
@@ -446,7 +447,8 @@ def _start_router(procs_dir: Path, run_secrets: RunSecrets | None) -> tuple[subp
     for _ in range(5):  # the free port may be taken between the probe and the bind
         ep = endpoint(free_port())
         with log_path.open("w", encoding="utf-8") as fh:
-            p = subprocess.Popen([sys.executable, "-P", "-m", "testbed.procs.router", "--listen", ep, *auth],
+            p = subprocess.Popen([sys.executable, "-P", "-m", "testbed.procs.router", "--listen", ep,
+                                  "--run-id", run_id, *auth],
                                  stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                  env=dict(env, PYTHONUNBUFFERED="1"))
         ready_by = time.monotonic() + ROUTER_READY_TIMEOUT_S
