@@ -300,12 +300,12 @@ def rerun_target(rerun: str, log: Log = stderr_log) -> RerunTarget:
 
 def execute(s: Scenario, out: Path, *, mode: str = "inprocess", target: RerunTarget | None = None,
             connect: str | None = None, external: Sequence[str] = (), quiet: bool = True,
-            log: Log = stderr_log) -> tuple[dict[str, Any], float]:
+            insecure: bool = False, log: Log = stderr_log) -> tuple[dict[str, Any], float]:
     """Run ``s`` into the prepared run directory ``out``: (metrics.json as a dict, wall time in s).
 
     ``mode``: ``inprocess`` (one process, virtual time), ``lockstep`` (one OS process per vehicle
-    over Zenoh, virtual time) or ``realtime`` (the same on the wall clock); ``connect``, ``external``
-    and ``quiet`` as ``testbed run``'s flags (multi-process modes). A multi-process run that fails
+    over Zenoh, virtual time) or ``realtime`` (the same on the wall clock); ``connect``, ``external``,
+    ``quiet`` and ``insecure`` as ``testbed run``'s flags (multi-process modes). A multi-process run that fails
     raises ``RunError`` after its recording is made readable; KeyboardInterrupt (SIGINT/SIGTERM)
     propagates once every child process is stopped."""
     from testbed.record.viewer import RerunTarget
@@ -319,7 +319,7 @@ def execute(s: Scenario, out: Path, *, mode: str = "inprocess", target: RerunTar
 
     try:
         metrics = run_multiprocess(s, out, mode=mode, connect=connect, external=tuple(external),
-                                   rerun=target.value(), quiet=quiet)
+                                   rerun=target.value(), quiet=quiet, insecure=insecure)
     except LockstepError as exc:
         salvage(out, log)
         raise RunError(f"{mode} run failed: {exc}") from exc
@@ -362,7 +362,7 @@ def salvage(out: Path, log: Log = stderr_log) -> None:
 
 def run(scenario: str | Path | Scenario, mode: str = "inprocess", overrides: Overrides = None,
         out: str | Path | None = None, *, force: bool = False, rerun: str = "save", connect: str | None = None,
-        external: Sequence[str] = (), quiet: bool = True, log: Log = stderr_log) -> Run:
+        external: Sequence[str] = (), quiet: bool = True, insecure: bool = False, log: Log = stderr_log) -> Run:
     """Run one scenario, as ``testbed run``, and return its run directory as a ``Run``.
 
     Args:
@@ -379,7 +379,9 @@ def run(scenario: str | Path | Scenario, mode: str = "inprocess", overrides: Ove
         rerun: ``"save"`` (default, as the command line: run.rrd beside run.mcap), ``"none"``
             (run.mcap only), ``"spawn"`` (a native viewer, or ``save`` without a display) or a
             viewer's URL to stream to.
-        connect, external, quiet: ``--connect``, ``--external``, ``--quiet`` of the multi-process modes.
+        connect, external, quiet, insecure: ``--connect``, ``--external``, ``--quiet``, ``--insecure``
+            of the multi-process modes (insecure: the run's router without authentication and
+            access control; docs/security.md).
         log: where notes go (default: standard error, as the command line).
 
     Raises ``ScenarioError`` (file, line, field, range), ``OutDirError``, ``ValueError`` for a bad
@@ -394,7 +396,8 @@ def run(scenario: str | Path | Scenario, mode: str = "inprocess", overrides: Ove
     s = scenario_of(scenario, overrides, force=force, log=log)
     target = rerun_target(rerun, log)
     path = prepare_run_dir(out, s.name, force=force)
-    execute(s, path, mode=mode, target=target, connect=connect, external=external, quiet=quiet, log=log)
+    execute(s, path, mode=mode, target=target, connect=connect, external=external, quiet=quiet,
+            insecure=insecure, log=log)
     return Run(path)
 
 

@@ -58,6 +58,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                      help=f"realtime: exit {EXIT_TIMING_DEGRADED} (not 0) when the run is marked timing_degraded "
                           "(a figure over the scenario's timing: limits; docs/multiprocess.md, \"Timing "
                           "fidelity\"); without it such a run warns and exits 0. No effect in virtual-time modes")
+    run.add_argument("--insecure", action="store_true",
+                     help="lockstep/realtime: start the run's router with no authentication and no access "
+                          "control (the bus is open to every local process; docs/security.md)")
     run.add_argument("--rerun", default="save", metavar=RERUN_HELP,
                      help="Rerun: save run.rrd (default), spawn a viewer, serve the web viewer on 127.0.0.1, "
                           "connect to a viewer's URL (rerun+http://HOST:PORT/proxy), or none (run.mcap is "
@@ -141,6 +144,8 @@ def _process_parsers(sub) -> None:
     rt.add_argument("--auth-file", help="usrpwd dictionary file (user:password lines)")
     rt.add_argument("--acl", dest="acl_file", help="a JSON5 file with Zenoh's access_control object")
     rt.add_argument("--max-wall-s", type=float, help="stop after this many seconds")
+    rt.add_argument("--log-denials", action="store_true",
+                    help="log every message the ACL drops and every refused session (docs/security.md)")
     rt.add_argument("--run-id", help="also stop once this run is over (every process of the run that came has "
                                      "left): compose's router, so that `docker compose up` returns")
 
@@ -233,7 +238,8 @@ def cmd_router(args) -> int:
     from testbed.bus.zenoh_conf import DEFAULT_PORT, endpoint
 
     return router_main(listen=args.listen or [endpoint(DEFAULT_PORT)], connect=args.connect, auth_file=args.auth_file,
-                       acl_file=args.acl_file, max_wall_s=args.max_wall_s, run_id=args.run_id)
+                       acl_file=args.acl_file, max_wall_s=args.max_wall_s, run_id=args.run_id,
+                       log_denials=args.log_denials)
 
 
 def _load(args) -> object:
@@ -297,7 +303,7 @@ def _run(args, s, out: Path, target) -> int:
 
     try:
         metrics, wall_s = execute(s, out, mode=args.mode, target=target, connect=args.connect,
-                                  external=args.external, quiet=args.quiet)
+                                  external=args.external, quiet=args.quiet, insecure=args.insecure)
     except KeyboardInterrupt:  # SIGINT / SIGTERM: a clean stop (every child stopped and reaped)
         if args.mode == "inprocess":
             raise

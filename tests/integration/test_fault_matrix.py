@@ -123,7 +123,7 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
 def _run(s, out: Path, on_ready, sessions: list, t: dict) -> dict:
     t0 = time.monotonic()
     try:
-        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180)
+        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=True)
     finally:
         t["wall_s"] = time.monotonic() - t0
         t.get("sub") and t["sub"].undeclare()

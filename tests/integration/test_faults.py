@@ -58,7 +58,7 @@ def _publish_at_tick(k_at: int, key_of, payload: bytes, sessions: list, done: di
 
 def _run_with_hook(s, out: Path, on_ready, sessions, done):
     try:
-        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180)
+        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=True)
     finally:
         done.get("sub") and done["sub"].undeclare()
         for z in sessions:

@@ -226,7 +226,7 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
 
     out = tmp_path / "lockstep"
     try:
-        run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+        run_lockstep(s, out, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S, insecure=True)
     finally:
         stop.set()
         for th in threads:
@@ -350,7 +350,7 @@ def test_a_failing_coordinator_fails_the_run_clearly(tmp_path):
     on_ready, sessions = _kill_at_tick("cav1", 50, "testbed coordinator", killed)
     try:
         with pytest.raises(LockstepError, match="coordinator"):
-            run_lockstep(s, tmp_path / "killed-coordinator", on_ready=on_ready, max_wall_s=60)
+            run_lockstep(s, tmp_path / "killed-coordinator", on_ready=on_ready, max_wall_s=60, insecure=True)
     finally:
         killed.get("sub") and killed["sub"].undeclare()
         for z in sessions:

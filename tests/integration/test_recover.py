@@ -82,7 +82,7 @@ def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp
 
     try:
         with pytest.raises(LockstepError, match="killed by signal 9"):
-            run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180)
+            run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=True)
         t["raised"] = time.monotonic()
     finally:
         t.get("sub") and t["sub"].undeclare()
