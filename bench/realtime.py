@@ -6,9 +6,10 @@ a fixed 100 ms latency) runs in ``--mode realtime`` for N = 5, 20, 50 vehicles. 
 
 * step jitter: ``timing.step_jitter_p99_s``, the p99 over every vehicle and step of |start of step k
   - its wall-clock slot t0 + k dt|;
-* applied-latency error: per link ``latency_error_p99_s`` (p99 of |arrival - (t0 + generation
-  time) - drawn latency|, measured by the receiving vehicle); reported as the worst link and the
-  median link;
+* applied-latency error: per link ``latency_error_p99_s`` (p99 of |release - (t0 + due time)|,
+  measured by the receiving vehicle, which holds each beacon of the channel's bundle until its due
+  time on its own clock: receiver-owned timing, docs/channel.md); reported as the worst link and
+  the median link; and the late deliveries (a bundle that came after a beacon's due time);
 * step overruns (``step_overrun_count``) and the real-time factor, for context.
 
 Each run also records the peak RSS of its processes (``bench.common.RssSampler``).
@@ -55,6 +56,8 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm") -> dict:
         "latency_error_p99_s_worst_link": errs[-1] if errs else None,
         "latency_error_p99_s_median_link": statistics.median(errs) if errs else None,
         "links_with_deliveries": len(errs), "delivered": delivered,
+        "late_deliveries": timing.get("late_deliveries"), "late_delivery_fraction": timing.get("late_delivery_fraction"),
+        "timing_degraded": metrics.get("timing_degraded", False),
         "startup_s": timing.get("startup_s"), "rss": rss.summary(),
     }
 
@@ -66,7 +69,8 @@ def run(*, quick: bool, log=print) -> dict:
         r = run_realtime(n, cfg["duration_s"])
         if r["ok"]:
             log(f"  realtime N={n}: jitter p99 {1e3 * r['step_jitter_p99_s']:.2f} ms, latency error p99 "
-                f"(worst link) {_ms(r['latency_error_p99_s_worst_link'])}, overruns {r['step_overrun_count']}")
+                f"(worst link) {_ms(r['latency_error_p99_s_worst_link'])}, overruns {r['step_overrun_count']}, "
+                f"late deliveries {r['late_deliveries']}")
         else:
             log(f"  realtime N={n}: failed: {r['error'][:200]}")
         rows.append(r)
@@ -92,6 +96,8 @@ def table(result: dict) -> list[tuple[str, str]]:
             out.append((f"realtime N={r['n']}", "failed: " + r["error"][:80]))
             continue
         value = (f"{_ms(r['step_jitter_p99_s'])} / {_ms(r['latency_error_p99_s_worst_link'])}, "
-                 f"{_ms(r['latency_error_p99_s_median_link'])} / {r['step_overrun_count']}")
-        out.append((f"realtime N={r['n']}: jitter p99 / latency error p99 (worst, median link) / overruns", value))
+                 f"{_ms(r['latency_error_p99_s_median_link'])} / {r['step_overrun_count']} / "
+                 f"{'n/a' if r.get('late_deliveries') is None else r['late_deliveries']}")
+        out.append((f"realtime N={r['n']}: jitter p99 / latency error p99 (worst, median link) / overruns / "
+                     "late deliveries", value))
     return out

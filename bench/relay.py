@@ -137,16 +137,13 @@ def worker_deliveries(ep: str, run_id: str, t0: float, stages: int, total_s: flo
         m = decode_delivery(sample.payload.to_bytes(), {"lead"})
         if m is None:
             return
-        # one beacon per message (Delivery.beacon) or several (Delivery.beacons): accept both shapes
-        if hasattr(m, "beacons"):
-            pairs = zip(m.beacons, m.drawn_latency_s)
-        else:
-            pairs = ((m.beacon, m.drawn_latency_s),)
+        # the channel publishes each bundle at its beacons' due time (--delivery timed): this
+        # receiver does not hold, so a beacon's error is its arrival against t0 + its due time
         with lock:
-            for beacon, drawn in pairs:
+            for beacon, due_s in zip(m.beacons, m.due_s):
                 stage = beacon.seq // 10_000_000
                 if 0 <= stage < stages:
-                    errors[stage].append(now - (t0 + beacon.gen_time_s) - drawn)
+                    errors[stage].append(now - (t0 + due_s))
                     arrivals[stage].append(now)
 
     with _session(ep) as z, z.declare_subscriber(keys.rx(run_id, "cav1"), cb), \
@@ -242,7 +239,7 @@ def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
         ch_log = (tmp / "channel.log").open("w")
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "testbed", "channel", "--run-dir", str(run_dir), "--run-id", run_id,
-             "--connect", ep, "--mode", "realtime", "--max-wall-s", f"{total_s + 90:.0f}", "--step-timeout-s", "60"],
+             "--connect", ep, "--mode", "realtime", "--delivery", "timed", "--max-wall-s", f"{total_s + 90:.0f}", "--step-timeout-s", "60"],
             stdout=ch_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=dict(os.environ, PYTHONUNBUFFERED="1")))
         ch_log.close()
