@@ -143,6 +143,9 @@ def _process_parsers(sub) -> None:
                     help="another router to route with (a router per site; repeatable)")
     rt.add_argument("--auth-file", help="usrpwd dictionary file (user:password lines)")
     rt.add_argument("--acl", dest="acl_file", help="a JSON5 file with Zenoh's access_control object")
+    rt.add_argument("--tls", dest="tls_file", metavar="FILE",
+                    help="the router's TLS certificate, key and run CA (zenoh-tls-router.json from "
+                         "`testbed compose --tls HOST`) for tls/ endpoints; clients need the run CA's certificates")
     rt.add_argument("--max-wall-s", type=float, help="stop after this many seconds")
     rt.add_argument("--log-denials", action="store_true",
                     help="log every message the ACL drops and every refused session (docs/security.md)")
@@ -239,7 +242,7 @@ def cmd_router(args) -> int:
 
     return router_main(listen=args.listen or [endpoint(DEFAULT_PORT)], connect=args.connect, auth_file=args.auth_file,
                        acl_file=args.acl_file, max_wall_s=args.max_wall_s, run_id=args.run_id,
-                       log_denials=args.log_denials)
+                       log_denials=args.log_denials, tls_file=args.tls_file)
 
 
 def _load(args) -> object:

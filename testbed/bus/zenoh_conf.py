@@ -6,7 +6,9 @@ endpoints are given explicitly (``--connect`` / ``--listen``); nothing ever list
 not told to, and nothing joins multicast.
 
 Authentication is Zenoh's own ``usrpwd``: a client passes ``user``/``password``; a router checks
-them against a dictionary file of ``user:password`` lines (``auth_file``).
+them against a dictionary file of ``user:password`` lines (``auth_file``). Across hosts the link
+is TLS (``tls/HOST:PORT`` endpoints and ``tls`` settings: testbed/bus/tls.py), mutual: the router
+checks each client's certificate against the run CA, each client the router's name and certificate.
 """
 
 from __future__ import annotations
@@ -42,8 +44,10 @@ def check_endpoint(ep: str) -> str:
 
 def session_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
                    user: str | None = None, password: str | None = None,
-                   auth_file: str | None = None, connect_timeout_ms: int | None = None) -> zenoh.Config:
-    """A session that listens exactly on ``listen`` and connects exactly to ``connect``."""
+                   auth_file: str | None = None, connect_timeout_ms: int | None = None,
+                   tls: dict | None = None) -> zenoh.Config:
+    """A session that listens exactly on ``listen`` and connects exactly to ``connect``; ``tls``: its
+    ``transport/link/tls`` settings (testbed/bus/tls.py), for ``tls/`` endpoints."""
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"mode {mode!r}: allowed router, client, peer")
     conf = zenoh.Config()
@@ -61,6 +65,8 @@ def session_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[s
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     if auth_file is not None:
         conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(auth_file)))
+    for key, value in (tls or {}).items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
     return conf
 
 

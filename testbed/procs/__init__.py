@@ -141,15 +141,30 @@ class ProcOptions:
             raise ProcessExit(2, str(exc)) from None
         return (None, None) if found is None else found
 
+    def tls(self) -> dict | None:
+        """The ``tls`` settings of ``$TESTBED_ZENOH_CREDENTIALS`` (a TLS run's client certificate, key
+        and run CA: testbed/bus/tls.py), else none; a ``tls/`` endpoint without them is an error."""
+        from testbed.bus.credentials import tls_from_environment
+
+        try:
+            tls = tls_from_environment()
+        except ValueError as exc:
+            raise ProcessExit(2, str(exc)) from None
+        if tls is None and any(ep.startswith("tls/") for ep in self.connect):
+            raise ProcessExit(2, "a tls/ endpoint needs a credentials file with TLS settings in "
+                                 "$TESTBED_ZENOH_CREDENTIALS (`testbed compose --tls`)")
+        return tls
+
     def open_session(self) -> zenoh.Session:
         from testbed.bus.zenoh_conf import session_config
 
         if received() is not None:  # a stop while the process was starting: do not connect at all
             raise ProcessExit(0, f"stopped by signal {received()} before connecting")
         user, password = self.credentials()
+        tls = self.tls()
         # retry for a while if the router is not up yet (compose starts services in any order)
         return zenoh.open(session_config("client", connect=self.connect, listen=self.listen,
-                                         user=user, password=password,
+                                         user=user, password=password, tls=tls,
                                          connect_timeout_ms=int(1000 * min(CONNECT_TIMEOUT_S, self.max_wall_s))))
 
 

@@ -4,7 +4,9 @@ It listens exactly on the ``--listen`` endpoints (default ``tcp/127.0.0.1:7447``
 own address, or ``tcp/0.0.0.0:7447`` inside a container, to serve other hosts), with multicast and
 gossip scouting off, optional ``usrpwd`` authentication (``--auth-file``: ``user:password`` lines)
 and an optional Zenoh access-control file (``--acl FILE``: a JSON5 ``access_control`` object,
-docs/deploy.md). It prints ``router ready on EP ...`` once listening and runs until SIGINT/SIGTERM
+docs/deploy.md); ``--tls FILE`` (``zenoh-tls-router.json`` from ``testbed compose --tls``) gives
+it its certificate for ``tls/`` endpoints, and mutual TLS: a client without a certificate of the
+run CA is refused at the handshake. It prints ``router ready on EP ...`` once listening and runs until SIGINT/SIGTERM
 (exit 0) or ``--max-wall-s``; with ``--run-id RUN`` also until that run is over (``RunWatch``: every
 process of the run that came has left), so that a ``docker compose up``
 whose services all end returns by itself.
@@ -86,15 +88,33 @@ class RunWatch:
         self._sub.undeclare()
 
 
+def read_tls_file(path: str) -> dict:
+    """The router's ``transport/link/tls`` settings from ``--tls FILE`` (``zenoh-tls-router.json``)."""
+    import json
+
+    from testbed.bus.tls import check_settings
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            obj = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--tls {path}: not readable as JSON ({type(exc).__name__})") from None
+    return check_settings(obj, f"--tls {path}")
+
+
 def main(*, listen: list[str], connect: list[str] = (), auth_file: str | None = None, acl_file: str | None = None,
-         max_wall_s: float | None = None, run_id: str | None = None, log_denials: bool = False) -> int:
+         max_wall_s: float | None = None, run_id: str | None = None, log_denials: bool = False,
+         tls_file: str | None = None) -> int:
     stop = StopSignal().install()
     if log_denials:
         zenoh.init_log_from_env_or(DENIALS_LOG)
     try:
         if run_id is not None:
             keys.alive(run_id)  # a run id that is no key chunk: ValueError, a bad configuration
-        conf = session_config("router", listen=listen, connect=connect, auth_file=auth_file)
+        tls = None if tls_file is None else read_tls_file(tls_file)
+        if tls is None and any(ep.startswith("tls/") for ep in [*listen, *connect]):
+            raise ValueError("a tls/ endpoint needs --tls FILE (the router's certificate: `testbed compose --tls`)")
+        conf = session_config("router", listen=listen, connect=connect, auth_file=auth_file, tls=tls)
         if acl_file is not None:
             with open(acl_file, encoding="utf-8") as fh:
                 conf.insert_json5("access_control", fh.read())
@@ -133,6 +153,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--acl", dest="acl_file")
     p.add_argument("--max-wall-s", type=float)
     p.add_argument("--run-id")
+    p.add_argument("--tls", dest="tls_file", metavar="FILE")
     p.add_argument("--log-denials", action="store_true",
                    help="log every message the ACL drops and every refused session (count_denials reads them)")
     return p
