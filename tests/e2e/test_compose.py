@@ -22,7 +22,7 @@ import yaml
 from containertools import compose_bin
 
 from testbed.config.scenario import load_scenario
-from testbed.deploy.compose import SCENARIO_PATH, compose_yaml, main
+from testbed.deploy.compose import SCENARIO_PATH, compose_yaml, main, write_compose_secrets
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "docker-compose.yml"
@@ -52,19 +52,29 @@ def services_of(text: str) -> dict:
 
 # ---------------------------------------------------------------- generated == committed
 def test_committed_compose_file_is_the_generated_one():
-    generated = compose_yaml("paper-platoon")
+    """The committed file is the insecure quick start (a fresh clone has no secrets), and says so."""
+    generated = compose_yaml("paper-platoon", insecure=True)
     assert COMMITTED.read_text(encoding="utf-8") == generated, \
-        "docker-compose.yml is stale: run `testbed compose paper-platoon -o docker-compose.yml`"
-    assert compose_yaml("paper-platoon") == generated  # deterministic: same input, same bytes
+        "docker-compose.yml is stale: run `testbed compose paper-platoon --insecure -o docker-compose.yml`"
+    assert compose_yaml("paper-platoon", insecure=True) == generated  # deterministic: same input, same bytes
+    assert "INSECURE QUICK START: THE RUN'S ZENOH BUS IS OPEN" in generated
+    assert "secrets" not in yaml.safe_load(generated)
+    assert compose_yaml("paper-platoon") == compose_yaml("paper-platoon")  # the secure one is deterministic too
 
 
 def test_compose_command_prints_the_file(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "testbed.deploy.compose", "paper-platoon"], capture_output=True,
-                       text=True, cwd=tmp_path, timeout=60)
+    p = subprocess.run([sys.executable, "-m", "testbed.deploy.compose", "paper-platoon", "--insecure"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=60)
     assert p.returncode == 0, p.stderr
     assert p.stdout == COMMITTED.read_text(encoding="utf-8")
-    assert main(["paper-platoon", "-o", str(tmp_path / "out.yml")]) == 0
+    assert "OPEN" in p.stderr and not (tmp_path / "secrets").exists()  # --insecure writes no secrets
+    assert main(["paper-platoon", "--insecure", "-o", str(tmp_path / "out.yml")]) == 0
     assert (tmp_path / "out.yml").read_text(encoding="utf-8") == p.stdout
+    # the default is secure: the file to stdout, the per-run credentials into ./secrets
+    p = subprocess.run([sys.executable, "-m", "testbed.deploy.compose", "paper-platoon"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout == compose_yaml("paper-platoon") and (tmp_path / "secrets" / "zenoh-users.txt").is_file()
 
 
 # ---------------------------------------------------------------- compose accepts it (and can refuse)
@@ -106,6 +116,7 @@ def test_compose_config_rejects_a_broken_file(tmp_path, breakage, message):
 def test_services_follow_the_scenario(tmp_path):
     s = load_scenario("mixed-traffic", ["duration_s=30"])
     text = compose_yaml("mixed-traffic", overrides=["duration_s=30"], run_id="mixed.1")
+    write_compose_secrets(tmp_path / "secrets", "mixed-traffic", overrides=["duration_s=30"], run_id="mixed.1")
     services = services_of(text)
     vehicles = {f"vehicle-{v.id}": v.id for v in s.vehicles}
     assert "vehicle-human1" in vehicles
@@ -117,6 +128,9 @@ def test_services_follow_the_scenario(tmp_path):
             continue
         assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}
         assert svc["volumes"] == ["runs:/runs"]
+        user = vehicles.get(name, name)
+        assert svc["secrets"] == [f"zenoh-{user}"]  # its own credentials, nobody else's
+        assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}"}
         flags = dict(zip(cmd[1::2], cmd[2::2]))
         assert cmd[cmd.index("--scenario") + 1] == "mixed-traffic"
         assert cmd[cmd.index("--set") + 1] == "duration_s=30"
@@ -154,7 +168,7 @@ def test_a_scenario_file_is_embedded_resolved(tmp_path):
     path = tmp_path / "mine.yaml"
     path.write_text(src.replace("name: lossy-v2x", "name: mine")
                     .replace("description: >-\n", "description: >-\n  costs $5 ${HOME};\n", 1), encoding="utf-8")
-    text = compose_yaml(str(path), overrides=["duration_s=20"])
+    text = compose_yaml(str(path), overrides=["duration_s=20"], insecure=True)
     doc = yaml.safe_load(text)
     for name, svc in doc["services"].items():
         if name not in ("router", "viewer"):
@@ -339,9 +353,7 @@ def test_deploy_doc_compose_overrides_are_valid(tmp_path):
         name = block.splitlines()[0].lstrip("# ").split()[0]
         (tmp_path / name).write_text(block, encoding="utf-8")
         shutil.copy(COMMITTED, tmp_path / "docker-compose.yml")
-        (tmp_path / "zenoh-users.txt").write_text("u:p\n", encoding="utf-8")
-        p = compose_config(tmp_path / "docker-compose.yml", tmp_path / name, cwd=tmp_path,
-                           extra_env={"TESTBED_ZENOH_USER": "u", "TESTBED_ZENOH_PASSWORD": "p"})
+        p = compose_config(tmp_path / "docker-compose.yml", tmp_path / name, cwd=tmp_path)
         assert p.returncode == 0, f"{name}: {p.stderr}"
 
 
@@ -374,7 +386,7 @@ def _expected(user: str, rel: str) -> bool:
 
 
 def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
-    """``testbed compose --secure``'s ACL and passwords on a real ``testbed router`` (127.0.0.1):
+    """``testbed compose``'s ACL and passwords (its ``secrets/``) on a real ``testbed router`` (127.0.0.1):
     each process may publish its own keys and declare its own liveliness token, nothing else (no
     wildcard put either)."""
     import queue
@@ -382,13 +394,14 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
     from testbed.bus.zenoh_conf import free_port
 
     run = "paper-platoon-compose"
-    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0
-    passwords = dict(line.split(":", 1) for line in (tmp_path / "zenoh-users.txt").read_text().splitlines())
+    assert main(["paper-platoon", "-o", str(tmp_path / "docker-compose.yml")]) == 0
+    secrets_dir = tmp_path / "secrets"
+    passwords = dict(line.split(":", 1) for line in (secrets_dir / "zenoh-users.txt").read_text().splitlines())
     vids = [v.id for v in load_scenario("paper-platoon").vehicles]
     users = ["coordinator", "channel", "recorder", *vids]
     assert sorted(passwords) == sorted(users) and len(set(passwords.values())) == len(users)
     # the test's own addition: everyone may put on a probe key, the sentinel that orders the checks
-    acl = json.loads((tmp_path / "zenoh-acl.json5").read_text().split("\n", 2)[2])
+    acl = json.loads((secrets_dir / "zenoh-acl.json5").read_text().split("\n", 2)[2])
     assert acl["default_permission"] == "deny"
     acl["rules"].append({"id": "probe", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
                          "key_exprs": [f"v2x/{run}/probe"]})
@@ -397,7 +410,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
     (tmp_path / "acl-with-probe.json5").write_text(json.dumps(acl), encoding="utf-8")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", endpoint, "--auth-file",
-                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "acl-with-probe.json5")],
+                               str(secrets_dir / "zenoh-users.txt"), "--acl", str(tmp_path / "acl-with-probe.json5")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sessions = []
     try:
@@ -472,43 +485,47 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
                 router.wait(timeout=5)
 
 
-def test_secure_files_are_valid_compose_and_keep_existing_passwords(tmp_path, capsys):
-    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0
-    users_before = (tmp_path / "zenoh-users.txt").read_text()
-    for name in ("zenoh-users.txt", "zenoh.env"):
-        assert (tmp_path / name).stat().st_mode & 0o777 == 0o600, name
-    shutil.copy(COMMITTED, tmp_path / "docker-compose.yml")
-    env = dict(line.split("=", 1) for line in (tmp_path / "zenoh.env").read_text().splitlines())
-    assert len(env) == 8
-    p = compose_config(tmp_path / "docker-compose.yml", tmp_path / "docker-compose.secure.yml", cwd=tmp_path,
-                       extra_env=env, fmt="json")
+def test_secrets_are_per_run_private_and_each_service_gets_only_its_own(tmp_path, capsys):
+    out = tmp_path / "docker-compose.yml"
+    assert main(["paper-platoon", "-o", str(out)]) == 0
+    folder = tmp_path / "secrets"
+    assert folder.stat().st_mode & 0o777 == 0o700
+    files = sorted(p.name for p in folder.iterdir())
+    vids = [v.id for v in load_scenario("paper-platoon").vehicles]
+    users = ["coordinator", "channel", "recorder", *vids]
+    assert files == sorted(["zenoh-users.txt", "zenoh-acl.json5", *(f"zenoh-{u}.json" for u in users)])
+    for p in folder.iterdir():  # readable by the image's user through compose's bind mount (docs/deploy.md)
+        assert p.stat().st_mode & 0o777 == 0o644, p.name
+    text = out.read_text()
+    for u in users:
+        cred = json.loads((folder / f"zenoh-{u}.json").read_text())
+        assert cred["user"] == u and cred["password"] not in text  # never in the compose file
+    p = compose_config(out, cwd=tmp_path, fmt="json")
     assert p.returncode == 0, p.stderr
-    merged = json.loads(p.stdout)["services"]
-    assert merged["vehicle-cav2"]["environment"] == {"TESTBED_ZENOH_USER": "cav2",
-                                                     "TESTBED_ZENOH_PASSWORD": env["TESTBED_ZENOH_PASSWORD_CAV2"]}
-    assert merged["vehicle-cav2"]["command"][0] == "vehicle"  # the base file's command is kept
-    assert "--acl" in merged["router"]["command"] and merged["router"]["secrets"][0]["source"] == "zenoh-users"
-    missing = compose_config(tmp_path / "docker-compose.yml", tmp_path / "docker-compose.secure.yml",
-                             cwd=tmp_path)
-    assert missing.returncode != 0 and "TESTBED_ZENOH_PASSWORD_" in missing.stderr  # no env file: refused
+    cfg = json.loads(p.stdout)
+    for name, svc in cfg["services"].items():
+        mine = [s["source"] for s in svc.get("secrets", [])]
+        if name == "router":
+            assert mine == ["zenoh-users", "zenoh-acl"]
+            assert svc["command"][-4:] == ["--auth-file", "/run/secrets/zenoh-users", "--acl",
+                                           "/run/secrets/zenoh-acl"]
+        elif name != "viewer":
+            user = name.removeprefix("vehicle-")
+            assert mine == [f"zenoh-{user}"], name
+            assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}"}
+    assert {k: v["file"] for k, v in cfg["secrets"].items()}["zenoh-cav2"] == str(folder / "zenoh-cav2.json")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
     capsys.readouterr()
-    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 0  # again: the passwords are kept
-    assert (tmp_path / "zenoh-users.txt").read_text() == users_before
-    assert "kept" in capsys.readouterr().err
-    acl_mtime = (tmp_path / "zenoh-acl.json5").stat().st_mtime_ns
-    (tmp_path / "zenoh-users.txt").write_text("".join(line + "\n" for line in users_before.splitlines()
-                                                      if not line.startswith("cav3:")))
-    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # a user without a password
-    assert "no password for ['cav3']" in capsys.readouterr().err
-    assert (tmp_path / "zenoh-acl.json5").stat().st_mtime_ns == acl_mtime  # nothing written
-    (tmp_path / "zenoh.env").unlink()
-    assert main(["paper-platoon", "--secure", str(tmp_path)]) == 2  # half a pair of password files
-    assert "zenoh-users.txt exists but" in capsys.readouterr().err
+    assert main(["paper-platoon", "-o", str(out)]) == 2  # per run: earlier credentials are never reused
+    assert "holds earlier credentials" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert main(["paper-platoon", "--secrets-dir", str(tmp_path / "elsewhere"), "-o", str(tmp_path / "b.yml")]) == 0
+    assert "../" not in (tmp_path / "b.yml").read_text() and "./elsewhere/zenoh-cav2.json" in (tmp_path / "b.yml").read_text()
 
 
 def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
-    """The compose services of paper-platoon (20 s), run as local processes with the users,
-    passwords and ACL of ``--secure`` through a real ``testbed router``: the run completes and
+    """The compose services of paper-platoon (20 s), run as local processes, each with its own
+    credentials file of ``secrets/``, through a real ``testbed router`` with the project's dictionary and ACL: the run completes and
     equals the in-process one (the ACL denies by default, so anything a process needs and the
     ACL lacks would stall or fail it)."""
     from testbed.bus.zenoh_conf import free_port
@@ -516,17 +533,15 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
     from testbed.common.rundir import write_run
     from testbed.engines.inprocess import run_inprocess
 
-    assert main(["paper-platoon", "--set", "duration_s=20", "-o", str(tmp_path / "docker-compose.yml"),
-                 "--secure", str(tmp_path)]) == 0
+    assert main(["paper-platoon", "--set", "duration_s=20", "-o", str(tmp_path / "docker-compose.yml")]) == 0
     base = services_of((tmp_path / "docker-compose.yml").read_text())
-    secure = services_of((tmp_path / "docker-compose.secure.yml").read_text())
-    passwords = dict(line.split("=", 1) for line in (tmp_path / "zenoh.env").read_text().splitlines())
+    secrets_dir = tmp_path / "secrets"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_dir = tmp_path / "run"
     procs: dict[str, subprocess.Popen] = {}
     logs = []
     router = subprocess.Popen([sys.executable, "-m", "testbed", "router", "--listen", endpoint, "--auth-file",
-                               str(tmp_path / "zenoh-users.txt"), "--acl", str(tmp_path / "zenoh-acl.json5")],
+                               str(secrets_dir / "zenoh-users.txt"), "--acl", str(secrets_dir / "zenoh-acl.json5")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         assert "router ready" in router.stdout.readline()
@@ -536,10 +551,9 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
             command = [c.replace("tcp/router:7447", endpoint).replace("/runs/paper-platoon-compose", str(run_dir))
                        for c in svc["command"]]
             assert command != svc["command"]  # it had a router endpoint and a run directory to replace
-            env_spec = secure[name]["environment"]
-            variable = env_spec["TESTBED_ZENOH_PASSWORD"].split(":", 1)[0].lstrip("${")
-            env = dict(os.environ, TESTBED_ZENOH_USER=env_spec["TESTBED_ZENOH_USER"],
-                       TESTBED_ZENOH_PASSWORD=passwords[variable])
+            (secret,) = svc["secrets"]  # what compose mounts at /run/secrets/<secret>: its own file only
+            env = {k: v for k, v in os.environ.items() if not k.startswith("TESTBED_ZENOH_")}
+            env["TESTBED_ZENOH_CREDENTIALS"] = str(secrets_dir / f"{secret}.json")
             log = (tmp_path / f"{name}.log").open("w")
             logs.append(log)
             procs[name] = subprocess.Popen([sys.executable, "-m", "testbed", *command, "--max-wall-s", "120"],
