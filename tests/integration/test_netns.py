@@ -9,7 +9,10 @@ inside the namespaces (``ip -n NS link add ... peer ... netns OTHER``).
 * the vehicles are split across hostA and hostB, the channel and the coordinator run on ctl; every
   process is a Zenoh client of ``tcp/<router address>:7447``;
 * a lockstep run of ``paper-platoon`` (30 s) equals the ``inprocess`` run exactly: trajectories.csv
-  byte for byte, metrics.json apart from ``mode`` and ``timing``.
+  byte for byte, metrics.json apart from ``mode`` and ``timing``;
+* the same over mutual TLS (``tls/<router address>:7447``) with the per-run certificates, passwords and
+  ACL of ``testbed compose --tls``, after a client of another CA and one without a client certificate
+  were refused.
 
 Readiness is the router's ``router ready`` line and the coordinator's own wait for every liveliness
 token; every wait is bounded. Teardown (also on failure) kills every process the test started,
@@ -108,10 +111,12 @@ class Hosts:
             addrs[role] = f"{self.subnet}.{i}"
         return addrs
 
-    def start(self, name: str, role: str, argv: list[str], *, pipe_stdout: bool = False) -> subprocess.Popen:
+    def start(self, name: str, role: str, argv: list[str], *, pipe_stdout: bool = False,
+              env_extra: dict | None = None) -> subprocess.Popen:
         log = (self.log_dir / f"{name}.log").open("w", encoding="utf-8")
         self.logs.append(log)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TESTBED_ZENOH_")}
+        env.update(PYTHONUNBUFFERED="1", **(env_extra or {}))
         p = subprocess.Popen(["ip", "netns", "exec", self.ns(role), sys.executable, "-m", "testbed", *argv],
                              stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log,
                              stderr=log, env=env, text=True, start_new_session=True)
@@ -199,7 +204,37 @@ def wait_for_line(lines: queue.Queue, needle: str, timeout_s: float, proc: subpr
                          + "\n".join(seen[-20:]))
 
 
-def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
+# A client that tries to join the TLS router with the settings of a JSON file; exit 0: it joined.
+_PROBE = """
+import json, sys, zenoh
+conf = zenoh.Config()
+for key, value in json.load(open(sys.argv[1])).items():
+    conf.insert_json5(key, json.dumps(value))
+try:
+    zenoh.open(conf).close()
+except zenoh.ZError as exc:
+    print("refused:", str(exc)[:200]); sys.exit(3)
+print("joined")
+"""
+
+
+def _probe(hosts: Hosts, tmp_path: Path, name: str, router_ep: str, user: str, password: str, tls: dict) -> tuple[int, str]:
+    """Open a client session from the ctl namespace with ``tls`` settings; (exit code, output)."""
+    conf = {"mode": "client", "scouting/multicast/enabled": False, "scouting/gossip/enabled": False,
+            "connect/endpoints": [router_ep], "listen/endpoints": [], "connect/timeout_ms": 3000,
+            "transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password,
+            **{f"transport/link/tls/{k}": v for k, v in tls.items()}}
+    path = tmp_path / f"probe-{name}.json"
+    path.write_text(json.dumps(conf), encoding="utf-8")
+    p = subprocess.run(["ip", "netns", "exec", hosts.ns("ctl"), sys.executable, "-c", _PROBE, str(path)],
+                       capture_output=True, text=True, timeout=60)
+    return p.returncode, p.stdout + p.stderr[-500:]
+
+
+def _run_across(tmp_path: Path, hosts: Hosts, *, tls: bool) -> None:
+    """paper-platoon (30 s) in lockstep across the namespaces equals the inprocess run; with ``tls``
+    over mutual TLS with the per-run secrets of ``testbed compose --tls`` (and a client without the
+    run CA's certificate, or without a client certificate, is refused first)."""
     run_id = f"netns-{hosts.tag}"
     sets = [a for o in OVERRIDES for a in ("--set", o)]
     vids = [v.id for v in load_scenario(SCENARIO, OVERRIDES).vehicles]
@@ -213,20 +248,48 @@ def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
     out = tmp_path / "lockstep"
     # teardown (every process, namespace and link) is the ``hosts`` fixture's, also on failure
     addrs = hosts.build(["hostA", "hostB", "ctl"])
-    router_ep = f"tcp/{addrs['router']}:{PORT}"
-    router = hosts.start("router", "router", ["router", "--listen", router_ep], pipe_stdout=True)
+    router_ep = f"{'tls' if tls else 'tcp'}/{addrs['router']}:{PORT}"
+    router_args = ["router", "--listen", router_ep]
+    secrets_dir = tmp_path / "secrets"
+    if tls:  # the per-run secrets, made as docs/deploy.md says; the router's SAN is its address
+        g = subprocess.run([sys.executable, "-m", "testbed", "compose", SCENARIO, *sets, "--run-id", run_id,
+                            "--tls", addrs["router"], "--secrets-dir", str(secrets_dir),
+                            "-o", str(tmp_path / "project.yml")], capture_output=True, text=True, timeout=60)
+        assert g.returncode == 0, g.stderr
+        router_args += ["--auth-file", str(secrets_dir / "zenoh-users.txt"), "--acl",
+                        str(secrets_dir / "zenoh-acl.json5"), "--tls", str(secrets_dir / "zenoh-tls-router.json")]
+    router = hosts.start("router", "router", router_args, pipe_stdout=True)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=read_lines, args=(router.stdout, lines), daemon=True).start()
     ready = wait_for_line(lines, "router ready", READY_TIMEOUT_S, router)
     assert addrs["router"] in ready
 
+    def own(user: str) -> dict:
+        return {"TESTBED_ZENOH_CREDENTIALS": str(secrets_dir / f"zenoh-{user}.json")} if tls else {}
+
+    if tls:
+        from testbed.bus.tls import client_settings, run_tls
+
+        cred = json.loads((secrets_dir / "zenoh-cav1.json").read_text(encoding="utf-8"))
+        assert cred["tls"]["enable_mtls"] is True
+        good = cred["tls"]
+        rc, text = _probe(hosts, tmp_path, "valid", router_ep, "cav1", cred["password"], good)
+        assert rc == 0, f"the probe with cav1's own file was refused:\n{text}"
+        other = run_tls("another-run", [addrs["router"]], ["cav1"])  # a CA that is not this run's
+        for name, settings in (("other-ca", client_settings(other.ca_pem, other.clients["cav1"])),
+                               ("no-client-cert", {k: v for k, v in good.items()
+                                                   if not k.startswith("connect_") and k != "enable_mtls"})):
+            rc, text = _probe(hosts, tmp_path, name, router_ep, "cav1", cred["password"], settings)
+            assert rc == 3 and "refused" in text, f"{name}: a client without the run CA's certificate joined:\n{text}"
+
     common = ["--scenario", SCENARIO, *sets, "--run-dir", str(out), "--run-id", run_id,
               "--connect", router_ep, "--max-wall-s", MAX_WALL_S]
-    coordinator = hosts.start("coordinator", "ctl", ["coordinator", *common, "--mode", "lockstep"])
-    hosts.start("channel", "ctl", ["channel", *common])
+    coordinator = hosts.start("coordinator", "ctl", ["coordinator", *common, "--mode", "lockstep"],
+                              env_extra=own("coordinator"))
+    hosts.start("channel", "ctl", ["channel", *common], env_extra=own("channel"))
     for host, ids in split.items():
         for vid in ids:
-            hosts.start(vid, host, ["vehicle", *common, "--id", vid])
+            hosts.start(vid, host, ["vehicle", *common, "--id", vid], env_extra=own(vid))
     try:
         rc = coordinator.wait(timeout=RUN_TIMEOUT_S)
     except subprocess.TimeoutExpired:
@@ -247,3 +310,13 @@ def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
     m_ref.pop("timing"), m_out.pop("timing")
     m_out.pop("processes", None), m_out.pop("faults", None)  # a launcher's account of its processes
     assert m_ref == m_out
+
+
+def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
+    _run_across(tmp_path, hosts, tls=False)
+
+
+def test_lockstep_across_namespaces_over_mutual_tls_equals_inprocess(tmp_path, hosts):
+    """The multi-host run of docs/deploy.md ("TLS between hosts"): per-run certificates, passwords and
+    ACL from ``testbed compose --tls``, every process a client of ``tls/<router address>:7447``."""
+    _run_across(tmp_path, hosts, tls=True)
