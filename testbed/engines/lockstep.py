@@ -7,7 +7,7 @@
    process reads it without YAML or pydantic);
 2. writes fresh per-run credentials into ``out/secrets`` (0700; files 0600: one Zenoh user and
    password per process, the router's dictionary and ACL, testbed/bus/credentials.py) and starts
-   the run's Zenoh router, ``python -m testbed.procs.router`` with ``usrpwd`` authentication and that
+   the run's Zenoh router, ``python -m testbed router`` with ``usrpwd`` authentication and that
    ACL, on ``tcp/127.0.0.1:<free port>`` (multicast and gossip scouting off; its log
    ``out/procs/router.log``), or, with ``connect=EP``, joins an existing router as a client instead.
    ``insecure=True``: a router with neither (the bus is open; it says so on stderr). ``procs/bus.json``
@@ -24,7 +24,7 @@
    to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started, the router last.
    ``metrics.json`` gains ``processes.router.security``: what the router refused (messages its ACL
-   dropped, sessions without valid credentials; testbed/procs/router.py ``count_denials``).
+   dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``).
 
 The exit status tells the truth (``process_outcomes``): the run fails (``LockstepError``, naming
 each process and why) when any process exits non-zero, is killed, does not exit, or stops before
@@ -447,7 +447,7 @@ def _start_router(procs_dir: Path, run_secrets: RunSecrets | None, run_id: str) 
     for _ in range(5):  # the free port may be taken between the probe and the bind
         ep = endpoint(free_port())
         with log_path.open("w", encoding="utf-8") as fh:
-            p = subprocess.Popen([sys.executable, "-P", "-m", "testbed.procs.router", "--listen", ep,
+            p = subprocess.Popen([sys.executable, "-P", "-m", "testbed", "router", "--listen", ep,
                                   "--run-id", run_id, *auth],
                                  stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                  env=dict(env, PYTHONUNBUFFERED="1"))
@@ -479,7 +479,7 @@ def _security(procs_dir: Path, run_secrets: RunSecrets | None) -> dict:
     """``processes.router.security`` of metrics.json: how the bus was guarded and what it refused."""
     if run_secrets is None:
         return {"bus": "open", "authentication": None, "access_control": None}
-    from testbed.procs.router import count_denials
+    from testbed.bus.denials import count_denials
 
     try:
         text = (procs_dir / "router.log").read_text(encoding="utf-8", errors="replace")

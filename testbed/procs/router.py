@@ -11,7 +11,7 @@ run CA is refused at the handshake. It prints ``router ready on EP ...`` once li
 process of the run that came has left), so that a ``docker compose up``
 whose services all end returns by itself.
 
-With ``log_denials`` (``python -m testbed.procs.router --log-denials``, what ``testbed run``
+With ``log_denials`` (``python -m testbed router --log-denials``, what ``testbed run``
 starts) the router also logs, through Zenoh's own log on stdout, one ``Msg intercepted!`` line per
 message its access-control list dropped and one line per session refused by ``usrpwd``;
 ``count_denials`` reads them back (docs/security.md, "What is counted"). Zenoh 1.10 names the user
@@ -22,41 +22,18 @@ lines for every *permitted* message, so the default counts only.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 
 import zenoh
 
 from testbed.bus import keys
+from testbed.bus.denials import DENIALS_LOG, count_denials  # noqa: F401  (count_denials: re-exported)
 from testbed.bus.zenoh_conf import session_config
 from testbed.common.signals import POLL_S, StopSignal
 from testbed.procs import log
 
 NAME = "router"
-
-# Zenoh's log (RUST_LOG syntax): an ACL drop is ``zenoh::net::routing::interceptor: Msg intercepted!``
-# (trace); a refused handshake is a ``UsrPwd extension`` line of the transport's accept (debug).
-DENIALS_LOG = ("warn,zenoh::net::routing::interceptor=trace,zenoh::net::routing::interceptor::access_control=off,"
-               "zenoh_transport::unicast::establishment::accept=debug")
-_ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_INTERCEPTED = "zenoh::net::routing::interceptor: Msg intercepted!"
-_REFUSED = re.compile(r"establishment::accept: UsrPwd extension - (.*?)(?: at /|\.?$)")
-
-
-def count_denials(log_text: str) -> dict:
-    """What the router's log (``log_denials``) says it refused: ``denied_messages`` (publications,
-    declarations and queries its ACL dropped) and ``refused_sessions`` (handshakes without valid
-    credentials; a client retries, so one intruder may count several), with the reasons."""
-    denied, reasons = 0, {}
-    for line in _ANSI.sub("", log_text).splitlines():
-        if _INTERCEPTED in line:
-            denied += 1
-        elif (m := _REFUSED.search(line)) is not None:
-            why = m.group(1).strip().rstrip(".")
-            reasons[why] = reasons.get(why, 0) + 1
-    return {"denied_messages": denied, "refused_sessions": sum(reasons.values()), "refused_reasons": reasons}
-
 
 class RunWatch:
     """The liveliness tokens of one run (``alive/<process>``), as seen by the router's own session.

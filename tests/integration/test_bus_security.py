@@ -263,7 +263,7 @@ def test_testbed_run_refuses_a_forged_cav1_beacon_from_outside(tmp_path):
     ("zenoh_transport::unicast::establishment::accept: New transport link accepted from a to b\n", (0, 0)),
 ])
 def test_count_denials_reads_the_routers_log(text, expect):
-    from testbed.procs.router import count_denials
+    from testbed.bus.denials import count_denials
 
     got = count_denials(text)
     assert (got["denied_messages"], got["refused_sessions"]) == expect
