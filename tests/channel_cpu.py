@@ -1,0 +1,99 @@
+"""The real-time channel's CPU per step over the fake bus (no Zenoh), at N vehicles.
+
+``python tests/channel_cpu.py 20 50 100`` (with ``PYTHONPATH`` at the repository and ``tests``):
+the bench's single lane (scripted lead + N-1 IADM CAVs) with lossy-v2x's link (range 300 m,
+PDR 0.8, Gilbert-Elliott bursts, lognormal latency, reorder false), 3 s at 10 Hz. The vehicles'
+truths and beacons of an in-process run are fed to ``Realtime`` as they would arrive (truths 1 ms
+after each slot, beacons 2 ms after, spread over 1 ms), and the process CPU time of ``run``
+(decoding, link fates, bundles, encoding, sensing, final stats) is divided by the steps; the final
+stats (once per run) are timed apart. Not a test: a figure for docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fakebus import FakeBus, inprocess_steps  # noqa: E402
+
+from testbed.bus.messages import Truth, encode_beacon, encode_ctl, encode_start, encode_truth  # noqa: E402
+from testbed.config.scenario import scenario_from_raw  # noqa: E402
+from testbed.procs import run_main  # noqa: E402
+from testbed.procs import channel as channel_proc  # noqa: E402
+
+T0 = 2000.0
+LOSSY = {"default": {"range_m": 300, "pdr": {"kind": "constant", "value": 0.8},
+                     "drops": {"kind": "gilbert_elliott", "mean_burst_len": 3},
+                     "latency": {"kind": "lognormal", "mean_s": 0.1, "std_s": 0.03}, "reorder": False}}
+
+
+def lane(n: int, duration_s: float = 3.0, channel: dict | None = None):
+    from bench.common import lane_raw
+
+    raw = lane_raw(n, model="iadm", duration_s=duration_s)
+    raw["channel"] = channel or LOSSY
+    return scenario_from_raw(raw)
+
+
+def inputs(s, views) -> FakeBus:
+    """The vehicles' messages as they arrive in real time, then the coordinator's stop."""
+    items = [(T0 - 0.5, "start", encode_start(T0, "realtime"), "")]
+    for view in views:
+        for vid, st in view.states.items():
+            items.append((T0 + view.t_s + 0.001, "truth",
+                          encode_truth(Truth(vid, view.k, st.position_m, st.speed_mps, st.accel_mps2)), vid))
+        for i, b in enumerate(view.sent):
+            items.append((T0 + view.t_s + 0.002 + 0.001 * i / len(view.sent), "tx", encode_beacon(b), b.sender))
+    items.append((T0 + s.duration_s + 1.0, "ctl", encode_ctl("stop", "done"), ""))
+    bus = FakeBus(now_unix_s=T0 - 1.0)
+    for at, kind, payload, key in sorted(items, key=lambda x: x[0]):
+        bus.feed(kind, payload, key, at)
+    return bus
+
+
+def cpu_per_step(n: int, **kw) -> dict:
+    s = lane(n)
+    _, views = inprocess_steps(s)
+    bus = inputs(s, views)
+    ch = channel_proc.Realtime(s, **kw)
+    spent = {}
+    stats_payload = ch.stats_payload
+
+    def timed_stats(k, final):
+        final_ = final
+        c = time.process_time()
+        out = stats_payload(k, final=final_)
+        if final_:
+            spent["s"] = time.process_time() - c
+        return out
+
+    ch.stats_payload = timed_stats
+    c0 = time.process_time()
+    assert run_main(channel_proc.NAME, partial(ch.run, bus)) == 0
+    total = time.process_time() - c0
+    steps = s.n_steps + 1
+    return {"n": n, "links": len(ch.links), "steps": steps,
+            "cpu_per_step_ms": (total - spent["s"]) / steps * 1e3, "final_stats_s": spent["s"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("n", type=int, nargs="+")
+    ap.add_argument("--per-link", action="store_true", help="today's per-link path (vectorised=False)")
+    args = ap.parse_args()
+    import inspect
+    kw = {"vectorised": False} if args.per_link else {}
+    if "vectorised" not in inspect.signature(channel_proc.Realtime).parameters:
+        kw = {}
+    for n in args.n:
+        print(cpu_per_step(n, **kw), flush=True)
+
+
+if __name__ == "__main__":
+    main()
