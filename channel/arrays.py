@@ -37,6 +37,7 @@ from channel.seeding import Purpose, name_words
 from vehicles.exact import exp_exact, pymin
 
 OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS = range(4)  # a packet's outcome, per step and slot
+OUT_UNSENT = -1  # real time (``ChannelArrays.send_sent``): no packet on the slot
 
 
 @functools.lru_cache(maxsize=4096)
@@ -325,20 +326,7 @@ class ChannelArrays:
                 reach = ~dark if reach is None else reach & ~dark
         if reach is None:
             reach = self.all_true
-        delivered = reach
-        for g in self.groups:
-            if g.all_slots:
-                lost = g.lost(reach, distance)
-                if lost.any():
-                    out[lost] = OUT_LOSS
-                    delivered = delivered & ~lost
-            else:
-                lost = g.lost(reach[g.slots], None if distance is None else distance[g.slots])
-                if lost.any():
-                    gone = g.slots[lost]
-                    out[gone] = OUT_LOSS
-                    delivered = delivered.copy() if delivered is reach else delivered
-                    delivered[gone] = False
+        delivered = self._drop_losses(reach, distance, out)
         n = self.n
         for slots, due_steps in self.const_groups:
             due = due_steps[k]
@@ -354,17 +342,73 @@ class ChannelArrays:
                 row[slots] = np.where(delivered[slots], k, row[slots])
         if self.seq_slots.size:
             seq = self.seq_slots
-            dl = delivered[seq]
-            drawn = self.lat_seq[self.seq_rows, self.lat_ptr]
-            self.lat_ptr += dl
-            tdel = t + drawn
-            held = self.seq_hold & (tdel < self.seq_last)
-            tdel = np.where(held, self.seq_last, tdel)
-            self.seq_last = np.where(dl & self.seq_hold, tdel, self.seq_last)
-            idx = np.flatnonzero(dl)
+            idx, _, tdel = self._seq_latency(delivered, t)
             due = _due_steps(k, tdel[idx], self.dt)
             keep = due <= n
             self.schedule[due[keep], seq[idx[keep]]] = k
+
+    def _drop_losses(self, reach: np.ndarray, distance: np.ndarray | None, out: np.ndarray) -> np.ndarray:
+        """Step every drop model on the slots that ``reach`` it; the slots delivered (``reach``
+        itself when nothing is lost), ``OUT_LOSS`` written into ``out`` for the lost ones."""
+        delivered = reach
+        for g in self.groups:
+            if g.all_slots:
+                lost = g.lost(reach, distance)
+                if lost.any():
+                    out[lost] = OUT_LOSS
+                    delivered = delivered & ~lost
+            else:
+                lost = g.lost(reach[g.slots], None if distance is None else distance[g.slots])
+                if lost.any():
+                    gone = g.slots[lost]
+                    out[gone] = OUT_LOSS
+                    delivered = delivered.copy() if delivered is reach else delivered
+                    delivered[gone] = False
+        return delivered
+
+    def _seq_latency(self, delivered: np.ndarray, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The drawn latencies of the sequence-latency slots (``seq_slots``) delivered, each its
+        next pre-drawn sample, and their delivery times ``t + drawn`` (``t``: the generation time,
+        a number or one per sequence slot), held back behind the previous delivery where
+        ``reorder`` is false: (the delivered rows of ``seq_slots``, drawn, tdel), ``drawn`` and
+        ``tdel`` over every row (those not delivered: what they would have been)."""
+        dl = delivered[self.seq_slots]
+        drawn = self.lat_seq[self.seq_rows, self.lat_ptr]
+        self.lat_ptr += dl
+        tdel = t + drawn
+        held = self.seq_hold & (tdel < self.seq_last)
+        tdel = np.where(held, self.seq_last, tdel)
+        self.seq_last = np.where(dl & self.seq_hold, tdel, self.seq_last)
+        return np.flatnonzero(dl), drawn, tdel
+
+    def send_sent(self, gen_s: np.ndarray, distance_m: np.ndarray, sent: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Real time (testbed/procs/channel.py): one packet on each slot where ``sent``, generated
+        at ``gen_s`` (per slot) with the pair ``distance_m`` apart; the other slots are untouched
+        (their drop-model and latency pointers do not move), so a slot's draws follow its own
+        sequence of sends exactly as ``Link.send`` does. Returns (outcome per slot, int8:
+        ``OUT_*``, ``OUT_UNSENT`` where not sent; the drawn latency (NaN where not delivered);
+        the delivery time ``tdel``, NaN where not delivered). Records nothing in ``outcome`` /
+        ``schedule`` (the batch engine's); use one ``ChannelArrays`` for one or the other."""
+        out = np.full(self.N, OUT_UNSENT, dtype=np.int8)
+        out[sent] = OUT_DELIVERED
+        lost_range = sent & (distance_m > self.range_m)
+        out[lost_range] = OUT_RANGE
+        reach = sent & ~lost_range
+        if self.has_outages:
+            g = gen_s[:, None]
+            dark = reach & ((self.o_start <= g) & (g < self.o_end)).any(axis=1)
+            out[dark] = OUT_OUTAGE
+            reach &= ~dark
+        delivered = self._drop_losses(reach, distance_m, out)
+        drawn = np.where(delivered, self.lat_const, math.nan)
+        tdel = gen_s + drawn
+        if self.seq_slots.size:
+            seq = self.seq_slots
+            idx, d, t = self._seq_latency(delivered, gen_s[seq])
+            drawn[seq[idx]] = d[idx]
+            tdel[seq[idx]] = t[idx]
+        return out, drawn, tdel
 
     def deliver(self, k: int) -> np.ndarray:
         """Phase 2: the newest send step delivered so far per slot (-1: none)."""

@@ -65,10 +65,14 @@ import math
 import time
 from collections import Counter, deque
 
-from channel.link import DUE_EPS_S, link_stats_to_wire
+import numpy as np
+import orjson
+
+from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, ChannelArrays, summary_exact
+from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, _beacon_dict, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
                                   encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
@@ -86,6 +90,7 @@ BUNDLE_DEADLINE_STEPS = 0.25  # receiver timing: a step's bundles go out at the 
 BUNDLE_LEAD_S = 0.002  # ... or this long before the step's earliest beacon is due, if that is sooner
 STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: sent once the inbox is idle this long
 STATS = "channel/stats"  # the topic of the link stats
+DECIDE_IDLE_S = 0.0005  # vectorised: the beacons taken are decided at once when nothing else came for this long
 
 
 class ChannelSteps:
@@ -268,6 +273,154 @@ class Lockstep(ChannelSteps):
         return 0
 
 
+# --- real time, vectorised: every link's fate of a step in one pass --------------------------------
+class VecLinks:
+    """The links of a real-time run as arrays (``channel.arrays.ChannelArrays``, one replica):
+    slot ``i`` is the i-th link of ``make_links`` (senders in scenario order, then receivers), its
+    draws the ``Link``'s own streams, so ``decide`` gives each packet the fate, drawn latency and
+    due time ``Link.send`` would for the same sequence of sends. The stats are kept as arrays and
+    records (``stats`` / ``counts``: ``Link.stats()`` / ``Link.counts()`` per slot); the age of
+    information is that of ``pop_due`` at the due times, as ``Realtime.retire`` does with links,
+    worked out from the due times at the end."""
+
+    def __init__(self, s: Scenario, ids: list[str], keys: list[tuple[str, str]]) -> None:
+        index = {vid: i for i, vid in enumerate(ids)}
+        self.keys = keys
+        self.tx = np.array([index[a] for a, _ in keys], dtype=np.intp)
+        self.rx = np.array([index[b] for _, b in keys], dtype=np.intp)
+        n = s.n_steps
+        times = np.array([time_at(k, s.step_s) for k in range(n + 1)])
+        self.arrays = ChannelArrays([s], keys, n, s.step_s, self.tx, self.rx, times)
+        N = len(keys)
+        self.sent = np.zeros(N, dtype=np.int64)
+        self.by_outcome = {code: np.zeros(N, dtype=np.int64) for code in (OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS)}
+        self.run = np.zeros(N, dtype=np.int64)  # the current run of packets not delivered
+        self.bursts: list[tuple[np.ndarray, np.ndarray]] = []  # (slots, lengths) of the runs ended by a delivery
+        self.packets: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (slots, gen, drawn, due)
+
+    def decide(self, sender_rows: np.ndarray, gen_s: np.ndarray, position_m: np.ndarray,
+               rx_position_m: np.ndarray, rx_live: np.ndarray):
+        """One packet per sender of ``sender_rows`` (vehicle indices, at most one each): on every
+        link to a receiver that was live (``rx_live``, rows: one per sender) when the beacon was
+        taken, the distance to that receiver's newest position then (``rx_position_m``, NaN: none
+        yet, distance 0). Returns (delivered slots, the row of each, drawn, due)."""
+        row_of = np.full(len(rx_live[0]), -1, dtype=np.intp)
+        row_of[sender_rows] = np.arange(len(sender_rows))
+        r = row_of[self.tx]
+        sent = r >= 0
+        rr = np.where(sent, r, 0)
+        sent &= rx_live[rr, self.rx]
+        d = np.abs(rx_position_m[rr, self.rx] - position_m[rr])
+        d = np.where(np.isnan(d), 0.0, d)
+        out, drawn, due = self.arrays.send_sent(gen_s[rr], d, sent)
+        self.sent += sent
+        for code, count in self.by_outcome.items():
+            count += out == code
+        delivered = out == OUT_DELIVERED
+        self.run += sent & ~delivered
+        ended = delivered & (self.run > 0)
+        if ended.any():
+            self.bursts.append((np.flatnonzero(ended), self.run[ended]))
+        self.run[delivered] = 0
+        idx = np.flatnonzero(delivered)
+        self.packets.append((idx, gen_s[rr[idx]], drawn[idx], due[idx]))
+        return idx, rr[idx], drawn[idx], due[idx]
+
+    def counts(self) -> list[dict]:
+        """``Link.counts()`` of every slot."""
+        cols = [self.sent.tolist()] + [self.by_outcome[c].tolist() for c in (OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS)]
+        return [{"sent": s, "delivered": d, "lost_range": lr, "lost_outage": lo, "lost_loss": ll,
+                 "pdr": (d / s) if s else None} for s, d, lr, lo, ll in zip(*cols)]
+
+    def stats(self, pop_limit_s: float) -> list[LinkStats]:
+        """``Link.stats()`` of every slot, the packets with due time up to ``pop_limit_s`` (run
+        clock) taken off at their due times (grouped as ``Realtime.retire`` groups them: the
+        earliest due time and every one within ``DUE_EPS_S`` of it, one ``pop_due`` each)."""
+        N = len(self.keys)
+        cat = [np.concatenate([p[i] for p in self.packets]) if self.packets else np.zeros(0) for i in range(4)]
+        slots, gen, drawn, due = cat[0].astype(np.intp), cat[1], cat[2], cat[3]
+        by_slot = np.argsort(slots, kind="stable")  # each slot's packets in send order
+        bounds = np.searchsorted(slots[by_slot], np.arange(N + 1))
+        aoi = self._aoi(slots, gen, due, pop_limit_s)
+        hist: list[dict] = [{} for _ in range(N)]
+        for sl, ln in self.bursts:
+            for i, x in zip(sl.tolist(), ln.tolist()):
+                hist[i][x] = hist[i].get(x, 0) + 1
+        counts = self.counts()
+        run = self.run.tolist()
+        out = []
+        for i in range(N):
+            mine = by_slot[bounds[i]:bounds[i + 1]]
+            h = hist[i]
+            if run[i]:
+                h[run[i]] = h.get(run[i], 0) + 1
+            nb = sum(h.values())
+            c = counts[i]
+            out.append(LinkStats(
+                sent=c["sent"], delivered=c["delivered"], lost_range=c["lost_range"], lost_outage=c["lost_outage"],
+                lost_loss=c["lost_loss"], pdr=c["pdr"], burst_hist=dict(sorted(h.items())),
+                mean_burst_len=sum(k * v for k, v in h.items()) / nb if nb else None, max_burst_len=max(h) if h else 0,
+                latency_s=summary_exact(due[mine] - gen[mine], LATENCY_KEYS),
+                latency_drawn_s=summary_exact(drawn[mine], LATENCY_KEYS), aoi_s=summary_exact(aoi[i], AOI_KEYS)))
+        return out
+
+    def _aoi(self, slots, gen, due, limit_s: float) -> list[np.ndarray]:
+        """Each slot's age-of-information samples: ``retire``'s ``pop_due(target + DUE_EPS_S)``
+        per group of due times (the earliest left, and every one within ``DUE_EPS_S`` of it), on
+        each link with a packet in the group, for the groups whose target is within ``limit_s``."""
+        N = len(self.keys)
+        order = np.argsort(due, kind="stable")
+        d = due[order]
+        if d.size:
+            start = np.concatenate([[True], d[1:] > d[:-1] + DUE_EPS_S])
+            group = np.cumsum(start) - 1
+            target = d[start]
+            if not (d <= target[group] + DUE_EPS_S).all():  # a chain of near ties longer than DUE_EPS_S
+                group, target = _greedy_groups(d)
+            keep = target[group] <= limit_s
+        else:
+            group, target, keep = np.zeros(0, dtype=np.intp), np.zeros(0), np.zeros(0, dtype=bool)
+        s_sorted, g_sorted, gen_sorted = slots[order][keep], group[keep], gen[order][keep]
+        by = np.lexsort((g_sorted, s_sorted))  # per slot, by group
+        s_sorted, g_sorted, gen_sorted = s_sorted[by], g_sorted[by], gen_sorted[by]
+        bounds = np.searchsorted(s_sorted, np.arange(N + 1))
+        out = []
+        for i in range(N):
+            a, b = bounds[i], bounds[i + 1]
+            if a == b:
+                out.append(np.zeros(0))
+                continue
+            g = g_sorted[a:b]
+            newest = np.maximum.accumulate(gen_sorted[a:b])
+            last = np.concatenate([g[1:] != g[:-1], [True]])  # the newest after each group's pop
+            out.append((target[g[last]] + DUE_EPS_S) - newest[last])
+        return out
+
+
+def _greedy_groups(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``retire``'s grouping of sorted due times, one at a time (the rare case the chain grouping
+    of ``VecLinks._aoi`` does not equal it)."""
+    group = np.empty(d.size, dtype=np.intp)
+    targets: list[float] = []
+    for i, x in enumerate(d.tolist()):
+        if not targets or x > targets[-1] + DUE_EPS_S:
+            targets.append(x)
+        group[i] = len(targets) - 1
+    return group, np.array(targets)
+
+
+def delivery_bytes(receiver: str, beacons: list[bytes], drawn_s: list[float], due_s: list[float], timing: str) -> bytes:
+    """``encode_delivery`` of a bundle whose beacons are already encoded (``orjson.dumps`` of
+    their ``_beacon_dict``, once per step, shared by every receiver): the same bytes
+    (tests/unit/test_channel_vectorised.py checks), without the per-beacon dict work."""
+    for x in drawn_s + due_s:
+        if not math.isfinite(x):
+            raise ValueError(f"refusing to encode a non-finite float ({x})")
+    head = orjson.dumps({"v": VERSION, "type": "delivery", "receiver": receiver, "timing": timing})
+    return b"".join((head[:-1], b',"beacons":[', b",".join(beacons), b'],"drawn_latency_s":', orjson.dumps(drawn_s),
+                     b',"due_s":', orjson.dumps(due_s), b"}"))
+
+
 # --- real time ------------------------------------------------------------------------------------
 class Realtime(ChannelSteps):
     """The channel in real time: beacons into their links as they come; the delivered ones sent to
@@ -275,11 +428,20 @@ class Realtime(ChannelSteps):
     timing), or published at their due wall time (``timed``); the sensor readings of each step
     once its truths are in (or at a deadline)."""
 
-    def __init__(self, s: Scenario, delivery: str = "receiver") -> None:
+    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True) -> None:
         super().__init__(s)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
         self.delivery = delivery
+        # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link
+        self.vectorised = vectorised and delivery == "receiver"
+        if self.vectorised:
+            self.vec = VecLinks(s, self.ids, list(self.links))
+            self.index = {vid: i for i, vid in enumerate(self.ids)}
+            self.pos = np.full(len(self.ids), math.nan)  # the newest truth's position of each vehicle (NaN: none)
+            self.live = np.ones(len(self.ids), dtype=bool)  # not lost
+            self.pending: dict[int, list] = {}  # per step: the beacons taken, not yet decided
+            self.step_beacons: dict[int, list[bytes]] = {}  # per step: the decided beacons, encoded once
         self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
         self.latest: dict[str, tuple[int, KinState]] = {}  # the newest truth of each vehicle, with its step
         self.sensor_k = 0  # the next step whose sensor readings are due
@@ -296,8 +458,20 @@ class Realtime(ChannelSteps):
         self.bundle_lag_max_k = -1  # ... and which step
         self.flushed: set[int] = set()  # the recent steps whose bundles went out (at their deadline)
 
+    def stats_payload(self, k: int, final: bool) -> bytes:
+        """``ChannelSteps.stats_payload``, from the arrays when vectorised (the packets due by the
+        run's end taken off at their due times, as ``retire`` does)."""
+        if not self.vectorised:
+            return super().stats_payload(k, final)
+        stats = ([link_stats_to_wire(st) for st in self.vec.stats(self.end_unix_s() - self.t0)] if final
+                 else self.vec.counts())
+        return encode_stats([{"sender": a, "receiver": b, "stats": st} for (a, b), st in zip(self.links, stats)],
+                            dict(sorted(self.dropped.items())), k=k, final=final,
+                            extra={"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}})
+
     def take(self, bus: Bus, item: Item) -> None:
-        """Sort one inbox item: a beacon goes into its links at once."""
+        """Sort one inbox item: a beacon goes into its links at once (vectorised: with the others
+        of its step, ``decide``)."""
         kind, key_last, payload = item.kind, item.key, item.payload
         names, lost, latest = self.names, self.lost, self.latest
         check_coordinator(bus, item)
@@ -306,6 +480,8 @@ class Realtime(ChannelSteps):
         elif kind == "gone":
             if key_last in names and key_last not in lost:
                 lost.add(key_last)
+                if self.vectorised:
+                    self.live[self.index[key_last]] = False
                 if key_last in latest:
                     k_last, st = latest[key_last]
                     self.ghosts[key_last] = {"spec": ghost_spec(self.by_id[key_last]), "state": st,
@@ -325,6 +501,8 @@ class Realtime(ChannelSteps):
                 self.dropped["truth_malformed"] += 1
             elif m.vehicle not in lost and (m.vehicle not in latest or m.k > latest[m.vehicle][0]):
                 latest[m.vehicle] = (m.k, KinState(m.position_m, m.speed_mps, m.accel_mps2))
+                if self.vectorised:
+                    self.pos[self.index[m.vehicle]] = m.position_m
             else:
                 self.dropped["truth_stale_or_duplicate"] += 1
         elif kind == "tx":
@@ -345,11 +523,19 @@ class Realtime(ChannelSteps):
         if b.seq <= self.last_seq.get(b.sender, -1):
             self.dropped["tx_stale_or_duplicate"] += 1
             return
+        if self.vectorised and b.seq > self.n_steps:  # the arrays hold one packet per link per step of the run
+            self.dropped["tx_beyond_run"] += 1
+            return
         self.last_seq[b.sender] = b.seq
         # the smallest recent inbound hop is the transport alone (no sender lateness, no
         # queueing here): the outbound hop to the receiver costs about as much
         self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
         self.hop_s = min(self.hops)
+        if self.vectorised:  # decided with the others of its step (decide), on the receivers as they are now
+            self.pending.setdefault(b.seq, []).append((self.index[b.sender], b, self.pos.copy(), self.live.copy()))
+            self.bundles.setdefault(b.seq, [])
+            self.tx_in.setdefault(b.seq, set()).add(b.sender)
+            return
         lost, latest = self.lost, self.latest
         bundles = self.bundles.setdefault(b.seq, {}) if self.delivery == "receiver" else None
         for (_, rxid), link in self.outbound[b.sender]:
@@ -368,6 +554,52 @@ class Realtime(ChannelSteps):
                     if first is None or due_s < first:
                         self.bundle_first_due[b.seq] = due_s
         self.tx_in.setdefault(b.seq, set()).add(b.sender)
+
+    # --- vectorised: the fates of the beacons taken, one pass per step --------------------------------
+    def decide(self, upto: int | None = None) -> None:
+        """Decide the beacons taken and not yet decided (of the steps up to ``upto``), one
+        ``VecLinks.decide`` per step in step order (so each link sees its packets in send order);
+        the delivered ones go into their step's bundles, each sender's beacon encoded once."""
+        for k in sorted(self.pending):
+            if upto is not None and k > upto:
+                break
+            entries = self.pending.pop(k)
+            idx, row, drawn, due = self.vec.decide(
+                np.array([e[0] for e in entries], dtype=np.intp), np.array([e[1].gen_time_s for e in entries]),
+                np.array([e[1].position_m for e in entries]), np.stack([e[2] for e in entries]),
+                np.stack([e[3] for e in entries]))
+            encoded = self.step_beacons.setdefault(k, [])
+            offset = len(encoded)
+            encoded.extend(orjson.dumps(_beacon_dict(e[1])) for e in entries)
+            if idx.size:
+                self.bundles.setdefault(k, []).append((self.vec.rx[idx], row + offset, drawn, due))
+                first = float(due.min())
+                if first < self.bundle_first_due.get(k, math.inf):
+                    self.bundle_first_due[k] = first
+
+    def send_bundles(self, bus: Bus, k: int) -> None:
+        """Step k's bundles, one ``rx/<receiver>`` message per receiver with something for it."""
+        if not self.vectorised:
+            for rxid, got in self.bundles.pop(k).items():
+                if got and rxid not in self.lost:
+                    bus.put(f"rx/{rxid}", encode_delivery(Delivery(
+                        rxid, tuple(box[0] for box in got), tuple(box[1] for box in got),
+                        tuple(box[2] for box in got), "receiver")))
+            return
+        self.decide(upto=k)
+        parts = self.bundles.pop(k)
+        encoded = self.step_beacons.pop(k, [])
+        if not parts:
+            return
+        recv, rank, drawn, due = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        order = np.lexsort((rank, recv))  # per receiver, in the order the beacons were taken
+        recv, rank, drawn, due = recv[order], rank[order].tolist(), drawn[order].tolist(), due[order].tolist()
+        cuts = np.flatnonzero(recv[1:] != recv[:-1]) + 1
+        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(rank)]):
+            rxid = self.ids[recv[a]]
+            if rxid not in self.lost:
+                bus.put(f"rx/{rxid}", delivery_bytes(rxid, [encoded[i] for i in rank[a:b]], drawn[a:b], due[a:b],
+                                                     "receiver"))
 
     # --- receiver timing: bundles at send time, the links' pops on the run's clock -------------------
     def bundle_deadline(self, k: int) -> float:
@@ -402,11 +634,7 @@ class Realtime(ChannelSteps):
                         continue
                 elif seen_unix_s < self.bundle_deadline(k):
                     continue
-            for rxid, got in self.bundles.pop(k).items():
-                if got and rxid not in self.lost:
-                    bus.put(f"rx/{rxid}", encode_delivery(Delivery(
-                        rxid, tuple(box[0] for box in got), tuple(box[1] for box in got),
-                        tuple(box[2] for box in got), "receiver")))
+            self.send_bundles(bus, k)
             self.bundle_first_due.pop(k, None)
             self.flushed.add(k)
             lag = now - (t0 + time_at(k, self.step_s))
@@ -421,6 +649,8 @@ class Realtime(ChannelSteps):
         """Take the packets off their links whose due time has passed on the run's clock, in due
         order, exactly as the timed delivery does at their due times (``pop_due(due)``), so the
         links' stats (age of information included) are those of a delivery at the due time."""
+        if self.vectorised:  # VecLinks.stats takes them off at their due times
+            return
         due_heap, limit = self.due_heap, now_unix_s - self.t0
         while due_heap and due_heap[0][0] <= limit:
             target = due_heap[0][0]
@@ -461,6 +691,8 @@ class Realtime(ChannelSteps):
         for vid, g in self.ghosts.items():  # a ghost is where its own stepping put it
             if g["k"] <= sensor_k:
                 self.latest[vid] = (sensor_k, g["state"])
+                if self.vectorised:
+                    self.pos[self.index[vid]] = g["state"].position_m
         states = {vid: st for vid, (_, st) in self.latest.items()}
         present = [spec for spec in self.specs if spec.id in states]
         sensing = Sensing(present, states)
@@ -484,8 +716,9 @@ class Realtime(ChannelSteps):
         delivery (``timed``)."""
         if self.delivery == "receiver":
             flushed = self.flushed
-            return min((now_unix_s + STRAGGLER_IDLE_S if k in flushed else self.bundle_deadline(k)
+            wake = min((now_unix_s + STRAGGLER_IDLE_S if k in flushed else self.bundle_deadline(k)
                         for k in self.bundles), default=math.inf)
+            return min(wake, now_unix_s + DECIDE_IDLE_S) if self.vectorised and self.pending else wake
         due_heap = self.due_heap
         return self.t0 + due_heap[0][0] - self.hop_s - PREPARE_S if due_heap else math.inf
 
@@ -504,6 +737,8 @@ class Realtime(ChannelSteps):
         if item is not None:
             self.take(bus, item)
         if self.delivery == "receiver":
+            if self.vectorised and self.pending and item is None:  # idle: decide what was taken
+                self.decide()
             self.flush_bundles(bus, bus.now() if item is None else item.arrived_unix_s, item is None)
             self.retire(bus.now())
         elif self.due_heap and bus.now() >= t0 + self.due_heap[0][0] - self.hop_s - PREPARE_S:
@@ -525,6 +760,8 @@ class Realtime(ChannelSteps):
             self.take(bus, bus.get("the coordinator's start"))
         while self.turn(bus):
             pass
+        if self.vectorised:
+            self.decide()
         if self.delivery == "receiver":
             self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
