@@ -12,7 +12,11 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
 * realtime: beacons are fed to their links as they come (generation time = the beacon's t_k), so
   each packet's fate and due time (``Link.send``: generation + drawn latency, later when
   ``reorder: false`` holds it back) are known when it is sent. How it reaches its receiver is the
-  channel's ``delivery`` setting (``testbed channel --delivery``):
+  channel's ``delivery`` setting (``testbed channel --delivery``). With ``receiver`` timing
+  (``Realtime(..., vectorised=True)``, the default) the links are arrays (``VecLinks``) and the
+  beacons taken are decided in one pass per step, with the same draws and so the same fates and
+  due times, when the step is complete, at its bundle deadline, or when the inbox is idle for
+  ``DECIDE_IDLE_S``; ``vectorised=False`` (and ``timed``) steps one ``Link`` per link:
 
   - ``receiver`` (default; vehicles on this host): the delivered beacons of step k go out at
     once on ``rx/<receiver>``, one ``Delivery`` bundle per receiver per step carrying each beacon's
