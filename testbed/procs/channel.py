@@ -76,7 +76,7 @@ from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, Chann
 from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, _beacon_dict, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, encode_beacon, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
                                   encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
@@ -413,9 +413,20 @@ def _greedy_groups(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return group, np.array(targets)
 
 
+_BEACON_HEAD = b'{"v":%d,"type":"beacon",' % VERSION
+
+
+def beacon_bytes(b) -> bytes:
+    """A beacon as a bundle carries it: ``encode_beacon`` without its version and type."""
+    raw = encode_beacon(b)
+    if not raw.startswith(_BEACON_HEAD):  # pragma: no cover - messages.py changed its layout
+        raise ValueError("encode_beacon no longer starts with its version and type")
+    return b"{" + raw[len(_BEACON_HEAD):]
+
+
 def delivery_bytes(receiver: str, beacons: list[bytes], drawn_s: list[float], due_s: list[float], timing: str) -> bytes:
-    """``encode_delivery`` of a bundle whose beacons are already encoded (``orjson.dumps`` of
-    their ``_beacon_dict``, once per step, shared by every receiver): the same bytes
+    """``encode_delivery`` of a bundle whose beacons are already encoded (``beacon_bytes``, once
+    per step, shared by every receiver): the same bytes
     (tests/unit/test_channel_vectorised.py checks), without the per-beacon dict work."""
     for x in drawn_s + due_s:
         if not math.isfinite(x):
@@ -574,7 +585,7 @@ class Realtime(ChannelSteps):
                 np.stack([e[3] for e in entries]))
             encoded = self.step_beacons.setdefault(k, [])
             offset = len(encoded)
-            encoded.extend(orjson.dumps(_beacon_dict(e[1])) for e in entries)
+            encoded.extend(beacon_bytes(e[1]) for e in entries)
             if idx.size:
                 self.bundles.setdefault(k, []).append((self.vec.rx[idx], row + offset, drawn, due))
                 first = float(due.min())

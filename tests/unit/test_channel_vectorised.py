@@ -87,12 +87,9 @@ def test_the_vectorised_pass_decides_as_the_links_do(case):
 def test_a_bundle_encoded_from_shared_beacons_is_encode_delivery():
     s = load_scenario("lossy-v2x", ["duration_s=1"])
     _, views = inprocess_steps(s)
-    import orjson
-
-    from testbed.bus.messages import _beacon_dict
     bs = views[3].sent[:3]
     drawn, due = [0.1, 0.0931, 0.12345678901234], [0.4, 0.3931, 0.42345678901234]
-    assert channel_proc.delivery_bytes("cav2", [orjson.dumps(_beacon_dict(b)) for b in bs], drawn, due,
+    assert channel_proc.delivery_bytes("cav2", [channel_proc.beacon_bytes(b) for b in bs], drawn, due,
                                        "receiver") == encode_delivery(Delivery("cav2", tuple(bs), tuple(drawn),
                                                                                tuple(due)))
     with pytest.raises(ValueError):
