@@ -1,6 +1,6 @@
 """The real-time channel's CPU per step over the fake bus (no Zenoh), at N vehicles.
 
-``python tests/channel_cpu.py 20 50 100`` (with ``PYTHONPATH`` at the repository and ``tests``):
+``python bench/channel_cpu.py 20 50 100`` (from the repository; it uses tests/fakebus.py):
 the bench's single lane (scripted lead + N-1 IADM CAVs) with lossy-v2x's link (range 300 m,
 PDR 0.8, Gilbert-Elliott bursts, lognormal latency, reorder false), 3 s at 10 Hz. The vehicles'
 truths and beacons of an in-process run are fed to ``Realtime`` as they would arrive (truths 1 ms
@@ -17,7 +17,8 @@ import time
 from functools import partial
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the fake bus
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fakebus import FakeBus, inprocess_steps  # noqa: E402
