@@ -138,13 +138,20 @@ class FoxgloveChannels:
         vid, k = st.get("vehicle"), st.get("k")
         if vid not in self.known or not isinstance(k, int) or isinstance(k, bool) or k < self.next_k:
             return []  # a forged, foreign or late state: recorded as it came, not drawn
-        self.pending.setdefault(k, {})[vid] = st
-        if len(self.pending[k]) < len(self.ids):
+        step = self.pending.setdefault(k, {})
+        if vid in step:
+            return []  # a second state of the step (a ghost's, a forgery): the first is drawn
+        step[vid] = st
+        if len(step) < len(self.ids):
             return []
-        out = []  # step k is complete: it and every earlier step (incomplete ones as they are: real time)
-        for j in sorted(j for j in self.pending if j <= k):
+        # step k is complete: every earlier step is drawn (incomplete ones as they are: real time),
+        # k itself once k + 1 is complete (or at the end). The beacons delivered at a step come from
+        # another publisher than its states and may be taken in after them: a step's lag keeps a
+        # lockstep recording's arcs where the in-process engine draws them, however loaded the recorder
+        out = []
+        for j in sorted(j for j in self.pending if j < k):
             out += self._step(j, self.pending.pop(j))
-        self.next_k = k + 1
+        self.next_k = k
         return out
 
     def _rx(self, m: dict) -> None:

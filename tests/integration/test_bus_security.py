@@ -191,6 +191,7 @@ def test_credentials_are_private_files_and_an_undisturbed_run_counts_nothing(tmp
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
     own = {cmd.split(" --id ")[1].split()[0] if " --id " in cmd else cmd.split(" -m testbed ")[1].split()[0]: path
            for cmd, path in envs.items() if " -m testbed " in cmd}
+    assert own.pop("router") == ""  # the router holds the users file and the ACL, no client credentials
     assert set(own) == {"channel", "coordinator", "recorder", *(v.id for v in scenario().vehicles)}, envs
     for name, path in own.items():
         assert path == str(folder / f"zenoh-{name}.json") and read_credentials(path)[0] == name

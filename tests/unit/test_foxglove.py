@@ -44,19 +44,27 @@ def test_an_event_is_a_log_at_its_level(kind, level):
     assert (m.name, m.message, m.timestamp.seconds, m.timestamp.nanos) == (kind, "cav2: what happened", 12, 300_000_000)
 
 
-def test_a_step_is_drawn_once_every_vehicle_is_in_and_a_missing_one_at_the_end():
+def test_a_step_is_drawn_once_the_next_is_complete_and_a_missing_one_at_the_end():
+    """Step k is drawn once every vehicle's state of k + 1 is in (the beacons delivered at k may come
+    after its states: another publisher), the rest at the end; a second state of a step is not drawn."""
     s = load_scenario("paper-platoon")
     ids = [v.id for v in s.vehicles]
     conv = fx.FoxgloveChannels(s)
-    assert all(conv.consume(state(vid, 0, 10.0 * i)) == [] for i, vid in enumerate(ids[:-1]))
-    out = conv.consume(state(ids[-1], 0, 99.0))
+    assert all(conv.consume(state(vid, 0, 10.0 * i)) == [] for i, vid in enumerate(ids))
+    assert conv.consume(state(ids[0], 0, 1.0)) == []  # a second state of step 0: the first is kept
+    assert all(conv.consume(state(vid, 1, 10.0 * i + 2)) == [] for i, vid in enumerate(ids[:-1]))
+    out = conv.consume(state(ids[-1], 1, 99.0))  # step 1 complete: step 0 is drawn
     assert [r.topic for r in out] == ["/foxglove/scene", "/foxglove/v2x", "/foxglove/tf"]
-    assert [e.id for e in decode("foxglove.SceneUpdate", out[0].data).entities] == ids
-    assert conv.consume(state(ids[0], 0, 1.0)) == []  # late (a step already drawn): not drawn again
-    conv.consume(state(ids[1], 1, 11.0))  # step 1 never completes (real time): drawn at the end, as it is
-    (scene, v2x) = conv.finish()
-    assert [e.id for e in decode("foxglove.SceneUpdate", scene.data).entities] == [ids[1]]
-    assert v2x.topic == "/foxglove/v2x"
+    assert [r.t_ns for r in out] == [0, 0, 0]
+    ents = decode("foxglove.SceneUpdate", out[0].data).entities
+    assert [e.id for e in ents] == ids
+    assert conv.consume(state(ids[1], 0, 5.0)) == []  # late (a step already drawn): not drawn again
+    conv.consume(state(ids[1], 2, 21.0))  # step 2 never completes (real time): drawn at the end, as it is
+    (scene1, v2x1, tf1, scene2, v2x2) = conv.finish()
+    assert [r.t_ns for r in (scene1, v2x1, tf1)] == [ns(0.1)] * 3
+    assert [e.id for e in decode("foxglove.SceneUpdate", scene1.data).entities] == ids
+    assert [e.id for e in decode("foxglove.SceneUpdate", scene2.data).entities] == [ids[1]]
+    assert v2x2.topic == "/foxglove/v2x"
 
 
 def test_the_source_colours_are_rerun_s():
