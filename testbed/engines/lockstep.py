@@ -63,6 +63,7 @@ EXIT_TIMEOUT_S = 10.0
 RECORDER_EXIT_TIMEOUT_S = 60.0
 POLL_S = 0.1
 ROUTER_READY_TIMEOUT_S = 30.0
+ROUTER_GRACE_S = 2.0  # a router that left by itself (exit 0): the coordinator's time to exit too
 INSECURE_NOTE = ("testbed run: --insecure: the run's Zenoh bus is OPEN: no authentication, no access control; "
                  "any process that reaches {ep} can publish as any vehicle, the channel or the coordinator "
                  "(docs/security.md)")
@@ -135,6 +136,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     run_secrets = None if connect is not None or insecure else \
         write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,))
     old_term = None
+    bus_lost = False
     if threading.current_thread() is threading.main_thread():
         def _term(signum, _frame):
             raise KeyboardInterrupt(f"signal {signum}")
@@ -181,6 +183,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                         raise LockstepError(f"processes not up after {READY_TIMEOUT_S:.0f} s: "
                                             f"{sorted(set(names) - alive)}")
                     _check_early_exit(children, procs_dir)
+                    _check_router(router, coord, procs_dir)
                     try:
                         kind, who = events.get(timeout=POLL_S)
                     except queue.Empty:
@@ -197,6 +200,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                         raise LockstepError(f"run wall-clock limit {max_wall_s:.0f} s reached")
                     if _check_early_exit(children, procs_dir, fatal_only=True):
                         break
+                    _check_router(router, coord, procs_dir)
                     progress.show()
                     try:
                         events.get(timeout=POLL_S)
@@ -240,11 +244,14 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                                         for name, why in failed.items()))
     except LockstepError as exc:  # when it was seen, before the reaping (the recorder may drain for seconds)
         info["failure"] = {"wall_unix_s": time.time(), "why": str(exc)[:1000]}
+        bus_lost = isinstance(exc, _RouterLost)
         raise
     finally:
         reaped = _reap(children)
-        if router is not None and router.poll() is None:
+        if router is not None:  # stopped now, or its exit (a killed router's) recorded
             reaped[ROUTER] = _stop_router(router)
+        if bus_lost:  # the coordinator may have finished the run alone, every vehicle a ghost: not the run
+            _mark_bus_lost(out, reaped, info["failure"])
         info.setdefault("exit_codes", reaped)
         for fh in logs:
             fh.close()
@@ -433,6 +440,44 @@ def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fa
         raise LockstepError(f"process {name} exited with status {rc}; its log "
                             f"({procs_dir / (name + '.log')}):\n{_tail(procs_dir / (name + '.log'))}")
     return children[COORDINATOR].poll() is not None
+
+
+class _RouterLost(LockstepError):
+    """The run's own router is gone: every session of the run lost the bus."""
+
+
+def _mark_bus_lost(out: Path, codes: dict[str, int | None], failure: dict) -> None:
+    """A metrics.json the coordinator wrote after the router's loss gains ``complete: false``, why
+    (``incomplete``) and ``processes``: past the loss it stepped every vehicle as a ghost (it saw
+    each one's liveliness token go), so its numbers are not the run's."""
+    path = out / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    metrics.update({"complete": False, "incomplete": failure["why"].split("; its log", 1)[0],
+                    "processes": process_outcomes(codes, {}, [])})
+    write_json_atomic(path, metrics)
+
+
+def _check_router(router: subprocess.Popen | None, coord: subprocess.Popen, procs_dir: Path) -> None:
+    """Raise once the run's own router is gone before the coordinator: every session of the run
+    lost the bus, so the run cannot go on (the children are stopped and reaped by the caller).
+    A router that exits 0 has seen every process of the run leave (``RunWatch``): only if the
+    coordinator has not exited ``ROUTER_GRACE_S`` later is that a failure too."""
+    rc = None if router is None else router.poll()
+    if rc is None:
+        return
+    if rc == 0:
+        try:
+            coord.wait(timeout=ROUTER_GRACE_S)
+            return
+        except subprocess.TimeoutExpired:
+            pass
+    why = _why_failed(rc, False) or "exited (status 0) before the end of the run"
+    log = procs_dir / "router.log"
+    raise _RouterLost(f"router: {why}: every process of the run lost the bus, so the run cannot go on; "
+                        f"its log ({log}):\n{_tail(log)}")
 
 
 def _start_router(procs_dir: Path, run_secrets: RunSecrets | None, run_id: str) -> tuple[subprocess.Popen, str]:

@@ -232,3 +232,57 @@ def test_a_foreign_liveliness_token_that_comes_and_goes_is_no_loss(tmp_path, nam
     m = _run(s, out, _at_state(k, forge, sessions, t, then=((k + 20, unforge),)), sessions, t)
     assert len(t["done"]) == 2  # declared and undeclared while the run went on
     _assert_complete(out, m, DURATION_S * 10 + 1)
+
+
+# --- the router's row -------------------------------------------------------------------------------
+# A local run's Zenoh router is a child of the launcher (``python -m testbed router --run-id RUN``); a
+# fault on it cannot be declared either (every session of the run goes through it). These cells fire
+# it from the test as the coordinator's row does; its pid from the process list (its command line has
+# ``testbed router`` and the run id).
+
+
+def _router_pid(run_id: str) -> int:
+    return next(p for p in procs_with(run_id) if b"testbed\0router\0" in Path(f"/proc/{p}/cmdline").read_bytes())
+
+
+def test_a_killed_router_fails_the_run_fast_and_keeps_what_was_recorded(tmp_path):
+    from testbed.api import salvage
+    from testbed.engines.lockstep import LockstepError
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def kill(run_id: str, _z) -> None:
+        t["pid"] = _router_pid(run_id)
+        t["kill_unix_s"] = time.time()
+        os.kill(t["pid"], signal.SIGKILL)
+
+    with pytest.raises(LockstepError, match=r"router: killed by signal 9") as err:
+        _run(s, out, _at_state(int(AT_S * 10), kill, sessions, t), sessions, t)
+    t["reaped_unix_s"] = time.time()
+    launcher = json.loads((out / "procs" / "launcher.json").read_text())
+    seen_s = launcher["failure"]["wall_unix_s"] - t["kill_unix_s"]
+    print(f"router killed at tick {t['k']}: failed {seen_s:.3f} s after the kill, every child "
+          f"reaped {t['reaped_unix_s'] - t['kill_unix_s']:.2f} s after it; run wall {t['wall_s']:.2f} s; "
+          f"exit codes {launcher['exit_codes']}\n{err.value}")
+    assert 0.0 <= seen_s < 1.0, seen_s
+    assert t["wall_s"] < 30.0, t["wall_s"]  # fails fast: no readiness or step timeout
+    assert launcher["exit_codes"]["router"] == -signal.SIGKILL
+    assert all(code is not None for code in launcher["exit_codes"].values()), launcher["exit_codes"]
+    assert procs_with(t["run"]) == []  # every child stopped and reaped
+    salvage(out)  # what `testbed run` does after a failed run
+    with (out / "run.mcap").open("rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None
+        truths = sum(1 for _s, _c, _m in reader.iter_messages(topics=["/truth/cav4"]))
+    assert truths >= 1, truths
+    m = json.loads((out / "metrics.json").read_text())
+    print(f"recorded {truths} truths of cav4 (killed at its state {t['k']}); metrics.json "
+          f"{'rebuilt from run.mcap' if 'recovered_from' in m else 'the coordinator s, marked incomplete'}")
+    assert m["complete"] is False, m
+    if "recovered_from" in m:  # the coordinator was stopped first: rebuilt from run.mcap up to the loss
+        assert 1 <= m["steps_recorded"] <= t["k"] + 5 and m["n_steps"] == DURATION_S * 10 + 1, m
+    else:  # the coordinator saw every token go at the kill and finished alone, every vehicle a ghost:
+        # the launcher marks its metrics.json as not the run's
+        assert m["incomplete"].startswith("router: killed by signal 9"), m
+        assert not m["processes"]["router"]["ok"] and m["processes"]["router"]["exit_code"] == -signal.SIGKILL
