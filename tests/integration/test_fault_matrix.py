@@ -93,13 +93,19 @@ def _coordinator_pid(run_id: str) -> int:
     return next(p for p in procs_with(run_id) if b"testbed\0coordinator\0" in Path(f"/proc/{p}/cmdline").read_bytes())
 
 
-def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
+def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = (), before=None, credentials=None):
     """An on_ready hook: ``act(run_id, session)`` once, from the callback of cav4's state of ``k_at``;
-    ``then``: more ``(k, act)``, each once, at cav4's state of k (after the one before)."""
+    ``then``: more ``(k, act)``, each once, at cav4's state of k (after the one before); ``before``:
+    ``before(run_id, endpoint)`` first (before tick 0); ``credentials()``: (user, password) of the
+    watching session on a secure bus."""
     steps = [(k_at, act), *then]
 
     def on_ready(run_id: str, endpoint: str) -> None:
-        z = zenoh.open(client_config(endpoint))
+        t["endpoint"] = endpoint
+        if before is not None:
+            before(run_id, endpoint)
+        user, password = (None, None) if credentials is None else credentials()
+        z = zenoh.open(client_config(endpoint, user=user, password=password))
         sessions.append(z)
         t["run"] = run_id
 
@@ -120,10 +126,10 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
     return on_ready
 
 
-def _run(s, out: Path, on_ready, sessions: list, t: dict) -> dict:
+def _run(s, out: Path, on_ready, sessions: list, t: dict, *, insecure: bool = True) -> dict:
     t0 = time.monotonic()
     try:
-        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=True)
+        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=insecure)
     finally:
         t["wall_s"] = time.monotonic() - t0
         t.get("sub") and t["sub"].undeclare()
@@ -286,3 +292,45 @@ def test_a_killed_router_fails_the_run_fast_and_keeps_what_was_recorded(tmp_path
         # the launcher marks its metrics.json as not the run's
         assert m["incomplete"].startswith("router: killed by signal 9"), m
         assert not m["processes"]["router"]["ok"] and m["processes"]["router"]["exit_code"] == -signal.SIGKILL
+
+
+def test_a_router_paused_for_2_s_pauses_the_run_and_changes_nothing(tmp_path):
+    """SIGSTOP of the router for 2 s, then SIGCONT: shorter than Zenoh's lease (10 s), so every session
+    survives; lockstep just waits. Exit 0, nothing lost, every step recorded, the trajectories and
+    metrics those of an undisturbed (in-process) run."""
+    from testbed.common.metrics import compute_metrics
+    from testbed.common.rundir import write_run
+    from testbed.engines.inprocess import run_inprocess
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    ref_result = run_inprocess(s)
+    ref = write_run(ref_result, compute_metrics(ref_result), tmp_path / "inprocess")
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def resume(pid: int) -> None:
+        t["resumed_unix_s"] = time.time()
+        os.kill(pid, signal.SIGCONT)
+
+    def pause(run_id: str, _z) -> None:
+        pid = _router_pid(run_id)
+        os.kill(pid, signal.SIGSTOP)
+        timer = threading.Timer(PAUSE_S, resume, (pid,))
+        timer.daemon = True
+        timer.start()
+        t["timer"] = timer
+
+    m = _run(s, out, _at_state(int(AT_S * 10), pause, sessions, t), sessions, t)
+    t["timer"].join()
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    assert m["processes"]["router"]["ok"] and m["processes"]["router"]["exit_code"] == 0
+    assert (ref / "trajectories.csv").read_bytes() == (out / "trajectories.csv").read_bytes()
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (ref, out))
+    for x in (ma, mb):
+        for key in ("mode", "timing", "processes", "faults"):
+            x.pop(key, None)
+    assert ma == mb
+    # the run waited for the router: cav4's last state came after the resume
+    assert t["last"][1] > t["resumed_unix_s"], (t["last"], t["resumed_unix_s"])
+    assert m["timing"]["loop_s"] >= PAUSE_S - 0.5, m["timing"]
+    print(f"router paused {PAUSE_S} s at tick {t['k']}: cav4's last state {t['last'][1] - t['resumed_unix_s']:.2f} s "
+          f"after the resume; run wall {t['wall_s']:.2f} s, loop {m['timing']['loop_s']:.2f} s")
