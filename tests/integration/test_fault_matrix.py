@@ -334,3 +334,54 @@ def test_a_router_paused_for_2_s_pauses_the_run_and_changes_nothing(tmp_path):
     assert m["timing"]["loop_s"] >= PAUSE_S - 0.5, m["timing"]
     print(f"router paused {PAUSE_S} s at tick {t['k']}: cav4's last state {t['last'][1] - t['resumed_unix_s']:.2f} s "
           f"after the resume; run wall {t['wall_s']:.2f} s, loop {m['timing']['loop_s']:.2f} s")
+
+
+GARBAGE = [b"\x00" * 64, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n", os.urandom(4096), b"\xff" * 3]
+
+
+def _send_garbage(endpoint: str) -> int:
+    """Raw TCP clients on the router's port, each sending bytes that are no Zenoh frame; how many."""
+    import socket
+
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    for payload in GARBAGE:
+        with socket.create_connection((host, int(port)), timeout=2.0) as sock:
+            sock.sendall(payload)
+    return len(GARBAGE)
+
+
+def test_garbage_and_wrong_credentials_at_the_router_are_refused_and_the_run_goes_on(tmp_path):
+    """On the default (authenticated) bus: a Zenoh session with a wrong password (before tick 0) and raw
+    TCP clients sending garbage bytes (before tick 0 and at a tick): the router refuses them, counts
+    the refused session (metrics.json ``processes.router.security``), does not crash; exit 0, every
+    step recorded."""
+    from testbed.bus.credentials import SECRETS_DIR, read_credentials
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def before(_run_id: str, endpoint: str) -> None:
+        t["garbage"] = _send_garbage(endpoint)
+        try:
+            zenoh.open(client_config(endpoint, user="cav1", password="not-the-password", connect_timeout_ms=1500))
+            t["wrong_credentials"] = "accepted"
+        except zenoh.ZError:
+            t["wrong_credentials"] = "refused"
+
+    def garbage(_run_id: str, _z) -> None:
+        t["garbage"] += _send_garbage(t["endpoint"])
+
+    def recorder_credentials():  # another process's credentials: it may read every key
+        return read_credentials(out / SECRETS_DIR / "zenoh-recorder.json")
+
+    m = _run(s, out, _at_state(int(AT_S * 10), garbage, sessions, t, before=before, credentials=recorder_credentials),
+             sessions, t, insecure=False)
+    assert t["wrong_credentials"] == "refused" and t["garbage"] == 2 * len(GARBAGE)
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    router = m["processes"]["router"]
+    assert router["ok"] and router["exit_code"] == 0, router
+    sec = router["security"]
+    assert sec["bus"] == "authenticated" and sec["refused_sessions"] >= 1 and sec["refused_reasons"], sec
+    log = (out / "procs" / "router.log").read_text()
+    assert "panicked" not in log and "Traceback" not in log
+    print(f"router security: {sec}; {t['garbage']} garbage connections; run wall {t['wall_s']:.2f} s")
