@@ -12,6 +12,11 @@ through the launcher's ``on_ready`` hook: its SIGKILL is in test_recover.py; her
 (the run completes, exit 0, nothing lost) and malformed input on each key it takes in (``state/*``,
 ``channel/stats``, liveliness ``alive/*``): counted in procs/coordinator.json and dropped, exit 0,
 every step recorded.
+
+The router's row (a local run's router is a child of the launcher; it cannot be a declared fault) is
+fired the same way: a SIGKILL fails the run within 1 s naming the router, every child reaped and the
+recording made readable; a SIGSTOP of 2 s changes nothing (trajectories equal the in-process run's);
+garbage bytes on its port and a wrong-password session are refused, counted, and the run goes on.
 """
 
 from __future__ import annotations
