@@ -12,6 +12,11 @@ through the launcher's ``on_ready`` hook: its SIGKILL is in test_recover.py; her
 (the run completes, exit 0, nothing lost) and malformed input on each key it takes in (``state/*``,
 ``channel/stats``, liveliness ``alive/*``): counted in procs/coordinator.json and dropped, exit 0,
 every step recorded.
+
+The router's row (a local run's router is a child of the launcher; it cannot be a declared fault) is
+fired the same way: a SIGKILL fails the run within 1 s naming the router, every child reaped and the
+recording made readable; a SIGSTOP of 2 s changes nothing (trajectories equal the in-process run's);
+garbage bytes on its port and a wrong-password session are refused, counted, and the run goes on.
 """
 
 from __future__ import annotations
@@ -93,13 +98,19 @@ def _coordinator_pid(run_id: str) -> int:
     return next(p for p in procs_with(run_id) if b"testbed\0coordinator\0" in Path(f"/proc/{p}/cmdline").read_bytes())
 
 
-def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
+def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = (), before=None, credentials=None):
     """An on_ready hook: ``act(run_id, session)`` once, from the callback of cav4's state of ``k_at``;
-    ``then``: more ``(k, act)``, each once, at cav4's state of k (after the one before)."""
+    ``then``: more ``(k, act)``, each once, at cav4's state of k (after the one before); ``before``:
+    ``before(run_id, endpoint)`` first (before tick 0); ``credentials()``: (user, password) of the
+    watching session on a secure bus."""
     steps = [(k_at, act), *then]
 
     def on_ready(run_id: str, endpoint: str) -> None:
-        z = zenoh.open(client_config(endpoint))
+        t["endpoint"] = endpoint
+        if before is not None:
+            before(run_id, endpoint)
+        user, password = (None, None) if credentials is None else credentials()
+        z = zenoh.open(client_config(endpoint, user=user, password=password))
         sessions.append(z)
         t["run"] = run_id
 
@@ -120,10 +131,10 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = ()):
     return on_ready
 
 
-def _run(s, out: Path, on_ready, sessions: list, t: dict) -> dict:
+def _run(s, out: Path, on_ready, sessions: list, t: dict, *, insecure: bool = True) -> dict:
     t0 = time.monotonic()
     try:
-        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=True)
+        return run_multiprocess(s, out, on_ready=on_ready, max_wall_s=180, insecure=insecure)
     finally:
         t["wall_s"] = time.monotonic() - t0
         t.get("sub") and t["sub"].undeclare()
@@ -232,3 +243,150 @@ def test_a_foreign_liveliness_token_that_comes_and_goes_is_no_loss(tmp_path, nam
     m = _run(s, out, _at_state(k, forge, sessions, t, then=((k + 20, unforge),)), sessions, t)
     assert len(t["done"]) == 2  # declared and undeclared while the run went on
     _assert_complete(out, m, DURATION_S * 10 + 1)
+
+
+# --- the router's row -------------------------------------------------------------------------------
+# A local run's Zenoh router is a child of the launcher (``python -m testbed router --run-id RUN``); a
+# fault on it cannot be declared either (every session of the run goes through it). These cells fire
+# it from the test as the coordinator's row does; its pid from the process list (its command line has
+# ``testbed router`` and the run id).
+
+
+def _router_pid(run_id: str) -> int:
+    return next(p for p in procs_with(run_id) if b"testbed\0router\0" in Path(f"/proc/{p}/cmdline").read_bytes())
+
+
+def test_a_killed_router_fails_the_run_fast_and_keeps_what_was_recorded(tmp_path):
+    from testbed.api import salvage
+    from testbed.engines.lockstep import LockstepError
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def kill(run_id: str, _z) -> None:
+        t["pid"] = _router_pid(run_id)
+        t["kill_unix_s"] = time.time()
+        os.kill(t["pid"], signal.SIGKILL)
+
+    with pytest.raises(LockstepError, match=r"router: killed by signal 9") as err:
+        _run(s, out, _at_state(int(AT_S * 10), kill, sessions, t), sessions, t)
+    t["reaped_unix_s"] = time.time()
+    launcher = json.loads((out / "procs" / "launcher.json").read_text())
+    seen_s = launcher["failure"]["wall_unix_s"] - t["kill_unix_s"]
+    print(f"router killed at tick {t['k']}: failed {seen_s:.3f} s after the kill, every child "
+          f"reaped {t['reaped_unix_s'] - t['kill_unix_s']:.2f} s after it; run wall {t['wall_s']:.2f} s; "
+          f"exit codes {launcher['exit_codes']}\n{err.value}")
+    assert 0.0 <= seen_s < 1.0, seen_s
+    assert t["wall_s"] < 30.0, t["wall_s"]  # fails fast: no readiness or step timeout
+    assert launcher["exit_codes"]["router"] == -signal.SIGKILL
+    assert all(code is not None for code in launcher["exit_codes"].values()), launcher["exit_codes"]
+    assert procs_with(t["run"]) == []  # every child stopped and reaped
+    salvage(out)  # what `testbed run` does after a failed run
+    with (out / "run.mcap").open("rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary() is not None
+        truths = sum(1 for _s, _c, _m in reader.iter_messages(topics=["/truth/cav4"]))
+    assert truths >= 1, truths
+    m = json.loads((out / "metrics.json").read_text())
+    print(f"recorded {truths} truths of cav4 (killed at its state {t['k']}); metrics.json "
+          f"{'rebuilt from run.mcap' if 'recovered_from' in m else 'the coordinator s, marked incomplete'}")
+    assert m["complete"] is False, m
+    if "recovered_from" in m:  # the coordinator was stopped first: rebuilt from run.mcap up to the loss
+        assert 1 <= m["steps_recorded"] <= t["k"] + 5 and m["n_steps"] == DURATION_S * 10 + 1, m
+    else:  # the coordinator saw every token go at the kill and finished alone, every vehicle a ghost:
+        # the launcher marks its metrics.json as not the run's
+        assert m["incomplete"].startswith("router: killed by signal 9"), m
+        assert not m["processes"]["router"]["ok"] and m["processes"]["router"]["exit_code"] == -signal.SIGKILL
+
+
+def test_a_router_paused_for_2_s_pauses_the_run_and_changes_nothing(tmp_path):
+    """SIGSTOP of the router for 2 s, then SIGCONT: shorter than Zenoh's lease (10 s), so every session
+    survives; lockstep just waits. Exit 0, nothing lost, every step recorded, the trajectories and
+    metrics those of an undisturbed (in-process) run."""
+    from testbed.common.metrics import compute_metrics
+    from testbed.common.rundir import write_run
+    from testbed.engines.inprocess import run_inprocess
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    ref_result = run_inprocess(s)
+    ref = write_run(ref_result, compute_metrics(ref_result), tmp_path / "inprocess")
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def resume(pid: int) -> None:
+        t["resumed_unix_s"] = time.time()
+        os.kill(pid, signal.SIGCONT)
+
+    def pause(run_id: str, _z) -> None:
+        pid = _router_pid(run_id)
+        os.kill(pid, signal.SIGSTOP)
+        timer = threading.Timer(PAUSE_S, resume, (pid,))
+        timer.daemon = True
+        timer.start()
+        t["timer"] = timer
+
+    m = _run(s, out, _at_state(int(AT_S * 10), pause, sessions, t), sessions, t)
+    t["timer"].join()
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    assert m["processes"]["router"]["ok"] and m["processes"]["router"]["exit_code"] == 0
+    assert (ref / "trajectories.csv").read_bytes() == (out / "trajectories.csv").read_bytes()
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (ref, out))
+    for x in (ma, mb):
+        for key in ("mode", "timing", "processes", "faults"):
+            x.pop(key, None)
+    assert ma == mb
+    # the run waited for the router: cav4's last state came after the resume
+    assert t["last"][1] > t["resumed_unix_s"], (t["last"], t["resumed_unix_s"])
+    assert m["timing"]["loop_s"] >= PAUSE_S - 0.5, m["timing"]
+    print(f"router paused {PAUSE_S} s at tick {t['k']}: cav4's last state {t['last'][1] - t['resumed_unix_s']:.2f} s "
+          f"after the resume; run wall {t['wall_s']:.2f} s, loop {m['timing']['loop_s']:.2f} s")
+
+
+GARBAGE = [b"\x00" * 64, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n", os.urandom(4096), b"\xff" * 3]
+
+
+def _send_garbage(endpoint: str) -> int:
+    """Raw TCP clients on the router's port, each sending bytes that are no Zenoh frame; how many."""
+    import socket
+
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    for payload in GARBAGE:
+        with socket.create_connection((host, int(port)), timeout=2.0) as sock:
+            sock.sendall(payload)
+    return len(GARBAGE)
+
+
+def test_garbage_and_wrong_credentials_at_the_router_are_refused_and_the_run_goes_on(tmp_path):
+    """On the default (authenticated) bus: a Zenoh session with a wrong password (before tick 0) and raw
+    TCP clients sending garbage bytes (before tick 0 and at a tick): the router refuses them, counts
+    the refused session (metrics.json ``processes.router.security``), does not crash; exit 0, every
+    step recorded."""
+    from testbed.bus.credentials import SECRETS_DIR, read_credentials
+
+    s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
+    out, sessions, t = tmp_path / "run", [], {}
+
+    def before(_run_id: str, endpoint: str) -> None:
+        t["garbage"] = _send_garbage(endpoint)
+        try:
+            zenoh.open(client_config(endpoint, user="cav1", password="not-the-password", connect_timeout_ms=1500))
+            t["wrong_credentials"] = "accepted"
+        except zenoh.ZError:
+            t["wrong_credentials"] = "refused"
+
+    def garbage(_run_id: str, _z) -> None:
+        t["garbage"] += _send_garbage(t["endpoint"])
+
+    def recorder_credentials():  # another process's credentials: it may read every key
+        return read_credentials(out / SECRETS_DIR / "zenoh-recorder.json")
+
+    m = _run(s, out, _at_state(int(AT_S * 10), garbage, sessions, t, before=before, credentials=recorder_credentials),
+             sessions, t, insecure=False)
+    assert t["wrong_credentials"] == "refused" and t["garbage"] == 2 * len(GARBAGE)
+    _assert_complete(out, m, DURATION_S * 10 + 1)
+    router = m["processes"]["router"]
+    assert router["ok"] and router["exit_code"] == 0, router
+    sec = router["security"]
+    assert sec["bus"] == "authenticated" and sec["refused_sessions"] >= 1 and sec["refused_reasons"], sec
+    log = (out / "procs" / "router.log").read_text()
+    assert "panicked" not in log and "Traceback" not in log
+    print(f"router security: {sec}; {t['garbage']} garbage connections; run wall {t['wall_s']:.2f} s")
