@@ -131,6 +131,24 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = (), befo
     return on_ready
 
 
+def _pause_for(pause_s: float, pid_of, on_resume, t: dict):
+    """An ``_at_state`` action: SIGSTOP the process ``pid_of(run_id)`` names and SIGCONT it
+    ``pause_s`` later, just after ``on_resume()``; the timer is ``t["timer"]`` (join it)."""
+    def resume(pid: int) -> None:
+        on_resume()
+        os.kill(pid, signal.SIGCONT)
+
+    def pause(run_id: str, _z) -> None:
+        pid = pid_of(run_id)
+        os.kill(pid, signal.SIGSTOP)
+        timer = threading.Timer(pause_s, resume, (pid,))
+        timer.daemon = True
+        timer.start()
+        t["timer"] = timer
+
+    return pause
+
+
 def _run(s, out: Path, on_ready, sessions: list, t: dict, *, insecure: bool = True) -> dict:
     t0 = time.monotonic()
     try:
@@ -161,18 +179,10 @@ def test_a_coordinator_paused_for_2_s_holds_nothing_up_and_the_run_completes(tmp
     s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
     out, sessions, t = tmp_path / "run", [], {}
 
-    def resume(pid: int) -> None:
+    def on_resume() -> None:
         t["at_resume"] = t["last"]  # the newest state of cav4 when the coordinator goes on
-        os.kill(pid, signal.SIGCONT)
 
-    def pause(run_id: str, _z) -> None:
-        pid = _coordinator_pid(run_id)
-        os.kill(pid, signal.SIGSTOP)
-        timer = threading.Timer(PAUSE_S, resume, (pid,))
-        timer.daemon = True
-        timer.start()
-        t["timer"] = timer
-
+    pause = _pause_for(PAUSE_S, _coordinator_pid, on_resume, t)
     m = _run(s, out, _at_state(int(AT_S * 10), pause, sessions, t), sessions, t)
     t["timer"].join()
     _assert_complete(out, m, DURATION_S * 10 + 1)
@@ -312,18 +322,10 @@ def test_a_router_paused_for_2_s_pauses_the_run_and_changes_nothing(tmp_path):
     ref = write_run(ref_result, compute_metrics(ref_result), tmp_path / "inprocess")
     out, sessions, t = tmp_path / "run", [], {}
 
-    def resume(pid: int) -> None:
+    def on_resume() -> None:
         t["resumed_unix_s"] = time.time()
-        os.kill(pid, signal.SIGCONT)
 
-    def pause(run_id: str, _z) -> None:
-        pid = _router_pid(run_id)
-        os.kill(pid, signal.SIGSTOP)
-        timer = threading.Timer(PAUSE_S, resume, (pid,))
-        timer.daemon = True
-        timer.start()
-        t["timer"] = timer
-
+    pause = _pause_for(PAUSE_S, _router_pid, on_resume, t)
     m = _run(s, out, _at_state(int(AT_S * 10), pause, sessions, t), sessions, t)
     t["timer"].join()
     _assert_complete(out, m, DURATION_S * 10 + 1)
