@@ -202,12 +202,18 @@ TIMING_LIMITS = {
 }
 
 
-def run_links(items: list[dict], latency_errors: dict[tuple[str, str], list[float]],
-              late_deliveries: dict[tuple[str, str], int]) -> dict:
+def run_links(items: list[dict], received: dict[str, tuple[dict | None, dict | None]]) -> dict:
     """The links of a finished multi-process run (``channel.link.finished_links``) from the channel's
-    final stats ``items``, with the receivers' latency errors and late-delivery counts, both keyed
-    (sender, receiver)."""
-    return finished_links(items, latency_errors, late_deliveries=late_deliveries)
+    final stats ``items`` and ``received``: per receiving vehicle, the ``latency_errors`` and
+    ``late_deliveries`` of its final state, each by sender (None: not measured)."""
+    errors: dict[tuple[str, str], list[float]] = {}
+    late: dict[tuple[str, str], int] = {}
+    for vid, (errors_by_sender, late_by_sender) in received.items():
+        for sender, xs in (errors_by_sender or {}).items():
+            errors[(sender, vid)] = xs
+        for sender, count in (late_by_sender or {}).items():
+            late[(sender, vid)] = count
+    return finished_links(items, errors, late_deliveries=late)
 
 
 def link_fidelity(links: dict[str, dict]) -> dict:

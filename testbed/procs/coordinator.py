@@ -402,15 +402,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 for key in INTERNAL_KEYS:
                     tr.internals[key].append(m.internals.get(key, math.nan))
         stats_msg = final_stats or last_stats
-        errors: dict[tuple[str, str], list[float]] = {}
-        late: dict[tuple[str, str], int] = {}
-        for vid in vids:
-            last = states[vid][n]
-            for sender, xs in (last.latency_errors or {}).items():
-                errors[(sender, vid)] = xs
-            for sender, count in (getattr(last, "late_deliveries", None) or {}).items():
-                late[(sender, vid)] = count
-        links = run_links((stats_msg or {}).get("links", []), errors, late)
+        links = run_links((stats_msg or {}).get("links", []),
+                          {vid: (states[vid][n].latency_errors, states[vid][n].late_deliveries) for vid in vids})
         wall_s = time.perf_counter() - started
         timing = {"startup_s": startup_s, "loop_s": loop_s}
         if mode == "realtime":

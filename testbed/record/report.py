@@ -98,13 +98,9 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
             for key in INTERNAL_KEYS:
                 x = m["internals"].get(key)
                 tr.internals[key].append(math.nan if x is None else x)
-    errors, late = {}, {}
-    for vid in vids:
-        for sender, xs in (states[vid].get(n, {}).get("latency_errors") or {}).items():
-            errors[(sender, vid)] = xs
-        for sender, count in (states[vid].get(n, {}).get("late_deliveries") or {}).items():
-            late[(sender, vid)] = count
-    links = run_links((final or stats or {}).get("links", []), errors, late)
+    finals = {vid: states[vid].get(n, {}) for vid in vids}
+    links = run_links((final or stats or {}).get("links", []),
+                      {vid: (m.get("latency_errors"), m.get("late_deliveries")) for vid, m in finals.items()})
     mode = (summary or {}).get("mode") or head.get("mode", "unknown")
     times = [time_at(k, s.step_s) for k in range(last + 1)]
     return RunResult(s, mode, times, traces, links), summary, last

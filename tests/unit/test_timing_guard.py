@@ -149,7 +149,7 @@ def test_run_links_carries_latency_errors_and_late_deliveries():
     st = LinkStats(sent=2, delivered=2, lost_range=0, lost_outage=0, lost_loss=0, pdr=1.0, burst_hist={},
                    mean_burst_len=None, max_burst_len=0, latency_s=q, latency_drawn_s=q, aoi_s=q)
     wire = {"sender": "lead", "receiver": "cav1", "stats": link_stats_to_wire(st)}
-    links = run_links([wire], {("lead", "cav1"): [0.001, -0.003]}, {("lead", "cav1"): 1})
+    links = run_links([wire], {"cav1": ({"lead": [0.001, -0.003]}, {"lead": 1}), "cav2": (None, None)})
     stats = links[("lead", "cav1")].stats()
     assert stats.delivered == 2 and stats.latency_error_p99_s == pytest.approx(0.00298)
     assert stats.late_deliveries == 1
