@@ -9,6 +9,13 @@ Authentication is Zenoh's own ``usrpwd``: a client passes ``user``/``password``;
 them against a dictionary file of ``user:password`` lines (``auth_file``). Across hosts the link
 is TLS (``tls/HOST:PORT`` endpoints and ``tls`` settings: testbed/bus/tls.py), mutual: the router
 checks each client's certificate against the run CA, each client the router's name and certificate.
+
+Zenoh's shared-memory transport is off. Zenoh 1.10 turns it on by default with a "transport
+optimisation" that moves every message above 3 KiB into a 16 MiB pool in /dev/shm, one pool per
+sending process, mapped whole by every receiver: a real-time vehicle at N = 20 (its bundles pass
+3 KiB, and so does its final state) held 82 MiB RSS instead of 46, the coordinator one pool per
+vehicle, and 100 vehicles could ask /dev/shm (RAM; 64 MiB in a default container) for 1.6 GB
+(docs/performance.md, "scale"). ``shared_memory=True`` turns it back on for a study of it.
 """
 
 from __future__ import annotations
@@ -45,15 +52,17 @@ def check_endpoint(ep: str) -> str:
 def session_config(mode: str, *, connect: Sequence[str] = (), listen: Sequence[str] = (),
                    user: str | None = None, password: str | None = None,
                    auth_file: str | None = None, connect_timeout_ms: int | None = None,
-                   tls: dict | None = None) -> zenoh.Config:
+                   tls: dict | None = None, shared_memory: bool = False) -> zenoh.Config:
     """A session that listens exactly on ``listen`` and connects exactly to ``connect``; ``tls``: its
-    ``transport/link/tls`` settings (testbed/bus/tls.py), for ``tls/`` endpoints."""
+    ``transport/link/tls`` settings (testbed/bus/tls.py), for ``tls/`` endpoints; ``shared_memory``:
+    Zenoh's shared-memory transport (off: see the module's docstring)."""
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"mode {mode!r}: allowed router, client, peer")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(shared_memory)))
     conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if connect_timeout_ms is not None:
