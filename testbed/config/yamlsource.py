@@ -117,10 +117,21 @@ def load(text: str, name: str) -> tuple[Any, Source]:
 
     Refused, as a ``YamlSyntaxError`` naming the bound, before anything is built: more than
     ``MAX_BYTES``, and documents that expand (aliases written out) to more than ``MAX_VALUES`` values,
-    nest deeper than ``MAX_DEPTH`` or refer to themselves."""
+    nest deeper than ``MAX_DEPTH`` or refer to themselves. A key written twice in one mapping and a
+    scalar its tag cannot read (``2020-13-45``, ``!!int abc``) are ``YamlSyntaxError`` too: this
+    function raises nothing else."""
     if len(text) > MAX_BYTES:
         raise YamlSyntaxError(name, f"too large: {len(text):,} characters, at most {MAX_BYTES:,}")
-    loader = yaml.SafeLoader(text)
+    try:
+        loader = _Loader(text)  # the reader checks every character here (a NUL, a control character)
+    except yaml.reader.ReaderError as exc:
+        at = exc.position
+        line, column = text.count("\n", 0, at) + 1, at - (text.rfind("\n", 0, at) + 1) + 1
+        char = f"U+{exc.character:04X}" if isinstance(exc.character, int) else repr(exc.character)
+        raise YamlSyntaxError(f"{name}:{line}:{column}",
+                              f"not valid YAML: character {char} is not allowed (a control character)") from None
+    except yaml.YAMLError as exc:
+        raise YamlSyntaxError(*_syntax_message(exc, name)) from None
     try:
         node = loader.get_single_node()
         if node is not None:
@@ -133,6 +144,24 @@ def load(text: str, name: str) -> tuple[Any, Source]:
     finally:
         loader.dispose()
     return data, Source(name, node)
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader whose scalar constructors' own exceptions (``2020-13-45``: ValueError;
+    ``!!bool maybe``: KeyError; ``!!timestamp x``: AttributeError; an integer of more than 4300
+    digits: ValueError) are constructor errors at the scalar's line and column, as every other
+    YAML problem is."""
+
+    def construct_object(self, node, deep=False):
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, KeyError, AttributeError, TypeError, OverflowError) as exc:
+            tag = str(node.tag).rsplit(":", 1)[-1]
+            value = node.value if isinstance(node, yaml.ScalarNode) else f"a {node.id}"
+            what = f"{str(value)[:40]!r}{'...' if len(str(value)) > 40 else ''} is not a valid {tag}"
+            detail = str(exc)[:120] if isinstance(exc, (ValueError, OverflowError)) else ""
+            raise yaml.constructor.ConstructorError(None, None, f"{what} ({detail})" if detail else what,
+                                                    node.start_mark) from None
 
 
 def _check_expansion(root: Any, name: str) -> None:
@@ -152,6 +181,8 @@ def _check_expansion(root: Any, name: str) -> None:
             if depth > MAX_DEPTH:
                 raise YamlSyntaxError(where(node), f"nested deeper than {MAX_DEPTH} levels")
             open_.add(key)
+            if isinstance(node, yaml.MappingNode):
+                _check_duplicates(node, where)
             kids = [x for pair in node.value for x in pair] if isinstance(node, yaml.MappingNode) else \
                 node.value if isinstance(node, yaml.SequenceNode) else []
             values, height = 1, 0
@@ -169,6 +200,22 @@ def _check_expansion(root: Any, name: str) -> None:
         return values, height
 
     walk(root, 0)
+
+
+_MERGE = "tag:yaml.org,2002:merge"
+
+
+def _check_duplicates(node: Any, where) -> None:
+    """A key written twice in one mapping (PyYAML keeps the last silently: a typo would lose the
+    first value): ``YamlSyntaxError`` at the second. Merge keys (``<<``) are not keys of their own."""
+    first: dict[tuple[str, str], Any] = {}
+    for k, _v in node.value:
+        if not isinstance(k, yaml.ScalarNode) or k.tag == _MERGE:
+            continue
+        seen = first.setdefault((k.tag, k.value), k)
+        if seen is not k:
+            raise YamlSyntaxError(where(k), f"duplicate key {k.value!r} (first on line "
+                                            f"{seen.start_mark.line + 1}): a later one would silently replace it")
 
 
 def builtins(subdir: str | None = None) -> list[str]:
@@ -191,8 +238,24 @@ def read_mapping(source: str, kind: str, error: type[LocatedError],
     a built-in, not YAML (with the file, line and column), a top level that is not a mapping.
     """
     path = Path(source)
-    if path.is_file():
-        text, folder, name = path.read_text(encoding="utf-8"), path.resolve().parent, str(path)
+    try:
+        is_file = path.is_file()
+    except OSError:  # e.g. a name too long for the file system: no file of that name
+        is_file = False
+    if is_file:
+        name = str(path)
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise error([f"{kind}: cannot read {name}: {exc.strerror or exc}"], [name]) from None
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            line = data.count(b"\n", 0, exc.start) + 1
+            column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+            raise error([f"{kind}: not UTF-8 text: byte {data[exc.start:exc.start + 1]!r} at offset {exc.start}"],
+                        [f"{name}:{line}:{column}"]) from None
+        folder = path.resolve().parent
     elif source in (names := builtins(subdir)):
         rel = f"{source}.yaml" if subdir is None else f"{subdir}/{source}.yaml"
         text = resources.files("scenarios").joinpath(rel).read_text("utf-8")
