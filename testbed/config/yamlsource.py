@@ -88,7 +88,7 @@ def _child(node: Any, chunk: str) -> tuple[Any, Any] | None:
                 return k, v
         return None
     if isinstance(node, yaml.SequenceNode):
-        if chunk.isdigit() and int(chunk) < len(node.value):
+        if chunk.isascii() and chunk.isdigit() and int(chunk) < len(node.value):  # not "²": isdigit, no int
             item = node.value[int(chunk)]
             return item, item
         for item in node.value:  # a list of mappings named by their id (vehicles)
@@ -147,10 +147,18 @@ def load(text: str, name: str) -> tuple[Any, Source]:
 
 
 class _Loader(yaml.SafeLoader):
-    """PyYAML's safe loader whose scalar constructors' own exceptions (``2020-13-45``: ValueError;
+    """PyYAML's safe loader that refuses a flow collection nested deeper than ``MAX_DEPTH`` as it
+    scans it, and whose scalar constructors' own exceptions (``2020-13-45``: ValueError;
     ``!!bool maybe``: KeyError; ``!!timestamp x``: AttributeError; an integer of more than 4300
     digits: ValueError) are constructor errors at the scalar's line and column, as every other
     YAML problem is."""
+
+    def fetch_flow_collection_start(self, TokenClass):
+        # each open '[' / '{' keeps a possible simple key that every later token looks through: 10**5
+        # of them took minutes (quadratic), before the composer's depth could refuse them
+        if self.flow_level >= MAX_DEPTH:
+            raise yaml.scanner.ScannerError(None, None, f"nested deeper than {MAX_DEPTH} levels", self.get_mark())
+        super().fetch_flow_collection_start(TokenClass)
 
     def construct_object(self, node, deep=False):
         try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -103,3 +104,24 @@ def test_a_file_that_is_not_utf8_or_cannot_be_read_is_the_callers_error(tmp_path
     with pytest.raises(_Error) as e:
         read_mapping(str(secret), "thing", _Error)
     assert e.value.problems == [f"thing: cannot read {secret}: Permission denied"]
+
+
+@pytest.mark.parametrize("text", ["[" * 2**20, "{a: " * 2**18, "a: " + "[" * 65 + "]" * 65])
+def test_a_flow_collection_nested_too_deeply_is_refused_as_it_is_scanned(text):
+    # PyYAML's scanner keeps one possible simple key per open '[' and looks through all of them at
+    # every token: 10**5 of them took minutes (counted here in calls, not timed)
+    calls = 0
+
+    def count(frame, event, arg):
+        nonlocal calls
+        calls += 1
+
+    old = sys.gettrace()
+    sys.settrace(count)
+    try:
+        with pytest.raises(YamlSyntaxError) as e:
+            load(text, "t.yaml")
+    finally:
+        sys.settrace(old)
+    assert e.value.what == "not valid YAML: nested deeper than 64 levels", e.value.what
+    assert calls < 100_000, calls
