@@ -11,7 +11,9 @@ and ``start``, ``ctl``, ``channel/stats``, ``events`` and ``summary``; a thread 
 during the run. Only payloads that the key's decoder refuses are sent (a decodable one would be a
 forgery, not bad input), and only ones the recorder survives: the recorder raises on some payloads
 the decoders refuse (tests/unit/test_fuzz_decoders.py, ``test_recorder_*``, strict xfails; the
-patch is in the fuzz branch's report), and ``test_recorder_crashing_payloads`` below shows it.
+patch is in the fuzz branch's report): ``test_recorder_crashing_payloads_*`` below (``-m faults``)
+shows the run failing on four of them ("the run did not go as declared: recorder: exited with
+status 1").
 
 The run exits 0, every process exits 0, each process counts every malformed payload it got
 before tick 0 (exactly) and those of the thread (at most), and the trajectories and metrics equal
@@ -165,9 +167,9 @@ def key_of(run_id: str, kind: str, vid: str) -> str:
             "summary": keys.summary}[kind](run_id)
 
 
-def malformed(rng, vids, check: _RecorderCheck, n: int, recorder_survives: bool = True) -> list[tuple]:
+def malformed(rng, vids, check: _RecorderCheck, n: int) -> list[tuple]:
     """(kind, vid, payload, recorder counts it) for ``n`` payloads per key, each refused by its
-    key's decoders, and survived by the recorder (or, ``recorder_survives=False``, not)."""
+    key's decoders, and survived by the recorder."""
     dec = decoders(vids)
     out = []
     for kind in PER_VEHICLE + GLOBAL:
@@ -180,7 +182,7 @@ def malformed(rng, vids, check: _RecorderCheck, n: int, recorder_survives: bool 
                     continue
                 survives, counted = check.takes(bus_kind(kind), vid if kind in PER_VEHICLE else "stats"
                                                 if kind == "stats" else "", p)
-                if survives == recorder_survives:
+                if survives:
                     out.append((kind, vid, p, counted))
                     got += 1
     return out
@@ -287,24 +289,37 @@ def test_malformed_payloads_on_every_key_are_dropped_counted_and_change_nothing(
     assert sum(rec["dropped"].values()) > 0
 
 
+# payloads the decoders refuse but the recorder raises on (tests/unit/test_fuzz_decoders.py)
+RECORDER_CRASHES = [
+    ("state", "cav1", b'{"v":1,"type":"state","vehicle":"cav1","k":0,"t_s":1e300}'),  # OverflowError (ns)
+    ("truth", "cav1", b'{"v":1,"type":"truth","vehicle":"cav1","k":-1}'),  # struct.error (MCAP sequence)
+    ("state", "cav2", b'{"v":1,"type":"state","vehicle":"cav2","k":0,"t_s":1.0,"position_m":"x"}'),  # KeyError
+    ("events", "cav1", b'{"v":1,"type":"event","t_s":1,"kind":[]}'),  # TypeError (unhashable)
+]
+
+
 @pytest.mark.faults
 @pytest.mark.xfail(strict=True, reason="the recorder raises on payloads the decoders refuse (testbed/record/"
-                                       "topics.py from_bus, Recording.put): patch in the fuzz report")
+                                       "topics.py from_bus, Recording.put) and the run fails: patch in the fuzz "
+                                       "report")
 def test_recorder_crashing_payloads_leave_every_process_alive(tmp_path):
     s = scenario()
     vids = [v.id for v in s.vehicles]
-    batch = malformed(random.Random(SEED), vids, _RecorderCheck(s), 1, recorder_survives=False)
-    assert batch  # the fuzz finds them: at least one key with a payload the recorder dies on
+    dec = decoders(vids)
+    batch = [(kind, vid, p, True) for kind, vid, p in RECORDER_CRASHES]
+    assert all(d(p) is None for kind, _, p, _ in batch for d in dec[kind])  # malformed, for the processes
     holder: dict = {}
 
     def on_ready(run_id: str, endpoint: str) -> None:
         holder["outsider"] = Outsider(endpoint)
         holder["outsider"].put(run_id, batch)
 
+    out = tmp_path / "lockstep"
     try:
-        m = run_multiprocess(s, tmp_path / "lockstep", insecure=True, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+        m = run_multiprocess(s, out, insecure=True, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
     finally:
         if "outsider" in holder:
             holder["outsider"].close()
     for name, proc in m["processes"].items():
         assert proc["ok"] and proc["exit_code"] == 0, (name, proc)
+    assert json.loads((out / "procs" / "recorder.json").read_text())["dropped"]

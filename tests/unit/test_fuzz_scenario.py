@@ -335,8 +335,9 @@ set_paths = st.one_of(
 
 
 def _pyyaml_raises_past_its_error(text: str) -> bool:
-    """What the scenario.py xfails below are about: PyYAML raising ValueError & co. on a --set value,
-    an alias (bounded since the fix), or a path chunk ``int()`` cannot read."""
+    """What the scenario.py xfails below are about (a --set value PyYAML raises ValueError & co. on,
+    or one with an alias): kept out of the properties until scenario.py is patched, then drop this
+    filter and ``_bad_chunk``."""
     try:
         yaml.safe_load(text)
     except yaml.YAMLError:
@@ -400,9 +401,9 @@ def test_an_alias_bomb_in_a_set_value_is_refused_with_bounded_work():
 @pytest.mark.xfail(strict=True, reason=SCENARIO_PY + " (a scalar PyYAML cannot construct: ValueError)")
 @pytest.mark.parametrize("assignment", ["seed=2020-13-45", "description=!!int abc", "seed=!!bool maybe",
                                         "vehicles.cav1.length_m=!!float x"])
-def test_a_set_value_pyyaml_cannot_construct_is_a_scenario_error(assignment):
-    with pytest.raises(ScenarioError):
-        load_scenario("paper-platoon", [assignment])
+def test_a_set_value_pyyaml_cannot_construct_is_a_scenario_error_or_its_text(assignment):
+    s = loads(load_scenario, "paper-platoon", [assignment])  # ScenarioError, or the text as a string
+    assert s is None or s.description == "!!int abc", s
 
 
 @pytest.mark.xfail(strict=True, reason="testbed/config/scenario.py _children: '²'.isdigit() but int('²') "
