@@ -68,7 +68,7 @@ class Source:
         set_paths = [o.split("=", 1)[0].strip() for o in overrides]
         out = []
         for problem in problems:
-            path = problem.split(":", 1)[0].strip() if ": " in problem else ""
+            path = problem.split(": ", 1)[0].strip() if ": " in problem else ""  # a field may be ":"
             by_set = next((p for p in set_paths if _covers(p, path)), None) if path else None
             line = self.line_of(path) if path and by_set is None else None
             out.append(f"--set {by_set}" if by_set is not None else f"{self.name}:{line}" if line else self.name)

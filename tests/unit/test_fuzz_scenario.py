@@ -82,7 +82,8 @@ def bounded(fn, *args, calls: int = 3_000_000):
         sys.settrace(old)
 
 
-_PROBLEM = re.compile(r"^[^:\s][^:]*: \S")  # 'field.path: what is wrong'
+# 'field.path: what is wrong' (a field may be named ':' or 'a b'; an id, as written, may hold a newline)
+_PROBLEM = re.compile(r"^\S.*?: \S", re.DOTALL)
 
 
 def check_error(exc: LocatedError, file: str | None = None) -> None:

@@ -125,3 +125,10 @@ def test_a_flow_collection_nested_too_deeply_is_refused_as_it_is_scanned(text):
         sys.settrace(old)
     assert e.value.what == "not valid YAML: nested deeper than 64 levels", e.value.what
     assert calls < 100_000, calls
+
+
+def test_a_problem_on_a_field_named_with_a_colon_is_located_at_its_set():
+    # found by the fuzz: '--set :=1' gave ':: unknown field', located at the file, not the --set
+    src = load("seed: 1\n", "t.yaml")[1]
+    assert src.locate([":: unknown field (not allowed here)"], [":=1"]) == ["--set :"]
+    assert src.locate(["seed: must be an integer"], []) == ["t.yaml:1"]
