@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import random
 import re
-import tempfile
 import threading
 from pathlib import Path
 
@@ -139,8 +138,8 @@ def mutate(rng: random.Random, payload: bytes, kind: str, vid: str) -> bytes:
 class _RecorderCheck:
     """A recording of our own: which payloads the recorder survives, and which it counts as dropped."""
 
-    def __init__(self, s) -> None:
-        self.s, self.root, self.n, self.rec = s, Path(tempfile.mkdtemp(prefix="fuzz-run-rec-")), 0, None
+    def __init__(self, s, root: Path) -> None:
+        self.s, self.root, self.n, self.rec = s, root, 0, None
 
     def takes(self, kind: str, who: str, payload: bytes) -> tuple[bool, bool]:
         """(survives, counts it in ``dropped``)."""
@@ -228,7 +227,7 @@ def test_malformed_payloads_on_every_key_are_dropped_counted_and_change_nothing(
     ref_result = run_inprocess(s)
     ref = write_run(ref_result, compute_metrics(ref_result), tmp_path / "inprocess")
     rng = random.Random(SEED)
-    check = _RecorderCheck(s)
+    check = _RecorderCheck(s, tmp_path / "recorder-check")
     before = malformed(rng, vids, check, PER_KEY)
     during = malformed(rng, vids, check, PER_KEY)
     assert len(before) == len(during) == PER_KEY * (len(PER_VEHICLE) * len(vids) + len(GLOBAL))

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -513,6 +514,7 @@ def recording_factory():
             rec.close()
         except Exception:  # noqa: BLE001 - a recording broken by the payload under test
             pass
+    shutil.rmtree(root, ignore_errors=True)
 
 
 def recorder_takes(make, key: str, payload: bytes) -> None:

@@ -27,6 +27,7 @@ import copy
 import math
 import os
 import re
+import shutil
 import sys
 import tempfile
 from importlib import resources
@@ -57,6 +58,12 @@ RAWS = {n: read_raw(n)[0] for n in NAMES}
 BAD_IDS = ("a/b", "*", "**", "$x", "$*", "?", "#", "cav 1", "", "channel", "coordinator", "Recorder", "router",
            "a" * 33, "1cav", "cav1/", "é", "cav.1", "cav\n1", "-x", "_x")
 TMP = Path(tempfile.mkdtemp(prefix="fuzz-scenario-"))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _remove_the_files_written():
+    yield
+    shutil.rmtree(TMP, ignore_errors=True)
 
 
 class TooMuchWork(Exception):
