@@ -51,6 +51,7 @@ class Recording:
             raise RecordingExists(f"{', '.join(map(str, there))} already exists: a recording is never overwritten "
                                   "(record into a new run directory, or remove the old one)")
         self.dt = scenario.step_s
+        self.ids = frozenset(v.id for v in scenario.vehicles)  # the senders a beacon may name
         self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)
@@ -96,7 +97,7 @@ class Recording:
 
     def bus(self, kind: str, who: str, payload: bytes) -> None:
         try:
-            records = from_bus(kind, who, payload, self.dt, self.last_t_s)
+            records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids)
         except (ValueError, KeyError, TypeError, AttributeError):
             self.dropped[f"{kind}_malformed"] += 1
             return

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import orjson
 
+from testbed.bus import messages
 from testbed.bus.messages import VERSION
 from vehicles import registry
 
@@ -53,9 +54,19 @@ class Record:
         return self.parsed if self.parsed is not None else orjson.loads(self.data)
 
 
+MAX_NS = 2**64 - 1  # MCAP times are uint64 nanoseconds, sequences uint32
+
+
 def ns(t_s: float) -> int:
-    """Simulation seconds as MCAP nanoseconds (non-finite or negative: 0)."""
-    return int(round(t_s * NS)) if math.isfinite(t_s) and t_s > 0 else 0
+    """Simulation seconds as MCAP nanoseconds (non-finite or negative: 0; past uint64: its largest)."""
+    if not math.isfinite(t_s) or t_s <= 0:
+        return 0
+    return min(int(round(t_s * NS)), MAX_NS) if t_s < MAX_NS / NS else MAX_NS
+
+
+def _seq(k: int) -> int:
+    """A step or beacon sequence number as an MCAP sequence (uint32: wraps past 2**32)."""
+    return k % 2**32
 
 
 def dump(obj: dict) -> bytes:
@@ -138,9 +149,9 @@ def _rx_records(obj: dict, dt: float) -> list[Record]:
     for i, b in enumerate(obj["beacons"]):
         m = {"v": VERSION, "type": "link_rx", "receiver": receiver, "sender": b["sender"], "k": k, "t_s": t,
              "order": i, "latency_s": t - b["gen_time_s"], "beacon": b}
-        out.append(Record(f"/rx/{receiver}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m))
+        out.append(Record(f"/rx/{receiver}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), _seq(b["seq"]), m))
     m = {"v": VERSION, "type": "sensor", "vehicle": receiver, "k": k, "sensor": obj["sensor"]}
-    out.append(Record(f"/sensor/{receiver}", "v2x.Sensor", ns(t), dump(m), k, m))
+    out.append(Record(f"/sensor/{receiver}", "v2x.Sensor", ns(t), dump(m), _seq(k), m))
     return out
 
 
@@ -155,11 +166,31 @@ def _delivery_records(obj: dict) -> list[Record]:
     for order, (b, t) in enumerate(zip(beacons, due)):
         m = {"v": VERSION, "type": "link_rx", "receiver": obj["receiver"], "sender": b["sender"], "k": None,
              "t_s": t, "order": order, "latency_s": t - b["gen_time_s"], "beacon": b}
-        out.append(Record(f"/rx/{obj['receiver']}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), b["seq"], m))
+        out.append(Record(f"/rx/{obj['receiver']}/{b['sender']}", "v2x.LinkRx", ns(t), dump(m), _seq(b["seq"]), m))
     return out
 
 
-def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0) -> list[Record]:
+class _Anyone:
+    def __contains__(self, x) -> bool:
+        return isinstance(x, str)
+
+
+_STRICT = {
+    ("truth", "truth"): lambda p, ids: messages.decode_truth(p, ids),
+    ("tx", "beacon"): lambda p, ids: messages.decode_beacon(p, ids),
+    ("rx", "rx"): lambda p, ids: messages.decode_rx(p, ids),
+    ("rx", "delivery"): lambda p, ids: messages.decode_delivery(p, ids),
+    ("sensor", "sensor"): lambda p, ids: messages.decode_sensor(p),
+    ("state", "state"): lambda p, ids: messages.decode_state(p, ids),
+    ("channel", "stats"): lambda p, ids: messages.decode_stats(p),
+    ("events", "event"): lambda p, ids: messages.decode_event(p),
+    ("summary", "summary"): lambda p, ids: messages.decode_summary(p),
+    ("start", "start"): lambda p, ids: messages.decode_start(p),
+}  # (not ctl: the recorder records any ctl-typed payload and counts the undecodable ones as ignored)
+
+
+def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0,
+             senders=_Anyone()) -> list[Record]:
     """The records of one bus message (``kind`` the key's kind, ``who`` its last chunk).
 
     Raises ``ValueError`` (or ``KeyError``/``TypeError``) for a payload that is not what its key says;
@@ -169,20 +200,25 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
     if not isinstance(obj, dict) or obj.get("v") != VERSION:
         raise ValueError("not a versioned payload")
     typ = obj.get("type")
+    # the processes' own strict decoders first (testbed/bus/messages.py): what they refuse is
+    # dropped here too, so a record's fields have the types the code below and the deriver expect
+    check = _STRICT.get((kind, typ))
+    if check is not None and check(payload, senders) is None:
+        raise ValueError(f"a malformed {typ!r} on {kind}/{who}")
     if kind == "truth" and typ == "truth" and obj["vehicle"] == who:
-        return [Record(f"/truth/{who}", "v2x.Truth", ns(obj["k"] * dt), payload, obj["k"], obj)]
+        return [Record(f"/truth/{who}", "v2x.Truth", ns(obj["k"] * dt), payload, _seq(obj["k"]), obj)]
     if kind == "tx" and typ == "beacon" and obj["sender"] == who:
-        return [Record(f"/tx/{who}", "v2x.Beacon", ns(obj["gen_time_s"]), payload, obj["seq"], obj)]
+        return [Record(f"/tx/{who}", "v2x.Beacon", ns(obj["gen_time_s"]), payload, _seq(obj["seq"]), obj)]
     if kind == "rx" and typ == "rx" and obj["receiver"] == who:
         return _rx_records(obj, dt)
     if kind == "rx" and typ == "delivery" and obj["receiver"] == who:
         return _delivery_records(obj)
     if kind == "sensor" and typ == "sensor" and obj["vehicle"] == who:
-        return [Record(f"/sensor/{who}", "v2x.Sensor", ns(obj["k"] * dt), payload, obj["k"], obj)]
+        return [Record(f"/sensor/{who}", "v2x.Sensor", ns(obj["k"] * dt), payload, _seq(obj["k"]), obj)]
     if kind == "state" and typ == "state" and obj["vehicle"] == who:
-        return [Record(f"/state/{who}", "v2x.State", ns(obj["t_s"]), payload, obj["k"], obj)]
+        return [Record(f"/state/{who}", "v2x.State", ns(obj["t_s"]), payload, _seq(obj["k"]), obj)]
     if kind == "channel" and typ == "stats":
-        return [Record("/channel/stats", "v2x.ChannelStats", ns(obj["k"] * dt), payload, obj["k"], obj)]
+        return [Record("/channel/stats", "v2x.ChannelStats", ns(obj["k"] * dt), payload, _seq(obj["k"]), obj)]
     if kind == "events" and typ == "event":
         return [Record("/events", "v2x.Event", ns(obj["t_s"]), payload, 0, obj)]
     if kind == "summary" and typ == "summary":

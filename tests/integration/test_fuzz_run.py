@@ -9,11 +9,9 @@ retyped, huge integers, deep nesting, big lists, ids that are no key chunk, anot
 duplicate keys) on every key: each vehicle's ``tx``, ``rx``, ``truth``, ``sensor`` and ``state``,
 and ``start``, ``ctl``, ``channel/stats``, ``events`` and ``summary``; a thread goes on putting more
 during the run. Only payloads that the key's decoder refuses are sent (a decodable one would be a
-forgery, not bad input), and only ones the recorder survives: the recorder raises on some payloads
-the decoders refuse (tests/unit/test_fuzz_decoders.py, ``test_recorder_*``, strict xfails; the
-patch is in the fuzz branch's report): ``test_recorder_crashing_payloads_*`` below (``-m faults``)
-shows the run failing on four of them ("the run did not go as declared: recorder: exited with
-status 1").
+forgery, not bad input). The recorder used to raise on some payloads the decoders refuse (and the
+run failed: "the run did not go as declared: recorder: exited with status 1");
+``test_recorder_crashing_payloads_*`` below (``-m faults``) sends four of them.
 
 The run exits 0, every process exits 0, each process counts every malformed payload it got
 before tick 0 (exactly) and those of the thread (at most), and the trajectories and metrics equal
@@ -288,7 +286,7 @@ def test_malformed_payloads_on_every_key_are_dropped_counted_and_change_nothing(
     assert sum(rec["dropped"].values()) > 0
 
 
-# payloads the decoders refuse but the recorder raises on (tests/unit/test_fuzz_decoders.py)
+# payloads the decoders refuse and the recorder raised on (tests/unit/test_fuzz_decoders.py)
 RECORDER_CRASHES = [
     ("state", "cav1", b'{"v":1,"type":"state","vehicle":"cav1","k":0,"t_s":1e300}'),  # OverflowError (ns)
     ("truth", "cav1", b'{"v":1,"type":"truth","vehicle":"cav1","k":-1}'),  # struct.error (MCAP sequence)
@@ -298,9 +296,6 @@ RECORDER_CRASHES = [
 
 
 @pytest.mark.faults
-@pytest.mark.xfail(strict=True, reason="the recorder raises on payloads the decoders refuse (testbed/record/"
-                                       "topics.py from_bus, Recording.put) and the run fails: patch in the fuzz "
-                                       "report")
 def test_recorder_crashing_payloads_leave_every_process_alive(tmp_path):
     s = scenario()
     vids = [v.id for v in s.vehicles]

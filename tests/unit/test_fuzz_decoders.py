@@ -10,9 +10,10 @@ a payload of about 1 MB is decoded or refused with work linear in its size (coun
 calls, not timed).
 
 The recorder reads every key of the run with its own, laxer decoder (``Recording.bus``: the
-bus message as MCAP records): the same fuzz there found payloads that make it raise (a run's
-recorder dies on them): ``test_recorder_*`` are strict xfails with those examples until
-testbed/record/ is fixed (the patch is in the fuzz branch's report).
+bus message as MCAP records): the same fuzz there found payloads that made it raise (a run's
+recorder died on them: an MCAP time past uint64, a sequence past uint32, fields of the wrong
+type). It now runs the processes' strict decoders first and clamps times and sequences:
+``test_recorder_*`` keep those examples.
 
 Examples per property: ``max_examples`` below (derandomized, so CI sees the same inputs); more
 with ``--hypothesis-seed=N`` and a larger ``HYPOTHESIS_MAX_EXAMPLES`` (see docs/reliability.md).
@@ -548,9 +549,6 @@ def test_the_recorder_takes_the_seeds(recording_factory):
         recorder_takes(recording_factory, key, _SEEDS[_KIND_OF_KEY[key.split("/")[0]]])
 
 
-@pytest.mark.xfail(strict=True, reason="testbed/record/topics.py from_bus / Recording.put raise on payloads "
-                                       "the decoders refuse (OverflowError, struct.error, KeyError, TypeError): "
-                                       "patch in the fuzz report")
 @pytest.mark.parametrize("name", list(RECORDER_CRASHES))
 def test_recorder_survives_what_the_fuzz_found(recording_factory, name):
     key, payload = RECORDER_CRASHES[name]
@@ -558,8 +556,6 @@ def test_recorder_survives_what_the_fuzz_found(recording_factory, name):
     recorder_takes(recording_factory, key, payload)
 
 
-@pytest.mark.xfail(strict=True, reason="the recorder raises on mutated payloads (see "
-                                       "test_recorder_survives_what_the_fuzz_found)")
 @fuzz(300)
 @given(mutated(), st.sampled_from(RECORDER_KEYS))
 @example(("state", RECORDER_CRASHES["state t_s 1e300 (ns overflows)"][1]), "state/cav1")
