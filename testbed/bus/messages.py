@@ -11,6 +11,7 @@ the message as dropped.
 
 from __future__ import annotations
 
+import base64
 import math
 from collections.abc import Container
 from dataclasses import dataclass
@@ -88,13 +89,33 @@ def _str(obj: dict, key: str) -> str:
 
 
 # --- beacon -------------------------------------------------------------------------------------
+#
+# A signed beacon carries ``signer`` (the id of the certificate it is signed with: its sender) and
+# ``sig`` (base64 of the DER ECDSA P-256 / SHA-256 signature, testbed/bus/pki.py) after its fields;
+# the signature covers ``beacon_signed_bytes``: the beacon's own encoding with its signer, so its
+# sender, sequence number and generation time are signed. An ``auth`` is ``(signer, signature
+# bytes)`` or None (unsigned). Decoders keep a beacon whose ``sig`` is not base64 (its auth then has
+# an empty signature: the verifier counts it as badly signed, not as malformed).
 
-def _beacon_dict(b: Beacon) -> dict:
-    return {
+Auth = tuple  # (signer: str, signature: bytes)
+SIG_MAX_CHARS = 200  # a DER P-256 signature is at most 72 bytes (96 base64 characters)
+
+
+def _beacon_dict(b: Beacon, auth: Auth | None = None) -> dict:
+    out = {
         "sender": b.sender, "seq": int(b.seq), "gen_time_s": _f(b.gen_time_s),
         "position_m": _f(b.position_m), "speed_mps": _f(b.speed_mps),
         "accel_mps2": _f(b.accel_mps2), "length_m": _f(b.length_m),
     }
+    if auth is not None:
+        out["signer"] = auth[0]
+        out["sig"] = base64.b64encode(auth[1]).decode("ascii")
+    return out
+
+
+def beacon_signed_bytes(b: Beacon, signer: str) -> bytes:
+    """What a beacon's signature covers: its encoding with its signer id (no signature)."""
+    return _dump({"v": VERSION, "type": "beacon", **_beacon_dict(b), "signer": signer})
 
 
 def _beacon_from(obj: dict, senders: Container[str]) -> Beacon:
@@ -110,13 +131,48 @@ def _beacon_from(obj: dict, senders: Container[str]) -> Beacon:
     )
 
 
-def encode_beacon(b: Beacon) -> bytes:
-    return _dump({"v": VERSION, "type": "beacon", **_beacon_dict(b)})
+def _auth_from(obj: dict) -> Auth | None:
+    """The ``(signer, signature)`` of a beacon object, None if it has neither field."""
+    signer, sig = obj.get("signer"), obj.get("sig")
+    if signer is None and sig is None:
+        return None
+    if not isinstance(signer, str):
+        raise _Bad("signer")
+    raw = b""
+    if isinstance(sig, str) and len(sig) <= SIG_MAX_CHARS:
+        try:
+            raw = base64.b64decode(sig, validate=True)
+        except ValueError:
+            raw = b""
+    return signer, raw
+
+
+def _beacons_from(items, senders: Container[str]) -> tuple[tuple[Beacon, ...], tuple]:
+    if not isinstance(items, list):
+        raise _Bad("beacons")
+    bs = tuple(_beacon_from(b, senders) for b in items)
+    auth = tuple(_auth_from(b) for b in items)
+    return bs, (auth if any(a is not None for a in auth) else ())  # (): none signed
+
+
+def _beacon_dicts(beacons, auth) -> list[dict]:
+    if auth and len(auth) != len(beacons):
+        raise ValueError("a bundle's auth must be one entry per beacon")
+    return [_beacon_dict(b, auth[i] if auth else None) for i, b in enumerate(beacons)]
+
+
+def encode_beacon(b: Beacon, auth: Auth | None = None) -> bytes:
+    return _dump({"v": VERSION, "type": "beacon", **_beacon_dict(b, auth)})
 
 
 def decode_beacon(payload, senders: Container[str]) -> Beacon | None:
-    """A beacon from one of ``senders``, or None."""
+    """A beacon from one of ``senders``, or None (its signature, if any, is not looked at)."""
     return _decode(payload, "beacon", lambda obj: _beacon_from(obj, senders))
+
+
+def decode_beacon_auth(payload, senders: Container[str]) -> tuple[Beacon, Auth | None] | None:
+    """A beacon from one of ``senders`` and its ``(signer, signature)`` (None: unsigned), or None."""
+    return _decode(payload, "beacon", lambda obj: (_beacon_from(obj, senders), _auth_from(obj)))
 
 
 # --- truth --------------------------------------------------------------------------------------
@@ -155,20 +211,18 @@ class Rx:
     k: int
     beacons: tuple[Beacon, ...]  # in delivery order (the order of the in-process engine)
     reading: SensorReading
+    auth: tuple = ()  # per beacon its (signer, signature) or None; () : none signed
 
 
 def encode_rx(m: Rx) -> bytes:
     return _dump({"v": VERSION, "type": "rx", "receiver": m.receiver, "k": int(m.k),
-                  "beacons": [_beacon_dict(b) for b in m.beacons], "sensor": _reading_dict(m.reading)})
+                  "beacons": _beacon_dicts(m.beacons, m.auth), "sensor": _reading_dict(m.reading)})
 
 
 def decode_rx(payload, senders: Container[str]) -> Rx | None:
     def build(obj: dict) -> Rx:
-        beacons = obj.get("beacons")
-        if not isinstance(beacons, list):
-            raise _Bad("beacons")
-        return Rx(_str(obj, "receiver"), _int(obj, "k"),
-                  tuple(_beacon_from(b, senders) for b in beacons), _reading_from(obj.get("sensor")))
+        bs, auth = _beacons_from(obj.get("beacons"), senders)
+        return Rx(_str(obj, "receiver"), _int(obj, "k"), bs, _reading_from(obj.get("sensor")), auth)
 
     return _decode(payload, "rx", build)
 
@@ -241,6 +295,7 @@ class State:
     latency_errors: dict | None = None
     speed_next_mps: float | None = None  # the decision v(t_k + dt) itself (the next state follows exactly)
     late_deliveries: dict | None = None
+    signing: dict | None = None  # final state only, signing on: the beacon checks' counts (pki.Verifier)
 
 
 STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
@@ -262,6 +317,8 @@ def encode_state(m: State) -> bytes:
         obj["latency_errors"] = {s: [_f(x) for x in xs] for s, xs in m.latency_errors.items()}
     if m.late_deliveries is not None:
         obj["late_deliveries"] = {s: int(n) for s, n in m.late_deliveries.items()}
+    if m.signing is not None:
+        obj["signing"] = {str(key): int(n) for key, n in m.signing.items()}
     return _dump(obj)
 
 
@@ -289,6 +346,12 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
                     isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in late.values()):
                 raise _Bad("late_deliveries")
             late = {str(s): int(n) for s, n in late.items()}
+        signing = obj.get("signing")
+        if signing is not None:
+            if not isinstance(signing, dict) or not all(
+                    isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in signing.values()):
+                raise _Bad("signing")
+            signing = {str(key): int(n) for key, n in signing.items()}
         return State(
             vid, _int(obj, "k"), _float(obj, "t_s"), _float(obj, "position_m"), _float(obj, "speed_mps"),
             _float(obj, "accel_mps2"), source, _str(obj, "bound"),
@@ -297,7 +360,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
             None if obj.get("busy_s") is None else _float(obj, "busy_s"),
             final, errors,
             None if obj.get("speed_next_mps") is None else _float(obj, "speed_next_mps"),
-            late,
+            late, signing,
         )
 
     return _decode(payload, "state", build)
@@ -400,11 +463,12 @@ class Delivery:
     drawn_latency_s: tuple[float, ...]
     due_s: tuple[float, ...]
     timing: str = "receiver"
+    auth: tuple = ()  # per beacon its (signer, signature) or None; (): none signed
 
 
 def encode_delivery(m: Delivery) -> bytes:
     return _dump({"v": VERSION, "type": "delivery", "receiver": m.receiver, "timing": m.timing,
-                  "beacons": [_beacon_dict(b) for b in m.beacons],
+                  "beacons": _beacon_dicts(m.beacons, m.auth),
                   "drawn_latency_s": [_f(x) for x in m.drawn_latency_s], "due_s": [_f(x) for x in m.due_s]})
 
 
@@ -425,17 +489,14 @@ def decode_delivery(payload, senders: Container[str]) -> Delivery | None:
     """A delivery whose beacons all come from ``senders``, with one drawn latency (>= 0) and one
     due time (>= generation + drawn latency, to round-off) per beacon, or None."""
     def build(obj: dict) -> Delivery:
-        beacons = obj.get("beacons")
-        if not isinstance(beacons, list):
-            raise _Bad("beacons")
         timing = obj.get("timing")
         if timing not in DELIVERY_TIMINGS:
             raise _Bad("timing")
-        bs = tuple(_beacon_from(b, senders) for b in beacons)
+        bs, auth = _beacons_from(obj.get("beacons"), senders)
         drawn, due = _floats(obj, "drawn_latency_s", len(bs)), _floats(obj, "due_s", len(bs))
         if any(lat < 0.0 or d < b.gen_time_s + lat - 1e-9 for b, lat, d in zip(bs, drawn, due)):
             raise _Bad("due_s")  # due before the beacon could have come
-        return Delivery(_str(obj, "receiver"), bs, drawn, due, timing)
+        return Delivery(_str(obj, "receiver"), bs, drawn, due, timing, auth)
 
     return _decode(payload, "delivery", build)
 

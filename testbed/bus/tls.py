@@ -96,7 +96,8 @@ def _issue(subject: x509.Name, key, issuer: x509.Name, ca_key, *, days: float, c
         b = b.add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
         usage = [ExtendedKeyUsageOID.SERVER_AUTH] if server_hosts else []
         usage += [ExtendedKeyUsageOID.CLIENT_AUTH] if client else []
-        b = b.add_extension(x509.ExtendedKeyUsage(usage), critical=False)
+        if usage:  # a beacon-signing certificate (testbed/bus/pki.py) has none
+            b = b.add_extension(x509.ExtendedKeyUsage(usage), critical=False)
         if server_hosts:
             b = b.add_extension(_san(server_hosts), critical=False)
     return b.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM)

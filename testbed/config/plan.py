@@ -45,6 +45,7 @@ class Plan:
     n_steps: int
     integration: str  # the kinematics' integration scheme (vehicles.kinematics.integrate)
     vehicles: tuple[VehicleSpec, ...]
+    signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -93,7 +94,8 @@ def _decode(value):
 
 def dumps(plan: Plan) -> str:
     body = {"format": FORMAT, "name": plan.name, "step_s": plan.step_s, "n_steps": plan.n_steps,
-            "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles]}
+            "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles],
+            "signing": bool(plan.signing)}
     return json.dumps(body, indent=1) + "\n"
 
 
@@ -105,7 +107,7 @@ def loads(text: str) -> Plan:
     if not all(isinstance(v, VehicleSpec) for v in vehicles):
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
-                integration=str(data["integration"]), vehicles=vehicles)
+                integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True)
 
 
 def write_plan(plan: Plan, path: Path) -> Path:

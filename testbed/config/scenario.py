@@ -117,6 +117,15 @@ class TimingConfig(_Strict):
     max_late_delivery_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2  # of delivered beacons
 
 
+class SecurityConfig(_Strict):
+    """The security of a multi-process run's messages (docs/security.md). ``signing``: every vehicle
+    signs its beacons (ECDSA P-256 with a run CA's short-lived certificate) and every receiver
+    verifies them; ``false`` (YAML ``off`` is false too) takes the cost out of a study. The
+    in-process and batch engines have no bus and ignore it."""
+
+    signing: bool = True
+
+
 class Scenario(_Strict):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
     description: str = ""
@@ -129,6 +138,7 @@ class Scenario(_Strict):
     channel: ChannelConfig = ChannelConfig()
     faults: tuple[Fault, ...] = ()
     timing: TimingConfig = TimingConfig()  # realtime only: fidelity limits
+    security: SecurityConfig = SecurityConfig()  # multi-process only: signed beacons
     # the largest run accepted (duration_s / step_s): more is a mistake (a 1e-9 s step), not an
     # experiment, unless raised on purpose (``testbed validate|run --force``); it travels with
     # scenario.yaml to every process of the run
@@ -524,5 +534,5 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
 def plan_of(s: Scenario) -> Plan:
     """What the vehicle processes of a run of ``s`` need of it, as plain data (testbed/config/plan.py)."""
     return Plan(name=s.name, step_s=s.step_s, n_steps=s.n_steps, integration=s.integration,
-                vehicles=tuple(vehicle_specs(s)))
+                vehicles=tuple(vehicle_specs(s)), signing=s.security.signing)
 

@@ -49,7 +49,8 @@ from pathlib import Path
 import zenoh
 
 from testbed.bus import keys
-from testbed.bus.credentials import ENV_VAR, RunSecrets, read_credentials, write_run_secrets
+from testbed.bus.credentials import ENV_VAR, SECRETS_DIR, RunSecrets, read_credentials, write_run_secrets
+from testbed.bus.pki import ENV_VAR as SIGNING_VAR
 from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port
 from testbed.common.rundir import write_json_atomic, write_text_atomic
@@ -135,6 +136,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     router: subprocess.Popen | None = None
     run_secrets = None if connect is not None or insecure else \
         write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,))
+    signing_files = write_signing_secrets(out, run_id, vids, valid_s=max_wall_s + 3600.0) \
+        if s.security.signing else {}
     old_term = None
     bus_lost = False
     if threading.current_thread() is threading.main_thread():
@@ -166,10 +169,13 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             if connect is None:  # a credentials file of the caller's is for another router
                 env.pop(ENV_VAR, None)
+            env.pop(SIGNING_VAR, None)  # signing keys are this run's only
             for name, argv in argvs.items():
                 fh = (procs_dir / f"{name}.log").open("w", encoding="utf-8")
                 logs.append(fh)
                 own = {} if run_secrets is None else {ENV_VAR: str(run_secrets.credentials(name))}
+                if name in signing_files:  # a vehicle: its own key and the certificates; the channel: these
+                    own[SIGNING_VAR] = str(signing_files[name])
                 children[name] = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
                                                   stderr=subprocess.STDOUT, env={**env, **own})
             coord = children[COORDINATOR]
@@ -231,6 +237,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             info["exit_codes"] = codes
             info["faults"] = faults.fired
             processes = process_outcomes(codes, _lost(procs_dir), faults.fired, external)
+            _add_signing(processes, procs_dir, s)
             if security is not None:
                 processes[ROUTER]["security"] = security
                 _warn_denials(security, procs_dir)
@@ -348,6 +355,30 @@ def _lost(procs_dir: Path) -> dict[str, float]:
         return dict(json.loads((procs_dir / "coordinator.json").read_text(encoding="utf-8")).get("lost") or {})
     except (OSError, ValueError):
         return {}
+
+
+def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: float) -> dict[str, Path]:
+    """Signed beacons (docs/security.md): a run signing CA, a key pair and certificate per vehicle,
+    into ``out/secrets/signing-<process>.json`` (0600) for every vehicle (its own key and every
+    certificate) and the channel (the certificates): {process: path}."""
+    from testbed.bus.pki import run_pki, write_signing_files
+
+    return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, CHANNEL])
+
+
+def _add_signing(processes: dict, procs_dir: Path, s: Scenario) -> None:
+    """Each vehicle's and the channel's beacon checks (the coordinator's ``coordinator.json``, from
+    their final state and stats) into ``processes.<name>.signing``."""
+    if not s.security.signing:
+        return
+    try:
+        found = json.loads((procs_dir / "coordinator.json").read_text(encoding="utf-8")).get("signing") or {}
+    except (OSError, ValueError):
+        return
+    for name, counts in found.items():
+        if name in processes and isinstance(counts, dict) and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in counts.values()):
+            processes[name]["signing"] = dict(counts)
 
 
 def _add_to_metrics(out: Path, processes: dict, fired: list[dict]) -> None:

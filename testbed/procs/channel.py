@@ -76,8 +76,9 @@ from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, Chann
 from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, encode_beacon, Delivery, Rx, decode_beacon, decode_start, decode_state, decode_truth,
-                                  encode_delivery, encode_rx, encode_sensor, encode_state, encode_stats)
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, decode_beacon_auth, decode_start,
+                                  decode_state, decode_truth, encode_beacon, encode_delivery, encode_rx,
+                                  encode_sensor, encode_state, encode_stats)
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
@@ -101,7 +102,11 @@ class ChannelSteps:
     """What both modes share: the links (built as the in-process engine builds them), the sensor
     RNGs, the drop counters by reason, the lost vehicles and their ghosts."""
 
-    def __init__(self, s: Scenario) -> None:
+    def __init__(self, s: Scenario, verifier=None) -> None:
+        # signed beacons (testbed/bus/pki.py): every beacon's signature is checked before it is kept,
+        # so a forged early copy of a (sender, step) cannot take the real one's place
+        self.verifier = verifier
+        self.signing: Counter = Counter()  # verified, and dropped by reason (also in ``dropped`` as tx_<reason>)
         self.specs = vehicle_specs(s)
         self.by_id = {v.id: v for v in self.specs}
         self.ids = [v.id for v in self.specs]
@@ -124,8 +129,31 @@ class ChannelSteps:
         over a whole run cost far too much to recompute every few seconds."""
         stat = (lambda link: link_stats_to_wire(link.stats())) if final else (lambda link: link.counts())
         return encode_stats([{"sender": a, "receiver": b, "stats": stat(link)} for (a, b), link in self.links.items()],
-                            dict(sorted(self.dropped.items())), k=k, final=final,
-                            extra={"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}})
+                            dict(sorted(self.dropped.items())), k=k, final=final, extra=self.stats_extra())
+
+    def stats_extra(self) -> dict:
+        extra = {"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}}
+        if self.verifier is not None:
+            extra["signing"] = {"verified": self.signing["verified"],
+                                **{r: self.signing[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired")}}
+        return extra
+
+    def take_beacon(self, payload: bytes, key_last: str):
+        """A ``tx`` payload: ``(beacon, auth)`` if it decodes, is its key's sender's and, signing on,
+        carries a valid signature of that sender; else None, counted by reason."""
+        got = decode_beacon_auth(payload, self.names)
+        if got is None or got[0].sender != key_last or got[0].sender not in self.connected:
+            self.dropped["tx_malformed"] += 1
+            return None
+        if self.verifier is not None:
+            reason = self.verifier.check_signature(*got)
+            if reason is not None:
+                self.signing[reason] += 1
+                self.dropped[f"tx_{reason}"] += 1
+                return None
+            self.signing["verified"] += 1
+            return got
+        return got[0], None
 
     def take_ctl(self, payload: bytes) -> None:
         if not on_ctl(payload):
@@ -148,8 +176,8 @@ class ChannelSteps:
 class Lockstep(ChannelSteps):
     """The channel in lockstep: tick k runs once every live vehicle's truth (and beacon) of k is in."""
 
-    def __init__(self, s: Scenario) -> None:
-        super().__init__(s)
+    def __init__(self, s: Scenario, verifier=None) -> None:
+        super().__init__(s, verifier)
         self.truths: dict[int, dict] = {}  # by tick, by vehicle
         self.beacons: dict[int, dict] = {}  # by tick, by sender
         self.k_done = -1
@@ -178,13 +206,14 @@ class Lockstep(ChannelSteps):
             else:
                 self.truths.setdefault(m.k, {})[m.vehicle] = m
         elif kind == "tx":
-            b = decode_beacon(payload, self.names)
-            if b is None or b.sender != key_last or b.sender not in self.connected:
-                self.dropped["tx_malformed"] += 1
-            elif b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
+            got = self.take_beacon(payload, key_last)  # verified before it is kept (signing on)
+            if got is None:
+                return
+            b = got[0]
+            if b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
                 self.dropped["tx_stale_or_duplicate"] += 1
             else:
-                self.beacons.setdefault(b.seq, {})[b.sender] = b
+                self.beacons.setdefault(b.seq, {})[b.sender] = got
         elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
             self.dropped[f"{kind}_unexpected"] += 1
 
@@ -248,10 +277,11 @@ class Lockstep(ChannelSteps):
                 states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
         for spec in self.specs:  # 1. tx (the engine's order)
             if spec.connected and spec.id in got_tx:
-                beacon = got_tx[spec.id]
+                beacon_auth = got_tx[spec.id]  # (beacon, its auth): the auth travels with it
+                beacon = beacon_auth[0]
                 for (_, rxid), link in self.outbound[spec.id]:
                     distance = abs(states[rxid].position_m - beacon.position_m)
-                    link.send(beacon, gen_time_s=t, distance_m=distance)
+                    link.send(beacon_auth, gen_time_s=t, distance_m=distance)
         delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
                      for spec in self.specs}  # 2. deliver
         sensing = Sensing(self.specs, states)
@@ -261,7 +291,9 @@ class Lockstep(ChannelSteps):
             if spec.id in self.ghosts and self.ghosts[spec.id]["from_k"] <= k:
                 self.step_ghost(bus, spec.id, k, reading)
             elif spec.id not in self.lost:
-                bus.put(f"rx/{spec.id}", encode_rx(Rx(spec.id, k, tuple(delivered[spec.id]), reading)))
+                got = delivered[spec.id]
+                auth = tuple(p[1] for p in got) if self.verifier is not None else ()
+                bus.put(f"rx/{spec.id}", encode_rx(Rx(spec.id, k, tuple(p[0] for p in got), reading, auth)))
         self.k_done = k
         if k % self.stats_every == 0 and k < self.n_steps:
             bus.put(STATS, self.stats_payload(k, final=False))
@@ -416,9 +448,10 @@ def _greedy_groups(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 _BEACON_HEAD = b'{"v":%d,"type":"beacon",' % VERSION
 
 
-def beacon_bytes(b) -> bytes:
-    """A beacon as a bundle carries it: ``encode_beacon`` without its version and type."""
-    raw = encode_beacon(b)
+def beacon_bytes(b, auth=None) -> bytes:
+    """A beacon as a bundle carries it (with its signer and signature, if any): ``encode_beacon``
+    without its version and type."""
+    raw = encode_beacon(b, auth)
     if not raw.startswith(_BEACON_HEAD):  # pragma: no cover - messages.py changed its layout
         raise ValueError("encode_beacon no longer starts with its version and type")
     return b"{" + raw[len(_BEACON_HEAD):]
@@ -443,8 +476,8 @@ class Realtime(ChannelSteps):
     timing), or published at their due wall time (``timed``); the sensor readings of each step
     once its truths are in (or at a deadline)."""
 
-    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True) -> None:
-        super().__init__(s)
+    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None) -> None:
+        super().__init__(s, verifier)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
         self.delivery = delivery
@@ -481,8 +514,7 @@ class Realtime(ChannelSteps):
         stats = ([link_stats_to_wire(st) for st in self.vec.stats(self.end_unix_s() - self.t0)] if final
                  else self.vec.counts())
         return encode_stats([{"sender": a, "receiver": b, "stats": st} for (a, b), st in zip(self.links, stats)],
-                            dict(sorted(self.dropped.items())), k=k, final=final,
-                            extra={"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}})
+                            dict(sorted(self.dropped.items())), k=k, final=final, extra=self.stats_extra())
 
     def take(self, bus: Bus, item: Item) -> None:
         """Sort one inbox item: a beacon goes into its links at once (vectorised: with the others
@@ -531,10 +563,13 @@ class Realtime(ChannelSteps):
         """A beacon: through each of its sender's links (the fate of the packet is decided now);
         the delivered ones go into the receivers' bundles of its step (``receiver`` timing) and,
         either way, onto the due-time heap."""
-        b = decode_beacon(item.payload, self.names)
-        if b is None or b.sender != item.key or b.sender not in self.connected or self.t0 is None:
+        if self.t0 is None:
             self.dropped["tx_malformed"] += 1
             return
+        got = self.take_beacon(item.payload, item.key)  # verified before it is kept (signing on)
+        if got is None:
+            return
+        b, auth = got
         if b.seq <= self.last_seq.get(b.sender, -1):
             self.dropped["tx_stale_or_duplicate"] += 1
             return
@@ -547,7 +582,7 @@ class Realtime(ChannelSteps):
         self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
         self.hop_s = min(self.hops)
         if self.vectorised:  # decided with the others of its step (decide), on the receivers as they are now
-            self.pending.setdefault(b.seq, []).append((self.index[b.sender], b, self.pos.copy(), self.live.copy()))
+            self.pending.setdefault(b.seq, []).append((self.index[b.sender], b, self.pos.copy(), self.live.copy(), auth))
             self.bundles.setdefault(b.seq, [])
             self.tx_in.setdefault(b.seq, set()).add(b.sender)
             return
@@ -558,7 +593,7 @@ class Realtime(ChannelSteps):
                 continue
             # the receiver's newest truth (none yet at the very start: distance 0)
             distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
-            box = [b, 0.0, 0.0]  # the payload on the link: (beacon, drawn latency, due time)
+            box = [b, 0.0, 0.0, auth]  # the payload on the link: (beacon, drawn latency, due time, auth)
             due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
             if due_s is not None:
                 box[1], box[2] = link.last_drawn_latency_s, due_s
@@ -569,6 +604,10 @@ class Realtime(ChannelSteps):
                     if first is None or due_s < first:
                         self.bundle_first_due[b.seq] = due_s
         self.tx_in.setdefault(b.seq, set()).add(b.sender)
+
+    def auth_of(self, boxes) -> tuple:
+        """The auth of each beacon of ``boxes`` (signing on), else () (none signed)."""
+        return tuple(box[3] for box in boxes) if self.verifier is not None else ()
 
     # --- vectorised: the fates of the beacons taken, one pass per step --------------------------------
     def decide(self, upto: int | None = None) -> None:
@@ -585,7 +624,7 @@ class Realtime(ChannelSteps):
                 np.stack([e[3] for e in entries]))
             encoded = self.step_beacons.setdefault(k, [])
             offset = len(encoded)
-            encoded.extend(beacon_bytes(e[1]) for e in entries)
+            encoded.extend(beacon_bytes(e[1], e[4]) for e in entries)
             if idx.size:
                 self.bundles.setdefault(k, []).append((self.vec.rx[idx], row + offset, drawn, due))
                 first = float(due.min())
@@ -599,7 +638,7 @@ class Realtime(ChannelSteps):
                 if got and rxid not in self.lost:
                     bus.put(f"rx/{rxid}", encode_delivery(Delivery(
                         rxid, tuple(box[0] for box in got), tuple(box[1] for box in got),
-                        tuple(box[2] for box in got), "receiver")))
+                        tuple(box[2] for box in got), "receiver", self.auth_of(got))))
             return
         self.decide(upto=k)
         parts = self.bundles.pop(k)
@@ -690,7 +729,7 @@ class Realtime(ChannelSteps):
         for key in sorted(ready, key=self.link_order.__getitem__):  # the links' own order
             due.setdefault(key[1], []).extend(self.links[key].pop_due(target + DUE_EPS_S))
         out = [(f"rx/{b}", encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got),
-                                                    tuple(box[2] for box in got), "timed")))
+                                                    tuple(box[2] for box in got), "timed", self.auth_of(got))))
                for b, got in due.items() if got and b not in self.lost]  # one message per receiver
         publish_at = self.t0 + target - self.hop_s
         while (item := bus.get_until(publish_at - 0.0005, "channel input")) is not None:
@@ -787,13 +826,32 @@ class Realtime(ChannelSteps):
         return 0
 
 
+def verifier_of(s: Scenario):
+    """The channel's ``pki.Verifier`` (the vehicles' certificates from ``$TESTBED_SIGNING_KEYS``), None
+    when the scenario has signing off; ValueError when it is on and the file is missing or unusable."""
+    if not s.security.signing:
+        return None
+    from testbed.bus import pki
+
+    doc = pki.from_environment()
+    if doc is None:
+        raise ValueError(f"the scenario signs its beacons (security.signing) but ${pki.ENV_VAR} names no "
+                         f"signing file (testbed run makes one per process in RUN_DIR/secrets)")
+    return pki.Verifier.from_document(doc, step_s=s.step_s)
+
+
 def main(opts: ProcOptions, delivery: str = "receiver") -> int:
     """The channel process; ``delivery`` (real time): ``receiver`` (own-host vehicles hold each
     beacon until its due time) or ``timed`` (published at the due time, for receivers that do not
     hold, e.g. external ones on other hosts)."""
     s = opts.load_scenario()
     run_id = opts.run_id
-    steps = Realtime(s, delivery) if opts.mode == "realtime" else Lockstep(s)
+    try:
+        verifier = verifier_of(s)
+    except ValueError as exc:
+        log(NAME, str(exc))
+        return 2
+    steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
 

@@ -446,7 +446,11 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 events.append(Event("collision", math.nan if vm["min_gap_m"] is None else _first_collision(
                     traces[vid], times), time.time(), vid, f"min gap {vm['min_gap_m']} m"))
         write_run(result, metrics, out)
+        signing = {vid: states[vid][n].signing for vid in vids if states[vid][n].signing is not None}
+        if (stats_msg or {}).get("signing") is not None:
+            signing[CHANNEL] = stats_msg["signing"]
         write_info({"timing": {**timing, "wall_s": wall_s}, "final_stats": final_stats is not None,
+                    "signing": signing,
                     "ghosts": {**coordinator_ghosts, **(stats_msg or {}).get("ghosts", {})},
                     "ghosts_by_coordinator": coordinator_ghosts})
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")

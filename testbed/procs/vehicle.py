@@ -65,8 +65,11 @@ class VehicleSteps:
     dropped inputs, and the publishing of truth, beacon and state."""
 
     def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
-                 integration: str) -> None:
+                 integration: str, *, signer=None, verifier=None) -> None:
         self.spec = spec
+        self.signer = signer  # testbed.bus.pki.Signer: signs this vehicle's beacons (None: signing off)
+        self.verifier = verifier  # testbed.bus.pki.Verifier: checks the beacons that come in (None: off)
+        self.signed = 0
         self.senders = senders  # the vehicles whose beacons may come in
         self.step_s, self.n_steps, self.integration = step_s, n_steps, integration
         self.state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
@@ -76,9 +79,10 @@ class VehicleSteps:
         self.dropped = 0
 
     @classmethod
-    def for_plan(cls, plan: Plan, vehicle_id: str):
-        """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none)."""
-        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration)
+    def for_plan(cls, plan: Plan, vehicle_id: str, **kw):
+        """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none); ``kw``: its
+        ``signer`` and ``verifier`` (signed beacons)."""
+        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration, **kw)
 
     @classmethod
     def for_scenario(cls, s, vehicle_id: str):
@@ -97,8 +101,32 @@ class VehicleSteps:
         st = self.state
         bus.put("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))
         if self.spec.connected:
-            bus.put("tx", encode_beacon(beacon_of(self.spec, st, k, t)))
+            beacon = beacon_of(self.spec, st, k, t)
+            if self.signer is None:
+                bus.put("tx", encode_beacon(beacon))
+            else:
+                bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
+                self.signed += 1
         return t
+
+    def accept(self, beacons, auth, now_s: float) -> list:
+        """The ``beacons`` (with their ``auth``, per beacon) that pass the verifier at run-clock time
+        ``now_s``; all of them when signing is off. The others are counted by reason."""
+        verifier = self.verifier
+        if verifier is None:
+            return list(beacons)
+        if not auth:
+            auth = (None,) * len(beacons)
+        return [b for b, a in zip(beacons, auth) if verifier.check(b, a, now_s) is None]
+
+    def signing_counts(self) -> dict | None:
+        """The final state's ``signing``: beacons signed, verified and dropped by reason (None: off)."""
+        if self.verifier is None and self.signer is None:
+            return None
+        counts = {"signed": self.signed}
+        if self.verifier is not None:
+            counts.update(self.verifier.counts)
+        return counts
 
     def decide(self, t: float, reading) -> Decision:
         """Decide on ``reading`` and the beacon store at t, and record the step."""
@@ -157,10 +185,14 @@ class Lockstep(VehicleSteps):
         t = self.send(bus, k)
         rx = self.wait_for(bus, "rx", k)
         if rx.beacons:
-            self.store = newest_beacons(self.store, rx.beacons)
+            got = self.accept(rx.beacons, rx.auth, t)
+            if got:
+                self.store = newest_beacons(self.store, got)
         decision = self.decide(t, rx.reading)
-        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=k == self.n_steps,
-                                               speed_next_mps=decision.speed_next_mps)))
+        final = k == self.n_steps
+        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=final,
+                                               speed_next_mps=decision.speed_next_mps,
+                                               signing=self.signing_counts() if final else None)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:
@@ -214,12 +246,21 @@ class Realtime(VehicleSteps):
             self.dropped += 1
             return
         t0, arrived = self.t0, item.arrived_unix_s
-        for beacon, due_s in zip(m.beacons, m.due_s):
-            key = (beacon.sender, beacon.seq)
-            if key in self.seen or beacon.sender == self.spec.id:  # a duplicate, or its own beacon: forged
+        verifier = self.verifier
+        auth = m.auth or (None,) * len(m.beacons)
+        for beacon, due_s, a in zip(m.beacons, m.due_s, auth):
+            if beacon.sender == self.spec.id:  # its own beacon: forged
                 self.dropped += 1
                 continue
-            self.seen.add(key)
+            if verifier is not None:  # signed, fresh on the run's clock, not a replay (pki.Verifier)
+                if verifier.check(beacon, a, now_unix_s - t0) is not None:
+                    continue
+            else:
+                key = (beacon.sender, beacon.seq)
+                if key in self.seen:  # a duplicate
+                    self.dropped += 1
+                    continue
+                self.seen.add(key)
             late = self.late.setdefault(beacon.sender, 0)
             if arrived > t0 + due_s:
                 self.late[beacon.sender] = late + 1
@@ -308,7 +349,7 @@ class Realtime(VehicleSteps):
         bus.put("state", encode_state(state_of(
             self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
             latency_errors=self.errors if final else None, late_deliveries=self.late if final else None,
-            speed_next_mps=decision.speed_next_mps)))
+            speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:
@@ -326,12 +367,36 @@ class Realtime(VehicleSteps):
         return 0
 
 
+def signing_of(plan: Plan, vehicle_id: str) -> dict:
+    """The ``signer`` and ``verifier`` of vehicle ``vehicle_id`` (signed beacons, testbed/bus/pki.py)
+    from the signing file ``$TESTBED_SIGNING_KEYS`` names; {} when the plan has signing off.
+    ValueError (naming the file, never a key) when signing is on and the file is missing or unusable."""
+    if not plan.signing:
+        return {}
+    from testbed.bus import pki
+
+    doc = pki.from_environment()
+    if doc is None:
+        raise ValueError(f"the scenario signs its beacons (security.signing) but ${pki.ENV_VAR} names no "
+                         f"signing file (testbed run makes one per process in RUN_DIR/secrets)")
+    spec = plan.spec(vehicle_id)
+    window_s = spec.v2x.timeout_s if spec.v2x is not None else pki.DEFAULT_WINDOW_S
+    verifier = pki.Verifier.from_document(doc, window_s=window_s, step_s=plan.step_s)
+    signer = pki.Signer.from_document(doc, vehicle_id) if spec.connected else None
+    return {"signer": signer, "verifier": verifier}
+
+
 def main(opts: ProcOptions, vehicle_id: str) -> int:
     plan = opts.load_plan()  # --plan: plain data (no YAML, no pydantic); else from the scenario
     if vehicle_id not in plan.ids:
         log(vehicle_id, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(plan.ids)})")
         return 2
-    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_plan(plan, vehicle_id)
+    try:
+        signing = signing_of(plan, vehicle_id)
+    except ValueError as exc:
+        log(vehicle_id, str(exc))
+        return 2
+    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_plan(plan, vehicle_id, **signing)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
 
