@@ -85,11 +85,11 @@ class VehicleSteps:
         return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration, **kw)
 
     @classmethod
-    def for_scenario(cls, s, vehicle_id: str):
+    def for_scenario(cls, s, vehicle_id: str, **kw):
         """The steps of vehicle ``vehicle_id`` of the scenario ``s`` (KeyError if there is none)."""
         from testbed.config.scenario import plan_of
 
-        return cls.for_plan(plan_of(s), vehicle_id)
+        return cls.for_plan(plan_of(s), vehicle_id, **kw)
 
     def take_ctl(self, payload: bytes) -> None:
         if not on_ctl(payload):
