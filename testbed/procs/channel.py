@@ -135,7 +135,8 @@ class ChannelSteps:
         extra = {"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}}
         if self.verifier is not None:
             extra["signing"] = {"verified": self.signing["verified"],
-                                **{r: self.signing[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired")}}
+                                **{r: self.signing[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired",
+                                                                 "replayed")}}
         return extra
 
     def take_beacon(self, payload: bytes, key_last: str):
@@ -212,6 +213,8 @@ class Lockstep(ChannelSteps):
             b = got[0]
             if b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
                 self.dropped["tx_stale_or_duplicate"] += 1
+                if self.verifier is not None:  # a validly signed copy of a beacon taken already: a replay
+                    self.signing["replayed"] += 1
             else:
                 self.beacons.setdefault(b.seq, {})[b.sender] = got
         elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
@@ -572,6 +575,8 @@ class Realtime(ChannelSteps):
         b, auth = got
         if b.seq <= self.last_seq.get(b.sender, -1):
             self.dropped["tx_stale_or_duplicate"] += 1
+            if self.verifier is not None:  # a validly signed copy of a beacon taken already: a replay
+                self.signing["replayed"] += 1
             return
         if self.vectorised and b.seq > self.n_steps:  # the arrays hold one packet per link per step of the run
             self.dropped["tx_beyond_run"] += 1

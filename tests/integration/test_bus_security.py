@@ -186,7 +186,8 @@ def test_credentials_are_private_files_and_an_undisturbed_run_counts_nothing(tmp
     assert stat.S_IMODE(folder.stat().st_mode) == 0o700
     files = sorted(p.name for p in folder.iterdir())
     users = ["channel", "coordinator", "recorder", "launcher", *(v.id for v in scenario().vehicles)]
-    assert files == sorted(["zenoh-users.txt", "zenoh-acl.json5", *(f"zenoh-{u}.json" for u in users)])
+    signing = [f"signing-{u}.json" for u in ["channel", *(v.id for v in scenario().vehicles)]]  # signed beacons
+    assert files == sorted(["zenoh-users.txt", "zenoh-acl.json5", *(f"zenoh-{u}.json" for u in users), *signing])
     for p in folder.iterdir():
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
     own = {cmd.split(" --id ")[1].split()[0] if " --id " in cmd else cmd.split(" -m testbed ")[1].split()[0]: path
@@ -207,7 +208,7 @@ def test_insecure_run_works_says_the_bus_is_open_and_the_forgeries_then_win(tmp_
     same_run(ref, clean)
     assert "bus is OPEN" in capsys.readouterr().err
     assert m["processes"]["router"]["security"]["bus"] == "open"
-    assert not (clean / SECRETS_DIR).exists()
+    assert not list((clean / SECRETS_DIR).glob("zenoh-*"))  # no credentials; the beacons' signing keys only
     # the control of the tests above: on an open bus the same forgeries change the run
     attacker = Attacker()
 

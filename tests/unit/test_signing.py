@@ -291,7 +291,8 @@ def test_the_channel_verifies_before_it_keeps_a_beacon(paper, run_keys, other_ke
     forged = len(views) - 2
     final = decode_stats(bus.published(STATS)[-1])
     assert final["signing"] == {"verified": sum(len(v.sent) for v in views) + len(views), "unsigned": forged,
-                                "bad_signature": forged, "unknown_signer": 0, "expired": 0}
+                                "bad_signature": forged, "unknown_signer": 0, "expired": 0,
+                                "replayed": len(views)}
     assert ch.dropped == {"tx_unsigned": forged, "tx_bad_signature": forged,
                           "tx_stale_or_duplicate": len(views)}
 

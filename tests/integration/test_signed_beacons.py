@@ -1,0 +1,124 @@
+"""Signed beacons on a real run (issue #17 item 2): forgeries that reach the processes are dropped.
+
+The router is ``insecure=True`` (no authentication, no ACL), so an outside Zenoh session on
+127.0.0.1 reaches every key. Before tick 0 it publishes on ``tx/cav1``, for every step, a forged
+cav1 beacon (a stopped car just ahead of cav2, the project's own encoder) unsigned, and the same
+signed with a key of another CA under cav1's name: each an early copy with the real (sender,
+sequence), which used to take the real beacon's place in the channel. During the run it replays
+every real cav1 beacon it sees. The channel drops each and counts it by reason; no forged beacon
+reaches a vehicle; the trajectories equal the in-process run's. The control: with
+``security: {signing: off}`` the same early copies win again.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import zenoh
+from test_bus_security import RUN_TIMEOUT_S, inprocess_run, same_run, scenario
+
+from testbed.bus import keys, pki
+from testbed.bus.credentials import SECRETS_DIR
+from testbed.bus.messages import encode_beacon
+from testbed.bus.zenoh_conf import client_config
+from testbed.config.scenario import load_scenario
+from testbed.engines.lockstep import run_multiprocess
+from vehicles.perception import Beacon
+
+REASONS = ("unsigned", "bad_signature", "unknown_signer", "expired", "replayed")
+
+
+def fake(k: int) -> Beacon:
+    return Beacon(sender="cav1", seq=k, gen_time_s=0.1 * k, position_m=-20.0, speed_mps=0.0, accel_mps2=-6.0,
+                  length_m=5.0)
+
+
+class Forger:
+    """An outside session: early forged copies before tick 0, then a replay of each real cav1 beacon."""
+
+    def __init__(self, n_steps: int) -> None:
+        self.n_steps = n_steps
+        self.other = pki.Signer.from_document(pki.signing_document(pki.run_pki("x", ["cav1"]), "cav1"), "cav1")
+        self.z: zenoh.Session | None = None
+        self.sent = {"unsigned": 0, "bad_signature": 0, "replayed": 0}
+        self.lock = threading.Lock()
+
+    def on_ready(self, run_id: str, endpoint: str) -> None:
+        self.z = z = zenoh.open(client_config(endpoint, connect_timeout_ms=5000))
+        tx = keys.tx(run_id, "cav1")
+        for k in range(self.n_steps + 1):
+            z.put(tx, encode_beacon(fake(k)))
+            z.put(tx, encode_beacon(fake(k), self.other.sign(fake(k))))
+        self.sent["unsigned"] += self.n_steps + 1
+        self.sent["bad_signature"] += self.n_steps + 1
+
+        seen: set[bytes] = set()
+
+        def replay(sample: zenoh.Sample) -> None:
+            raw = sample.payload.to_bytes()
+            with self.lock:  # a real one, once (the session sees its own replay too)
+                if b'"sig"' not in raw or b'"position_m":-20.0' in raw or raw in seen:
+                    return
+                seen.add(raw)
+                self.sent["replayed"] += 1
+            z.put(tx, raw)
+
+        self.sub = z.declare_subscriber(tx, replay)
+
+    def close(self) -> None:
+        if self.z is not None:
+            self.sub.undeclare()
+            self.z.close()
+
+
+def test_forged_and_replayed_beacons_are_dropped_by_reason_and_change_nothing(tmp_path):
+    ref = inprocess_run(tmp_path / "inprocess")
+    s = scenario()
+    out = tmp_path / "signed"
+    forger = Forger(s.n_steps)
+    try:
+        m = run_multiprocess(s, out, insecure=True, on_ready=forger.on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        forger.close()
+    same_run(ref, out)  # the forged early copies did not evict a single real beacon
+    procs = m["processes"]
+    assert m["processes"]["router"]["security"]["bus"] == "open"
+    ch = procs["channel"]["signing"]
+    n = s.n_steps + 1
+    assert (ch["unsigned"], ch["bad_signature"]) == (n, n), ch
+    assert 1 <= ch["replayed"] <= forger.sent["replayed"] and forger.sent["replayed"] >= n - 5, (ch, forger.sent)
+    assert ch["unknown_signer"] == ch["expired"] == 0
+    connected = [v.id for v in s.vehicles]
+    assert ch["verified"] == len(connected) * n + ch["replayed"]
+    for vid in connected:  # every vehicle signed each of its beacons; nothing forged reached one
+        got = procs[vid]["signing"]
+        assert got["signed"] == n and all(got[r] == 0 for r in REASONS), (vid, got)
+        assert got["verified"] > 0
+    dropped = json.loads((out / "procs" / "coordinator.json").read_text())["dropped"]["channel"]
+    assert dropped["tx_unsigned"] == n and dropped["tx_bad_signature"] == n
+    # only its own key in a vehicle's file; the run's certificates for everyone
+    folder = out / SECRETS_DIR
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        [f"signing-{v}.json" for v in [*connected, "channel"]])
+    for vid in connected:
+        doc = pki.read_signing(folder / f"signing-{vid}.json")
+        assert doc["user"] == vid and sorted(doc["certs"]) == sorted(connected) and "key_pem" in doc
+    assert "key_pem" not in pki.read_signing(folder / "signing-channel.json")
+
+
+def test_signing_off_runs_and_the_early_copies_then_win(tmp_path):
+    ref = inprocess_run(tmp_path / "inprocess")
+    s = load_scenario("paper-platoon", ["duration_s=20", "security.signing=off"])
+    clean = tmp_path / "off"
+    m = run_multiprocess(s, clean, insecure=True, max_wall_s=RUN_TIMEOUT_S)
+    same_run(ref, clean)
+    assert not (clean / SECRETS_DIR).exists()  # insecure and unsigned: no secrets at all
+    assert all("signing" not in p for p in m["processes"].values())
+    forger = Forger(s.n_steps)
+    forged = tmp_path / "forged"
+    try:
+        run_multiprocess(s, forged, insecure=True, on_ready=forger.on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        forger.close()
+    assert (ref / "trajectories.csv").read_bytes() != (forged / "trajectories.csv").read_bytes()
