@@ -833,15 +833,17 @@ class Realtime(ChannelSteps):
 
 def verifier_of(s: Scenario):
     """The channel's ``pki.Verifier`` (the vehicles' certificates from ``$TESTBED_SIGNING_KEYS``), None
-    when the scenario has signing off; ValueError when it is on and the file is missing or unusable."""
+    when the scenario has signing off or no file is named (a project without secrets: ``testbed
+    compose --insecure``; said on stderr); ValueError when the file is unusable."""
     if not s.security.signing:
         return None
     from testbed.bus import pki
 
     doc = pki.from_environment()
     if doc is None:
-        raise ValueError(f"the scenario signs its beacons (security.signing) but ${pki.ENV_VAR} names no "
-                         f"signing file (testbed run makes one per process in RUN_DIR/secrets)")
+        log(NAME, f"WARNING: ${pki.ENV_VAR} names no signing file: the channel does not verify beacons "
+                  "(testbed run and a secure testbed compose give it one)")
+        return None
     return pki.Verifier.from_document(doc, step_s=s.step_s)
 
 

@@ -369,16 +369,18 @@ class Realtime(VehicleSteps):
 
 def signing_of(plan: Plan, vehicle_id: str) -> dict:
     """The ``signer`` and ``verifier`` of vehicle ``vehicle_id`` (signed beacons, testbed/bus/pki.py)
-    from the signing file ``$TESTBED_SIGNING_KEYS`` names; {} when the plan has signing off.
-    ValueError (naming the file, never a key) when signing is on and the file is missing or unusable."""
+    from the signing file ``$TESTBED_SIGNING_KEYS`` names; {} when the plan has signing off, or
+    when no file is named (a project without secrets: ``testbed compose --insecure``), which it says
+    on stderr. ValueError (naming the file, never a key) when the file is unusable."""
     if not plan.signing:
         return {}
     from testbed.bus import pki
 
     doc = pki.from_environment()
     if doc is None:
-        raise ValueError(f"the scenario signs its beacons (security.signing) but ${pki.ENV_VAR} names no "
-                         f"signing file (testbed run makes one per process in RUN_DIR/secrets)")
+        log(vehicle_id, f"WARNING: ${pki.ENV_VAR} names no signing file: this vehicle neither signs nor "
+                        "verifies beacons (testbed run and a secure testbed compose give every vehicle one)")
+        return {}
     spec = plan.spec(vehicle_id)
     window_s = spec.v2x.timeout_s if spec.v2x is not None else pki.DEFAULT_WINDOW_S
     verifier = pki.Verifier.from_document(doc, window_s=window_s, step_s=plan.step_s)

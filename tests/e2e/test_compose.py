@@ -129,8 +129,10 @@ def test_services_follow_the_scenario(tmp_path):
         assert svc["depends_on"] == {"router": {"condition": "service_healthy"}}
         assert svc["volumes"] == ["runs:/runs"]
         user = vehicles.get(name, name)
-        assert svc["secrets"] == [f"zenoh-{user}"]  # its own credentials, nobody else's
-        assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}"}
+        signs = user in vehicles.values() or user == "channel"  # signed beacons: its own signing file too
+        assert svc["secrets"] == [f"zenoh-{user}", *([f"signing-{user}"] if signs else [])]  # nobody else's
+        assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}",
+                                      **({"TESTBED_SIGNING_KEYS": f"/run/secrets/signing-{user}"} if signs else {})}
         flags = dict(zip(cmd[1::2], cmd[2::2]))
         assert cmd[cmd.index("--scenario") + 1] == "mixed-traffic"
         assert cmd[cmd.index("--set") + 1] == "duration_s=30"
@@ -493,7 +495,14 @@ def test_secrets_are_per_run_private_and_each_service_gets_only_its_own(tmp_path
     files = sorted(p.name for p in folder.iterdir())
     vids = [v.id for v in load_scenario("paper-platoon").vehicles]
     users = ["coordinator", "channel", "recorder", *vids]
-    assert files == sorted(["zenoh-users.txt", "zenoh-acl.json5", *(f"zenoh-{u}.json" for u in users)])
+    signing = [f"signing-{u}.json" for u in ["channel", *vids]]  # signed beacons
+    assert files == sorted(["zenoh-users.txt", "zenoh-acl.json5", *(f"zenoh-{u}.json" for u in users), *signing])
+    for u in vids:  # a vehicle's signing file holds its own key only
+        doc = json.loads((folder / f"signing-{u}.json").read_text())
+        assert doc["user"] == u and "key_pem" in doc and sorted(doc["certs"]) == sorted(vids)
+        assert all(json.loads((folder / f"signing-{o}.json").read_text()).get("key_pem") != doc["key_pem"]
+                   for o in vids if o != u)
+    assert "key_pem" not in json.loads((folder / "signing-channel.json").read_text())
     for p in folder.iterdir():  # readable by the image's user through compose's bind mount (docs/deploy.md)
         assert p.stat().st_mode & 0o777 == 0o644, p.name
     text = out.read_text()
@@ -511,8 +520,11 @@ def test_secrets_are_per_run_private_and_each_service_gets_only_its_own(tmp_path
                                            "/run/secrets/zenoh-acl"]
         elif name != "viewer":
             user = name.removeprefix("vehicle-")
-            assert mine == [f"zenoh-{user}"], name
-            assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}"}
+            signs = user in vids or user == "channel"
+            assert mine == [f"zenoh-{user}", *([f"signing-{user}"] if signs else [])], name
+            assert svc["environment"] == {"TESTBED_ZENOH_CREDENTIALS": f"/run/secrets/zenoh-{user}",
+                                          **({"TESTBED_SIGNING_KEYS": f"/run/secrets/signing-{user}"}
+                                             if signs else {})}
     assert {k: v["file"] for k, v in cfg["secrets"].items()}["zenoh-cav2"] == str(folder / "zenoh-cav2.json")
     before = {p.name: p.read_bytes() for p in folder.iterdir()}
     capsys.readouterr()
@@ -551,9 +563,14 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
             command = [c.replace("tcp/router:7447", endpoint).replace("/runs/paper-platoon-compose", str(run_dir))
                        for c in svc["command"]]
             assert command != svc["command"]  # it had a router endpoint and a run directory to replace
-            (secret,) = svc["secrets"]  # what compose mounts at /run/secrets/<secret>: its own file only
-            env = {k: v for k, v in os.environ.items() if not k.startswith("TESTBED_ZENOH_")}
-            env["TESTBED_ZENOH_CREDENTIALS"] = str(secrets_dir / f"{secret}.json")
+            # what compose mounts at /run/secrets/<secret>: its own files only (credentials; signing)
+            env = {k: v for k, v in os.environ.items()
+                   if not k.startswith("TESTBED_ZENOH_") and k != "TESTBED_SIGNING_KEYS"}
+            for key, value in svc["environment"].items():
+                secret = value.removeprefix("/run/secrets/")
+                assert secret in svc["secrets"]
+                env[key] = str(secrets_dir / f"{secret}.json")
+            assert env["TESTBED_ZENOH_CREDENTIALS"] == str(secrets_dir / f"{svc['secrets'][0]}.json")
             log = (tmp_path / f"{name}.log").open("w")
             logs.append(log)
             procs[name] = subprocess.Popen([sys.executable, "-m", "testbed", *command, "--max-wall-s", "120"],
@@ -579,5 +596,9 @@ def test_a_run_through_the_secured_router_equals_inprocess(tmp_path):
     for m in (got, want):
         m.pop("timing"), m.pop("mode"), m.pop("processes", None), m.pop("faults", None)
     assert got == want
-    assert json.loads((run_dir / "procs" / "coordinator.json").read_text())["dropped"] == \
-        {"coordinator": {}, "channel": {}}
+    info = json.loads((run_dir / "procs" / "coordinator.json").read_text())
+    assert info["dropped"] == {"coordinator": {}, "channel": {}}
+    # the beacons were signed with the project's keys and verified by the channel and every vehicle
+    assert info["signing"]["channel"]["verified"] > 0 and info["signing"]["channel"]["unsigned"] == 0
+    assert all(info["signing"][v.id]["verified"] > 0 and info["signing"][v.id]["signed"] > 0
+               for v in load_scenario("paper-platoon").vehicles)
