@@ -62,6 +62,9 @@ def _write_private(path: Path, text: str, mode: int = 0o600) -> None:
     os.chmod(path, mode)  # whatever the umask
 
 
+write_private = _write_private  # for the other per-run secrets (testbed/bus/pki.py)
+
+
 def write_secrets(folder: Path, run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = (),
                   tls_hosts: tuple[str, ...] = (), file_mode: int = 0o600, header: str = "") -> RunSecrets:
     """Fresh passwords for every process of the run (and ``extra_users``), the router's dictionary

@@ -47,7 +47,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
-from testbed.bus.tls import _issue, _key, _name, _pem_key
+from testbed.bus.tls import issue_certificate, new_key, pem_key, subject_name
 
 ENV_VAR = "TESTBED_SIGNING_KEYS"  # the path of a process's own signing file
 FILE_FORMAT = "v2x-testbed signing 1"
@@ -78,14 +78,14 @@ class RunPki:
 def run_pki(run_id: str, vehicle_ids, *, valid_s: float = VALID_S) -> RunPki:
     """A fresh signing CA and, per vehicle, a P-256 key pair and a certificate valid for ``valid_s``."""
     days = valid_s / 86400.0
-    ca_key = _key()
-    ca_name = _name(f"v2x-testbed signing CA {run_id}", run_id)
-    ca_pem = _issue(ca_name, ca_key, ca_name, ca_key, days=days, ca=True)
+    ca_key = new_key()
+    ca_name = subject_name(f"v2x-testbed signing CA {run_id}", run_id)
+    ca_pem = issue_certificate(ca_name, ca_key, ca_name, ca_key, days=days, ca=True)
     certs, keys = {}, {}
     for vid in vehicle_ids:
-        k = _key()
-        certs[vid] = _issue(_name(vid, run_id), k, ca_name, ca_key, days=days)
-        keys[vid] = _pem_key(k)
+        k = new_key()
+        certs[vid] = issue_certificate(subject_name(vid, run_id), k, ca_name, ca_key, days=days)
+        keys[vid] = pem_key(k)
     return RunPki(ca_pem, certs, keys)
 
 
@@ -100,7 +100,7 @@ def signing_document(pki: RunPki, user: str) -> dict:
 
 def write_signing_files(folder: Path, pki: RunPki, users, *, file_mode: int = 0o600) -> dict[str, Path]:
     """``signing-<user>.json`` per user into ``folder`` (created 0700 if missing; files exclusive)."""
-    from testbed.bus.credentials import _write_private
+    from testbed.bus.credentials import write_private
 
     folder = Path(folder)
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -108,7 +108,7 @@ def write_signing_files(folder: Path, pki: RunPki, users, *, file_mode: int = 0o
     out = {}
     for u in users:
         path = signing_file(folder, u)
-        _write_private(path, json.dumps(signing_document(pki, u)) + "\n", file_mode)
+        write_private(path, json.dumps(signing_document(pki, u)) + "\n", file_mode)
         out[u] = path
     return out
 

@@ -164,3 +164,7 @@ def check_settings(obj, where: str) -> dict:
     if unknown:
         raise ValueError(f"{where}: unknown TLS setting(s) {unknown}; allowed {sorted(SETTINGS_KEYS)}")
     return obj
+
+
+# the certificate helpers other per-run PKIs build on (testbed/bus/pki.py: the beacon-signing CA)
+new_key, pem_key, subject_name, issue_certificate = _key, _pem_key, _name, _issue
