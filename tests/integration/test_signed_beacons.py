@@ -12,8 +12,10 @@ reaches a vehicle; the trajectories equal the in-process run's. The control: wit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
+import time
 
 import zenoh
 from test_bus_security import RUN_TIMEOUT_S, inprocess_run, same_run, scenario
@@ -122,3 +124,81 @@ def test_signing_off_runs_and_the_early_copies_then_win(tmp_path):
     finally:
         forger.close()
     assert (ref / "trajectories.csv").read_bytes() != (forged / "trajectories.csv").read_bytes()
+
+
+def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
+    """Real time, router ``insecure``: after the coordinator's start an outside session hands cav2
+    forged deliveries on ``rx/cav2`` for the first half of the run (the channel's own message
+    type), each step: a stopped cav1 just ahead, unsigned and signed with another CA's key, and a
+    replay of every real delivery it sees. cav2 drops each beacon and counts it by reason."""
+    from testbed.bus.messages import Delivery, decode_delivery, decode_start, encode_delivery
+
+    s = load_scenario("paper-platoon", ["duration_s=12"])
+    other = pki.Signer.from_document(pki.signing_document(pki.run_pki("x", ["cav1"]), "cav1"), "cav1")
+    sent = {"unsigned": 0, "bad_signature": 0, "replayed": 0}
+    state: dict = {"t0": None, "stop": threading.Event(), "seen": set()}
+    lock = threading.Lock()
+    names = {v.id for v in s.vehicles}
+
+    def on_ready(run_id: str, endpoint: str) -> None:
+        z = state["z"] = zenoh.open(client_config(endpoint, connect_timeout_ms=5000))
+        rx = keys.rx(run_id, "cav2")
+
+        def on_start(sample: zenoh.Sample) -> None:
+            m = decode_start(sample.payload.to_bytes())
+            if m is not None and state["t0"] is None:
+                state["t0"] = m[0]
+
+        def on_rx(sample: zenoh.Sample) -> None:  # replay each real delivery (all signed) once, right away
+            raw = sample.payload.to_bytes()
+            d = decode_delivery(raw, names)
+            with lock:
+                if d is None or not d.auth or any(a is None for a in d.auth) or raw in state["seen"] \
+                        or state["stop"].is_set() or state["t0"] is None:
+                    return
+                if time.time() - state["t0"] > s.duration_s / 2:
+                    return
+                state["seen"].add(raw)
+                sent["replayed"] += len(d.beacons)
+            z.put(rx, raw)
+
+        def forge() -> None:
+            while not state["stop"].is_set():
+                t0 = state["t0"]
+                now = None if t0 is None else time.time() - t0
+                if now is not None and now >= 0.0:  # from step 0's slot (a beacon before it is from the future)
+                    if now > s.duration_s / 2:
+                        return
+                    k = max(0, int(now / s.step_s))
+                    b = dataclasses.replace(fake(k), seq=10**6 + k)  # a sequence number cav1 never used
+                    d = Delivery("cav2", (b, b), (0.0, 0.0), (b.gen_time_s + 0.05,) * 2, "receiver",
+                                 (None, other.sign(b)))
+                    z.put(rx, encode_delivery(d))
+                    with lock:
+                        sent["unsigned"] += 1
+                        sent["bad_signature"] += 1
+                state["stop"].wait(s.step_s)
+
+        state["subs"] = [z.declare_subscriber(keys.start(run_id), on_start), z.declare_subscriber(rx, on_rx)]
+        th = state["thread"] = threading.Thread(target=forge, daemon=True)
+        th.start()
+
+    out = tmp_path / "realtime"
+    try:
+        m = run_multiprocess(s, out, mode="realtime", insecure=True, on_ready=on_ready, max_wall_s=RUN_TIMEOUT_S)
+    finally:
+        state["stop"].set()
+        if "thread" in state:
+            state["thread"].join(timeout=10)
+        for sub in state.get("subs", []):
+            sub.undeclare()
+        if "z" in state:
+            state["z"].close()
+    got = m["processes"]["cav2"]["signing"]
+    assert sent["unsigned"] >= 10 and sent["replayed"] >= 10, sent
+    assert got["unsigned"] == sent["unsigned"] and got["bad_signature"] == sent["bad_signature"], json.dumps([got, sent])
+    assert got["replayed"] == sent["replayed"], (got, sent)
+    assert got["unknown_signer"] == got["expired"] == 0 and got["verified"] > 0, got
+    assert m["platoon"]["collisions"] == 0
+    for vid in names - {"cav2"}:  # nobody else was sent a forgery
+        assert all(m["processes"][vid]["signing"][r] == 0 for r in REASONS), vid
