@@ -157,6 +157,23 @@ def test_schema_errors_from_a_file_name_vehicles_by_id(tmp_path):
     assert "greater than 0" in _line_for(problems, "vehicles.cav4.sensor.range_m")
 
 
+def test_security_signing_defaults_on_and_yaml_off_is_false(tmp_path):
+    """``security: {signing: off}`` (YAML 1.1's ``off`` is the boolean false) turns signed beacons off;
+    the section is strict like the rest, and a resolved scenario keeps it."""
+    assert load_scenario("paper-platoon").security.signing is True
+    text = yaml.safe_dump(_raw(), sort_keys=False) + "security: {signing: off}\n"
+    f = tmp_path / "unsigned.yaml"
+    f.write_text(text, encoding="utf-8")
+    s = load_scenario(str(f))
+    assert s.security.signing is False
+    assert yaml.safe_load(dump_yaml(s))["security"] == {"signing": False}
+    f.write_text(yaml.safe_dump(_raw(), sort_keys=False) + "security: {signing: maybe, keys: 3}\n", encoding="utf-8")
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(str(f))
+    problems = _problems(exc)
+    assert _line_for(problems, "security.signing") and _line_for(problems, "security.keys")
+
+
 # ---------------------------------------------------------------- semantics
 SEMANTIC_CASES = [
     ("duplicate-ids", ["vehicles.cav3.id=cav2"], "vehicles", ["duplicate", "cav2"]),
