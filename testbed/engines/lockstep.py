@@ -11,12 +11,15 @@
    ACL, on ``tcp/127.0.0.1:<free port>`` (multicast and gossip scouting off; its log
    ``out/procs/router.log``), or, with ``connect=EP``, joins an existing router as a client instead.
    ``insecure=True``: a router with neither (the bus is open; it says so on stderr). ``procs/bus.json``
-   tells tools where the bus is (endpoint, run id, secure or not; never a password);
+   tells tools where the bus is (endpoint, run id, secure or not; never a password). With signed
+   beacons (``security.signing``, the default; also on an insecure bus) it makes the run's signing
+   CA and ``out/secrets/signing-<process>.json`` for every vehicle and the channel (testbed/bus/pki.py);
 3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
    MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
    --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
    ``zenoh.open``), logs in ``out/procs/<name>.log``; each gets the path of its own credentials
-   file in ``TESTBED_ZENOH_CREDENTIALS`` (never the password on its command line);
+   file in ``TESTBED_ZENOH_CREDENTIALS`` (never the password on its command line), and a vehicle or the
+   channel its signing file in ``TESTBED_SIGNING_KEYS``;
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
@@ -24,7 +27,8 @@
    to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started, the router last.
    ``metrics.json`` gains ``processes.router.security``: what the router refused (messages its ACL
-   dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``).
+   dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``), and
+   ``processes.<vehicle|channel>.signing``: the beacon checks' counts by reason (docs/security.md).
 
 The exit status tells the truth (``process_outcomes``): the run fails (``LockstepError``, naming
 each process and why) when any process exits non-zero, is killed, does not exit, or stops before

@@ -42,6 +42,12 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
   vehicle's truth of k is in (or a quarter step after the slot, with the newest truths it has),
   and a beacon of a step older than its sender's newest is dropped (``tx_stale_or_duplicate``).
 
+Signed beacons (``security.signing``, docs/security.md): the channel checks each beacon's
+signature (``pki.Verifier.check_signature``, the vehicles' certificates from its signing file)
+before it keeps it, so a forged early copy of a (sender, step) never takes the real one's place;
+dropped as ``tx_<reason>``, counted in its stats' ``signing``; the signature travels on with the
+beacon in every bundle, for the receiver to check again.
+
 Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle is still on the road
 but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
 controller on its sensor alone (no V2X in or out), starting at the tick after its last ``state``,

@@ -25,6 +25,11 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
   final one carries, per sender, the applied - due latency of every beacon (applied: release
   wall time - (t0 + generation time)) and the number of late ones.
 
+Signed beacons (``security.signing``, docs/security.md): with its signing file
+(``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks every beacon it is
+handed (``pki.Verifier``: signature of the run CA's certificate, freshness window on the run's
+clock, replays) before the controller's store sees it; its final state carries the counts.
+
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
 logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topics
