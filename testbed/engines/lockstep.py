@@ -11,12 +11,15 @@
    ACL, on ``tcp/127.0.0.1:<free port>`` (multicast and gossip scouting off; its log
    ``out/procs/router.log``), or, with ``connect=EP``, joins an existing router as a client instead.
    ``insecure=True``: a router with neither (the bus is open; it says so on stderr). ``procs/bus.json``
-   tells tools where the bus is (endpoint, run id, secure or not; never a password);
+   tells tools where the bus is (endpoint, run id, secure or not; never a password). With signed
+   beacons (``security.signing``, the default; also on an insecure bus) it makes the run's signing
+   CA and ``out/secrets/signing-<process>.json`` for every vehicle and the channel (testbed/bus/pki.py);
 3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
    MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
    --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
    ``zenoh.open``), logs in ``out/procs/<name>.log``; each gets the path of its own credentials
-   file in ``TESTBED_ZENOH_CREDENTIALS`` (never the password on its command line);
+   file in ``TESTBED_ZENOH_CREDENTIALS`` (never the password on its command line), and a vehicle or the
+   channel its signing file in ``TESTBED_SIGNING_KEYS``;
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
@@ -24,7 +27,8 @@
    to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started, the router last.
    ``metrics.json`` gains ``processes.router.security``: what the router refused (messages its ACL
-   dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``).
+   dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``), and
+   ``processes.<vehicle|channel>.signing``: the beacon checks' counts by reason (docs/security.md).
 
 The exit status tells the truth (``process_outcomes``): the run fails (``LockstepError``, naming
 each process and why) when any process exits non-zero, is killed, does not exit, or stops before
@@ -49,7 +53,8 @@ from pathlib import Path
 import zenoh
 
 from testbed.bus import keys
-from testbed.bus.credentials import ENV_VAR, RunSecrets, read_credentials, write_run_secrets
+from testbed.bus.credentials import ENV_VAR, SECRETS_DIR, RunSecrets, read_credentials, write_run_secrets
+from testbed.bus.pki import ENV_VAR as SIGNING_VAR
 from testbed.bus.keys import CHANNEL, COORDINATOR, RECORDER
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port
 from testbed.common.rundir import write_json_atomic, write_text_atomic
@@ -135,6 +140,8 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     router: subprocess.Popen | None = None
     run_secrets = None if connect is not None or insecure else \
         write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,))
+    signing_files = write_signing_secrets(out, run_id, vids, valid_s=max_wall_s + 3600.0) \
+        if s.security.signing else {}
     old_term = None
     bus_lost = False
     if threading.current_thread() is threading.main_thread():
@@ -166,10 +173,13 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             env = dict(os.environ, PYTHONUNBUFFERED="1")
             if connect is None:  # a credentials file of the caller's is for another router
                 env.pop(ENV_VAR, None)
+            env.pop(SIGNING_VAR, None)  # signing keys are this run's only
             for name, argv in argvs.items():
                 fh = (procs_dir / f"{name}.log").open("w", encoding="utf-8")
                 logs.append(fh)
                 own = {} if run_secrets is None else {ENV_VAR: str(run_secrets.credentials(name))}
+                if name in signing_files:  # a vehicle: its own key and the certificates; the channel: these
+                    own[SIGNING_VAR] = str(signing_files[name])
                 children[name] = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh,
                                                   stderr=subprocess.STDOUT, env={**env, **own})
             coord = children[COORDINATOR]
@@ -231,6 +241,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             info["exit_codes"] = codes
             info["faults"] = faults.fired
             processes = process_outcomes(codes, _lost(procs_dir), faults.fired, external)
+            _add_signing(processes, procs_dir, s)
             if security is not None:
                 processes[ROUTER]["security"] = security
                 _warn_denials(security, procs_dir)
@@ -348,6 +359,30 @@ def _lost(procs_dir: Path) -> dict[str, float]:
         return dict(json.loads((procs_dir / "coordinator.json").read_text(encoding="utf-8")).get("lost") or {})
     except (OSError, ValueError):
         return {}
+
+
+def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: float) -> dict[str, Path]:
+    """Signed beacons (docs/security.md): a run signing CA, a key pair and certificate per vehicle,
+    into ``out/secrets/signing-<process>.json`` (0600) for every vehicle (its own key and every
+    certificate) and the channel (the certificates): {process: path}."""
+    from testbed.bus.pki import run_pki, write_signing_files
+
+    return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, CHANNEL])
+
+
+def _add_signing(processes: dict, procs_dir: Path, s: Scenario) -> None:
+    """Each vehicle's and the channel's beacon checks (the coordinator's ``coordinator.json``, from
+    their final state and stats) into ``processes.<name>.signing``."""
+    if not s.security.signing:
+        return
+    try:
+        found = json.loads((procs_dir / "coordinator.json").read_text(encoding="utf-8")).get("signing") or {}
+    except (OSError, ValueError):
+        return
+    for name, counts in found.items():
+        if name in processes and isinstance(counts, dict) and all(
+                isinstance(v, int) and not isinstance(v, bool) for v in counts.values()):
+            processes[name]["signing"] = dict(counts)
 
 
 def _add_to_metrics(out: Path, processes: dict, fired: list[dict]) -> None:

@@ -25,6 +25,11 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
   final one carries, per sender, the applied - due latency of every beacon (applied: release
   wall time - (t0 + generation time)) and the number of late ones.
 
+Signed beacons (``security.signing``, docs/security.md): with its signing file
+(``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks every beacon it is
+handed (``pki.Verifier``: signature of the run CA's certificate, freshness window on the run's
+clock, replays) before the controller's store sees it; its final state carries the counts.
+
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
 logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topics
@@ -65,8 +70,11 @@ class VehicleSteps:
     dropped inputs, and the publishing of truth, beacon and state."""
 
     def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
-                 integration: str) -> None:
+                 integration: str, *, signer=None, verifier=None) -> None:
         self.spec = spec
+        self.signer = signer  # testbed.bus.pki.Signer: signs this vehicle's beacons (None: signing off)
+        self.verifier = verifier  # testbed.bus.pki.Verifier: checks the beacons that come in (None: off)
+        self.signed = 0
         self.senders = senders  # the vehicles whose beacons may come in
         self.step_s, self.n_steps, self.integration = step_s, n_steps, integration
         self.state = KinState(spec.initial_position_m, spec.initial_speed_mps, 0.0)
@@ -76,16 +84,17 @@ class VehicleSteps:
         self.dropped = 0
 
     @classmethod
-    def for_plan(cls, plan: Plan, vehicle_id: str):
-        """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none)."""
-        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration)
+    def for_plan(cls, plan: Plan, vehicle_id: str, **kw):
+        """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none); ``kw``: its
+        ``signer`` and ``verifier`` (signed beacons)."""
+        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration, **kw)
 
     @classmethod
-    def for_scenario(cls, s, vehicle_id: str):
+    def for_scenario(cls, s, vehicle_id: str, **kw):
         """The steps of vehicle ``vehicle_id`` of the scenario ``s`` (KeyError if there is none)."""
         from testbed.config.scenario import plan_of
 
-        return cls.for_plan(plan_of(s), vehicle_id)
+        return cls.for_plan(plan_of(s), vehicle_id, **kw)
 
     def take_ctl(self, payload: bytes) -> None:
         if not on_ctl(payload):
@@ -97,8 +106,32 @@ class VehicleSteps:
         st = self.state
         bus.put("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))
         if self.spec.connected:
-            bus.put("tx", encode_beacon(beacon_of(self.spec, st, k, t)))
+            beacon = beacon_of(self.spec, st, k, t)
+            if self.signer is None:
+                bus.put("tx", encode_beacon(beacon))
+            else:
+                bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
+                self.signed += 1
         return t
+
+    def accept(self, beacons, auth, now_s: float) -> list:
+        """The ``beacons`` (with their ``auth``, per beacon) that pass the verifier at run-clock time
+        ``now_s``; all of them when signing is off. The others are counted by reason."""
+        verifier = self.verifier
+        if verifier is None:
+            return list(beacons)
+        if not auth:
+            auth = (None,) * len(beacons)
+        return [b for b, a in zip(beacons, auth) if verifier.check(b, a, now_s) is None]
+
+    def signing_counts(self) -> dict | None:
+        """The final state's ``signing``: beacons signed, verified and dropped by reason (None: off)."""
+        if self.verifier is None and self.signer is None:
+            return None
+        counts = {"signed": self.signed}
+        if self.verifier is not None:
+            counts.update(self.verifier.counts)
+        return counts
 
     def decide(self, t: float, reading) -> Decision:
         """Decide on ``reading`` and the beacon store at t, and record the step."""
@@ -157,10 +190,14 @@ class Lockstep(VehicleSteps):
         t = self.send(bus, k)
         rx = self.wait_for(bus, "rx", k)
         if rx.beacons:
-            self.store = newest_beacons(self.store, rx.beacons)
+            got = self.accept(rx.beacons, rx.auth, t)
+            if got:
+                self.store = newest_beacons(self.store, got)
         decision = self.decide(t, rx.reading)
-        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=k == self.n_steps,
-                                               speed_next_mps=decision.speed_next_mps)))
+        final = k == self.n_steps
+        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=final,
+                                               speed_next_mps=decision.speed_next_mps,
+                                               signing=self.signing_counts() if final else None)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:
@@ -214,12 +251,21 @@ class Realtime(VehicleSteps):
             self.dropped += 1
             return
         t0, arrived = self.t0, item.arrived_unix_s
-        for beacon, due_s in zip(m.beacons, m.due_s):
-            key = (beacon.sender, beacon.seq)
-            if key in self.seen or beacon.sender == self.spec.id:  # a duplicate, or its own beacon: forged
+        verifier = self.verifier
+        auth = m.auth or (None,) * len(m.beacons)
+        for beacon, due_s, a in zip(m.beacons, m.due_s, auth):
+            if beacon.sender == self.spec.id:  # its own beacon: forged
                 self.dropped += 1
                 continue
-            self.seen.add(key)
+            if verifier is not None:  # signed, fresh on the run's clock, not a replay (pki.Verifier)
+                if verifier.check(beacon, a, now_unix_s - t0) is not None:
+                    continue
+            else:
+                key = (beacon.sender, beacon.seq)
+                if key in self.seen:  # a duplicate
+                    self.dropped += 1
+                    continue
+                self.seen.add(key)
             late = self.late.setdefault(beacon.sender, 0)
             if arrived > t0 + due_s:
                 self.late[beacon.sender] = late + 1
@@ -308,7 +354,7 @@ class Realtime(VehicleSteps):
         bus.put("state", encode_state(state_of(
             self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
             latency_errors=self.errors if final else None, late_deliveries=self.late if final else None,
-            speed_next_mps=decision.speed_next_mps)))
+            speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:
@@ -326,12 +372,38 @@ class Realtime(VehicleSteps):
         return 0
 
 
+def signing_of(plan: Plan, vehicle_id: str) -> dict:
+    """The ``signer`` and ``verifier`` of vehicle ``vehicle_id`` (signed beacons, testbed/bus/pki.py)
+    from the signing file ``$TESTBED_SIGNING_KEYS`` names; {} when the plan has signing off, or
+    when no file is named (a project without secrets: ``testbed compose --insecure``), which it says
+    on stderr. ValueError (naming the file, never a key) when the file is unusable."""
+    if not plan.signing:
+        return {}
+    from testbed.bus import pki
+
+    doc = pki.from_environment()
+    if doc is None:
+        log(vehicle_id, f"WARNING: ${pki.ENV_VAR} names no signing file: this vehicle neither signs nor "
+                        "verifies beacons (testbed run and a secure testbed compose give every vehicle one)")
+        return {}
+    spec = plan.spec(vehicle_id)
+    window_s = spec.v2x.timeout_s if spec.v2x is not None else pki.DEFAULT_WINDOW_S
+    verifier = pki.Verifier.from_document(doc, window_s=window_s, step_s=plan.step_s)
+    signer = pki.Signer.from_document(doc, vehicle_id) if spec.connected else None
+    return {"signer": signer, "verifier": verifier}
+
+
 def main(opts: ProcOptions, vehicle_id: str) -> int:
     plan = opts.load_plan()  # --plan: plain data (no YAML, no pydantic); else from the scenario
     if vehicle_id not in plan.ids:
         log(vehicle_id, f"no vehicle {vehicle_id!r} in the scenario (have: {', '.join(plan.ids)})")
         return 2
-    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_plan(plan, vehicle_id)
+    try:
+        signing = signing_of(plan, vehicle_id)
+    except ValueError as exc:
+        log(vehicle_id, str(exc))
+        return 2
+    steps = (Realtime if opts.mode == "realtime" else Lockstep).for_plan(plan, vehicle_id, **signing)
     inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
     inbox.install_signals()
 
