@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
 from testbed.config.names import PROCESS_NAMES
 from testbed.config.plan import Plan, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
-from testbed.config.yamlsource import LocatedError, Source, builtins, read_mapping
+from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError, builtins, load, read_mapping
 from vehicles import registry
 from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
@@ -185,11 +185,16 @@ def read_source(source: str) -> tuple[dict, Path | None, Source]:
     return json.loads(json.dumps(raw, default=str)), folder, src
 
 
-def _parse_value(text: str) -> Any:
+def _parse_value(text: str, path: str) -> Any:
+    """A ``--set`` value read as YAML under a scenario file's bounds (testbed/config/yamlsource.py:
+    an alias bomb or a recursive alias is refused, a scalar PyYAML cannot construct is not YAML);
+    text that is not YAML is the string itself."""
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
+        return load(text, f"--set {path}")[0]
+    except YamlSyntaxError as exc:
+        if exc.what.startswith("not valid YAML"):
+            return text
+        raise ScenarioError([f"{path}: {exc.what}"]) from None
 
 
 def _controller_switch(node: dict, new_model: Any, path: str, notes: list[str]) -> None:
@@ -210,7 +215,7 @@ def _children(node: Any, key: str, path: str) -> list[Any]:
     """The list items a path component names: an id, an index or '*'."""
     if key == "*":
         return list(node)
-    if key.lstrip("-").isdigit() and -len(node) <= int(key) < len(node):
+    if key.lstrip("-").isascii() and key.lstrip("-").isdigit() and -len(node) <= int(key) < len(node):
         return [node[int(key)]]
     hits = [item for item in node if isinstance(item, dict) and item.get("id") == key]
     if not hits:
@@ -228,7 +233,7 @@ def apply_override(raw: dict, assignment: str, notes: list[str] | None = None) -
     keys = path.strip().split(".")
     if not all(keys):
         raise ScenarioError([f"--set {assignment!r}: empty component in path {path!r}"])
-    value = _parse_value(text)
+    value = _parse_value(text, path.strip())
     out = copy.deepcopy(raw)
     nodes: list[Any] = [out]
     for depth, key in enumerate(keys[:-1]):

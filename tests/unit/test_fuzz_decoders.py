@@ -68,7 +68,23 @@ def beacons(draw, sender=ids):
 
 readings = st.one_of(st.just(NO_READING), st.builds(SensorReading, st.just(True), finite, finite))
 truths = st.builds(M.Truth, ids, natural, finite, finite, finite)
-rxs = st.builds(M.Rx, text, natural, st.lists(beacons(), max_size=4).map(tuple), readings)
+auths = st.one_of(st.none(), st.tuples(ids, st.binary(max_size=M.SIG_MAX_CHARS * 3 // 4)))  # (signer, signature)
+
+
+def _with_auth(bs: tuple, draw) -> tuple:
+    """A bundle's auth for beacons ``bs``: none signed (``()``) or one entry per beacon, some signed."""
+    if not bs or not draw(st.booleans()):
+        return ()
+    auth = tuple(draw(auths) for _ in bs)
+    return auth if any(a is not None for a in auth) else ()
+
+
+@st.composite
+def rxs(draw):
+    bs = tuple(draw(st.lists(beacons(), max_size=4)))
+    return M.Rx(draw(text), draw(natural), bs, draw(readings), _with_auth(bs, draw))
+
+
 ctls = st.tuples(st.sampled_from(M.CTL_COMMANDS), text)
 internals = st.dictionaries(text, st.one_of(finite, st.just(math.nan)), max_size=4)
 opt = st.one_of(st.none(), finite)
@@ -98,7 +114,8 @@ def deliveries(draw):
         lambda bs: [dataclasses.replace(b, gen_time_s=max(-1e6, min(1e6, b.gen_time_s))) for b in bs]))
     drawn = [draw(st.floats(0, 10)) for _ in bs]
     due = [b.gen_time_s + lat + draw(st.floats(0, 10)) for b, lat in zip(bs, drawn)]
-    return M.Delivery(draw(text), tuple(bs), tuple(drawn), tuple(due), draw(st.sampled_from(M.DELIVERY_TIMINGS)))
+    return M.Delivery(draw(text), tuple(bs), tuple(drawn), tuple(due), draw(st.sampled_from(M.DELIVERY_TIMINGS)),
+                      _with_auth(tuple(bs), draw))
 
 
 sensors = st.tuples(text, natural, readings)
@@ -118,7 +135,9 @@ def _stats_expected(a):
 DECODERS = {
     "beacon": (lambda p: M.decode_beacon(p, SENDERS), Beacon, beacons(), M.encode_beacon, lambda m: m),
     "truth": (lambda p: M.decode_truth(p, SENDERS), M.Truth, truths, M.encode_truth, lambda m: m),
-    "rx": (lambda p: M.decode_rx(p, SENDERS), M.Rx, rxs, M.encode_rx, lambda m: m),
+    "beacon_auth": (lambda p: M.decode_beacon_auth(p, SENDERS), tuple, st.tuples(beacons(), auths),
+                    lambda a: M.encode_beacon(*a), lambda a: a),
+    "rx": (lambda p: M.decode_rx(p, SENDERS), M.Rx, rxs(), M.encode_rx, lambda m: m),
     "ctl": (M.decode_ctl, tuple, ctls, lambda a: M.encode_ctl(*a), lambda a: a),
     "state": (lambda p: M.decode_state(p, SENDERS), M.State, states(), M.encode_state, lambda m: m),
     "stats": (M.decode_stats, dict, stats_args,
@@ -247,6 +266,7 @@ def _type_of(kind: str) -> str:
 # a valid payload of each kind, the seed of the mutations below
 _SEEDS = {
     "beacon": M.encode_beacon(Beacon("cav1", 3, 0.3, -12.5, 19.75, -0.25, 5.0)),
+    "beacon_auth": M.encode_beacon(Beacon("cav1", 3, 0.3, -12.5, 19.75, -0.25, 5.0), ("cav1", bytes(range(70)))),
     "truth": M.encode_truth(M.Truth("cav1", 3, -12.5, 19.75, -0.25)),
     "rx": M.encode_rx(M.Rx("cav2", 3, (Beacon("cav1", 3, 0.3, -12.5, 19.75, -0.25, 5.0),),
                            SensorReading(True, 14.5, 19.5))),
@@ -379,6 +399,10 @@ def test_a_sender_not_accepted_is_refused(kind, sender):
 
 REQUIRED = {  # fields without which the message is refused
     "beacon": ["v", "type", "sender", "seq", "gen_time_s", "position_m", "speed_mps", "accel_mps2", "length_m"],
+    # a signed beacon without its signer is refused; without its signature it is kept with an empty
+    # one (refused as badly signed by the verifier, testbed/bus/pki.py), unsigned with neither
+    "beacon_auth": ["v", "type", "sender", "seq", "gen_time_s", "position_m", "speed_mps", "accel_mps2", "length_m",
+                    "signer"],
     "truth": ["v", "type", "vehicle", "k", "position_m", "speed_mps", "accel_mps2"],
     "rx": ["v", "type", "receiver", "k", "beacons", "sensor"],
     "ctl": ["v", "type", "cmd"],

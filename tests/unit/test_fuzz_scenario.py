@@ -11,11 +11,11 @@ RecursionError, TypeError, KeyError, ValueError or MemoryError; and never unboun
 in Python calls, not timed). A scenario it accepts is written out (``dump_yaml``) and read back
 equal. The sweep file loader (``read_sweep``) gets the same text fuzz.
 
-What the fuzz found in testbed/config/scenario.py (not changed here: strict xfails with the
-examples, the patch is in the fuzz branch's report): a ``--set`` value is parsed by PyYAML without
-the bounds of a scenario file, so a recursive alias raises RecursionError and an alias bomb is
-walked in full (on a scenario read from a file); a value such as ``2020-13-45`` raises ValueError;
-a path chunk such as ``²`` (a digit to ``str.isdigit``, not to ``int``) raises ValueError.
+What the fuzz found in testbed/config/scenario.py (fixed; the examples are tests below): a ``--set``
+value was parsed by PyYAML without the bounds of a scenario file, so a recursive alias raised
+RecursionError and an alias bomb was walked in full (on a scenario read from a file); a value such
+as ``2020-13-45`` raised ValueError; a path chunk such as ``²`` (a digit to ``str.isdigit``, not to
+``int``) raised ValueError. A ``--set`` value is now read by yamlsource's bounded loader.
 
 Examples per property: ``fuzz(n)`` below (derandomized); more with ``HYPOTHESIS_MAX_EXAMPLES=N``
 (random, then, unless ``--hypothesis-seed`` fixes it): docs/reliability.md.
@@ -342,29 +342,11 @@ set_paths = st.one_of(
                        st.text(max_size=5)), min_size=1, max_size=5).map(".".join))
 
 
-def _pyyaml_raises_past_its_error(text: str) -> bool:
-    """What the scenario.py xfails below are about (a --set value PyYAML raises ValueError & co. on,
-    or one with an alias): kept out of the properties until scenario.py is patched, then drop this
-    filter and ``_bad_chunk``."""
-    try:
-        yaml.safe_load(text)
-    except yaml.YAMLError:
-        return False
-    except Exception:  # noqa: BLE001
-        return True
-    return "&" in text or "*" in text.replace("**", "")
-
-
-def _bad_chunk(path: str) -> bool:
-    return any(c.lstrip("-").isdigit() and not c.lstrip("-").isascii() for c in path.split("."))
-
-
 @fuzz(250)
 @given(st.sampled_from(NAMES), st.lists(st.tuples(set_paths, set_values), min_size=1, max_size=3),
        st.booleans())
 def test_set_overrides_are_a_scenario_error_naming_the_field_or_round_trip(name, sets, from_file):
     assignments = [f"{p}={v}" for p, v in sets]
-    assume(not any(_pyyaml_raises_past_its_error(v) or _bad_chunk(p) for p, v in sets))
     source = write(TEXTS[name]) if from_file else name
     s = loads(load_scenario, source, assignments, file=source if from_file else None)
     if s is not None:
@@ -374,8 +356,6 @@ def test_set_overrides_are_a_scenario_error_naming_the_field_or_round_trip(name,
 @fuzz(200)
 @given(st.text(max_size=30))
 def test_any_set_text_is_a_scenario_error_or_applies(assignment):
-    assume(not _bad_chunk(assignment.split("=", 1)[0]))
-    assume("=" not in assignment or not _pyyaml_raises_past_its_error(assignment.split("=", 1)[1]))
     try:
         out = bounded(apply_override, RAWS["paper-platoon"], assignment)
     except ScenarioError as exc:
@@ -384,11 +364,9 @@ def test_any_set_text_is_a_scenario_error_or_applies(assignment):
         assert isinstance(out, dict)
 
 
-# What the fuzz found in testbed/config/scenario.py (patch in the fuzz report).
-SCENARIO_PY = "testbed/config/scenario.py: a --set value is parsed by yaml.safe_load without the bounds of a file"
+# What the fuzz found in testbed/config/scenario.py (fixed).
 
 
-@pytest.mark.xfail(strict=True, reason=SCENARIO_PY + " (recursive alias: RecursionError in _resolve_files)")
 @pytest.mark.parametrize("value", ["&a [*a]", "[{sender: lead, receiver: cav1, latency: &a [*a]}]"])
 def test_a_recursive_alias_in_a_set_value_is_a_scenario_error(value):
     path = write(TEXTS["paper-platoon"])
@@ -397,7 +375,6 @@ def test_a_recursive_alias_in_a_set_value_is_a_scenario_error(value):
         bounded(load_scenario, path, [f"{key}={value}"])
 
 
-@pytest.mark.xfail(strict=True, reason=SCENARIO_PY + " (an alias bomb: walked in full by _resolve_files)")
 def test_an_alias_bomb_in_a_set_value_is_refused_with_bounded_work():
     bomb = "[" + ", ".join(["&a0 [x, x, x, x, x, x, x, x, x]"] + [
         f"&a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]" for i in range(1, 9)]) + "]"  # 9**8 values expanded
@@ -406,7 +383,6 @@ def test_an_alias_bomb_in_a_set_value_is_refused_with_bounded_work():
         bounded(load_scenario, path, [f"channel.default.x={bomb}"], calls=500_000)
 
 
-@pytest.mark.xfail(strict=True, reason=SCENARIO_PY + " (a scalar PyYAML cannot construct: ValueError)")
 @pytest.mark.parametrize("assignment", ["seed=2020-13-45", "description=!!int abc", "seed=!!bool maybe",
                                         "vehicles.cav1.length_m=!!float x"])
 def test_a_set_value_pyyaml_cannot_construct_is_a_scenario_error_or_its_text(assignment):
@@ -414,8 +390,6 @@ def test_a_set_value_pyyaml_cannot_construct_is_a_scenario_error_or_its_text(ass
     assert s is None or s.description == "!!int abc", s
 
 
-@pytest.mark.xfail(strict=True, reason="testbed/config/scenario.py _children: '²'.isdigit() but int('²') "
-                                       "raises ValueError")
 def test_a_path_chunk_that_is_a_digit_but_no_number_is_a_scenario_error():
     with pytest.raises(ScenarioError):
         load_scenario("paper-platoon", ["vehicles.².length_m=4"])
