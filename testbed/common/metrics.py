@@ -95,6 +95,74 @@ def vehicle_metrics(trace, arr: dict[str, np.ndarray], times: np.ndarray, dt: fl
     }
 
 
+def vehicle_metrics_rows(gap: np.ndarray, speed: np.ndarray, leader_speed: np.ndarray, accel: np.ndarray,
+                         source_codes: np.ndarray, source_names: tuple, times: np.ndarray, dt: float,
+                         jerk_from_s: float) -> list[dict]:
+    """``vehicle_metrics`` of one vehicle in many runs at once: each argument an ``(runs, steps)``
+    array (``source_codes`` index ``source_names``), one dict per run, the same numbers: the same
+    element-wise operations, and each row's reductions over the same contiguous values (min and max
+    are exact in any order; a row's sum is numpy's pairwise sum of that row, as of the 1-D series)."""
+    R = gap.shape[0]
+    has_gap = np.isfinite(gap)
+    any_gap = has_gap.any(axis=1).tolist()
+    min_gap = np.where(has_gap, gap, math.inf).min(axis=1).tolist()
+    ttc = ttc_s(gap, speed, leader_speed)
+    any_ttc = np.isfinite(ttc).any(axis=1).tolist()
+    min_ttc = ttc.min(axis=1).tolist()
+    n1 = len(times)
+    max_acc = np.abs(accel[:, :-1]).max(axis=1).tolist() if n1 > 1 else [0.0] * R
+    j_mask = times[1:] >= jerk_from_s - 1e-9
+    jerk = np.ascontiguousarray((np.diff(accel, axis=1) / dt)[:, j_mask])
+    if jerk.shape[1]:
+        max_jerk = np.abs(jerk).max(axis=1).tolist()
+        rms_jerk = np.sqrt(np.mean(jerk**2, axis=1)).tolist()
+    else:
+        max_jerk = rms_jerk = [0.0] * R
+    codes = source_codes[:, :-1]  # each decision holds for one step; the last one is not applied
+    counts = {src: np.count_nonzero(codes == source_names.index(src), axis=1).tolist()
+              if src in source_names else [0] * R for src in SOURCES}
+    collided = ((gap <= 0) & has_gap).any(axis=1).tolist()
+    return [{
+        "min_gap_m": _f(min_gap[r]) if any_gap[r] else None,
+        "min_ttc_s": _f(min_ttc[r]) if any_ttc[r] else None,
+        "max_abs_accel_mps2": _f(max_acc[r]),
+        "max_abs_jerk_mps3": _f(max_jerk[r]),
+        "rms_jerk_mps3": _f(rms_jerk[r]),
+        "time_by_source_s": {src: round(counts[src][r] * dt, 9) for src in SOURCES},
+        "collided": bool(collided[r]),
+    } for r in range(R)]
+
+
+def compute_metrics_many(results: list[RunResult]) -> list[dict]:
+    """``compute_metrics`` of each result, the per-vehicle part computed at once over the runs of
+    one batch of the batch engine (``result.batch``: ``testbed.engines.batch.BatchView``; the runs
+    of the batch that ``results`` holds); any other result one by one. The same dicts."""
+    vehicles: list[dict | None] = [None] * len(results)
+    groups: dict[int, list[int]] = {}
+    for i, res in enumerate(results):
+        view = getattr(res, "batch", None)
+        if view is not None:
+            groups.setdefault(id(view.arrays), []).append(i)
+    for idx in groups.values():
+        view0 = results[idx[0]].batch
+        rows = np.array([results[i].batch.row for i in idx], dtype=np.intp)
+        s = results[idx[0]].scenario
+        times = np.asarray(results[idx[0]].times_s)
+        a = view0.arrays
+        per_vehicle = {}
+        for c, vid in enumerate(view0.ids):
+            # (runs, steps) copies of column c: contiguous rows, as the 1-D series are
+            per_vehicle[vid] = vehicle_metrics_rows(
+                a["gap_m"][rows, c], a["speed_mps"][rows, c], a["leader_speed_mps"][rows, c],
+                a["accel_mps2"][rows, c], a["source"][rows, c], view0.source_names, times, s.step_s,
+                s.metrics.jerk_from_s)
+        for j, i in enumerate(idx):
+            if results[i].scenario.metrics.jerk_from_s != s.metrics.jerk_from_s:
+                continue  # computed one by one below
+            vehicles[i] = {vid: per_vehicle[vid][j] for vid in view0.ids}
+    return [compute_metrics(res, vehicles=v) for res, v in zip(results, vehicles)]
+
+
 def errors_l1_l2(errors: list[np.ndarray]) -> tuple[float, float]:
     """Eqs. 33-34 over followers' error series."""
     l1 = sum(float(np.abs(e).sum()) for e in errors)
@@ -137,15 +205,18 @@ def worst_peak_ratio(ratios: list[float | None]) -> float | None:
     return max(ratios)
 
 
-def compute_metrics(result: RunResult) -> dict:
+def compute_metrics(result: RunResult, *, vehicles: dict | None = None) -> dict:
+    """metrics.json of a finished run; ``vehicles``: its per-vehicle metrics if already computed
+    (``compute_metrics_many``)."""
     s = result.scenario
     dt = s.step_s
     times = np.asarray(result.times_s)
     arrays = as_arrays(result)
-    vehicles = {
-        vid: vehicle_metrics(result.traces[vid], arrays[vid], times, dt, s.metrics.jerk_from_s)
-        for vid in result.traces
-    }
+    if vehicles is None:
+        vehicles = {
+            vid: vehicle_metrics(result.traces[vid], arrays[vid], times, dt, s.metrics.jerk_from_s)
+            for vid in result.traces
+        }
     platoon, ref = s.platoon, s.reference
     followers = [v for v in platoon if v != ref]
     mask = window_mask(times, s.metrics.window_s)

@@ -134,6 +134,18 @@ class Labels(Sequence):
         return list(self)
 
 
+class BatchView:
+    """Where a run's traces live in its batch: ``arrays[key][row, column]`` (``(replicas, vehicles,
+    steps)`` arrays; ``source`` as codes of ``source_names``), the columns in ``ids`` order. Set as
+    ``RunResult.batch`` by the batch engine, read by ``testbed.common.metrics.compute_metrics_many``
+    (the metrics of a batch's runs at once)."""
+
+    __slots__ = ("arrays", "row", "ids", "source_names")
+
+    def __init__(self, arrays: dict, row: int, ids: tuple, source_names: tuple) -> None:
+        self.arrays, self.row, self.ids, self.source_names = arrays, row, ids, source_names
+
+
 # ---------------------------------------------------------------- the layout and the stepping
 def layout_key(s: Scenario) -> tuple:
     """What replicas stepped together must share."""
@@ -526,7 +538,9 @@ class _Batch:
             s = self.scenarios[r]
             links = {(a, b): BatchLink(chan.models[r * L + l], a, b, chan, r * L + l)
                      for l, (a, b) in enumerate(self.links)}
-            results.append(RunResult(s, MODE, list(times) if self.lists else times, traces, links, wall_s=wall))
+            res = RunResult(s, MODE, list(times) if self.lists else times, traces, links, wall_s=wall)
+            res.batch = BatchView(out, r, tuple(self.ids), SOURCE_NAMES)
+            results.append(res)
         return results
 
 

@@ -61,6 +61,10 @@ from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilso
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
+# the largest default chunk: the batch engine's cost per run falls with the replicas stepped
+# together (numpy's per-call overhead is per step, not per replica) down to ~400-500 of
+# paper-perturbation (docs/performance.md, "sweep"); a chunk of 512 runs takes ~0.8 GB
+MAX_RUNS_PER_CHUNK = 512
 MIN_GAP_QUANTILES = (("min", 0.0), ("p05", 5.0), ("p50", 50.0), ("p95", 95.0), ("max", 100.0))
 
 
@@ -371,7 +375,7 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
     This is what a worker process (or a Dask worker) runs: pure computation, no file I/O."""
     from testbed.engines.batch import run_batch
     from testbed.engines.inprocess import run_inprocess
-    from testbed.common.metrics import compute_metrics, platoon_ttc_exposure_s, worst_peak_ratio
+    from testbed.common.metrics import compute_metrics_many, platoon_ttc_exposure_s, worst_peak_ratio
 
     scenarios, owners = [], []
     for i, c in enumerate(cells):
@@ -385,8 +389,7 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
     else:
         results = [run_inprocess(s) for s in scenarios]
     out = [{"cell_id": c["cell_id"], "rows": []} for c in cells]
-    for s, res, i in zip(scenarios, results, owners):
-        metrics = compute_metrics(res)
+    for s, res, i, metrics in zip(scenarios, results, owners, compute_metrics_many(results)):
         row = {"seed": s.seed, **flatten({k: v for k, v in metrics.items() if k not in ("mode", "timing")})}
         row["sensor_fallback_share"] = sensor_fallback_share(s, metrics)
         row["ttc_below_3s_s"] = platoon_ttc_exposure_s(res)
@@ -645,7 +648,7 @@ def run_sweep(source: str | dict, out: Path | None = None, *, jobs: int | None =
         + (f"; {len(skipped)} infeasible cells skipped" if skipped else "")
         + (f"; {len(cells) - len(todo)} cells already done" if len(todo) < len(cells) else ""))
     if runs_per_chunk is None:
-        runs_per_chunk = max(len(seeds), min(256, math.ceil(todo_runs / max(1, 4 * jobs))))
+        runs_per_chunk = max(len(seeds), min(MAX_RUNS_PER_CHUNK, math.ceil(todo_runs / max(1, 4 * jobs))))
     work_cells = chunks(todo, runs_per_chunk)
     by_id = {c.cell_id: c for c in cells}
     computed = 0

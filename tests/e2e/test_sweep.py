@@ -264,7 +264,7 @@ if __name__ == "__main__":  # the nannies spawn: they re-import this file
 
 
 def test_dask_cluster_on_loopback_gives_the_same_results(reduced, tmp_path):
-    pytest.importorskip("distributed")
+    import distributed  # noqa: F401 - in the test extra: a missing dask fails this test, never skips it
     src, out = reduced
     helper = tmp_path / "dask_helper.py"
     helper.write_text(DASK_HELPER, encoding="utf-8")
