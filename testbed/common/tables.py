@@ -15,6 +15,7 @@ not exist (no vehicle ahead: NaN in the engine, an empty cell in trajectories.cs
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -70,6 +71,7 @@ def number(x: Any) -> float | None:
     return None if math.isnan(x) else x
 
 
+@functools.lru_cache(maxsize=65536)
 def unit_of(metric: str) -> str:
     """The unit of a metric name: ``UNITS``, else the last unit suffix of a dotted component
     (``time_by_source_s.v2x``: s), else dimensionless ``"1"``."""
@@ -82,6 +84,7 @@ def unit_of(metric: str) -> str:
     return DIMENSIONLESS
 
 
+@functools.lru_cache(maxsize=65536)  # a pure function of the key: a sweep asks it once per run for the same keys
 def split_metric(key: str) -> tuple[str | None, str] | None:
     """A flat metrics key as (vehicle or None, metric name); None for a key that is no metric."""
     if key in RUN_KEYS or key in SKIPPED or key.startswith(SKIPPED_PREFIXES):
@@ -120,15 +123,24 @@ def link_column(path: list[str]) -> str:
     return f"{parent}_{child}"
 
 
+@functools.lru_cache(maxsize=65536)
+def _link_key(key: str) -> tuple[tuple[str, str], str] | None:
+    """((sender, receiver), column) of a flat ``channel.links.<a->b>.*`` key; None for another key."""
+    if not key.startswith("channel.links."):
+        return None
+    name, _, rest = key[len("channel.links."):].partition(".")
+    sender, _, receiver = name.partition("->")  # ids hold no '>'
+    return (sender, receiver), link_column(rest.split("."))
+
+
 def link_items(flat: dict[str, Any]) -> dict[tuple[str, str], dict[str, Any]]:
     """{(sender, receiver): {column: value}} from a flat row's ``channel.links.<a->b>.*`` keys."""
     out: dict[tuple[str, str], dict[str, Any]] = {}
     for key, value in flat.items():
-        if not key.startswith("channel.links."):
-            continue
-        name, _, rest = key[len("channel.links."):].partition(".")
-        sender, _, receiver = name.partition("->")  # ids hold no '>'
-        out.setdefault((sender, receiver), {})[link_column(rest.split("."))] = value
+        where = _link_key(key)
+        if where is not None:
+            link, column = where
+            out.setdefault(link, {})[column] = value
     return out
 
 
@@ -139,6 +151,16 @@ def _column(values: list, name: str = ""):
     (lists, mappings, a mix of text and numbers) as JSON text."""
     import pyarrow as pa
 
+    kinds = set(map(type, values)) - {type(None)}
+    if kinds and kinds <= _PLAIN:  # the same choices as below, decided from the exact types in one pass
+        if kinds == {bool}:
+            return pa.array(values, type=pa.bool_())
+        if kinds == {int}:
+            return pa.array(values, type=pa.int64())
+        if kinds == {float}:  # number(): NaN null; from_pandas makes NaN null, the same values
+            return pa.array(values, type=pa.float64(), from_pandas=True)
+        if kinds == {str}:
+            return pa.array(values, type=pa.string())
     present = [v for v in values if v is not None]
     if not present:
         return pa.array(values, type=pa.int64() if name in LINK_INT_COLUMNS else pa.float64())
@@ -152,6 +174,9 @@ def _column(values: list, name: str = ""):
         return pa.array(values, type=pa.string())
     return pa.array([None if v is None else json.dumps(v, separators=(",", ":")) for v in values],
                     type=pa.string())
+
+
+_PLAIN = frozenset({bool, int, float, str})
 
 
 def _table(columns: dict[str, list], types: dict | None = None):
@@ -186,14 +211,16 @@ def metrics_table(runs: list[tuple[dict[str, Any], dict[str, Any]]], *, keys: li
 
     keys = keys if keys is not None else (list(runs[0][0]) if runs else [])
     cols: dict[str, list] = {k: [] for k in keys} | {c: [] for c in METRICS_COLUMNS}
+    vehicles, metrics, values, units = (cols[c] for c in METRICS_COLUMNS)
     for run_keys, flat in runs:
-        for vehicle, metric, value in metric_items(flat):
-            for k in keys:
-                cols[k].append(run_keys[k])
-            cols["vehicle"].append(vehicle)
-            cols["metric"].append(metric)
-            cols["value"].append(value)
-            cols["unit"].append(unit_of(metric))
+        items = metric_items(flat)
+        for k in keys:
+            cols[k].extend([run_keys[k]] * len(items))
+        for vehicle, metric, value in items:
+            vehicles.append(vehicle)
+            metrics.append(metric)
+            values.append(value)
+            units.append(unit_of(metric))
     return _table(cols, {"vehicle": pa.string(), "metric": pa.string(), "value": pa.float64(),
                          "unit": pa.string()})
 

@@ -510,10 +510,15 @@ def write_results_csv(cells: list[Cell], rows_by_cell: dict[str, list[dict]], di
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
+    # _csv_text by exact type (one dict look-up per value); any other type through _csv_text itself
+    fast = {float: float.__repr__, str: str, int: int.__repr__, type(None): lambda _: "",
+            bool: lambda b: "true" if b else "false"}
+    get = fast.get
     for c in cells:
         labels = [_csv_text(c.labels[d]) for d in dims]
         for row in rows_by_cell[c.cell_id]:
-            w.writerow([c.cell_id, *labels, row["seed"], *(_csv_text(row.get(k)) for k in columns)])
+            values = [row.get(k) for k in columns]
+            w.writerow([c.cell_id, *labels, row["seed"], *((get(type(v)) or _csv_text)(v) for v in values)])
     write_text_atomic(path, buf.getvalue())
 
 
