@@ -49,18 +49,25 @@ LINK_INT_COLUMNS = frozenset({"sent", "delivered", "max_burst_len", "lost_range"
 
 
 # ---------------------------------------------------------------- plain values
+_COMPACT = json.JSONEncoder(separators=(",", ":")).encode  # json.dumps(value, separators=(",", ":"))
+
+
 def flatten(metrics: dict, prefix: str = "") -> dict[str, Any]:
     """metrics.json as one flat row: nested keys joined by '.', lists and histograms as JSON text."""
     out: dict[str, Any] = {}
+    _flatten_into(out, metrics, prefix)
+    return out
+
+
+def _flatten_into(out: dict[str, Any], metrics: dict, prefix: str) -> None:
     for key, value in metrics.items():
         name = f"{prefix}{key}"
         if isinstance(value, dict) and key != "burst_hist":
-            out.update(flatten(value, name + "."))
+            _flatten_into(out, value, name + ".")
         elif isinstance(value, (list, dict)):
-            out[name] = json.dumps(value, separators=(",", ":"))
+            out[name] = _COMPACT(value)
         else:
             out[name] = value
-    return out
 
 
 def number(x: Any) -> float | None:
