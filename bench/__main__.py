@@ -19,7 +19,7 @@ from pathlib import Path
 
 from bench.common import RESULTS, ROOT, write_result
 
-NAMES = ("engine", "lockstep", "realtime", "scale", "relay", "signing")
+NAMES = ("engine", "lockstep", "realtime", "scale", "relay", "signing", "sweep")
 DOC = ROOT / "docs" / "performance.md"
 BEGIN, END = "<!-- bench:table:begin -->", "<!-- bench:table:end -->"
 
