@@ -5,6 +5,8 @@
 from __future__ import annotations
 
 import json
+
+import orjson
 import os
 import signal
 import subprocess
@@ -95,8 +97,31 @@ def test_inprocess_records_the_same_step_messages_as_lockstep(runs):
     a, b = mcap_messages(runs["inprocess"] / "run.mcap"), mcap_messages(runs["lockstep"] / "run.mcap")
     per_step = [t for t in b if t.split("/")[1] in ("truth", "tx", "state", "sensor", "rx")]
     assert sorted(per_step) == sorted(t for t in a if t.split("/")[1] in ("truth", "tx", "state", "sensor", "rx"))
+    signed = 0
     for topic in per_step:
-        assert a[topic] == b[topic], topic  # the same bytes at the same times
+        if topic.split("/")[1] in ("tx", "rx"):  # lockstep's beacons are signed (docs/security.md): the
+            theirs = [_unsigned(m) for m in b[topic]]  # same beacons, times and order once the signer
+            signed += sum(m != u for m, u in zip(b[topic], theirs))  # and signature are taken off
+            assert a[topic] == theirs, topic
+        elif topic.startswith("/state/"):  # the final state adds its signature checks' counts
+            final = json.loads(b[topic][-1][3])
+            assert final["final"] and final["signing"]["verified"] > 0 and final["signing"]["unsigned"] == 0
+            del final["signing"]
+            assert a[topic] == b[topic][:-1] + [(*b[topic][-1][:3], orjson.dumps(final))], topic
+        else:
+            assert a[topic] == b[topic], topic  # the same bytes at the same times
+    assert signed == sum(len(b[t]) for t in per_step if t.split("/")[1] in ("tx", "rx"))  # every beacon signed
+
+
+def _unsigned(message: tuple) -> tuple:
+    """An MCAP message of a beacon (``/tx``) or a delivered beacon (``/rx``) without its signer and
+    signature, written as the in-process engine writes it (the recorder's JSON: orjson, compact)."""
+    seq, log_ns, pub_ns, data = message
+    obj = json.loads(data)
+    beacon = obj["beacon"] if obj.get("type") == "link_rx" else obj
+    assert beacon["signer"] == beacon["sender"] and len(beacon["sig"]) > 80
+    del beacon["signer"], beacon["sig"]
+    return seq, log_ns, pub_ns, orjson.dumps(obj)
 
 
 def test_rrd_has_the_entity_paths_and_a_row_per_step(runs):
