@@ -118,8 +118,8 @@ def run(*, quick: bool, log=print) -> dict:
             notes.append(f"batch replicas failed: {type(exc).__name__}: {exc}")
     big = rows[-1]
     goals = {
-        "batch_vs_sumo_n1000": goal(f"batch engine >= 2x SUMO's plain binary at N = {big['n']}",
-                                    "ratio batch / sumo binary", 2.0, higher_is_better=True,
+        "batch_vs_sumo_n1000": goal(f"batch engine >= 3x SUMO's plain binary at N = {big['n']}",
+                                    "ratio batch / sumo binary", 3.0, higher_is_better=True,
                                     value=big["ratio"]["batch_over_sumo_binary"]),
         "batch_replicas": goal(f"batch engine >= 10 M vehicle-steps/s over {cfg['replicas']} replicas of "
                                "paper-platoon", "vehicle-steps/s", 10e6, higher_is_better=True,
