@@ -34,6 +34,8 @@ from testbed.engines.inprocess import run_inprocess
 from testbed.engines.lockstep import run_multiprocess
 from vehicles.perception import NO_READING, Beacon
 
+BLOCK = zenoh.CongestionControl.BLOCK  # an outsider's puts all reach the router (DROP, put's default, may not)
+
 SCENARIO, DURATION_S = "paper-platoon", 20.0
 RUN_TIMEOUT_S = 180.0
 
@@ -92,7 +94,7 @@ class Attacker:
         """``rounds`` rounds of ``batch`` (None: until ``stop``), ``pause_s`` apart."""
         def one_round() -> None:
             for key, payload in batch:
-                z.put(key, payload)
+                z.put(key, payload, congestion_control=BLOCK)
                 self.sent += 1
 
         one_round()  # before tick 0 when called from on_ready (the coordinator waits for the launcher)

@@ -42,6 +42,8 @@ from testbed.bus.zenoh_conf import client_config
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import run_multiprocess
 
+BLOCK = zenoh.CongestionControl.BLOCK  # an outsider's puts all reach the router (DROP, put's default, may not)
+
 pytestmark = pytest.mark.faults  # run by .ci/run (pytest -m faults), not in the default suite
 
 DURATION_S, AT_S = 12, 4.0
@@ -226,7 +228,7 @@ def test_malformed_input_to_the_coordinator_is_counted_and_dropped(tmp_path, wha
 
     def inject(run_id: str, z) -> None:
         for key, who, payload in batch:
-            z.put(key(run_id, who), payload)
+            z.put(key(run_id, who), payload, congestion_control=BLOCK)
 
     m = _run(s, out, _at_state(int(AT_S * 10), inject, sessions, t), sessions, t)
     _assert_complete(out, m, DURATION_S * 10 + 1)

@@ -31,6 +31,8 @@ from testbed.config.scenario import Fault, ScenarioError, load_scenario
 from testbed.engines.inprocess import run_inprocess
 from testbed.engines.lockstep import LockstepError, run_multiprocess
 
+BLOCK = zenoh.CongestionControl.BLOCK  # an outsider's puts all reach the router (DROP, put's default, may not)
+
 pytestmark = pytest.mark.faults  # run by .ci/run (pytest -m faults), not in the default suite
 
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
@@ -49,7 +51,7 @@ def _publish_at_tick(k_at: int, key_of, payload: bytes, sessions: list, done: di
             if m is None or m.vehicle != "cav1" or m.k < k_at or "put" in done:
                 return
             done["put"] = m.k
-            z.put(key_of(run_id), payload)
+            z.put(key_of(run_id), payload, congestion_control=BLOCK)
 
         done["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from test_bus_security import same_run
 
 from testbed.bus import keys
 from testbed.bus.messages import (Beacon, Event, Rx, State, Truth, decode_beacon, decode_ctl, decode_delivery,
@@ -54,14 +55,6 @@ GLOBAL = ("start", "ctl", "stats", "events", "summary")
 
 def scenario():
     return load_scenario(SCENARIO, [f"duration_s={DURATION_S}"])
-
-
-def same_run(ref: Path, out: Path) -> None:
-    assert (ref / "trajectories.csv").read_bytes() == (out / "trajectories.csv").read_bytes()
-    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (ref, out))
-    for m in (ma, mb):
-        m.pop("mode"), m.pop("timing"), m.pop("processes", None), m.pop("faults", None)
-    assert ma == mb
 
 
 # ------------------------------------------------------------------ the payloads

@@ -41,6 +41,8 @@ from testbed.config.scenario import Fault, load_scenario  # noqa: E402
 from testbed.engines.inprocess import run_inprocess  # noqa: E402
 from testbed.engines.lockstep import LockstepError, run_lockstep, run_multiprocess  # noqa: E402
 
+BLOCK = zenoh.CongestionControl.BLOCK  # an outsider's puts all reach the router (DROP, put's default, may not)
+
 RUN_TIMEOUT_S = 180
 IDS = ["lead", "cav1", "cav2", "cav3", "cav4"]
 
@@ -210,7 +212,7 @@ def test_malformed_payloads_are_dropped_and_counted(tmp_path):
 
         def inject_round() -> None:
             for kind, who, payload in batch:
-                z.put(key[kind](run_id, who), payload)
+                z.put(key[kind](run_id, who), payload, congestion_control=BLOCK)
             sent["rounds"] += 1
 
         inject_round()  # before tick 0 (the coordinator waits for our token): every one is counted

@@ -28,6 +28,8 @@ from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import run_multiprocess
 from vehicles.perception import Beacon
 
+BLOCK = zenoh.CongestionControl.BLOCK  # an outsider's puts all reach the router (DROP, put's default, may not)
+
 REASONS = ("unsigned", "bad_signature", "unknown_signer", "expired", "replayed")
 
 
@@ -50,8 +52,8 @@ class Forger:
         self.z = z = zenoh.open(client_config(endpoint, connect_timeout_ms=5000))
         tx = keys.tx(run_id, "cav1")
         for k in range(self.n_steps + 1):
-            z.put(tx, encode_beacon(fake(k)))
-            z.put(tx, encode_beacon(fake(k), self.other.sign(fake(k))))
+            z.put(tx, encode_beacon(fake(k)), congestion_control=BLOCK)
+            z.put(tx, encode_beacon(fake(k), self.other.sign(fake(k))), congestion_control=BLOCK)
         self.sent["unsigned"] += self.n_steps + 1
         self.sent["bad_signature"] += self.n_steps + 1
 
@@ -64,7 +66,7 @@ class Forger:
                     return
                 seen.add(raw)
                 self.sent["replayed"] += 1
-            z.put(tx, raw)
+            z.put(tx, raw, congestion_control=BLOCK)
 
         self.sub = z.declare_subscriber(tx, replay)
 
@@ -160,7 +162,7 @@ def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
                     return
                 state["seen"].add(raw)
                 sent["replayed"] += len(d.beacons)
-            z.put(rx, raw)
+            z.put(rx, raw, congestion_control=BLOCK)
 
         def forge() -> None:
             while not state["stop"].is_set():
@@ -173,7 +175,7 @@ def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
                     b = dataclasses.replace(fake(k), seq=10**6 + k)  # a sequence number cav1 never used
                     d = Delivery("cav2", (b, b), (0.0, 0.0), (b.gen_time_s + 0.05,) * 2, "receiver",
                                  (None, other.sign(b)))
-                    z.put(rx, encode_delivery(d))
+                    z.put(rx, encode_delivery(d), congestion_control=BLOCK)
                     with lock:
                         sent["unsigned"] += 1
                         sent["bad_signature"] += 1

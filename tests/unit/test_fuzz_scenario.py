@@ -37,6 +37,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
+from test_fuzz_decoders import _get, _paths  # every (path, value) inside a JSON value; the value at a path
 
 from testbed.config.scenario import (ScenarioError, apply_override, dump_yaml, load_scenario, read_raw,
                                      scenario_from_raw)
@@ -143,22 +144,6 @@ _HOSTILE = st.one_of(
     st.sampled_from([-1, 0, 1, -1e308, 1e308, math.nan, math.inf, -math.inf, 2**63, 2**64, 1e-300, -0.0, True,
                      False, None, "", "1.5", "nan", [], {}, [[]], [1, 2, 3], {"kind": "constant"},
                      {"model": "iadm"}, {"model": "scripted"}, "x" * 1000])).map(copy.deepcopy)
-
-
-def _paths(x, here=()):
-    yield here, x
-    if isinstance(x, dict):
-        for k, v in x.items():
-            yield from _paths(v, (*here, k))
-    elif isinstance(x, list):
-        for i, v in enumerate(x):
-            yield from _paths(v, (*here, i))
-
-
-def _get(x, path):
-    for p in path:
-        x = x[p]
-    return x
 
 
 @st.composite
