@@ -105,11 +105,19 @@ def run_binary(n: int, *, duration_s: float, step_s: float = 0.1, repeats: int =
     steps = int(round(duration_s / step_s))
     loop = wall - startup
     # Where the run is mostly start-up, wall - start-up is within the noise: use SUMO's own figure.
+    # SUMO prints no UPS when its loop took under a millisecond (a quick run of 4 vehicles): then the
+    # wall clock with start-up is the only figure left (a lower bound).
     reliable = loop > 0.5 * startup
-    per_s = n * steps / loop if reliable else own.get("ups")
+    ups = own.get("ups")
+    if reliable:
+        per_s, source = n * steps / loop, "wall clock - start-up"
+    elif isinstance(ups, float) and ups > 0:
+        per_s, source = ups, "SUMO's own UPS (run mostly start-up)"
+    else:
+        per_s, source = n * steps / wall, "wall clock with start-up (run mostly start-up, SUMO printed no UPS)"
     return {"available": True, "n": n, "steps": steps, "wall_s": wall, "startup_s": startup, "loop_s": loop,
             "vehicle_steps": n * steps, "vehicle_steps_per_s": per_s,
-            "figure_from": "wall clock - start-up" if reliable else "SUMO's own UPS (run mostly start-up)",
+            "figure_from": source,
             "vehicle_steps_per_s_incl_startup": n * steps / wall, "self_reported": own}
 
 

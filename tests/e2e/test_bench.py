@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -45,3 +47,18 @@ def test_write_docs_regenerates_the_table(tmp_path):
     assert write_docs(tmp_path / "results", doc)
     text = doc.read_text(encoding="utf-8")
     assert "old" not in text and "| benchmark | figure | value | goal |" in text and text.endswith("after\n")
+
+
+def test_sumo_without_its_ups_line_falls_back_to_the_wall_clock(monkeypatch):
+    """SUMO prints no UPS when its loop took under a millisecond (CI's quick run of 4 vehicles once):
+    the figure is then the wall clock with start-up, never None."""
+    from bench import sumo
+
+    if sumo.available() is None:
+        pytest.fail("eclipse-sumo is not installed (pip install -e '.[bench]')")
+    times = iter([1.0, 1.2])  # start-up 1.0 s, the whole run 1.2 s: mostly start-up
+    monkeypatch.setattr(sumo, "_time_binary", lambda *a, **k: next(times))
+    monkeypatch.setattr(sumo, "_self_reported", lambda *a, **k: {})
+    r = sumo.run_binary(4, duration_s=10.0)
+    assert r["vehicle_steps_per_s"] == 4 * 100 / 1.2
+    assert "printed no UPS" in r["figure_from"]
