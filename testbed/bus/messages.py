@@ -259,6 +259,17 @@ def _opt_float(obj: dict, key: str) -> float:
     return float(x)
 
 
+def _opt_counts(obj: dict, key: str) -> dict | None:
+    """A ``{name: count}`` field that may be absent (None): every count an int >= 0."""
+    counts = obj.get(key)
+    if counts is None:
+        return None
+    if not isinstance(counts, dict) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in counts.values()):
+        raise _Bad(key)
+    return {str(name): int(n) for name, n in counts.items()}
+
+
 def _nan_to_none(x: float) -> float | None:
     x = float(x)
     return None if math.isnan(x) else x
@@ -340,18 +351,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
                                                  and math.isfinite(x) for x in xs) for xs in errors.values()):
                 raise _Bad("latency_errors")
             errors = {str(s): [float(x) for x in xs] for s, xs in errors.items()}
-        late = obj.get("late_deliveries")
-        if late is not None:
-            if not isinstance(late, dict) or not all(
-                    isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in late.values()):
-                raise _Bad("late_deliveries")
-            late = {str(s): int(n) for s, n in late.items()}
-        signing = obj.get("signing")
-        if signing is not None:
-            if not isinstance(signing, dict) or not all(
-                    isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in signing.values()):
-                raise _Bad("signing")
-            signing = {str(key): int(n) for key, n in signing.items()}
+        late, signing = _opt_counts(obj, "late_deliveries"), _opt_counts(obj, "signing")
         return State(
             vid, _int(obj, "k"), _float(obj, "t_s"), _float(obj, "position_m"), _float(obj, "speed_mps"),
             _float(obj, "accel_mps2"), source, _str(obj, "bound"),
