@@ -83,17 +83,50 @@ def exp_exact(x: np.ndarray) -> np.ndarray:
     return np.fromiter(map(math.exp, x.ravel().tolist()), float, count=x.size).reshape(x.shape)
 
 
+def _pypow(x: float, y: float) -> float:
+    """Python's ``x ** y`` for floats, with numpy's answers where Python raises."""
+    try:
+        r = x ** y
+        return math.nan if isinstance(r, complex) else r  # a negative base, a fractional exponent
+    except OverflowError:
+        return math.inf
+    except ZeroDivisionError:  # 0.0 ** negative
+        return math.inf
+
+
+def _pow_loop(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.fromiter(map(_pypow, x.ravel().tolist(), y.ravel().tolist()), float, count=x.size).reshape(x.shape)
+
+
+@functools.lru_cache(maxsize=256)
+def power_is_exact(y: float) -> bool:
+    """Whether numpy's ``power(x, y)`` is the C library's ``pow`` here for this exponent (checked
+    once per exponent on ~200,000 bases from 1e-8 to 1e8, zero and the specials). numpy builds
+    with AVX-512 use SVML's pow, which differs from glibc's in the last bit for ~5 % of bases."""
+    with np.errstate(all="ignore"):
+        x = np.concatenate([np.geomspace(1e-8, 1e8, 200_001), [0.0, 1.0, np.inf, np.nan, 5e-324, 1e300]])
+        return bool(np.array_equal(np.power(x, np.full(x.shape, y)), _pow_loop(x, np.full(x.shape, y)),
+                                   equal_nan=True))
+
+
 def pow_exact(x: np.ndarray, y) -> np.ndarray:
-    """Python's ``x ** y`` for floats, elementwise: the C library's ``pow``. An array exponent keeps
-    numpy off its ``x ** 2 -> x * x`` fast path, which rounds differently from ``pow``."""
+    """Python's ``x ** y`` for non-negative float bases, elementwise: the C library's ``pow``.
+    numpy's ``power`` where it is that function here (``power_is_exact`` for every exponent
+    present), else element by element. An array exponent keeps numpy off its ``x ** 2 -> x * x``
+    fast path, which rounds differently from ``pow``."""
     x = np.asarray(x, dtype=float)
     if isinstance(y, (int, float)):
+        exact = power_is_exact(float(y))
         y = filled(x.shape, float(y))
     else:
         y = np.asarray(y, dtype=float)
         if y.shape != x.shape:
             y = np.broadcast_to(y, x.shape).copy()
-    return np.power(x, y)
+        first = float(y.flat[0]) if y.size else 0.0
+        exact = bool((y == first).all()) and power_is_exact(first) if y.size else True
+        if not exact and y.size:
+            exact = all(power_is_exact(float(e)) for e in np.unique(y))
+    return np.power(x, y) if exact else _pow_loop(x, y)
 
 
 _FILLED: dict = {}

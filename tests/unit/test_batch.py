@@ -85,6 +85,17 @@ def test_exact_transcendentals_match_the_c_library():
         assert np.array_equal(pow_exact(y, p), [v ** p for v in y.tolist()])
 
 
+def test_pow_exact_with_an_array_of_exponents_is_the_c_library():
+    # IDM's accel_exponent differs per vehicle: each exponent is checked (numpy builds with AVX-512
+    # use SVML's pow, ~5 % of results one bit off glibc's: there pow_exact goes element by element)
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0, 2, (40, 25))
+    y = rng.choice([4.0, 2.0, 3.5], size=x.shape)
+    assert np.array_equal(pow_exact(x, y), [[a ** b for a, b in zip(r, e)] for r, e in zip(x.tolist(), y.tolist())])
+    assert np.array_equal(pow_exact(x, y[0]), [[a ** b for a, b in zip(r, y[0].tolist())] for r in x.tolist()])
+    assert pow_exact(np.array([1e200, 0.0]), -2.0).tolist() == [0.0, math.inf]
+
+
 def test_numpy_tanh_is_not_exact_here_so_the_twin_is_needed():
     # Documents why tanh_exact exists: if numpy's tanh equalled the C library's, this would
     # fail and tanh_exact could go. (On every machine tried so far it differs in the last bit.)
