@@ -14,6 +14,7 @@ from typing import Union
 
 from vehicles import registry
 from vehicles.kinematics import KinState
+from vehicles.misbehaviour import MisbehaviourParams
 from vehicles.perception import (
     Beacon,
     FusionParams,
@@ -44,6 +45,8 @@ class VehicleSpec:
     sensor: SensorParams | None
     v2x: V2XParams | None  # None: no V2X receiver
     fusion: FusionParams
+    misbehaviour: MisbehaviourParams = MisbehaviourParams()  # the receiver's detector (off by default)
+    attacks: tuple = ()  # the attacks this vehicle carries out (vehicles.attacks; () : honest)
 
 
 @dataclass(frozen=True, slots=True)

@@ -45,6 +45,7 @@ class Plan:
     n_steps: int
     integration: str  # the kinematics' integration scheme (vehicles.kinematics.integrate)
     vehicles: tuple[VehicleSpec, ...]
+    seed: int = 0  # the scenario's seed (the attackers' random streams: vehicles/attacks.py)
     signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
 
     @property
@@ -95,7 +96,7 @@ def _decode(value):
 def dumps(plan: Plan) -> str:
     body = {"format": FORMAT, "name": plan.name, "step_s": plan.step_s, "n_steps": plan.n_steps,
             "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles],
-            "signing": bool(plan.signing)}
+            "signing": bool(plan.signing), "seed": int(plan.seed)}
     return json.dumps(body, indent=1) + "\n"
 
 
@@ -107,7 +108,8 @@ def loads(text: str) -> Plan:
     if not all(isinstance(v, VehicleSpec) for v in vehicles):
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
-                integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True)
+                integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True,
+                seed=int(data.get("seed", 0)))
 
 
 def write_plan(plan: Plan, path: Path) -> Path:

@@ -23,6 +23,8 @@ from testbed.config.names import PROCESS_NAMES
 from testbed.config.plan import Plan, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
 from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError, builtins, load, read_mapping
 from vehicles import registry
+from vehicles import attacks as attack_models
+from vehicles.misbehaviour import MisbehaviourParams
 from vehicles.perception import FusionParams, SensorParams, V2XParams
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec
@@ -54,6 +56,7 @@ class VehicleConfig(_Strict):
     sensor: SensorParams | None = SensorParams()
     v2x: V2XParams | None = V2XParams()
     fusion: FusionParams = FusionParams()
+    misbehaviour: MisbehaviourParams = MisbehaviourParams()  # the receiver's detector (vehicles/misbehaviour.py)
 
     @property
     def is_connected(self) -> bool:
@@ -126,6 +129,9 @@ class SecurityConfig(_Strict):
     signing: bool = True
 
 
+Attacker = Annotated[Union[attack_models.ATTACK_TYPES], Field(discriminator="kind")]  # noqa: UP007
+
+
 class Scenario(_Strict):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
     description: str = ""
@@ -137,6 +143,7 @@ class Scenario(_Strict):
     metrics: MetricsConfig = MetricsConfig()
     channel: ChannelConfig = ChannelConfig()
     faults: tuple[Fault, ...] = ()
+    attackers: tuple[Attacker, ...] = ()  # attacks carried out in the run (vehicles/attacks.py, docs/security.md)
     timing: TimingConfig = TimingConfig()  # realtime only: fidelity limits
     security: SecurityConfig = SecurityConfig()  # multi-process only: signed beacons
     # the largest run accepted (duration_s / step_s): more is a mistake (a 1e-9 s step), not an
@@ -447,6 +454,11 @@ def check_semantics(s: Scenario) -> list[str]:
         for end in ("sender", "receiver"):
             if getattr(o, end) not in known:
                 problems.append(f"channel.links.{i}.{end}: unknown vehicle {getattr(o, end)!r}")
+    for i, a in enumerate(s.attackers):
+        if a.vehicle not in known:
+            problems.append(f"attackers.{i}.vehicle: unknown vehicle {a.vehicle!r} (known: {', '.join(ids)})")
+        if not a.from_s < a.until_s:
+            problems.append(f"attackers.{i}.until_s: must be after from_s ({a.from_s:g}), got {a.until_s:g}")
     for i, f in enumerate(s.faults):
         if f.process not in known and f.process not in FAULT_TARGETS:
             problems.append(f"faults.{i}.process: {f.process!r} is no process a fault can hit (a vehicle: "
@@ -530,7 +542,8 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
             id=v.id, role=v.role, connected=v.is_connected, length_m=v.length_m,
             initial_position_m=v.initial_position_m, initial_speed_mps=v.initial_speed_mps,
             controller=v.controller, sensor=v.sensor,
-            v2x=v.v2x if v.is_connected else None, fusion=v.fusion,
+            v2x=v.v2x if v.is_connected else None, fusion=v.fusion, misbehaviour=v.misbehaviour,
+            attacks=tuple(a for a in s.attackers if a.vehicle == v.id),
         )
         for v in s.vehicles
     ]
@@ -539,5 +552,5 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
 def plan_of(s: Scenario) -> Plan:
     """What the vehicle processes of a run of ``s`` need of it, as plain data (testbed/config/plan.py)."""
     return Plan(name=s.name, step_s=s.step_s, n_steps=s.n_steps, integration=s.integration,
-                vehicles=tuple(vehicle_specs(s)), signing=s.security.signing)
+                vehicles=tuple(vehicle_specs(s)), signing=s.security.signing, seed=s.seed)
 

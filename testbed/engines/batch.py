@@ -147,6 +147,16 @@ class BatchView:
 
 
 # ---------------------------------------------------------------- the layout and the stepping
+def unbatchable(s: Scenario) -> str | None:
+    """Why the batch engine cannot run ``s`` (None: it can): attackers and misbehaviour detection
+    are stepped by the in-process engine only (a sweep runs such cells there)."""
+    if s.attackers:
+        return "attackers"
+    if any(v.misbehaviour.enabled for v in s.vehicles):
+        return "misbehaviour detection"
+    return None
+
+
 def layout_key(s: Scenario) -> tuple:
     """What replicas stepped together must share."""
     return (s.step_s, s.n_steps, s.integration, tuple(
@@ -558,6 +568,10 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
     """
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(scenarios):
+        why = unbatchable(s)
+        if why is not None:
+            raise BatchError(f"scenario {s.name!r}: the batch engine does not step {why}: "
+                             "run it with the inprocess engine")
         groups.setdefault(layout_key(s), []).append(i)
     out: list[RunResult | None] = [None] * len(scenarios)
     for idx in groups.values():

@@ -25,7 +25,8 @@ from testbed.common.result import RunResult, VehicleTrace, record, true_leaders
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, Beacon, newest_beacons, sense_leader
-from vehicles.vehicle import VehicleSpec, beacon_of, decide, initial_memory
+from vehicles import attacks
+from vehicles.vehicle import VehicleSpec, decide, initial_memory
 
 
 def make_links(s: Scenario, specs: list[VehicleSpec]) -> dict[tuple[str, str], Link]:
@@ -73,6 +74,7 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
     rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in specs if v.sensor is not None}
     traces = {v.id: VehicleTrace() for v in specs}
     memory = {v.id: initial_memory(v) for v in specs}  # each controller's memory between steps
+    attack_memory = {v.id: attacks.initial_memory(v, s.seed) for v in specs}  # what attackers keep
     times: list[float] = []
     for k in range(n + 1):
         t = time_at(k, dt)
@@ -80,11 +82,14 @@ def run_inprocess(s: Scenario, observer=None) -> RunResult:
         sent: list[Beacon] = []
         for spec in specs:  # 1. tx
             if spec.connected:
-                beacon = beacon_of(spec, states[spec.id], k, t)
-                sent.append(beacon)
-                for (_, rx), link in outbound[spec.id]:
-                    distance = abs(states[rx].position_m - beacon.position_m)
-                    link.send(beacon, gen_time_s=t, distance_m=distance)
+                out, attack_memory[spec.id] = attacks.transmit(spec, states[spec.id], k, t, attack_memory[spec.id],
+                                                               stores[spec.id])
+                own = states[spec.id].position_m  # the range is the radio's true distance, whatever a beacon claims
+                for beacon in out:
+                    sent.append(beacon)
+                    for (_, rx), link in outbound[spec.id]:
+                        distance = abs(states[rx].position_m - own)
+                        link.send(beacon, gen_time_s=t, distance_m=distance)
         delivered: dict[str, list[Beacon]] = {}
         for spec in specs:  # 2. deliver
             got = [b for _, link in inbound[spec.id] for b in link.pop_due(t)]

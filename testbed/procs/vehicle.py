@@ -52,7 +52,8 @@ from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, Beacon, newest_beacons
-from vehicles.vehicle import Decision, VehicleSpec, beacon_of, decide, initial_memory
+from vehicles import attacks
+from vehicles.vehicle import Decision, VehicleSpec, decide, initial_memory
 
 NO_LEADER = (None, math.nan, math.nan)
 SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
@@ -70,7 +71,7 @@ class VehicleSteps:
     dropped inputs, and the publishing of truth, beacon and state."""
 
     def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
-                 integration: str, *, signer=None, verifier=None) -> None:
+                 integration: str, *, signer=None, verifier=None, seed: int = 0) -> None:
         self.spec = spec
         self.signer = signer  # testbed.bus.pki.Signer: signs this vehicle's beacons (None: signing off)
         self.verifier = verifier  # testbed.bus.pki.Verifier: checks the beacons that come in (None: off)
@@ -81,13 +82,15 @@ class VehicleSteps:
         self.trace = VehicleTrace()
         self.store: dict = {}  # the newest beacon per sender
         self.memory = initial_memory(spec)  # the controller's memory (modes, filters), step to step
+        self.attack_memory = attacks.initial_memory(spec, seed)  # an attacker's state (vehicles/attacks.py)
         self.dropped = 0
 
     @classmethod
     def for_plan(cls, plan: Plan, vehicle_id: str, **kw):
         """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none); ``kw``: its
         ``signer`` and ``verifier`` (signed beacons)."""
-        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration, **kw)
+        return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration,
+                   seed=plan.seed, **kw)
 
     @classmethod
     def for_scenario(cls, s, vehicle_id: str, **kw):
@@ -106,12 +109,13 @@ class VehicleSteps:
         st = self.state
         bus.put("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))
         if self.spec.connected:
-            beacon = beacon_of(self.spec, st, k, t)
-            if self.signer is None:
-                bus.put("tx", encode_beacon(beacon))
-            else:
-                bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
-                self.signed += 1
+            out, self.attack_memory = attacks.transmit(self.spec, st, k, t, self.attack_memory, self.store)
+            for beacon in out:
+                if self.signer is None:
+                    bus.put("tx", encode_beacon(beacon))
+                else:
+                    bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
+                    self.signed += 1
         return t
 
     def accept(self, beacons, auth, now_s: float) -> list:

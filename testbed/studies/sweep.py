@@ -373,7 +373,7 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
     """Run the cells of one chunk (every seed of each); returns {cell_id, rows} per cell.
 
     This is what a worker process (or a Dask worker) runs: pure computation, no file I/O."""
-    from testbed.engines.batch import run_batch
+    from testbed.engines.batch import run_batch, unbatchable
     from testbed.engines.inprocess import run_inprocess
     from testbed.common.metrics import compute_metrics_many, platoon_ttc_exposure_s, worst_peak_ratio
 
@@ -384,9 +384,9 @@ def run_chunk(cells: list[dict], engine: str) -> list[dict]:
         for seed in c["seeds"]:
             scenarios.append(base.model_copy(update={"seed": seed}))
             owners.append(i)
-    if engine == "batch":
+    if engine == "batch" and not any(unbatchable(s) for s in scenarios):
         results = run_batch(scenarios, record_internals=False, lists=False)
-    else:
+    else:  # attackers and detection run in process (the batch engine does not step them)
         results = [run_inprocess(s) for s in scenarios]
     out = [{"cell_id": c["cell_id"], "rows": []} for c in cells]
     for s, res, i, metrics in zip(scenarios, results, owners, compute_metrics_many(results)):
