@@ -12,6 +12,9 @@ a fixed 100 ms latency) runs in ``--mode realtime`` for N = 5, 20, 50 vehicles. 
   the median link; and the late deliveries (a bundle that came after a beacon's due time);
 * step overruns (``step_overrun_count``) and the real-time factor, for context.
 
+N = 20 runs once more with ``security: {signing: off}`` (the full bench), so what signing costs the
+timing is measured beside the default (signed) run.
+
 Each run also records the peak RSS of its processes (``bench.common.RssSampler``).
 """
 
@@ -25,21 +28,24 @@ from pathlib import Path
 from bench.common import RssSampler, goal, lane_scenario
 
 NAME = "realtime"
-FULL = {"ns": (5, 20, 50), "duration_s": 30.0}
-QUICK = {"ns": (5, 20), "duration_s": 6.0}
+FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,)}
+QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": ()}
 
 
-def run_realtime(n: int, duration_s: float, *, model: str = "iadm") -> dict:
+def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: bool = True) -> dict:
     """One real-time run of the single lane; the timing figures of its metrics.json."""
+    from testbed.config.scenario import SecurityConfig
     from testbed.engines.lockstep import run_multiprocess
 
     s = lane_scenario(n, model=model, connected=True, duration_s=duration_s, name=f"bench-rt-{n}")
+    if not signing:
+        s = s.model_copy(update={"security": SecurityConfig(signing=False)})
     run_id = f"bench-rt-{n}-{uuid.uuid4().hex[:8]}"
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp, RssSampler(run_id) as rss:
         try:
             metrics = run_multiprocess(s, Path(tmp), mode="realtime", run_id=run_id)
         except Exception as exc:  # noqa: BLE001 - a run that cannot keep up is a result, not a crash
-            return {"n": n, "duration_s": duration_s, "ok": False, "error": f"{type(exc).__name__}: {exc}"[:500],
+            return {"n": n, "signing": signing, "duration_s": duration_s, "ok": False, "error": f"{type(exc).__name__}: {exc}"[:500],
                     "rss": rss.summary()}
     timing = metrics["timing"]
     errs = [lk.get("latency_error_p99_s") for lk in metrics["channel"]["links"].values()]
@@ -48,7 +54,7 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm") -> dict:
     steps = n * (s.n_steps + 1)
     overruns = timing.get("step_overrun_count")
     return {
-        "n": n, "duration_s": duration_s, "ok": True, "steps": steps,
+        "n": n, "signing": signing, "duration_s": duration_s, "ok": True, "steps": steps,
         "step_jitter_p99_s": timing.get("step_jitter_p99_s"), "step_jitter_max_s": timing.get("step_jitter_max_s"),
         "step_overrun_count": overruns,
         "step_overrun_fraction": None if overruns is None else overruns / steps,
@@ -65,8 +71,9 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm") -> dict:
 def run(*, quick: bool, log=print) -> dict:
     cfg = QUICK if quick else FULL
     rows = []
-    for n in cfg["ns"]:
-        r = run_realtime(n, cfg["duration_s"])
+    for n, signing in [(n, True) for n in cfg["ns"]] + [(n, False) for n in cfg["unsigned_ns"]]:
+        r = run_realtime(n, cfg["duration_s"], signing=signing)
+        n = f"{n} (unsigned)" if not signing else n
         if r["ok"]:
             log(f"  realtime N={n}: jitter p99 {1e3 * r['step_jitter_p99_s']:.2f} ms, latency error p99 "
                 f"(worst link) {_ms(r['latency_error_p99_s_worst_link'])}, overruns {r['step_overrun_count']}, "
@@ -74,7 +81,7 @@ def run(*, quick: bool, log=print) -> dict:
         else:
             log(f"  realtime N={n}: failed: {r['error'][:200]}")
         rows.append(r)
-    at20 = next((r for r in rows if r["n"] == 20 and r["ok"]), None)
+    at20 = next((r for r in rows if r["n"] == 20 and r["ok"] and r["signing"]), None)
     goals = {
         "jitter_n20": goal("step jitter p99 < 1 ms at N = 20", "step_jitter_p99_s", 1e-3, higher_is_better=False,
                            value=None if at20 is None else at20["step_jitter_p99_s"]),
@@ -92,12 +99,13 @@ def _ms(x) -> str:
 def table(result: dict) -> list[tuple[str, str]]:
     out = []
     for r in result["figures"]["runs"]:
+        n = r["n"] if r.get("signing", True) else f"{r['n']} unsigned"
         if not r["ok"]:
-            out.append((f"realtime N={r['n']}", "failed: " + r["error"][:80]))
+            out.append((f"realtime N={n}", "failed: " + r["error"][:80]))
             continue
         value = (f"{_ms(r['step_jitter_p99_s'])} / {_ms(r['latency_error_p99_s_worst_link'])}, "
                  f"{_ms(r['latency_error_p99_s_median_link'])} / {r['step_overrun_count']} / "
                  f"{'n/a' if r.get('late_deliveries') is None else r['late_deliveries']}")
-        out.append((f"realtime N={r['n']}: jitter p99 / latency error p99 (worst, median link) / overruns / "
+        out.append((f"realtime N={n}: jitter p99 / latency error p99 (worst, median link) / overruns / "
                      "late deliveries", value))
     return out
