@@ -6,7 +6,10 @@ whose delivery time has come. The checks, in order (docs/channel.md has the form
 1. range: ``distance_m > model.range_m`` -> lost, reason ``range``;
 2. outage: ``start_s <= gen_time_s < end_s`` for a window of ``model.outages_s`` -> lost, ``outage``;
 3. drop model (``model.drops`` with ``model.pdr``) -> lost, reason ``loss``;
-4. latency: one draw of ``model.latency`` per delivered packet.
+4. latency: one draw of ``model.latency`` per delivered packet; plus, in the windows of a jam that
+   delays (``delays``: ``(start_s, end_s, delay_s)`` by generation time, vehicles/attacks.py), its delay.
+   A jam that drops is an outage window (``Scenario.link_model`` adds it to ``outages_s``): like an
+   outage, a jammed packet takes no draw and does not step the drop model.
 
 Randomness comes only from two generators, so a link's draws depend only on (seed, sender,
 receiver) and on the sequence of ``send`` calls, never on other links or on the process:
@@ -251,7 +254,8 @@ class LinkStats:
 class Link:
     """One directed link ``sender -> receiver`` running ``model`` with draws fixed by ``seed``."""
 
-    def __init__(self, model: LinkModel, *, seed: int, sender: str, receiver: str) -> None:
+    def __init__(self, model: LinkModel, *, seed: int, sender: str, receiver: str,
+                 delays: tuple[tuple[float, float, float], ...] = ()) -> None:
         if not isinstance(model, LinkModel):
             raise TypeError(f"model must be a channel.models.LinkModel, got {type(model).__name__}")
         self.model = model
@@ -260,6 +264,8 @@ class Link:
         self._range_m = float(model.range_m)
         self._outages = tuple((float(a), float(b)) for a, b in model.outages_s)
         self._reorder = bool(model.reorder)
+        # jams that delay (vehicles/attacks.py): (start_s, end_s, delay_s) by generation time
+        self._delays = tuple((float(a), float(b), float(d)) for a, b, d in delays)
         pdr = pdr_function(model.pdr)
         constant_pdr = model.pdr.kind == "constant"
         uniforms = _Uniforms(rng_for(seed, Purpose.LINK_LOSS, sender, receiver))
@@ -324,6 +330,9 @@ class Link:
         drawn = self._draw_latency(self._lat_rng)
         self.last_drawn_latency_s = drawn
         t = gen_time_s + drawn
+        for start, end, delay in self._delays:  # a jam's delay: after the draws, before the hold-back
+            if start <= gen_time_s < end:
+                t += delay
         if not self._reorder:
             if t < self._last_delivery_s:
                 t = self._last_delivery_s

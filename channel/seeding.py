@@ -28,6 +28,7 @@ class Purpose(StrEnum):
     LINK_LATENCY = "link-latency"  # per link (sender, receiver): one latency per delivered packet
     SENSOR = "sensor"  # per vehicle: the sensor's noise, two normals per step
     SENSOR_TAKEOVER = "sensor-takeover"  # per vehicle: the coordinator's sensor emulation after a loss
+    ATTACK = "attack"  # per attacker: the random lies (vehicles/attacks.py), one uniform per active random attack per step
 
 
 def name_words(name: str) -> tuple[int, ...]:

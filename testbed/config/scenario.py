@@ -167,10 +167,19 @@ class Scenario(_Strict):
         return self.metrics.reference or (self.platoon[0] if self.platoon else None)
 
     def link_model(self, sender: str, receiver: str) -> LinkModel:
+        """The link's model: its override or the default, with the windows of the jams that drop
+        its packets added to its outages (a jammed packet is an outage: vehicles/attacks.py)."""
+        model = self.channel.default
         for o in self.channel.links:
             if o.sender == sender and o.receiver == receiver:
-                return o.model
-        return self.channel.default
+                model = o.model
+                break
+        jams = attack_models.jam_windows(self.attackers, sender, receiver) if self.attackers else ()
+        return dataclasses.replace(model, outages_s=tuple(model.outages_s) + jams) if jams else model
+
+    def jam_delays(self, sender: str, receiver: str) -> tuple[tuple[float, float, float], ...]:
+        """(from_s, until_s, delay_s) of the jams that delay the link's packets (channel/link.py)."""
+        return attack_models.jam_delays(self.attackers, sender, receiver) if self.attackers else ()
 
 
 # ---------------------------------------------------------------- loading and overrides
@@ -302,7 +311,10 @@ def _kinds(union: Any) -> set[str]:
 
 # Tags of the discriminated unions (controller models, channel model kinds): pydantic puts them in
 # error locations, but they are not fields the user wrote.
-_UNION_TAGS = set(CONTROLLER_TYPES).union(*(_kinds(u) for u in (PdrModel, DropsModel, LatencyModel)))
+_UNION_TAGS = set(CONTROLLER_TYPES).union(*(_kinds(u) for u in (PdrModel, DropsModel, LatencyModel)),
+                                          (f.default for m in attack_models.ATTACK_TYPES
+                                           for f in [m.__dataclass_fields__["kind"]] if isinstance(f.default, str)),
+                                          attack_models.INSIDER_KINDS, attack_models.OUTSIDER_KINDS)
 
 
 def _format_errors(exc: ValidationError, raw: dict) -> list[str]:
@@ -455,10 +467,13 @@ def check_semantics(s: Scenario) -> list[str]:
             if getattr(o, end) not in known:
                 problems.append(f"channel.links.{i}.{end}: unknown vehicle {getattr(o, end)!r}")
     for i, a in enumerate(s.attackers):
-        if a.vehicle not in known:
-            problems.append(f"attackers.{i}.vehicle: unknown vehicle {a.vehicle!r} (known: {', '.join(ids)})")
-        if not a.from_s < a.until_s:
-            problems.append(f"attackers.{i}.until_s: must be after from_s ({a.from_s:g}), got {a.until_s:g}")
+        for field, what in attack_models.problems(a, ids):
+            problems.append(f"attackers.{i}.{field}: {what}")
+        if attack_models.is_insider(a) and a.vehicle in known and not s.vehicle(a.vehicle).is_connected:
+            problems.append(f"attackers.{i}.vehicle: {a.vehicle!r} is not connected: its radio sends nothing to lie with")
+    fakes = [f for a in s.attackers if a.kind == "sybil" for f in attack_models.sybil_ids(a)]
+    for fake in sorted({f for f in fakes if fakes.count(f) > 1}):
+        problems.append(f"attackers: the sybil identity {fake!r} is used by two attacks")
     for i, f in enumerate(s.faults):
         if f.process not in known and f.process not in FAULT_TARGETS:
             problems.append(f"faults.{i}.process: {f.process!r} is no process a fault can hit (a vehicle: "
@@ -543,7 +558,7 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
             initial_position_m=v.initial_position_m, initial_speed_mps=v.initial_speed_mps,
             controller=v.controller, sensor=v.sensor,
             v2x=v.v2x if v.is_connected else None, fusion=v.fusion, misbehaviour=v.misbehaviour,
-            attacks=tuple(a for a in s.attackers if a.vehicle == v.id),
+            attacks=tuple(a for a in s.attackers if attack_models.is_insider(a) and a.vehicle == v.id),
         )
         for v in s.vehicles
     ]

@@ -32,7 +32,8 @@ from vehicles.vehicle import VehicleSpec, decide, initial_memory
 def make_links(s: Scenario, specs: list[VehicleSpec]) -> dict[tuple[str, str], Link]:
     """One link per (connected sender, V2X-equipped receiver), seeded by the link's own names."""
     return {
-        (a.id, b.id): Link(s.link_model(a.id, b.id), seed=s.seed, sender=a.id, receiver=b.id)
+        (a.id, b.id): Link(s.link_model(a.id, b.id), seed=s.seed, sender=a.id, receiver=b.id,
+                           delays=s.jam_delays(a.id, b.id))
         for a in specs if a.connected
         for b in specs if b.id != a.id and b.v2x is not None
     }
