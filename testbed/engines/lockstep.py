@@ -99,6 +99,20 @@ def run_lockstep(s: Scenario, out: Path, **kw) -> dict:
     return run_multiprocess(s, out, mode="lockstep", **kw)
 
 
+def unrunnable_attack(s: Scenario) -> str | None:
+    """Why the multi-process runners cannot run an attack of ``s`` (None: they can run them all).
+
+    A sybil attack with signing off: the channel relays the fake identities' beacons, but a vehicle
+    process decodes only beacons of the scenario's vehicles (testbed/procs/vehicle.py), so it would
+    drop whole bundles. With signing on the channel drops them first (no certificate: unknown signer)."""
+    for i, a in enumerate(s.attackers):
+        if a.kind == "sybil" and not s.security.signing:
+            return (f"attackers.{i} (sybil): with security.signing off the vehicle processes would have to "
+                    "take the fake identities' beacons, which they do not yet: run it with signing on (the "
+                    "channel drops them as unknown signers) or in process")
+    return None
+
+
 def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: str | None = None,
                      connect: str | None = None, max_wall_s: float | None = None,
                      step_timeout_s: float = STEP_TIMEOUT_S, on_ready=None, external: tuple[str, ...] = (),
@@ -116,6 +130,9 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
     ``insecure``: host the router without authentication and access control (docs/security.md).
     """
+    why = unrunnable_attack(s)
+    if why is not None:
+        raise LockstepError(why)
     out = Path(out)
     procs_dir = out / "procs"
     procs_dir.mkdir(parents=True, exist_ok=True)

@@ -90,6 +90,7 @@ from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
+from vehicles import attacks
 from vehicles.kinematics import KinState, integrate
 
 NAME = keys.CHANNEL
@@ -117,6 +118,9 @@ class ChannelSteps:
         self.by_id = {v.id: v for v in self.specs}
         self.ids = [v.id for v in self.specs]
         self.names = frozenset(self.ids)
+        # attackers (vehicles/attacks.py): the other ids a transmitter's radio may claim (replay, sybil)
+        self.claims = attacks.identities(self.specs)
+        self.beacon_names = self.names.union(*self.claims.values())
         self.connected = [v.id for v in self.specs if v.connected]
         self.step_s, self.n_steps, self.integration = s.step_s, s.n_steps, s.integration
         self.links = make_links(s, self.specs)
@@ -146,10 +150,12 @@ class ChannelSteps:
         return extra
 
     def take_beacon(self, payload: bytes, key_last: str):
-        """A ``tx`` payload: ``(beacon, auth)`` if it decodes, is its key's sender's and, signing on,
+        """A ``tx`` payload: ``(beacon, auth)`` if it decodes, is its key's sender's (or an id an
+        attacker of the scenario claims: a replay's victim, its sybil identities) and, signing on,
         carries a valid signature of that sender; else None, counted by reason."""
-        got = decode_beacon_auth(payload, self.names)
-        if got is None or got[0].sender != key_last or got[0].sender not in self.connected:
+        got = decode_beacon_auth(payload, self.beacon_names)
+        if got is None or key_last not in self.connected or (
+                got[0].sender != key_last and got[0].sender not in self.claims.get(key_last, ())):
             self.dropped["tx_malformed"] += 1
             return None
         if self.verifier is not None:
@@ -191,6 +197,7 @@ class Lockstep(ChannelSteps):
         self.gone: dict[str, float] = {}  # token gone, grace running: {id: wall time}
         self.state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
         self.readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
+        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil) before its own beacon
 
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
@@ -217,12 +224,17 @@ class Lockstep(ChannelSteps):
             if got is None:
                 return
             b = got[0]
+            if b.sender != key_last:  # an attacker's extra (replay, sybil): sent before its own beacon
+                self.extras.setdefault(key_last, []).append(got)
+                return
             if b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
                 self.dropped["tx_stale_or_duplicate"] += 1
+                self.extras.pop(key_last, None)
                 if self.verifier is not None:  # a validly signed copy of a beacon taken already: a replay
                     self.signing["replayed"] += 1
             else:
-                self.beacons.setdefault(b.seq, {})[b.sender] = got
+                # the transmitter's beacons of the step, in its sending order (vehicles/attacks.py)
+                self.beacons.setdefault(b.seq, {})[b.sender] = self.extras.pop(key_last, []) + [got]
         elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
             self.dropped[f"{kind}_unexpected"] += 1
 
@@ -286,11 +298,11 @@ class Lockstep(ChannelSteps):
                 states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
         for spec in self.specs:  # 1. tx (the engine's order)
             if spec.connected and spec.id in got_tx:
-                beacon_auth = got_tx[spec.id]  # (beacon, its auth): the auth travels with it
-                beacon = beacon_auth[0]
-                for (_, rxid), link in self.outbound[spec.id]:
-                    distance = abs(states[rxid].position_m - beacon.position_m)
-                    link.send(beacon_auth, gen_time_s=t, distance_m=distance)
+                own = states[spec.id].position_m  # the radio's true distance, whatever a beacon claims
+                for beacon_auth in got_tx[spec.id]:  # (beacon, its auth): the auth travels with it
+                    for (_, rxid), link in self.outbound[spec.id]:
+                        distance = abs(states[rxid].position_m - own)
+                        link.send(beacon_auth, gen_time_s=t, distance_m=distance)
         delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
                      for spec in self.specs}  # 2. deliver
         sensing = Sensing(self.specs, states)
@@ -490,8 +502,10 @@ class Realtime(ChannelSteps):
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
         self.delivery = delivery
-        # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link
-        self.vectorised = vectorised and delivery == "receiver"
+        # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link. With
+        # attackers, per link too: the arrays hold one packet per link per step, and no jam delay
+        self.vectorised = vectorised and delivery == "receiver" and not s.attackers
+        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil) before its own beacon
         if self.vectorised:
             self.vec = VecLinks(s, self.ids, list(self.links))
             self.index = {vid: i for i, vid in enumerate(self.ids)}
@@ -579,7 +593,11 @@ class Realtime(ChannelSteps):
         if got is None:
             return
         b, auth = got
+        if b.sender != item.key:  # an attacker's extra (replay, sybil): goes out with its own beacon
+            self.extras.setdefault(item.key, []).append(got)
+            return
         if b.seq <= self.last_seq.get(b.sender, -1):
+            self.extras.pop(item.key, None)
             self.dropped["tx_stale_or_duplicate"] += 1
             if self.verifier is not None:  # a validly signed copy of a beacon taken already: a replay
                 self.signing["replayed"] += 1
@@ -599,21 +617,30 @@ class Realtime(ChannelSteps):
             return
         lost, latest = self.lost, self.latest
         bundles = self.bundles.setdefault(b.seq, {}) if self.delivery == "receiver" else None
-        for (_, rxid), link in self.outbound[b.sender]:
-            if rxid in lost:
-                continue
-            # the receiver's newest truth (none yet at the very start: distance 0)
-            distance = abs(latest[rxid][1].position_m - b.position_m) if rxid in latest else 0.0
-            box = [b, 0.0, 0.0, auth]  # the payload on the link: (beacon, drawn latency, due time, auth)
-            due_s = link.send(box, gen_time_s=b.gen_time_s, distance_m=distance)
-            if due_s is not None:
-                box[1], box[2] = link.last_drawn_latency_s, due_s
-                heapq.heappush(self.due_heap, (due_s, (b.sender, rxid)))
-                if bundles is not None:
-                    bundles.setdefault(rxid, []).append(box)
-                    first = self.bundle_first_due.get(b.seq)
-                    if first is None or due_s < first:
-                        self.bundle_first_due[b.seq] = due_s
+        # the sender's true position: its truth of this step; else an honest beacon's position (the
+        # same), an attacker's newest truth (its claim may lie)
+        truth = latest.get(b.sender)
+        if truth is not None and (truth[0] == b.seq or self.by_id[b.sender].attacks):
+            own = truth[1].position_m
+        else:
+            own = b.position_m
+        gen = b.gen_time_s  # extras go out with the transmitter's beacon of this step: its time
+        for pb, pauth in self.extras.pop(item.key, []) + [got]:
+            for (_, rxid), link in self.outbound[b.sender]:
+                if rxid in lost:
+                    continue
+                # the receiver's newest truth (none yet at the very start: distance 0)
+                distance = abs(latest[rxid][1].position_m - own) if rxid in latest else 0.0
+                box = [pb, 0.0, 0.0, pauth]  # the payload on the link: (beacon, drawn latency, due time, auth)
+                due_s = link.send(box, gen_time_s=gen, distance_m=distance)
+                if due_s is not None:
+                    box[1], box[2] = link.last_drawn_latency_s, due_s
+                    heapq.heappush(self.due_heap, (due_s, (b.sender, rxid)))
+                    if bundles is not None:
+                        bundles.setdefault(rxid, []).append(box)
+                        first = self.bundle_first_due.get(b.seq)
+                        if first is None or due_s < first:
+                            self.bundle_first_due[b.seq] = due_s
         self.tx_in.setdefault(b.seq, set()).add(b.sender)
 
     def auth_of(self, boxes) -> tuple:

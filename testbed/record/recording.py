@@ -23,7 +23,7 @@ from testbed.config.scenario import time_at
 from testbed.record.derive import EventDeriver
 from testbed.record.foxglove import FoxgloveChannels
 from testbed.record.mcap_io import McapWriter
-from testbed.record.topics import NS, Record, from_bus, scenario_record
+from testbed.record.topics import NS, Record, attack_records, from_bus, scenario_record
 from testbed.record.viewer import RerunTarget
 
 _STATE_HAS_SPEED_NEXT = "speed_next_mps" in State.__dataclass_fields__  # as the vehicle process sends it
@@ -69,6 +69,8 @@ class Recording:
             attach(rec, target, run_dir / RRD_NAME)
             self.sink = RerunSink(rec, scenario)
         self.put(scenario_record(scenario, run_id, mode))
+        for r in attack_records(scenario):  # the ground truth of the run's attacks
+            self.put(r)
         self.mcap.flush()  # the scenario on disk at once: a recording killed at any time can be recovered
 
     def put(self, r: Record) -> None:

@@ -15,6 +15,7 @@ Topics (one MCAP channel each; message encoding ``json``, schema encoding ``json
 | ``/events`` | ``v2x.Event`` | event (published, or derived by the recorder) | ``events`` |
 | ``/run/summary`` | ``v2x.Summary`` | run (the metrics.json) | ``summary`` |
 | ``/run/ctl`` | ``v2x.Ctl`` | stop / abort | ``ctl`` |
+| ``/attacks`` | ``v2x.Attack`` | attack of the scenario (t = its from_s; the ground truth) | the recorder's resolved scenario |
 
 Log time and publish time are both the simulation time of the message in nanoseconds (t_k for a
 step, the generation time for a beacon sent, the delivery time for a beacon delivered). Except for
@@ -125,6 +126,9 @@ SCHEMAS: dict[str, dict] = {
                                     "detail": _STR}),
     "v2x.Summary": _obj("the run's metrics.json", {"run_id": _STR, "metrics": {"type": "object"}}),
     "v2x.Ctl": _obj("run control", {"cmd": _STR, "reason": _STR}),
+    "v2x.Attack": _obj("an attack of the run (ground truth: vehicles/attacks.py)", {
+        "index": _INT, "kind": _STR, "attacker": {"type": ["string", "null"]}, "from_s": _NUM,
+        "until_s": _OPT_NUM, "params": {"type": "object"}}, extra=True),
 }
 
 
@@ -139,6 +143,24 @@ def scenario_record(s, run_id: str, mode: str) -> Record:
     return Record("/run/scenario", "v2x.Scenario", 0, dump({
         "v": VERSION, "type": "scenario", "name": s.name, "run_id": run_id, "mode": mode,
         "step_s": s.step_s, "n_steps": s.n_steps, "yaml": dump_yaml(s)}))
+
+
+def attack_records(s) -> list[Record]:
+    """``/attacks``: one message per attack of ``s`` (its ``attackers:``), logged at its start:
+    kind, attacker (None: an outsider), window (``until_s`` None: never ends) and its other fields."""
+    import dataclasses
+
+    out = []
+    for i, a in enumerate(s.attackers):
+        fields = {f.name: getattr(a, f.name) for f in dataclasses.fields(a)}
+        params = {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else
+                      [dataclasses.asdict(x) for x in v] if isinstance(v, tuple) else v)
+                  for k, v in fields.items() if k not in ("kind", "vehicle", "from_s", "until_s")}
+        until = a.until_s if math.isfinite(a.until_s) else None
+        m = {"v": VERSION, "type": "attack", "index": i, "kind": a.kind, "attacker": a.vehicle, "from_s": a.from_s,
+             "until_s": until, "params": params}
+        out.append(Record("/attacks", "v2x.Attack", ns(a.from_s), dump(m), i, m))
+    return out
 
 
 def _rx_records(obj: dict, dt: float) -> list[Record]:
