@@ -1,0 +1,75 @@
+"""Attacks across processes (issue 17 item 3): lockstep equals inprocess bit for bit for insider
+lies and a jam, the MCAP holds the ground truth (/attacks), the effect is measured against the same
+run without attack, and signing drops what an insider cannot sign (replay, sybil)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from fingerprint import of_result, of_run_dir  # noqa: E402
+
+from testbed.config.scenario import load_scenario  # noqa: E402
+from testbed.engines.inprocess import run_inprocess  # noqa: E402
+from testbed.engines.lockstep import run_multiprocess  # noqa: E402
+from testbed.record.mcap_io import read_mcap  # noqa: E402
+
+LIES = ("attackers=[{kind: constant_position_offset, vehicle: cav1, offset_m: 8, from_s: 4, until_s: 9},"
+        " {kind: random_speed, vehicle: cav2, min_mps: 5, max_mps: 25, from_s: 5},"
+        " {kind: eventual_stop, vehicle: cav3, from_s: 10},"
+        " {kind: jam, from_s: 6, until_s: 8, links: [{sender: lead, receiver: '*'}]}]")
+
+
+def min_gap(traces, front, back):
+    return min(f - 5.0 - b for f, b in zip(traces[front].position_m, traces[back].position_m))
+
+
+@pytest.fixture(scope="module")
+def lies_run(tmp_path_factory):
+    s = load_scenario("paper-platoon", ["duration_s=16", LIES])
+    out = tmp_path_factory.mktemp("lies") / "run"
+    metrics = run_multiprocess(s, out, mode="lockstep", rerun="none")
+    return s, out, metrics
+
+
+def test_lockstep_equals_inprocess_for_insider_lies_and_a_jam(lies_run):
+    s, out, _ = lies_run
+    want = of_result(run_inprocess(s))
+    assert of_run_dir(out) == {"trajectories": want["trajectories"], "metrics": want["metrics"]}
+
+
+def test_the_mcap_holds_every_attack_and_its_effect_is_measured(lies_run):
+    s, out, metrics = lies_run
+    got = [r.obj() for r in read_mcap(out / "run.mcap").records if r.topic == "/attacks"]
+    assert [(a["kind"], a["attacker"], a["from_s"], a["until_s"]) for a in got] == [
+        ("constant_position_offset", "cav1", 4.0, 9.0), ("random_speed", "cav2", 5.0, None),
+        ("eventual_stop", "cav3", 10.0, None), ("jam", None, 6.0, 8.0)]
+    assert got[0]["params"] == {"offset_m": 8.0} and got[3]["params"]["links"] == [{"sender": "lead", "receiver": "*"}]
+    # the jam: lead's packets of 6-8 s lost on each of its links, as outages
+    inproc = run_inprocess(s)
+    assert inproc.links[("lead", "cav1")].stats().lost_outage == 20
+    base = run_inprocess(load_scenario("paper-platoon", ["duration_s=16"])).traces
+    hit = inproc.traces
+    # cav4 brakes for cav3's phantom stop: its gap to cav3 opens, its speed falls
+    assert min(base["cav4"].speed_mps) == pytest.approx(15.0)
+    assert min(hit["cav4"].speed_mps) < 12.0
+    assert hit["cav3"].position_m[-1] - hit["cav4"].position_m[-1] > base["cav3"].position_m[-1] - base["cav4"].position_m[-1] + 5
+
+
+def test_signing_drops_replayed_and_sybil_beacons(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=6", "attackers=[{kind: replay, vehicle: cav3, victim: cav1, "
+                                        "delay_s: 0.5, from_s: 2}, {kind: sybil, vehicle: cav2, count: 2, from_s: 3}]"])
+    metrics = run_multiprocess(s, tmp_path / "run", mode="lockstep", rerun="none")
+    signing = metrics["processes"]["channel"]["signing"]
+    # the attacker signs with its own key what claims another id: unknown signer at the channel
+    replayed = 41  # one per step of 2..6 s (each beacon of cav1 replayed once, 0.5 s late)
+    sybil = 2 * 31  # two fake identities per step of 3..6 s
+    assert signing["unknown_signer"] == replayed + sybil
+    assert signing["verified"] == 5 * 61
+    want = of_result(run_inprocess(load_scenario("paper-platoon", ["duration_s=6"])))
+    assert of_run_dir(tmp_path / "run")["trajectories"] == want["trajectories"]  # nothing got through
+    got = [r.obj()["kind"] for r in read_mcap(tmp_path / "run" / "run.mcap").records if r.topic == "/attacks"]
+    assert got == ["replay", "sybil"]
