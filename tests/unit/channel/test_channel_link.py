@@ -95,7 +95,7 @@ def test_same_seed_same_names_identical():
 
 def test_purposes_are_the_strings_every_stream_was_seeded_with():
     # the strings are hashed into the seeds: any other spelling changes every draw (fingerprints)
-    assert [str(p) for p in Purpose] == ["link-loss", "link-latency", "sensor", "sensor-takeover"]
+    assert [str(p) for p in Purpose] == ["link-loss", "link-latency", "sensor", "sensor-takeover", "attack"]
     for p in Purpose:
         assert np.array_equal(rng_for(7, p, "a", "b").random(4), rng_for(7, p.value, "a", "b").random(4))
     first = rng_for(7, Purpose.LINK_LOSS, "a", "b").random()
