@@ -25,6 +25,7 @@ from testbed.record.foxglove import FoxgloveChannels
 from testbed.record.mcap_io import McapWriter
 from testbed.record.topics import NS, Record, attack_records, from_bus, scenario_record
 from testbed.record.viewer import RerunTarget
+from vehicles import attacks as attack_models
 
 _STATE_HAS_SPEED_NEXT = "speed_next_mps" in State.__dataclass_fields__  # as the vehicle process sends it
 STATS_EVERY_S = 5.0  # as the channel process (testbed/procs/channel.py)
@@ -51,7 +52,9 @@ class Recording:
             raise RecordingExists(f"{', '.join(map(str, there))} already exists: a recording is never overwritten "
                                   "(record into a new run directory, or remove the old one)")
         self.dt = scenario.step_s
-        self.ids = frozenset(v.id for v in scenario.vehicles)  # the senders a beacon may name
+        # the senders a beacon may name: the vehicles and the sybil identities of its attackers
+        self.ids = frozenset(v.id for v in scenario.vehicles).union(
+            *(attack_models.sybil_ids(a) for a in scenario.attackers if a.kind == "sybil"))
         self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)

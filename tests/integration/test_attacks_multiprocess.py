@@ -73,3 +73,19 @@ def test_signing_drops_replayed_and_sybil_beacons(tmp_path):
     assert of_run_dir(tmp_path / "run")["trajectories"] == want["trajectories"]  # nothing got through
     got = [r.obj()["kind"] for r in read_mcap(tmp_path / "run" / "run.mcap").records if r.topic == "/attacks"]
     assert got == ["replay", "sybil"]
+
+
+def test_realtime_channel_gives_the_inprocess_link_numbers_for_replay_and_a_delaying_jam(tmp_path):
+    s = load_scenario("paper-platoon", ["duration_s=5", "security.signing=false",
+                                        "attackers=[{kind: replay, vehicle: cav3, victim: cav1, delay_s: 0.5, from_s: 2},"
+                                        " {kind: jam, from_s: 3, until_s: 4, delay_s: 0.2,"
+                                        " links: [{sender: lead, receiver: cav1}]}]"])
+    want = run_inprocess(s).links
+    metrics = run_multiprocess(s, tmp_path / "run", mode="realtime", rerun="none")
+    got = metrics["channel"]["links"]
+    for (a, b), link in want.items():
+        st = link.stats()
+        assert (got[f"{a}->{b}"]["sent"], got[f"{a}->{b}"]["delivered"]) == (st.sent, st.delivered), (a, b)
+        assert got[f"{a}->{b}"]["latency_s"]["max"] == pytest.approx(st.latency_s["max"], abs=1e-9), (a, b)
+    assert want[("cav3", "cav4")].stats().sent == 51 + 31  # its own beacons and one replay per step of 2..5 s
+    assert want[("lead", "cav1")].stats().latency_s["max"] == pytest.approx(0.3)  # 0.1 drawn + 0.2 jammed
