@@ -20,7 +20,9 @@ from testbed.record.mcap_io import read_mcap  # noqa: E402
 LIES = ("attackers=[{kind: constant_position_offset, vehicle: cav1, offset_m: 8, from_s: 4, until_s: 9},"
         " {kind: random_speed, vehicle: cav2, min_mps: 5, max_mps: 25, from_s: 5},"
         " {kind: eventual_stop, vehicle: cav3, from_s: 10},"
-        " {kind: jam, from_s: 6, until_s: 8, links: [{sender: lead, receiver: '*'}]}]")
+        " {kind: jam, from_s: 6, until_s: 8, links: [{sender: lead, receiver: '*'}]},"
+        " {kind: phantom_braking, vehicle: lead, accel_mps2: -4, from_s: 12, until_s: 14},"
+        " {kind: random_position, vehicle: cav4, offset_min_m: -30, offset_max_m: 30, from_s: 2}]")
 
 
 def min_gap(traces, front, back):
@@ -36,6 +38,7 @@ def lies_run(tmp_path_factory):
 
 
 def test_lockstep_equals_inprocess_for_insider_lies_and_a_jam(lies_run):
+    """constant_position_offset, random_speed, eventual_stop, phantom_braking, random_position and a jam."""
     s, out, _ = lies_run
     want = of_result(run_inprocess(s))
     assert of_run_dir(out) == {"trajectories": want["trajectories"], "metrics": want["metrics"]}
@@ -46,7 +49,8 @@ def test_the_mcap_holds_every_attack_and_its_effect_is_measured(lies_run):
     got = [r.obj() for r in read_mcap(out / "run.mcap").records if r.topic == "/attacks"]
     assert [(a["kind"], a["attacker"], a["from_s"], a["until_s"]) for a in got] == [
         ("constant_position_offset", "cav1", 4.0, 9.0), ("random_speed", "cav2", 5.0, None),
-        ("eventual_stop", "cav3", 10.0, None), ("jam", None, 6.0, 8.0)]
+        ("eventual_stop", "cav3", 10.0, None), ("jam", None, 6.0, 8.0), ("phantom_braking", "lead", 12.0, 14.0),
+        ("random_position", "cav4", 2.0, None)]
     assert got[0]["params"] == {"offset_m": 8.0} and got[3]["params"]["links"] == [{"sender": "lead", "receiver": "*"}]
     # the jam: lead's packets of 6-8 s lost on each of its links, as outages
     inproc = run_inprocess(s)
