@@ -71,12 +71,15 @@ def of_run_dir(run_dir: Path) -> dict:
 
 def compute(name: str) -> dict[str, dict]:
     """The fingerprints of built-in scenario ``name`` in the in-process and batch engines."""
-    from testbed.engines.batch import run_batch
+    from testbed.engines.batch import run_batch, unbatchable
     from testbed.engines.inprocess import run_inprocess
     from testbed.config.scenario import load_scenario
 
     s = load_scenario(name)
-    return {"inprocess": of_result(run_inprocess(s)), "batch": of_result(run_batch([s])[0])}
+    out = {"inprocess": of_result(run_inprocess(s))}
+    if unbatchable(s) is None:  # attackers and detection: the batch engine refuses them (in process only)
+        out["batch"] = of_result(run_batch([s])[0])
+    return out
 
 
 def main(argv: list[str]) -> int:
