@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Union
+from typing import NamedTuple, Union
 
-from vehicles import registry
+from vehicles import misbehaviour, registry
 from vehicles.kinematics import KinState
-from vehicles.misbehaviour import MisbehaviourParams
+from vehicles.misbehaviour import Detection, DetectorState, MisbehaviourParams
 from vehicles.perception import (
     Beacon,
     FusionParams,
@@ -54,13 +54,29 @@ class Decision:
     speed_next_mps: float
     leader: LeaderInput
     internals: dict  # the controller's terms, for the recorder (floats and the bound term)
-    memory: tuple = ()  # the controller's memory for the next step (registry: ControllerModel.memory)
+    memory: tuple = ()  # for the next step: the controller's memory (registry: ControllerModel.memory),
+    # or with misbehaviour detection a ``Watched`` (the controller's memory and the detector's state)
+    detection: Detection | None = None  # what the detector did this step (None: detection off)
+
+
+class Watched(NamedTuple):
+    """The memory of a vehicle with misbehaviour detection: its controller's and its detector's."""
+
+    controller: tuple
+    detector: DetectorState
+
+
+def watching(spec: VehicleSpec) -> bool:
+    """Whether ``spec`` runs the misbehaviour detector (enabled, a V2X receiver, not scripted)."""
+    return spec.misbehaviour.enabled and spec.v2x is not None and not isinstance(spec.controller, ScriptedParams)
 
 
 def initial_memory(spec: VehicleSpec) -> tuple:
-    """The controller memory a vehicle starts with (empty for models without one)."""
+    """The memory a vehicle starts with: its controller's (empty for models without one), with
+    misbehaviour detection wrapped with the detector's empty state (``Watched``)."""
     c = spec.controller
-    return () if isinstance(c, ScriptedParams) else registry.get(c.model).initial_memory()
+    own = () if isinstance(c, ScriptedParams) else registry.get(c.model).initial_memory()
+    return Watched(own, DetectorState()) if watching(spec) else own
 
 
 def v2x_fresh(reading: SensorReading, estimate: V2XEstimate | None, fusion: FusionParams) -> bool:
@@ -92,11 +108,23 @@ def decide(
     memory: tuple | None = None,
 ) -> Decision:
     """The vehicle's speed at ``t_s + dt_s`` from what it perceives at ``t_s``; ``memory`` is the
-    controller's memory (``Decision.memory`` of the step before; None: ``initial_memory``)."""
+    vehicle's memory (``Decision.memory`` of the step before; None: ``initial_memory``).
+
+    With misbehaviour detection (``watching``) the detector checks the beacon store first and the
+    beacons of the senders it distrusts are left out of the V2X estimate, so ``fuse`` falls back to
+    the sensor; the controller's memory is threaded as without it."""
     c = spec.controller
     if isinstance(c, ScriptedParams):
         speed = scripted_speed_mps(t_s + dt_s, spec.initial_speed_mps, c.profile)
         return Decision(speed, LeaderInput(float("inf"), None, "script"), {"bound": "script"})
+    detection = None
+    if watching(spec):
+        watched = initial_memory(spec) if memory is None else memory
+        own = misbehaviour.own_of(spec, state.position_m, dt_s)
+        detector, detection = misbehaviour.step(watched.detector, spec.misbehaviour, beacons, reading, own, t_s)
+        memory = watched.controller
+        if detection.distrusted:
+            beacons = {s: b for s, b in beacons.items() if s not in detection.distrusted}
     estimate = (
         v2x_estimate(beacons, state.position_m, t_s, spec.v2x) if spec.v2x is not None else None
     )
@@ -114,6 +142,8 @@ def decide(
     internals["bound"] = terms.bound
     if estimate is not None:
         internals["v2x_age_s"] = estimate.age_s
+    if detection is not None:
+        return Decision(terms.speed_next_mps, leader, internals, Watched(memory, detector), detection)
     return Decision(terms.speed_next_mps, leader, internals, memory)
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import orjson
 
+from vehicles.misbehaviour import DETECTORS, Detection, Verdict
 from vehicles.perception import NO_READING, Beacon, SensorReading
 
 VERSION = 1
@@ -307,6 +308,7 @@ class State:
     speed_next_mps: float | None = None  # the decision v(t_k + dt) itself (the next state follows exactly)
     late_deliveries: dict | None = None
     signing: dict | None = None  # final state only, signing on: the beacon checks' counts (pki.Verifier)
+    detection: Detection | None = None  # misbehaviour detection on: what the detector did this step
 
 
 STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
@@ -330,7 +332,41 @@ def encode_state(m: State) -> bytes:
         obj["late_deliveries"] = {s: int(n) for s, n in m.late_deliveries.items()}
     if m.signing is not None:
         obj["signing"] = {str(key): int(n) for key, n in m.signing.items()}
+    if m.detection is not None:
+        obj["detection"] = {"verdicts": [[v.sender, _f(v.gen_time_s), list(v.flags), bool(v.distrusted)]
+                                         for v in m.detection.verdicts],
+                            "distrusted": list(m.detection.distrusted)}
     return _dump(obj)
+
+
+def _ids(xs, vehicles: Container[str], allowed_order: tuple | None = None) -> tuple[str, ...]:
+    """A list of distinct names (known vehicles, or with ``allowed_order`` names of it in its order)."""
+    if not isinstance(xs, list) or not all(isinstance(x, str) for x in xs) or len(set(xs)) != len(xs):
+        raise _Bad("names")
+    if allowed_order is None:
+        if not all(x in vehicles for x in xs):
+            raise _Bad("vehicle")
+    elif not all(x in allowed_order for x in xs) or xs != sorted(xs, key=allowed_order.index):
+        raise _Bad("detector")
+    return tuple(xs)
+
+
+def _detection(obj: dict, vehicles: Container[str]) -> Detection | None:
+    """A state's ``detection`` (absent: None): verdicts of known senders, detectors of
+    ``vehicles.misbehaviour.DETECTORS`` each once in that order, distinct distrusted senders."""
+    d = obj.get("detection")
+    if d is None:
+        return None
+    if not isinstance(d, dict) or set(d) != {"verdicts", "distrusted"} or not isinstance(d["verdicts"], list):
+        raise _Bad("detection")
+    verdicts = []
+    for item in d["verdicts"]:
+        if not isinstance(item, list) or len(item) != 4 or not isinstance(item[0], str) \
+                or item[0] not in vehicles or not isinstance(item[3], bool):
+            raise _Bad("detection.verdicts")
+        gen = _float({"g": item[1]}, "g")
+        verdicts.append(Verdict(item[0], gen, _ids(item[2], vehicles, DETECTORS), item[3]))
+    return Detection(tuple(verdicts), _ids(d["distrusted"], vehicles))
 
 
 def decode_state(payload, vehicles: Container[str]) -> State | None:
@@ -360,7 +396,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
             None if obj.get("busy_s") is None else _float(obj, "busy_s"),
             final, errors,
             None if obj.get("speed_next_mps") is None else _float(obj, "speed_next_mps"),
-            late, signing,
+            late, signing, _detection(obj, vehicles),
         )
 
     return _decode(payload, "state", build)

@@ -26,6 +26,8 @@ class VehicleTrace:
     source: list[str] = field(default_factory=list)  # controller input source
     bound: list[str] = field(default_factory=list)  # which term bound the decision (the model's bounds)
     internals: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in INTERNAL_KEYS})
+    # what the misbehaviour detector did (vehicles.misbehaviour.Detection; None: detection off)
+    detection: list = field(default_factory=list)
 
 
 def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) -> None:
@@ -40,3 +42,4 @@ def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) ->
     internals = decision.internals
     for key in INTERNAL_KEYS:
         trace.internals[key].append(internals.get(key, math.nan))
+    trace.detection.append(decision.detection)

@@ -401,6 +401,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 tr.bound.append(m.bound)
                 for key in INTERNAL_KEYS:
                     tr.internals[key].append(m.internals.get(key, math.nan))
+                tr.detection.append(m.detection)
         stats_msg = final_stats or last_stats
         links = run_links((stats_msg or {}).get("links", []),
                           {vid: (states[vid][n].latency_errors, states[vid][n].late_deliveries) for vid in vids})

@@ -12,6 +12,7 @@ from testbed.bus.messages import State
 from testbed.common.result import INTERNAL_KEYS
 from testbed.config.scenario import time_at
 from vehicles.kinematics import KinState
+from vehicles.misbehaviour import MisbehaviourParams
 from vehicles.perception import NO_READING
 from vehicles.vehicle import decide
 
@@ -21,8 +22,9 @@ GONE_GRACE_S = 0.05
 
 
 def ghost_spec(spec):
-    """A vehicle whose process is lost: its own controller on its own sensor, no V2X in or out."""
-    return dataclasses.replace(spec, connected=False, v2x=None)
+    """A vehicle whose process is lost: its own controller on its own sensor, no V2X in or out (so no
+    misbehaviour detection either: its memory is its controller's alone)."""
+    return dataclasses.replace(spec, connected=False, v2x=None, misbehaviour=MisbehaviourParams())
 
 
 def ghost_state(spec, st: KinState, k: int, dt: float, n: int, reading, memories: dict | None = None) -> State:

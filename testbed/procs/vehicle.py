@@ -63,7 +63,8 @@ RELEASE_SPIN_S = 0.0003  # real time: the last stretch before a held beacon's du
 def state_of(vehicle_id: str, k: int, t: float, trace: VehicleTrace, **kw) -> State:
     """The ``State`` message of the last step recorded in ``trace`` (the engine's record)."""
     return State(vehicle_id, k, t, trace.position_m[-1], trace.speed_mps[-1], trace.accel_mps2[-1],
-                 trace.source[-1], trace.bound[-1], {key: trace.internals[key][-1] for key in INTERNAL_KEYS}, **kw)
+                 trace.source[-1], trace.bound[-1], {key: trace.internals[key][-1] for key in INTERNAL_KEYS},
+                 detection=trace.detection[-1], **kw)
 
 
 class VehicleSteps:
