@@ -22,6 +22,8 @@ import numpy as np
 
 from channel.link import finished_links
 from testbed.common.result import RunResult, as_arrays
+from vehicles import attacks as attack_models
+from vehicles.misbehaviour import SCORED, TRUST
 from vehicles.perception import SOURCES
 
 STABILITY_TOL = 1e-9
@@ -233,7 +235,7 @@ def compute_metrics(result: RunResult, *, vehicles: dict | None = None) -> dict:
     g_l1, g_l2 = errors_l1_l2([np.nan_to_num(e) for e in gap_err])
     gaps = [vehicles[v]["min_gap_m"] for v in platoon if vehicles[v]["min_gap_m"] is not None]
     jerks = [vehicles[v]["max_abs_jerk_mps3"] for v in platoon]
-    return {
+    out = {
         "scenario": s.name,
         "mode": result.mode,
         "seed": s.seed,
@@ -261,6 +263,83 @@ def compute_metrics(result: RunResult, *, vehicles: dict | None = None) -> dict:
             **(result.timing or {}),
         },
     }
+    if s.attackers or any(v.misbehaviour.enabled for v in s.vehicles):
+        out["attacks"] = attack_list(s)
+        out["misbehaviour"] = misbehaviour_metrics(result)
+    return out
+
+
+# ---------------------------------------------------------------- attacks and misbehaviour detection
+def attack_list(s) -> list[dict]:
+    """The run's attacks as ground truth: kind, attacker, window [from_s, until_s) (None: no end) and
+    the attack's own parameters."""
+    import dataclasses
+
+    out = []
+    for a in s.attackers:
+        fields = {f.name: getattr(a, f.name) for f in dataclasses.fields(a)}
+        rest = {k: v for k, v in fields.items() if k not in ("kind", "vehicle", "from_s", "until_s")}
+        out.append({"kind": a.kind, "attacker": a.vehicle, "from_s": float(a.from_s), "until_s": _f(a.until_s),
+                    "params": {k: (_f(v) if isinstance(v, float) else v) for k, v in rest.items()}})
+    return out
+
+
+def _rates(c: dict) -> dict:
+    pos, neg = c["tp"] + c["fn"], c["fp"] + c["tn"]
+    return {**c, "tpr": c["tp"] / pos if pos else None, "fpr": c["fp"] / neg if neg else None}
+
+
+def misbehaviour_metrics(result: RunResult) -> dict:
+    """Per receiving vehicle with detection and per detector (``vehicles.misbehaviour.SCORED``; ``trust``:
+    the sender distrusted after the beacon): TP/FP/TN/FN over the beacons it checked, each labelled by
+    ``vehicles.attacks.malicious`` at its generation time, TPR, FPR, and ``time_to_detect_s`` per attack
+    whose beacons it checked (by its index in metrics.json's ``attacks``: the first step time at which it flagged a
+    malicious beacon of the attacker, less the attack's start; None: never). ``total``: the counts
+    summed over the receivers, and per attack the earliest detection by any receiver."""
+    from testbed.config.scenario import vehicle_specs
+
+    s = result.scenario
+    specs = vehicle_specs(s)
+    times = result.times_s
+    labels = [(str(i), a) for i, a in enumerate(s.attackers)]
+    per: dict[str, dict] = {}
+    for vid, tr in result.traces.items():
+        steps = getattr(tr, "detection", [])
+        if not any(d is not None for d in steps):
+            continue
+        counts = {det: {"tp": 0, "fp": 0, "tn": 0, "fn": 0} for det in SCORED}
+        first: dict[str, dict[str, float | None]] = {det: {} for det in SCORED}
+        for k, d in enumerate(steps):
+            if d is None:
+                continue
+            for v in d.verdicts:
+                truth = attack_models.malicious(specs, v.sender, v.gen_time_s)
+                flagged = set(v.flags) | ({TRUST} if v.distrusted else set())
+                for det in SCORED:
+                    hit = det in flagged
+                    counts[det]["tp" if truth and hit else "fn" if truth else "fp" if hit else "tn"] += 1
+                if not truth:
+                    continue
+                for name, a in labels:
+                    if a.vehicle != v.sender or not attack_models.active(a, v.gen_time_s):
+                        continue
+                    for det in SCORED:
+                        got = first[det].get(name)
+                        if det in flagged and got is None:
+                            first[det][name] = round(times[k] - a.from_s, 9)
+                        else:
+                            first[det].setdefault(name, None)
+        per[vid] = {det: {**_rates(counts[det]), "time_to_detect_s": first[det]} for det in SCORED}
+    total = {}
+    for det in SCORED:
+        c = {key: sum(per[v][det][key] for v in per) for key in ("tp", "fp", "tn", "fn")}
+        ttd: dict[str, float | None] = {}
+        for v in per:
+            for name, t in per[v][det]["time_to_detect_s"].items():
+                old = ttd.get(name)
+                ttd[name] = t if old is None else (old if t is None else min(old, t))
+        total[det] = {**_rates(c), "time_to_detect_s": ttd}
+    return {"vehicles": per, "total": total}
 
 
 # ---------------------------------------------------------------- real-time fidelity (docs/multiprocess.md)
