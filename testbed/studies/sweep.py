@@ -57,7 +57,7 @@ from testbed.common.rundir import write_text_atomic
 from testbed.common.tables import LINKS_FILE, METRICS_FILE, flatten, param_column
 from testbed.config.yamlsource import LocatedError, builtins, read_mapping
 from testbed.studies.sweep_report import check_report, report_layout, write_report
-from testbed.studies.sweep_spec import DEFINITIONS, SweepSpec, label_text, wilson_interval
+from testbed.studies.sweep_spec import DEFINITIONS, DETECTION_DEFINITIONS, SweepSpec, label_text, wilson_interval
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 ENGINES = ("batch", "inprocess")
@@ -591,7 +591,27 @@ def cell_summary(c: Cell, rows: list[dict]) -> dict:
                                  "unbounded_runs": sum(1 for r in rows if "max_speed_peak_ratio" in r
                                                     and r["max_speed_peak_ratio"] is None)},
         "string_stable_rate": (sum(1 for s in stable if s) / n) if n else None,
+        **detection_summary(rows),
     }
+
+
+TTD_PREFIX = "misbehaviour.total.trust.time_to_detect_s."
+
+
+def detection_summary(rows: list[dict]) -> dict:
+    """The detection statistics of ``DETECTION_DEFINITIONS`` ({} when no run has detection metrics)."""
+    if not any("misbehaviour.total.trust.tp" in r for r in rows):
+        return {}
+    ttd, undetected = [], 0
+    for r in rows:
+        times = [v for k, v in r.items() if k.startswith(TTD_PREFIX)]
+        if any(t is None for t in times):
+            undetected += 1
+        elif times:
+            ttd.append(max(times))
+    return {"detection_tpr": _mean_std([r.get("misbehaviour.total.trust.tpr") for r in rows]),
+            "detection_fpr": _mean_std([r.get("misbehaviour.total.trust.fpr") for r in rows]),
+            "time_to_detect_s": {**_mean_std(ttd), "undetected_runs": undetected}}
 
 
 def pooled_summaries(cells: list[Cell], rows_by_cell: dict[str, list[dict]], by: list[str]) -> list[dict]:
@@ -702,7 +722,8 @@ def run_sweep(source: str | dict, out: Path | None = None, *, jobs: int | None =
         "dims": {d: _dim_values(cells, skipped, d) for d in dims},
         "runs": total_runs, "cells": summaries,
         "skipped": [{"labels": c.labels, "problems": c.problems} for c in skipped],
-        "definitions": DEFINITIONS,
+        "definitions": {**DEFINITIONS, **(DETECTION_DEFINITIONS if any("detection_tpr" in cs for cs in summaries)
+                                          else {})},
     }
     compare, _, _ = report_layout(spec, summary["dims"])
     if spec.report.overview is not None and compare is not None:

@@ -38,6 +38,9 @@ PLOT_METRICS = {
     "ttc_below_3s_s": PlotMetric("time with TTC < 3 s (vehicle-s)", True),
     "max_speed_peak_ratio": PlotMetric("largest peak speed deviation ratio", True),
     "string_stable_rate": PlotMetric("string-stable share of runs", False),
+    "detection_tpr": PlotMetric("detection TPR (trust)", False),
+    "detection_fpr": PlotMetric("detection FPR (trust)", True),
+    "time_to_detect_s": PlotMetric("time to detect (s)", True),
 }
 FINDINGS_METRICS = ("collision_rate", "speed_error_l1", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio",
                     "max_abs_jerk_mps3", "sensor_fallback_share")
@@ -118,7 +121,33 @@ def check_report(spec: SweepSpec, dims: list[str]) -> list[str]:
         for m in (spec_part.metrics if spec_part else []):
             if m not in PLOT_METRICS:
                 problems.append(f"{where}: unknown metric {m!r} (allowed: {', '.join(PLOT_METRICS)})")
+    for m in r.side_by_side or []:
+        if m not in PLOT_METRICS:
+            problems.append(f"report.side_by_side: unknown metric {m!r} (allowed: {', '.join(PLOT_METRICS)})")
+    if r.side_by_side and r.compare is None and not any(g.path.endswith("controller.model") for g in spec.grid):
+        problems.append("report.side_by_side: needs report.compare (no dimension sets controller.model)")
     return problems
+
+
+def side_by_side_text(metrics: list[str], summaries: list[dict], dims: dict[str, list], compare: str) -> list[str]:
+    """One markdown table: a row per combination of the other dimensions, per metric a column for each
+    value of ``compare`` (mean, or the rate, of the cell; n/a where a cell has no such statistic)."""
+    others = [d for d in dims if d != compare]
+    values = dims[compare]
+    table = _lookup(summaries)
+    head = others + [f"{PLOT_METRICS[m].label} {compare}={v}" for m in metrics for v in values]
+    text = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for combo in itertools.product(*(dims[d] for d in others)):
+        labels = dict(zip(others, combo))
+        cells = [_find(table, {**labels, compare: v}) for v in values]
+        if all(c is None for c in cells):
+            continue
+        row = [str(x) for x in combo]
+        for m in metrics:
+            for c in cells:
+                row.append("n/a" if c is None or m not in c else _fmt(metric_value(c, m)[0]))
+        text.append("| " + " | ".join(row) + " |")
+    return text
 
 
 def _facets(dims: dict[str, list], used: list[str], max_files: int = 8):
@@ -545,6 +574,12 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
                   f"runs, as for a cell); the numbers drawn are in [{data}]({data})."), "",
                  f"![{png}]({png})", ""]
         text += _overview_text(overview, compare, dims, over_rows, pooled["over"])
+    side = spec.report.side_by_side
+    if side and compare:
+        text += ["", f"## Side by side: `{compare}`", "",
+                 f"Per cell of the other dimensions, each metric for every value of `{compare}` (cell means; "
+                 "rates for the collision rate; n/a: the cell has no such statistic).", ""]
+        text += side_by_side_text(side, summaries, dims, compare)
     if heat_png:
         text += ["", "## Heatmaps", "", (f"`{heat.y}` (rows) x `{heat.x}` (columns); the colour scale is "
                                          "shared by the panels of one figure."), ""]
@@ -570,5 +605,6 @@ def write_report(spec: SweepSpec, summary: dict, out: Path, *, run_s: float, com
     if summary["skipped"]:
         text += ["", "## Skipped (infeasible) cells", ""]
         text += [f"- {label_text(c['labels'])}: {'; '.join(c['problems'])}" for c in summary["skipped"]]
-    text += ["", "Definitions: " + "; ".join(f"`{k}`: {v}" for k, v in DEFINITIONS.items()) + ".", ""]
+    definitions = summary.get("definitions", DEFINITIONS)
+    text += ["", "Definitions: " + "; ".join(f"`{k}`: {v}" for k, v in definitions.items()) + ".", ""]
     write_text_atomic(out / "report.md", "\n".join(text))

@@ -56,6 +56,8 @@ class ReportSpec(_Strict):
     line: LineSpec | None = None
     overview: OverviewSpec | None = None  # needs a compared dimension (``compare`` or the controller)
     compare: str | None = None  # the dimension whose values the findings compare (e.g. controller)
+    # metrics in one table, a column per value of the compared dimension, a row per cell of the others
+    side_by_side: Annotated[list[str], Field(min_length=1)] | None = None
 
 
 class SweepSpec(_Strict):
@@ -122,6 +124,15 @@ DEFINITIONS = {
                             "predecessor's; > 1: the disturbance grows); max, mean and std over runs, "
                             "unbounded_runs: runs with a ratio over a zero peak",
     "string_stable_rate": "share of runs with platoon.string_stability.stable",
+}
+DETECTION_DEFINITIONS = {  # added to a summary whose runs have misbehaviour detection (docs/misbehaviour.md)
+    "detection_tpr": "per run: misbehaviour.total.trust.tpr (the share of the attackers' beacons after "
+                     "which their sender was distrusted, over every receiver with detection); mean and std over runs",
+    "detection_fpr": "per run: misbehaviour.total.trust.fpr (the share of honest beacons after which their "
+                     "sender was distrusted); mean and std over runs",
+    "time_to_detect_s": "per run: the largest over the attacks of misbehaviour.total.trust.time_to_detect_s "
+                        "(the first distrust by any receiver after the attack's start); runs with an attack "
+                        "never detected are left out and counted as undetected_runs; mean and std over runs",
 }
 
 
