@@ -90,6 +90,12 @@ internals = st.dictionaries(text, st.one_of(finite, st.just(math.nan)), max_size
 opt = st.one_of(st.none(), finite)
 
 
+verdicts = st.builds(M.Verdict, ids, finite, st.sets(st.sampled_from(M.DETECTORS)).map(
+    lambda got: tuple(d for d in M.DETECTORS if d in got)), st.booleans())
+detections = st.one_of(st.none(), st.builds(M.Detection, st.lists(verdicts, max_size=3).map(tuple),
+                                            st.lists(ids, unique=True, max_size=3).map(tuple)))
+
+
 @st.composite
 def states(draw):
     return M.State(
@@ -97,7 +103,7 @@ def states(draw):
         draw(st.sampled_from(M.STATE_SOURCES)), draw(text), draw(internals),
         draw(st.sampled_from(("vehicle", "ghost"))), draw(opt), draw(opt), draw(st.booleans()),
         draw(st.one_of(st.none(), st.dictionaries(text, st.lists(finite, max_size=3), max_size=3))), draw(opt),
-        draw(st.one_of(st.none(), st.dictionaries(text, natural, max_size=3))))
+        draw(st.one_of(st.none(), st.dictionaries(text, natural, max_size=3))), detection=draw(detections))
 
 
 links = st.lists(st.fixed_dictionaries({
