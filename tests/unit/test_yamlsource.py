@@ -48,7 +48,7 @@ def test_neither_file_nor_builtin_lists_the_builtins():
     with pytest.raises(_Error) as e:
         read_mapping("nope", "sweep", _Error, subdir="sweeps")
     assert e.value.problems == ["sweep: 'nope' is neither a file nor a built-in sweep "
-                                "(built-ins: comm-reliability, comm-reliability-large)"]
+                                "(built-ins: attack-detection, comm-reliability, comm-reliability-large)"]
 
 
 # What the fuzz of the scenario loader found (tests/unit/test_fuzz_scenario.py): PyYAML's scalar
