@@ -14,7 +14,7 @@ frequency), in one dimension and with the on-board sensor as the independent wit
 * ``sensor_gap`` / ``sensor_speed`` (F2MD's "position / speed plausibility" against what the
   vehicle sees): the nearest sender ahead by its own claim, extrapolated to now at its claimed
   speed and acceleration, against the radar. Flagged: a claimed vehicle closer than anything the
-  radar sees (or inside the radar's range while it sees nothing); a claim the fusion would follow
+  radar sees (with ``sensor_unseen``: or inside the radar's range while it sees nothing); a claim the fusion would follow
   (within ``FusionParams.association_tol_m`` of the radar) that is off by more than the tolerance;
   when they agree on the vehicle, a speed off by more than the tolerance. A claim farther than the
   association tolerance is not checked: a vehicle without V2X may be in between (mixed traffic).
@@ -66,6 +66,9 @@ class MisbehaviourParams:
     sensor_gap_tol_m: Annotated[float, Ge(0), Le(1000)] = 1.0
     sensor_speed_tol_mps: Annotated[float, Ge(0), Le(100)] = 1.0  # + noise_sigmas x speed noise + max_accel age
     noise_sigmas: Annotated[float, Ge(0), Le(100)] = 4.0
+    # flag a claim inside the radar's range that the radar does not see at all (off by default: in
+    # real time a sensor reading that came too late is "nothing seen" too, docs/multiprocess.md)
+    sensor_unseen: bool = False
     # consistency of consecutive beacons: |dx - (v0 + v1) dt / 2| beyond this + max_accel dt^2 / 4
     position_tol_m: Annotated[float, Ge(0), Le(1000)] = 1.0
     speed_tol_mps: Annotated[float, Ge(0), Le(100)] = 0.5  # |dv| beyond max_accel dt + this
@@ -207,7 +210,7 @@ def sensor_flags(claim, reading: SensorReading, p: MisbehaviourParams, own: Own)
     _, gap, speed, age = claim
     gap_tol = p.sensor_gap_tol_m + p.noise_sigmas * own.gap_noise_std_m + 0.5 * p.max_accel_mps2 * age**2
     if not reading.detected:
-        return ["sensor_gap"] if gap < own.sensor_range_m - gap_tol else []
+        return ["sensor_gap"] if p.sensor_unseen and gap < own.sensor_range_m - gap_tol else []
     diff = gap - reading.gap_m
     if diff < -gap_tol:
         return ["sensor_gap"]  # a vehicle closer than anything the radar sees

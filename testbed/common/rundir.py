@@ -61,15 +61,21 @@ def _num(x: float) -> str:
 
 
 def write_trajectories(result: RunResult, path: Path) -> None:
+    """trajectories.csv; with misbehaviour detection in the run, the columns ``flagged`` and
+    ``distrusted`` too (testbed.common.trace.detection_cells)."""
+    from testbed.common.trace import DETECTION_COLUMNS, any_detection, detection_cells
+
+    detected = any_detection(result.traces)
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(TRAJECTORY_COLUMNS)
+        w.writerow(TRAJECTORY_COLUMNS + (DETECTION_COLUMNS if detected else ()))
         for k, t in enumerate(result.times_s):
             for vid, tr in result.traces.items():
-                w.writerow((
+                row = (
                     _num(t), vid, _num(tr.position_m[k]), _num(tr.speed_mps[k]),
                     _num(tr.accel_mps2[k]), _num(tr.gap_m[k]), tr.source[k],
-                ))
+                )
+                w.writerow(row + detection_cells(tr.detection[k]) if detected else row)
 
 
 def write_json(data: dict, path: Path) -> None:

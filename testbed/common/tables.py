@@ -259,7 +259,8 @@ def trajectories_table(result, run_keys: dict[str, Any]):
     """One row per step per vehicle (the rows of trajectories.csv, in its order): the run's key
     columns, ``t_s``, ``step``, ``vehicle``, position, speed, decision acceleration, the true gap to
     and speed of the vehicle ahead (null: none), ``leader``, the controller input ``source`` and
-    ``bound`` (which term bound the decision; empty where the model has none)."""
+    ``bound`` (which term bound the decision; empty where the model has none); with misbehaviour
+    detection in the run, ``flagged`` and ``distrusted`` (as in trajectories.csv)."""
     import pyarrow as pa
 
     n, vids = len(result.times_s), list(result.traces)
@@ -275,6 +276,13 @@ def trajectories_table(result, run_keys: dict[str, Any]):
     cols["bound"] = [result.traces[vid].bound[k] for k in range(n) for vid in vids]
     types = {"t_s": pa.float64(), "step": pa.int64(), "vehicle": pa.string(), "leader": pa.string(),
              "source": pa.string(), "bound": pa.string(), **{c: pa.float64() for c in TRAJECTORY_FLOATS}}
+    from testbed.common.trace import DETECTION_COLUMNS, any_detection, detection_cells
+
+    if any_detection(result.traces):  # misbehaviour detection: what it flagged and distrusted per step
+        cells = [detection_cells(result.traces[vid].detection[k]) for k in range(n) for vid in vids]
+        for i, name in enumerate(DETECTION_COLUMNS):
+            cols[name] = [c[i] for c in cells]
+            types[name] = pa.string()
     return _table(cols, types)
 
 

@@ -43,3 +43,20 @@ def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) ->
     for key in INTERNAL_KEYS:
         trace.internals[key].append(internals.get(key, math.nan))
     trace.detection.append(decision.detection)
+
+
+DETECTION_COLUMNS = ("flagged", "distrusted")  # trajectories' columns when a vehicle runs detection
+
+
+def detection_cells(detection) -> tuple[str, str]:
+    """A step's ``Detection`` as text: ``flagged`` (``sender:check+check`` per flagged beacon, ``;``
+    between senders) and ``distrusted`` (sender ids, ``;`` between); both empty for None."""
+    if detection is None:
+        return "", ""
+    flagged = ";".join(f"{v.sender}:{'+'.join(v.flags)}" for v in detection.verdicts if v.flags)
+    return flagged, ";".join(detection.distrusted)
+
+
+def any_detection(traces) -> bool:
+    """Whether any of ``traces`` (VehicleTrace by id) recorded a detector's step."""
+    return any(d is not None for tr in traces.values() for d in getattr(tr, "detection", ()))

@@ -16,8 +16,8 @@ from testbed.engines.inprocess import run_inprocess
 from testbed.engines.lockstep import run_multiprocess
 
 
-def attacked(duration_s: float, from_s: float, until_s: str = ".inf"):
-    return load_scenario("paper-platoon", [
+def attacked(duration_s: float, from_s: float, until_s: str = ".inf", *more: str):
+    return load_scenario("paper-platoon", [*more,
         "vehicles.*.controller.model=idm", "vehicles.*.misbehaviour.enabled=true", f"duration_s={duration_s}",
         f"attackers=[{{kind: constant_position_offset, vehicle: cav1, offset_m: -10, from_s: {from_s}, "
         f"until_s: {until_s}}}]"])
@@ -41,7 +41,10 @@ def test_lockstep_with_detection_equals_inprocess(tmp_path):
 
 
 def test_realtime_records_and_detects_the_attack(tmp_path):
-    m = run_multiprocess(attacked(6, 2), tmp_path / "rt", mode="realtime", rerun="none", max_wall_s=120)
+    # in real time the channel's radar reads each vehicle's newest truth, which may be a step old
+    # (about 1.6 m here): the sensor check's tolerance allows for one step (docs/misbehaviour.md)
+    s = attacked(6, 2, ".inf", "vehicles.*.misbehaviour.sensor_gap_tol_m=3")
+    m = run_multiprocess(s, tmp_path / "rt", mode="realtime", rerun="none", max_wall_s=120)
     assert m["attacks"][0]["attacker"] == "cav1" and m["attacks"][0]["until_s"] is None
     trust = m["misbehaviour"]["vehicles"]["cav2"]["trust"]
     assert trust["tp"] > 30 and trust["fp"] == 0, trust  # about 40 attacked beacons, every one after the first

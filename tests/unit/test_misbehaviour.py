@@ -84,11 +84,14 @@ def test_sensor_vs_v2x_gap_and_speed():
         SensorReading(True, 20.0, 20.0): (),  # 5 m closer: perhaps a vehicle without V2X in between
         SensorReading(True, 25.0, 21.1): ("sensor_speed",),  # 1.1 m/s off
         SensorReading(True, 25.0, 20.9): (),
-        NO_READING: ("sensor_gap",),  # a claim well inside the radar's 150 m that it does not see
+        NO_READING: (),  # nothing seen: perhaps a reading that came too late (real time)
     }
     for reading, want in cases.items():
         _, d = run_step({"cav1": b}, reading)
         assert d.verdicts[0].flags == want, reading
+    strict = MisbehaviourParams(enabled=True, sensor_unseen=True)  # a claim inside the radar's 150 m it does not see
+    assert run_step({"cav1": b}, NO_READING, p=strict)[1].verdicts[0].flags == ("sensor_gap",)
+    assert run_step({"cav1": beacon(x=150.0)}, NO_READING, p=strict)[1].verdicts[0].flags == ()  # at the range
 
 
 def test_sensor_check_allows_for_age_and_noise():
@@ -201,3 +204,22 @@ def test_detection_off_changes_no_number():
     assert all(isinstance(d, Detection) for d in b.traces["cav2"].detection)
     assert "misbehaviour" not in compute_metrics(a) and "attacks" not in compute_metrics(a)
     assert math.isfinite(compute_metrics(b)["platoon"]["speed_error_l1"])
+
+
+def test_trajectories_carry_the_detection_columns(tmp_path):
+    from testbed.common.rundir import write_run
+
+    r, m = _attacked(-10.0, True)
+    write_run(r, m, tmp_path)
+    lines = (tmp_path / "trajectories.csv").read_text().splitlines()
+    assert lines[0] == "t_s,vehicle,position_m,speed_mps,accel_mps2,gap_m,source,flagged,distrusted"
+    row = next(line for line in lines if line.startswith("30.1,cav2,"))
+    assert row.endswith(",sensor,cav1:sensor_gap+position_jump,cav1")
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(tmp_path / "trajectories.parquet").to_pylist()
+    got = next(x for x in t if x["step"] == 301 and x["vehicle"] == "cav2")
+    assert (got["flagged"], got["distrusted"]) == ("cav1:sensor_gap+position_jump", "cav1")
+    r_off, m_off = _attacked(-10.0, False)
+    write_run(r_off, m_off, tmp_path / "off")
+    assert (tmp_path / "off" / "trajectories.csv").read_text().splitlines()[0].endswith(",gap_m,source")
