@@ -369,6 +369,15 @@ def _detection(obj: dict, vehicles: Container[str]) -> Detection | None:
     return Detection(tuple(verdicts), _ids(d["distrusted"], vehicles))
 
 
+def detection_of(obj: dict, vehicles: Container[str]) -> Detection | None:
+    """The ``detection`` of a state payload already parsed to a dict (a recording's record): None when
+    absent or malformed (testbed/record/report.py can rebuild a trace's detection with it)."""
+    try:
+        return _detection(obj, vehicles) if isinstance(obj, dict) else None
+    except _Bad:
+        return None
+
+
 def decode_state(payload, vehicles: Container[str]) -> State | None:
     def build(obj: dict) -> State:
         vid = _str(obj, "vehicle")

@@ -91,7 +91,7 @@ def test_sensor_vs_v2x_gap_and_speed():
         assert d.verdicts[0].flags == want, reading
     strict = MisbehaviourParams(enabled=True, sensor_unseen=True)  # a claim inside the radar's 150 m it does not see
     assert run_step({"cav1": b}, NO_READING, p=strict)[1].verdicts[0].flags == ("sensor_gap",)
-    assert run_step({"cav1": beacon(x=150.0)}, NO_READING, p=strict)[1].verdicts[0].flags == ()  # at the range
+    assert run_step({"cav1": beacon(x=154.5)}, NO_READING, p=strict)[1].verdicts[0].flags == ()  # 149.5 m: at the range
 
 
 def test_sensor_check_allows_for_age_and_noise():
@@ -143,6 +143,11 @@ def test_state_message_carries_the_detection():
     bad = M.encode_state(m).replace(b'"sensor_gap","position_jump"', b'"position_jump","sensor_gap"')
     assert M.decode_state(bad, {"cav1", "cav2"}) is None  # detectors out of order
     assert M.decode_state(M.encode_state(m), {"cav2"}) is None  # an unknown sender
+    import orjson
+
+    assert M.detection_of(orjson.loads(M.encode_state(m)), {"cav1", "cav2"}) == det  # a recording's record
+    assert M.detection_of({"detection": {"verdicts": 3, "distrusted": []}}, {"cav1"}) is None
+    assert M.detection_of({}, {"cav1"}) is None
 
 
 @pytest.mark.parametrize("name", builtin_names())
