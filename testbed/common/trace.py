@@ -26,6 +26,8 @@ class VehicleTrace:
     source: list[str] = field(default_factory=list)  # controller input source
     bound: list[str] = field(default_factory=list)  # which term bound the decision (the model's bounds)
     internals: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in INTERNAL_KEYS})
+    # what the misbehaviour detector did (vehicles.misbehaviour.Detection; None: detection off)
+    detection: list = field(default_factory=list)
 
 
 def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) -> None:
@@ -40,3 +42,21 @@ def record(trace: VehicleTrace, state: KinState, decision, leader, dt: float) ->
     internals = decision.internals
     for key in INTERNAL_KEYS:
         trace.internals[key].append(internals.get(key, math.nan))
+    trace.detection.append(decision.detection)
+
+
+DETECTION_COLUMNS = ("flagged", "distrusted")  # trajectories' columns when a vehicle runs detection
+
+
+def detection_cells(detection) -> tuple[str, str]:
+    """A step's ``Detection`` as text: ``flagged`` (``sender:check+check`` per flagged beacon, ``;``
+    between senders) and ``distrusted`` (sender ids, ``;`` between); both empty for None."""
+    if detection is None:
+        return "", ""
+    flagged = ";".join(f"{v.sender}:{'+'.join(v.flags)}" for v in detection.verdicts if v.flags)
+    return flagged, ";".join(detection.distrusted)
+
+
+def any_detection(traces) -> bool:
+    """Whether any of ``traces`` (VehicleTrace by id) recorded a detector's step."""
+    return any(d is not None for tr in traces.values() for d in getattr(tr, "detection", ()))
