@@ -393,24 +393,24 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
     return extras + [beacon], (rng, tuple(states))
 
 
-def malicious(specs: Sequence, sender: str, t_s: float) -> bool:
-    """Ground truth: beacons claiming ``sender`` generated at ``t_s`` may be an attacker's.
+def made_by(attack, sender: str, t_s: float) -> bool:
+    """Ground truth of one attack: beacons claiming ``sender`` generated at ``t_s`` may be its.
 
     Insider lies: the attacker's beacons inside the window. Sybil: the fake identities' beacons
     inside the window (the attacker's own beacon is honest). Replay: the victim's beacons
     generated at ``t_s`` with ``t_s + delay_s`` inside the window (a copy of them may be replayed;
     the genuine copy carries the same claim). A jam makes no beacon."""
-    for spec in specs:
-        for a in spec.attacks:
-            kind = a.kind
-            if kind == "jam":
-                continue
-            if kind == "sybil":
-                if sender in sybil_ids(a) and active(a, t_s):
-                    return True
-            elif kind == "replay":
-                if sender == a.victim and active(a, t_s + a.delay_s):
-                    return True
-            elif a.vehicle == sender and active(a, t_s):
-                return True
-    return False
+    kind = attack.kind
+    if kind == "jam":
+        return False
+    if kind == "sybil":
+        return sender in sybil_ids(attack) and active(attack, t_s)
+    if kind == "replay":
+        return sender == attack.victim and active(attack, t_s + attack.delay_s)
+    return attack.vehicle == sender and active(attack, t_s)
+
+
+def malicious(specs: Sequence, sender: str, t_s: float) -> bool:
+    """Ground truth: beacons claiming ``sender`` generated at ``t_s`` may be an attacker's
+    (``made_by`` of any attack of the run)."""
+    return any(made_by(a, sender, t_s) for spec in specs for a in spec.attacks)

@@ -294,7 +294,8 @@ def misbehaviour_metrics(result: RunResult) -> dict:
     the sender distrusted after the beacon): TP/FP/TN/FN over the beacons it checked, each labelled by
     ``vehicles.attacks.malicious`` at its generation time, TPR, FPR, and ``time_to_detect_s`` per attack
     whose beacons it checked (by its index in metrics.json's ``attacks``: the first step time at which it flagged a
-    malicious beacon of the attacker, less the attack's start; None: never). ``total``: the counts
+    beacon of that attack (``attacks.made_by``: the attacker's lies, its sybil ids, a replay's victim),
+    less the attack's start; None: never). ``total``: the counts
     summed over the receivers, and per attack the earliest detection by any receiver."""
     from testbed.config.scenario import vehicle_specs
 
@@ -321,7 +322,7 @@ def misbehaviour_metrics(result: RunResult) -> dict:
                 if not truth:
                     continue
                 for name, a in labels:
-                    if a.vehicle != v.sender or not attack_models.active(a, v.gen_time_s):
+                    if not attack_models.made_by(a, v.sender, v.gen_time_s):
                         continue
                     for det in SCORED:
                         got = first[det].get(name)
