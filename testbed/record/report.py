@@ -27,9 +27,11 @@ from pathlib import Path
 import yaml
 
 from testbed.common.metrics import TIMING_LIMITS, compute_metrics, run_links, violation_text
+from testbed.bus.messages import detection_of
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.config.scenario import scenario_from_raw, time_at, vehicle_specs
 from testbed.record.mcap_io import read_mcap
+from vehicles.attacks import identities
 from vehicles.kinematics import KinState
 
 
@@ -82,6 +84,7 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
     if last < n:
         s = s.model_copy(update={"duration_s": time_at(last, s.step_s)})
     traces = {vid: VehicleTrace() for vid in vids}
+    known = set(vids).union(*identities(specs).values())  # the senders a detector can name (sybil ids too)
     for k in range(last + 1):
         snap = {vid: KinState(states[vid][k]["position_m"], states[vid][k]["speed_mps"], 0.0) for vid in vids}
         leaders = true_leaders(specs, snap)
@@ -98,6 +101,7 @@ def rebuild(read) -> tuple[RunResult, dict | None, int]:
             for key in INTERNAL_KEYS:
                 x = m["internals"].get(key)
                 tr.internals[key].append(math.nan if x is None else x)
+            tr.detection.append(detection_of(m, known))  # misbehaviour detection (None: off)
     finals = {vid: states[vid].get(n, {}) for vid in vids}
     links = run_links((final or stats or {}).get("links", []),
                       {vid: (m.get("latency_errors"), m.get("late_deliveries")) for vid, m in finals.items()})

@@ -116,7 +116,9 @@ SCHEMAS: dict[str, dict] = {
         "internals": {"type": "object", "additionalProperties": _OPT_NUM,
                       "description": f"{', '.join(registry.internal_keys())} (null: not defined)"},
         "by": {"enum": ["vehicle", "ghost"]}, "final": {"type": "boolean"}, "lateness_s": _NUM, "busy_s": _NUM,
-        "speed_next_mps": _NUM, "latency_errors": {"type": "object"}},
+        "speed_next_mps": _NUM, "latency_errors": {"type": "object"},
+        "detection": {"type": "object", "description": "misbehaviour detection this step (docs/misbehaviour.md): "
+                      "verdicts [sender, generation time, failed checks, distrusted] and the distrusted senders"}},
         required=["vehicle", "k", "t_s", "position_m", "speed_mps", "accel_mps2", "source", "bound",
                   "internals", "by", "final"], extra=True),
     "v2x.ChannelStats": _obj("per-link channel statistics", {

@@ -14,6 +14,7 @@ from testbed.common.rundir import write_run
 from testbed.config.scenario import load_scenario
 from testbed.engines.inprocess import run_inprocess
 from testbed.engines.lockstep import run_multiprocess
+from testbed.record.report import from_mcap
 
 
 def attacked(duration_s: float, from_s: float, until_s: str = ".inf", *more: str):
@@ -38,6 +39,9 @@ def test_lockstep_with_detection_equals_inprocess(tmp_path):
     assert m == want
     trust = m["misbehaviour"]["vehicles"]["cav2"]["trust"]
     assert trust["tp"] + trust["fn"] == 100 and trust["tpr"] > 0.8 and trust["time_to_detect_s"]["0"] <= 0.5
+    # the recording holds it too: the report rebuilt from the MCAP scores the same detections
+    rebuilt = from_mcap(out / "run.mcap").metrics
+    assert rebuilt["misbehaviour"] == m["misbehaviour"] and rebuilt["attacks"] == m["attacks"]
 
 
 def test_realtime_records_and_detects_the_attack(tmp_path):
