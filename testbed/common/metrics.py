@@ -280,8 +280,19 @@ def attack_list(s) -> list[dict]:
         fields = {f.name: getattr(a, f.name) for f in dataclasses.fields(a)}
         rest = {k: v for k, v in fields.items() if k not in ("kind", "vehicle", "from_s", "until_s")}
         out.append({"kind": a.kind, "attacker": a.vehicle, "from_s": float(a.from_s), "until_s": _f(a.until_s),
-                    "params": {k: (_f(v) if isinstance(v, float) else v) for k, v in rest.items()}})
+                    "params": {k: _plain(v) for k, v in rest.items()}})
     return out
+
+
+def _plain(v):
+    """An attack parameter as JSON data (a jam's links are dataclasses; inf is None)."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, (tuple, list)):
+        return [_plain(x) for x in v]
+    return _f(v) if isinstance(v, float) else v
 
 
 def _rates(c: dict) -> dict:

@@ -152,8 +152,9 @@ def test_state_message_carries_the_detection():
 
 @pytest.mark.parametrize("name", builtin_names())
 def test_honest_runs_are_never_flagged(name):
-    """Every built-in scenario with detection on in every vehicle: no check fails on an honest beacon."""
-    s = load_scenario(name, ["vehicles.*.misbehaviour.enabled=true"])
+    """Every built-in scenario with detection on in every vehicle: no check fails on an honest beacon
+    (attack-demo without its attack)."""
+    s = load_scenario(name, ["vehicles.*.misbehaviour.enabled=true", "attackers=[]"])
     m = compute_metrics(run_inprocess(s))
     assert m["attacks"] == []
     for det, c in m["misbehaviour"]["total"].items():
