@@ -130,8 +130,14 @@ def reduce_sweep(raw: dict, grid: dict[str, list] | None, seeds: int | list[int]
                                   f"(its dimensions: {', '.join(map(str, names)) or 'none'})"])
             if names[name] is None:
                 raw["penetration"] = list(values)
+            elif isinstance(names[name].get("labels"), list) and all(v in names[name]["labels"] for v in values):
+                entry = names[name]  # values chosen by their labels
+                picked = [entry["labels"].index(v) for v in values]
+                entry["values"] = [entry["values"][j] for j in picked]
+                entry["labels"] = [entry["labels"][j] for j in picked]
             else:
                 names[name]["values"] = list(values)
+                names[name].pop("labels", None)
     if seeds is not None:
         raw["seeds"] = seeds if isinstance(seeds, int) else list(seeds)
     return raw
@@ -191,7 +197,9 @@ def _dims(spec: SweepSpec) -> list[tuple[str, list[tuple[list[tuple[Entry, Any]]
         if name in used:
             raise SweepError([f"grid[{i}].name: dimension {name!r} is used twice (give a distinct name)"])
         used.add(name)
-        dims.append((name, [([(Entry(f"grid[{i}]", g.path, j), v)], v) for j, v in enumerate(g.values)]))
+        labels = g.labels or g.values
+        dims.append((name, [([(Entry(f"grid[{i}]", g.path, j), v)], label)
+                            for j, (v, label) in enumerate(zip(g.values, labels))]))
     if spec.cases:
         dims.append(("case", [([(Entry(f"list[{i}]", p, 0), v) for p, v in case.items()], i)
                               for i, case in enumerate(spec.cases)]))

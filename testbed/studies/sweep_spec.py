@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 DIM_NAME = r"^[A-Za-z][A-Za-z0-9_.*-]{0,63}$"
@@ -22,11 +22,23 @@ class _Strict(BaseModel):
 
 
 class GridEntry(_Strict):
-    """One axis of the cartesian grid: a scenario field by dotted path and its values."""
+    """One axis of the cartesian grid: a scenario field by dotted path and its values; ``labels``
+    (optional, one distinct short text per value) name the values in the cells, results.csv and the
+    report instead of the values themselves (a whole attacker entry, say)."""
 
     path: Annotated[str, Field(min_length=1)]
     values: Annotated[list[Any], Field(min_length=1)]
     name: Annotated[str, Field(pattern=DIM_NAME)] | None = None
+    labels: list[Annotated[str, Field(min_length=1, max_length=64)]] | None = None
+
+    @model_validator(mode="after")
+    def _labels_match(self):
+        if self.labels is not None:
+            if len(self.labels) != len(self.values):
+                raise ValueError(f"labels: {len(self.labels)} labels for {len(self.values)} values (one per value)")
+            if len(set(self.labels)) != len(self.labels):
+                raise ValueError(f"labels: each label once, got {self.labels}")
+        return self
 
 
 class HeatmapSpec(_Strict):
