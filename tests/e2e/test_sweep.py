@@ -196,6 +196,10 @@ def test_interrupted_sweep_resumes_without_redoing_finished_cells(tmp_path, monk
     ({"sedes": 3}, "sedes: unknown field"),
     ({"list": [{"vehicles.cav2.v2x.timeout_s": 99}]}, "list[0].vehicles.cav2.v2x.timeout_s: 99:"),
     ({"penetration": [0.5, 1.2]}, "penetration[1]: Input should be less than or equal to 1"),
+    ({"grid": [{"path": "channel.pdr.value", "values": [0.9, 0.8], "labels": ["a"]}]},
+     "labels: 1 labels for 2 values (one per value)"),
+    ({"grid": [{"path": "channel.pdr.value", "values": [0.9, 0.8], "labels": ["a", "a"]}]},
+     "labels: each label once"),
     ({"penetration": [0.5, True]}, "penetration[1]: expected a number, got true"),
     ({"grid": GRID[:1] + [{"penetration": [0.5, True]}]},
      "grid[1].values[1]: True: penetration: a share of connected CAVs in [0, 1], got True"),
@@ -225,6 +229,18 @@ def test_module_entry_point_and_builtin_sweep(tmp_path):
     assert [g.values for g in spec.grid][0] == MODELS and {c.labels["controller"] for c in cells} == set(MODELS)
     assert spec.report.compare == "controller" and spec.report.overview.x == "pdr"
     assert spec.report.overview.metrics == ["collision_rate", "min_gap_m", "ttc_below_3s_s", "max_speed_peak_ratio"]
+
+
+def test_labels_name_the_values_and_pick_them():
+    # a whole attackers list as a value, named by its label; a grid override picks values by label
+    spec, folder = sweep.read_sweep("attack-detection", grid={"attack": ["stop", "sybil"]})
+    cells, _, _, _ = sweep.expand(spec, folder)
+    assert [g.labels for g in spec.grid][0] == ["stop", "sybil"]
+    assert {c.labels["attack"] for c in cells} == {"stop", "sybil"} and len(cells) == 2 * 2 * 4
+    stop = next(c for c in cells if c.labels["attack"] == "stop")
+    assert [a.kind for a in stop.scenario.attackers] == ["eventual_stop"]
+    spec, _ = sweep.read_sweep("attack-detection", grid={"attack": [[]]})  # raw values: the labels go
+    assert spec.grid[0].labels is None and spec.grid[0].values == [[]]
 
 
 def test_penetration_and_list_cases(tmp_path):
