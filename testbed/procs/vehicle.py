@@ -84,6 +84,10 @@ class VehicleSteps:
         self.store: dict = {}  # the newest beacon per sender
         self.memory = initial_memory(spec)  # the controller's memory (modes, filters), step to step
         self.attack_memory = attacks.initial_memory(spec, seed)  # an attacker's state (vehicles/attacks.py)
+        # a replaying attacker keeps its victims' signatures to send their beacons again unchanged
+        self.replay_victims = frozenset(a.victim for a in spec.attacks if a.kind == "replay")
+        self.replay_keep_s = max((a.delay_s for a in spec.attacks if a.kind == "replay"), default=0.0) + 1.0
+        self.victim_auth: dict[tuple[str, int], tuple[float, object]] = {}  # (sender, seq) -> (gen time, auth)
         self.dropped = 0
 
     @classmethod
@@ -114,10 +118,20 @@ class VehicleSteps:
             for beacon in out:
                 if self.signer is None:
                     bus.put("tx", encode_beacon(beacon))
+                elif beacon.sender != self.spec.id and (beacon.sender, beacon.seq) in self.victim_auth:
+                    # a replay: the victim's beacon with the victim's own signature, as it came in
+                    bus.put("tx", encode_beacon(beacon, self.victim_auth[(beacon.sender, beacon.seq)][1]))
                 else:
                     bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
                     self.signed += 1
+            if self.victim_auth:
+                self.victim_auth = {key: v for key, v in self.victim_auth.items() if v[0] >= t - self.replay_keep_s}
         return t
+
+    def keep_victim_auth(self, beacon, auth) -> None:
+        """A replaying attacker's record of a victim's signature (its beacons are sent again later)."""
+        if auth is not None and beacon.sender in self.replay_victims:
+            self.victim_auth[(beacon.sender, beacon.seq)] = (beacon.gen_time_s, auth)
 
     def accept(self, beacons, auth, now_s: float) -> list:
         """The ``beacons`` (with their ``auth``, per beacon) that pass the verifier at run-clock time
@@ -127,7 +141,13 @@ class VehicleSteps:
             return list(beacons)
         if not auth:
             auth = (None,) * len(beacons)
-        return [b for b, a in zip(beacons, auth) if verifier.check(b, a, now_s) is None]
+        out = []
+        for b, a in zip(beacons, auth):
+            if verifier.check(b, a, now_s) is None:
+                out.append(b)
+                if self.replay_victims:
+                    self.keep_victim_auth(b, a)
+        return out
 
     def signing_counts(self) -> dict | None:
         """The final state's ``signing``: beacons signed, verified and dropped by reason (None: off)."""
@@ -265,6 +285,8 @@ class Realtime(VehicleSteps):
             if verifier is not None:  # signed, fresh on the run's clock, not a replay (pki.Verifier)
                 if verifier.check(beacon, a, now_unix_s - t0) is not None:
                     continue
+                if self.replay_victims:
+                    self.keep_victim_auth(beacon, a)
             else:
                 key = (beacon.sender, beacon.seq)
                 if key in self.seen:  # a duplicate

@@ -68,11 +68,16 @@ def test_signing_drops_replayed_and_sybil_beacons(tmp_path):
                                         "delay_s: 0.5, from_s: 2}, {kind: sybil, vehicle: cav2, count: 2, from_s: 3}]"])
     metrics = run_multiprocess(s, tmp_path / "run", mode="lockstep", rerun="none")
     signing = metrics["processes"]["channel"]["signing"]
-    # the attacker signs with its own key what claims another id: unknown signer at the channel
-    replayed = 41  # one per step of 2..6 s (each beacon of cav1 replayed once, 0.5 s late)
+    # sybil: the attacker signs with its own key what claims another id: unknown signer at the channel
     sybil = 2 * 31  # two fake identities per step of 3..6 s
-    assert signing["unknown_signer"] == replayed + sybil
-    assert signing["verified"] == 5 * 61
+    assert signing["unknown_signer"] == sybil
+    # replay: cav1's beacons sent again 0.5 s late with cav1's own signature (valid: the channel
+    # passes them), each receiver drops them as expired (its freshness window is its V2X timeout, 0.5 s)
+    replayed = 41  # one per step of 2..6 s (each beacon of cav1 replayed once)
+    assert signing["verified"] == 5 * 61 + replayed
+    for vid in ("lead", "cav1", "cav2", "cav4"):  # the replay of t = 6 s is sent after the last delivery
+        assert metrics["processes"][vid]["signing"]["expired"] == replayed - 1, vid
+    assert metrics["processes"]["cav3"]["signing"]["expired"] == 0
     want = of_result(run_inprocess(load_scenario("paper-platoon", ["duration_s=6"])))
     assert of_run_dir(tmp_path / "run")["trajectories"] == want["trajectories"]  # nothing got through
     got = [r.obj()["kind"] for r in read_mcap(tmp_path / "run" / "run.mcap").records if r.topic == "/attacks"]
