@@ -61,6 +61,7 @@ from channel.models import (
 from channel.seeding import Purpose
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
+from testbed.engines import kernels
 from vehicles import registry
 from vehicles.exact import filled, pymax
 from vehicles.perception import (
@@ -205,7 +206,8 @@ def _replica_bytes(s: Scenario, record_internals: bool) -> int:
 class _Batch:
     """One layout's replicas, stepped together."""
 
-    def __init__(self, scenarios: list[Scenario], record_internals: bool, lists: bool = True) -> None:
+    def __init__(self, scenarios: list[Scenario], record_internals: bool, lists: bool = True,
+                 kernel: bool | None = None) -> None:
         self.lists = lists
         self.all_specs = [vehicle_specs(s) for s in scenarios]
         keys = {self._key(s, sp) for s, sp in zip(scenarios, self.all_specs)}
@@ -242,6 +244,28 @@ class _Batch:
         self.need_leader_accel = any("leader_accel_mps2" in m.inputs for m, *_ in self.controllers)
         times_next = [t + self.dt for t in self.times.tolist()]
         self.script_speed = {c: _unique_profile_speeds(scenarios, c, times_next) for c in self.scripted}
+        self.kernel = self._use_kernel(kernel)
+
+    def _use_kernel(self, kernel: bool | None) -> bool:
+        """Whether ``run`` steps with the compiled kernel (``testbed.engines.kernels``): asked for
+        (``kernel``, else the ``TESTBED_BATCH_KERNEL`` environment variable), numba importable and
+        exact here, and every controller one with a kernel (IADM, IDM as registered)."""
+        if kernel is None:
+            kernel = kernels.wanted()
+        if kernel is False:
+            return False
+        why = None
+        if not kernels.available():
+            why = "numba is not installed or its tanh / pow differ from Python's here"
+        else:
+            missing = [m.name for m, *_ in self.controllers if kernels.model_code(m) is None]
+            if missing:
+                why = f"no kernel for the controller models {missing}"
+        if why is None:
+            return True
+        if kernel is True:
+            raise BatchError(f"run_batch(kernel=True) / {kernels.ENV}=1: {why}")
+        return False
 
     @staticmethod
     def _key(s: Scenario, specs) -> tuple:
@@ -376,6 +400,55 @@ class _Batch:
                 out["leader_accel_mps2"] = np.where(fresh, est_accel_d[:, idx], math.nan)
         return out
 
+    def _kernel_args(self, b_int: np.ndarray) -> dict:
+        """The constant arguments of ``kernels.step`` (layout, parameters, pre-drawn noise)."""
+        R, V, nd = self.R, self.V, len(self.driven)
+        pos_in = lambda sub: np.array([sub.index(c) if c in sub else -1 for c in self.driven], dtype=np.intp)
+        none2 = np.zeros((R, 0))
+        ns = len(self.sens)
+        noisy = self.noisy_gap or self.noisy_speed
+        P = np.zeros((R, nd, kernels.N_PARAMS))
+        model_of_d = np.full(nd, -1, dtype=np.intp)
+        codes = {kernels.IADM: np.zeros(5, np.int8), kernels.IDM: np.zeros(3, np.int8)}
+        pos_in_d = {c: i for i, c in enumerate(self.driven)}
+        for model, cols, params, mcodes in self.controllers:
+            code = kernels.model_code(model)
+            idx = [pos_in_d[c] for c in cols]
+            model_of_d[idx] = code
+            codes[code] = mcodes
+            for j, name in enumerate(kernels.FIELDS[code]):
+                P[:, idx, j] = np.broadcast_to(np.asarray(getattr(params, name), dtype=float), (R, len(cols)))
+        ints = {code: np.array([INTERNAL_KEYS.index(key) for key in keys], dtype=np.intp)
+                for code, keys in kernels.INTERNALS.items()}
+        if self.use_v2x:
+            inbound = [[l for l, b in enumerate(self.rx) if b == c] for c in self.recv]
+            width = max(1, max(len(x) for x in inbound))
+            inb = np.array([x + [-1] * (width - len(x)) for x in inbound], dtype=np.intp)
+            mode = np.where(self.l_none, 0, np.where(self.l_accel, 2, 1)).astype(np.int8)
+            v2x = dict(times_ext=self.times_ext, l_timeout_eps=self.l_timeout_eps, l_range=self.l_range,
+                       l_mode=mode, l_length=np.ascontiguousarray(self.l_length, dtype=float),
+                       recv=np.asarray(self.recv, np.intp), inbound=inb)
+        else:
+            v2x = dict(times_ext=np.array([-math.inf]), l_timeout_eps=none2, l_range=none2,
+                       l_mode=np.zeros((R, 0), np.int8), l_length=none2, recv=np.zeros(0, np.intp),
+                       inbound=np.zeros((0, 1), np.intp))
+        return dict(
+            n=self.n, dt=self.dt, integration={"ballistic": 0, "euler": 1}.get(self.integration, 2), two=2.0,
+            length=np.ascontiguousarray(self.length), eq_len=(self.length == self.length[:, :1]).all(axis=1),
+            b_int=b_int, rec=self.record_internals,
+            sens_of_d=pos_in(self.sens), sens_range=self.sens_range if ns else none2,
+            gap_std=self.gap_std if ns else none2, speed_std=self.speed_std if ns else none2,
+            noise=self.noise if noisy else np.zeros((1, 1, 1, 2)),
+            noisy_gap=self.noisy_gap, noisy_speed=self.noisy_speed, use_v2x=self.use_v2x,
+            tx=np.asarray(self.tx, np.intp), rx=np.asarray(self.rx, np.intp), recv_of_d=pos_in(self.recv), **v2x,
+            driven=np.asarray(self.driven, np.intp), policy=np.ascontiguousarray(self.policy, np.intp),
+            assoc=np.ascontiguousarray(self.assoc), cap=self.cap, free_gap=self.free_gap,
+            model_of_d=model_of_d, P=P, iadm_codes=codes[kernels.IADM], idm_codes=codes[kernels.IDM],
+            iadm_ints=ints[kernels.IADM], idm_ints=ints[kernels.IDM],
+            scripted=np.asarray(self.scripted, np.intp),
+            script_speed=(np.stack([self.script_speed[c] for c in self.scripted]) if self.scripted
+                          else np.zeros((0, R, self.n + 1))))
+
     def run(self) -> list[RunResult]:
         started = time.perf_counter()
         R, V, n, dt = self.R, self.V, self.n, self.dt
@@ -426,6 +499,10 @@ class _Batch:
         lead = np.empty((R, V), dtype=np.intp)
         times = self.times.tolist()
         length = self.length
+        if self.kernel:
+            self._run_kernel(chan, pos, spd, acc, buf, out, ring if use_v2x else np.zeros((1, 3, 1, 1)))
+            wall = (time.perf_counter() - started) / R
+            return self._results(chan, out, wall)
         for k in range(n1):
             t = times[k]
             kb = k % B
@@ -524,6 +601,47 @@ class _Batch:
         wall = (time.perf_counter() - started) / R
         return self._results(chan, out, wall)
 
+    def _run_kernel(self, chan, pos, spd, acc, buf, out, ring) -> None:
+        """``run``'s step loop with the compiled kernel: per step the channel's send and deliver
+        (numpy), then ``kernels.step`` for everything else; the trace buffers written out as in
+        ``run``."""
+        R, V, n = self.R, self.V, self.n
+        B = len(buf["position_m"])
+        keys = ["int:" + key for key in INTERNAL_KEYS]
+        if self.record_internals:  # one (keys, B, R, V) array, the buffers views into it
+            b_int = np.full((len(keys), B, R, V), math.nan)
+            for i, key in enumerate(keys):
+                buf[key] = b_int[i]
+        else:
+            b_int = np.zeros((1, 1, 1, 1))
+        args = self._kernel_args(b_int)
+        store = np.full(1, -1, dtype=np.intp)
+        with np.errstate(invalid="ignore"):
+            span = pos.max(axis=1) - pos.min(axis=1)
+        times = self.times.tolist()
+        step = kernels.step
+        b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
+                                  "leader", "source", "bound")]
+        for k in range(n + 1):
+            t = times[k]
+            kb = k % B
+            if chan is not None:
+                chan.send(k, t, pos, span)
+                store = chan.deliver(k)
+            step(k, t, args["n"], args["dt"], args["integration"], args["two"], pos, spd, acc, args["length"],
+                 args["eq_len"], span, kb, *b, b_int, args["rec"],
+                 args["sens_of_d"], args["sens_range"], args["gap_std"], args["speed_std"], args["noise"],
+                 args["noisy_gap"], args["noisy_speed"],
+                 args["use_v2x"], store, ring, args["times_ext"], args["l_timeout_eps"], args["l_range"],
+                 args["l_mode"], args["l_length"], args["tx"], args["rx"], args["recv"], args["recv_of_d"],
+                 args["inbound"], args["driven"], args["policy"], args["assoc"], args["cap"], args["free_gap"],
+                 args["model_of_d"], args["P"], args["iadm_codes"], args["idm_codes"], args["iadm_ints"],
+                 args["idm_ints"], args["scripted"], args["script_speed"])
+            if kb == B - 1 or k == n:
+                k0 = k - kb
+                for key, bk in buf.items():
+                    out[key][:, :, k0:k + 1] = bk[:kb + 1].transpose(1, 2, 0)
+
     def _results(self, chan, out, wall) -> list[RunResult]:
         R, L = self.R, len(self.links)
         ids = tuple(self.ids) + (None,)
@@ -555,7 +673,8 @@ class _Batch:
 
 
 def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, lists: bool = True,
-              max_replicas: int | None = None, memory_bytes: int = MEMORY_BUDGET_BYTES) -> list[RunResult]:
+              max_replicas: int | None = None, memory_bytes: int = MEMORY_BUDGET_BYTES,
+              kernel: bool | None = None) -> list[RunResult]:
     """Run every scenario, stepping those of one layout together; results in the input order.
 
     The replicas of one layout go into as few array batches as ``memory_bytes`` (the working set
@@ -564,7 +683,10 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
     (``compute_metrics`` does not read them); ``lists=False`` keeps the numeric trace series as
     numpy arrays (views into one replica-major array) and ``leader`` / ``source`` / ``bound`` as
     ``Labels`` (read-only sequences of names) instead of lists (same values; ``compute_metrics``
-    accepts both, and it saves the conversion).
+    accepts both, and it saves the conversion). ``kernel``: step with the compiled kernel
+    (``testbed.engines.kernels``, numba) where every controller has one, True (an error where it
+    cannot), False (the numpy path); None: the ``TESTBED_BATCH_KERNEL`` environment variable
+    ("0", "1"), else the kernel where it can run. Both give the same bits.
     """
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(scenarios):
@@ -583,6 +705,6 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         size = -(-len(idx) // parts)
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
-            for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists).run()):
+            for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
                 out[i] = res
     return out  # type: ignore[return-value]
