@@ -619,7 +619,7 @@ class _Batch:
         with np.errstate(invalid="ignore"):
             span = pos.max(axis=1) - pos.min(axis=1)
         times = self.times.tolist()
-        step = kernels.step
+        step, flush = kernels.step, kernels.flush
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
         for k in range(n + 1):
@@ -638,9 +638,8 @@ class _Batch:
                  args["model_of_d"], args["P"], args["iadm_codes"], args["idm_codes"], args["iadm_ints"],
                  args["idm_ints"], args["scripted"], args["script_speed"])
             if kb == B - 1 or k == n:
-                k0 = k - kb
                 for key, bk in buf.items():
-                    out[key][:, :, k0:k + 1] = bk[:kb + 1].transpose(1, 2, 0)
+                    flush(bk, out[key], k - kb, kb + 1)
 
     def _results(self, chan, out, wall) -> list[RunResult]:
         R, L = self.R, len(self.links)

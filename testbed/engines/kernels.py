@@ -76,6 +76,7 @@ def available() -> bool:
 
 if numba is not None:
     _jit = functools.partial(numba.njit, cache=True, fastmath=False, nogil=True)
+    _inline = functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, inline="always")
 
     @_jit
     def _tanh_pow(x, y, two):
@@ -88,12 +89,12 @@ if numba is not None:
             q[i] = x[i] ** two
         return t, p, q
 
-    @_jit
+    @_inline
     def _less(a, b):
         """numpy's sort order: NaN after every number."""
         return a < b or (b != b and a == a)
 
-    @_jit
+    @_inline
     def _argsort_row(x, order, tmp):
         """Stable argsort of ``x`` into ``order`` (numpy's ``kind='stable'``, NaN last)."""
         V = x.size
@@ -140,7 +141,7 @@ if numba is not None:
             for i in range(V):
                 order[i] = src[i]
 
-    @_jit
+    @_inline
     def _scan_ahead(p, a, i, V):
         """``perception._scan_ahead`` for vehicle ``i``: the first minimum of ``a_j - p_i`` over the
         vehicles strictly ahead (numpy's argmin: the first NaN wins), (V, inf) if none is ahead."""
@@ -162,7 +163,7 @@ if numba is not None:
             return V, math.inf
         return bi, bv
 
-    @_jit
+    @_inline
     def _iadm_terms(speed, fspeed, s_fgap, P, dt):
         amax, bmax, kk, s0 = P[0], P[1], P[2], P[3]
         d = (speed - fspeed) * dt
@@ -182,7 +183,7 @@ if numba is not None:
             v_dec = 0.0 if P[6] != 0.0 else math.inf
         return s_safe, s_net, a_comf, b_comf, v_acc, v_dec
 
-    @_jit
+    @_inline
     def _iadm(speed, s_fgap, lspeed, has, P, dt, codes, ints, bint, kb, r, c, rec):
         """``vehicles.iadm.iadm_step_arrays`` for one element: (speed_next, bound code)."""
         v_free = P[4]
@@ -211,7 +212,7 @@ if numba is not None:
             bint[ints[7], kb, r, c] = b_comf
         return nxt, codes[bound]
 
-    @_jit
+    @_inline
     def _idm(speed, s_fgap, lspeed, has, P, dt, two, codes, ints, bint, kb, r, c, rec):
         """``vehicles.idm.idm_step_arrays`` for one element: (speed_next, bound code)."""
         amax, bmax, s0, v0, T, delta, lim, min_gap, two_sqrt_ab = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8]
@@ -249,175 +250,193 @@ if numba is not None:
         L = tx.size
         nd = driven.size
         depth_mask = ring.shape[0] - 1
-        order = np.empty(V, dtype=np.intp)
-        tmp = np.empty(V, dtype=np.intp)
-        lead = np.empty(V, dtype=np.intp)
-        a = np.empty(V)
-        nxt = np.empty(V)
-        est_gap = np.empty(max(1, inbound.shape[0]))
-        est_spd = np.empty(max(1, inbound.shape[0]))
-        for r in range(R):
-            p = pos[r]
-            v = spd[r]
-            for c in range(V):
-                b_pos[kb, r, c] = p[c]
-                b_spd[kb, r, c] = v[c]
-                a[c] = p[c] - length[r, c]
-            if use_v2x:
-                slot = k & depth_mask
+        for _ in range(1):  # one chunk of replicas (a parallel split would give the same bits)
+            r0, r1 = 0, R
+            order = np.empty(V, dtype=np.intp)
+            tmp = np.empty(V, dtype=np.intp)
+            lead = np.empty(V, dtype=np.intp)
+            a = np.empty(V)
+            nxt = np.empty(V)
+            est_gap = np.empty(max(1, inbound.shape[0]))
+            est_spd = np.empty(max(1, inbound.shape[0]))
+            for r in range(r0, r1):
+                p = pos[r]
+                v = spd[r]
                 for c in range(V):
-                    ring[slot, 0, r, c] = p[c]
-                    ring[slot, 1, r, c] = v[c]
-                    ring[slot, 2, r, c] = acc[r, c]
-            # the true leader: the next vehicle in the stable order of positions
-            _argsort_row(p, order, tmp)
-            for q in range(V - 1):
-                lead[order[q]] = order[q + 1]
-            if V:
-                lead[order[V - 1]] = V
-            for c in range(V):
-                j = lead[c]
-                b_lead[kb, r, c] = j
-                if j < V:
-                    b_gap[kb, r, c] = a[j] - p[c]
-                    b_lspd[kb, r, c] = v[j]
-                else:
-                    b_gap[kb, r, c] = math.nan
-                    b_lspd[kb, r, c] = math.nan
-            # may the sensor's leader be the true one? (sense_arrays: equal lengths, no two gaps can tie)
-            true_ok = False
-            if V > 16 and eq_len[r]:
-                s0, s1 = order[0], order[V - 1]
-                bound = max(abs(a[s0]), abs(a[s1])) + max(abs(p[s0]), abs(p[s1]))
-                tol = 2.0 * np.spacing(2.0 * bound)
-                true_ok = True
+                    b_pos[kb, r, c] = p[c]
+                    b_spd[kb, r, c] = v[c]
+                    a[c] = p[c] - length[r, c]
+                if use_v2x:
+                    slot = k & depth_mask
+                    for c in range(V):
+                        ring[slot, 0, r, c] = p[c]
+                        ring[slot, 1, r, c] = v[c]
+                        ring[slot, 2, r, c] = acc[r, c]
+                # the true leader: the next vehicle in the stable order of positions
+                _argsort_row(p, order, tmp)
                 for q in range(V - 1):
-                    if not (a[order[q + 1]] - a[order[q]] > tol):
-                        true_ok = False
-                        break
-            # the V2X estimate of every receiver: the nearest fresh beacon in range, the first on ties
-            if use_v2x:
-                for w in range(inbound.shape[0]):
-                    own = p[recv[w]]
-                    best = math.inf
-                    bs_best = math.nan
-                    for m in range(inbound.shape[1]):
-                        l = inbound[w, m]
-                        if l < 0:
-                            break
-                        k0 = store[r * L + l]
-                        age = t - times_ext[k0]
-                        if not (age <= l_timeout_eps[r, l]):
-                            continue
-                        sl = k0 & depth_mask
-                        s = tx[l]
-                        bp = ring[sl, 0, r, s]
-                        bs = ring[sl, 1, r, s]
-                        mode = l_mode[r, l]
-                        if mode == 0:
-                            position = bp
-                            speed = bs
-                        elif mode == 1:
-                            position = bp + bs * age
-                            speed = bs
-                        else:
-                            x = bs + ring[sl, 2, r, s] * age
-                            sp = x if x > 0.0 else 0.0
-                            position = bp + 0.5 * (bs + sp) * age
-                            speed = sp
-                        gap = position - l_length[r, l] - own
-                        if position > own and gap <= l_range[r, l] and gap < best:
-                            best = gap
-                            bs_best = speed
-                    est_gap[w] = best
-                    est_spd[w] = bs_best
-            # the scripted vehicles' next speed
-            for j in range(scripted.size):
-                nxt[scripted[j]] = script_speed[j, r, k]
-            # sense, fuse, decide: every driven vehicle
-            for i in range(nd):
-                c = driven[i]
-                sensed = False
-                rd_gap = math.inf
-                rd_spd = math.nan
-                si = sens_of_d[i]
-                if si >= 0:
-                    if V <= 16 or not true_ok:
-                        sl_, sg = _scan_ahead(p, a, c, V)
-                    else:
-                        sl_ = lead[c]
-                        sg = a[sl_] - p[c] if sl_ < V else math.nan
-                    ss = v[sl_] if sl_ < V else math.nan
-                    sensed = sl_ < V and not (sg > sens_range[r, si])
-                    if noisy_gap:
-                        sg = sg + gap_std[r, si] * noise[k, r, si, 0]
-                    if noisy_speed:
-                        ss = ss + speed_std[r, si] * noise[k, r, si, 1]
-                    rd_gap, rd_spd = sg, ss
-                est_ok = False
-                eg = math.inf
-                es = math.nan
-                ri = recv_of_d[i]
-                if use_v2x and ri >= 0:
-                    eg, es = est_gap[ri], est_spd[ri]
-                    est_ok = eg < math.inf
-                # fuse_arrays
-                est_ok = est_ok and not (sensed and rd_gap < eg - assoc[r, i])
-                if est_ok:
-                    gap, lsp, src = eg, es, 0
-                else:
-                    gap, lsp, src = rd_gap, rd_spd, 1
-                if est_ok and sensed:
-                    pol = policy[r, i]
-                    if pol == 1:
-                        gap, lsp, src = rd_gap, rd_spd, 1
-                    elif pol == 2:
-                        gap = rd_gap if rd_gap < eg else eg
-                        lsp = rd_spd if rd_spd < es else es
-                        src = 2
-                has = est_ok or sensed
-                if has:
-                    cp = cap[r, i]
-                    s_fgap = gap if gap < cp else cp
-                else:
-                    s_fgap, lsp, src = free_gap[r, i], math.nan, 3
-                b_src[kb, r, c] = src
-                sp0 = v[c]
-                if model_of_d[i] == IADM:
-                    nx, bd = _iadm(sp0, s_fgap, lsp, has, P[r, i], dt, iadm_codes, iadm_ints, b_int, kb, r, c, rec)
-                else:
-                    nx, bd = _idm(sp0, s_fgap, lsp, has, P[r, i], dt, two, idm_codes, idm_ints, b_int, kb, r, c,
-                                  rec)
-                nxt[c] = nx
-                b_bound[kb, r, c] = bd
-            # the acceleration decided and the integration
-            for c in range(V):
-                dec = nxt[c] - v[c]
-                dec /= dt
-                b_acc[kb, r, c] = dec
-                if k < n:
-                    if integration == 0:
-                        dx = 0.5 * (v[c] + nxt[c]) * dt
-                    elif integration == 1:
-                        dx = v[c] * dt
-                    else:
-                        dx = nxt[c] * dt
-                    p[c] = p[c] + dx
-                    acc[r, c] = dec
-                    v[c] = nxt[c]
-            if k < n:
-                hi = -math.inf
-                lo = math.inf
-                nan = False
+                    lead[order[q]] = order[q + 1]
+                if V:
+                    lead[order[V - 1]] = V
                 for c in range(V):
-                    x = p[c]
-                    if x != x:
-                        nan = True
-                    if x > hi:
-                        hi = x
-                    if x < lo:
-                        lo = x
-                span[r] = math.nan if nan or V == 0 else hi - lo
+                    j = lead[c]
+                    b_lead[kb, r, c] = j
+                    if j < V:
+                        b_gap[kb, r, c] = a[j] - p[c]
+                        b_lspd[kb, r, c] = v[j]
+                    else:
+                        b_gap[kb, r, c] = math.nan
+                        b_lspd[kb, r, c] = math.nan
+                # may the sensor's leader be the true one? (sense_arrays: equal lengths, no two gaps can tie)
+                true_ok = False
+                if V > 16 and eq_len[r]:
+                    s0, s1 = order[0], order[V - 1]
+                    bound = max(abs(a[s0]), abs(a[s1])) + max(abs(p[s0]), abs(p[s1]))
+                    tol = 2.0 * np.spacing(2.0 * bound)
+                    true_ok = True
+                    for q in range(V - 1):
+                        if not (a[order[q + 1]] - a[order[q]] > tol):
+                            true_ok = False
+                            break
+                # the V2X estimate of every receiver: the nearest fresh beacon in range, the first on ties
+                if use_v2x:
+                    for w in range(inbound.shape[0]):
+                        own = p[recv[w]]
+                        best = math.inf
+                        bs_best = math.nan
+                        for m in range(inbound.shape[1]):
+                            l = inbound[w, m]
+                            if l < 0:
+                                break
+                            k0 = store[r * L + l]
+                            age = t - times_ext[k0]
+                            if not (age <= l_timeout_eps[r, l]):
+                                continue
+                            sl = k0 & depth_mask
+                            s = tx[l]
+                            bp = ring[sl, 0, r, s]
+                            bs = ring[sl, 1, r, s]
+                            mode = l_mode[r, l]
+                            if mode == 0:
+                                position = bp
+                                speed = bs
+                            elif mode == 1:
+                                position = bp + bs * age
+                                speed = bs
+                            else:
+                                x = bs + ring[sl, 2, r, s] * age
+                                sp = x if x > 0.0 else 0.0
+                                position = bp + 0.5 * (bs + sp) * age
+                                speed = sp
+                            gap = position - l_length[r, l] - own
+                            if position > own and gap <= l_range[r, l] and gap < best:
+                                best = gap
+                                bs_best = speed
+                        est_gap[w] = best
+                        est_spd[w] = bs_best
+                # the scripted vehicles' next speed
+                for j in range(scripted.size):
+                    nxt[scripted[j]] = script_speed[j, r, k]
+                # sense, fuse, decide: every driven vehicle
+                for i in range(nd):
+                    c = driven[i]
+                    sensed = False
+                    rd_gap = math.inf
+                    rd_spd = math.nan
+                    si = sens_of_d[i]
+                    if si >= 0:
+                        if V <= 16 or not true_ok:
+                            sl_, sg = _scan_ahead(p, a, c, V)
+                        else:
+                            sl_ = lead[c]
+                            sg = a[sl_] - p[c] if sl_ < V else math.nan
+                        ss = v[sl_] if sl_ < V else math.nan
+                        sensed = sl_ < V and not (sg > sens_range[r, si])
+                        if noisy_gap:
+                            sg = sg + gap_std[r, si] * noise[k, r, si, 0]
+                        if noisy_speed:
+                            ss = ss + speed_std[r, si] * noise[k, r, si, 1]
+                        rd_gap, rd_spd = sg, ss
+                    est_ok = False
+                    eg = math.inf
+                    es = math.nan
+                    ri = recv_of_d[i]
+                    if use_v2x and ri >= 0:
+                        eg, es = est_gap[ri], est_spd[ri]
+                        est_ok = eg < math.inf
+                    # fuse_arrays
+                    est_ok = est_ok and not (sensed and rd_gap < eg - assoc[r, i])
+                    if est_ok:
+                        gap, lsp, src = eg, es, 0
+                    else:
+                        gap, lsp, src = rd_gap, rd_spd, 1
+                    if est_ok and sensed:
+                        pol = policy[r, i]
+                        if pol == 1:
+                            gap, lsp, src = rd_gap, rd_spd, 1
+                        elif pol == 2:
+                            gap = rd_gap if rd_gap < eg else eg
+                            lsp = rd_spd if rd_spd < es else es
+                            src = 2
+                    has = est_ok or sensed
+                    if has:
+                        cp = cap[r, i]
+                        s_fgap = gap if gap < cp else cp
+                    else:
+                        s_fgap, lsp, src = free_gap[r, i], math.nan, 3
+                    b_src[kb, r, c] = src
+                    sp0 = v[c]
+                    if model_of_d[i] == IADM:
+                        nx, bd = _iadm(sp0, s_fgap, lsp, has, P[r, i], dt, iadm_codes, iadm_ints, b_int, kb, r, c, rec)
+                    else:
+                        nx, bd = _idm(sp0, s_fgap, lsp, has, P[r, i], dt, two, idm_codes, idm_ints, b_int, kb, r, c,
+                                      rec)
+                    nxt[c] = nx
+                    b_bound[kb, r, c] = bd
+                # the acceleration decided and the integration
+                for c in range(V):
+                    dec = nxt[c] - v[c]
+                    dec /= dt
+                    b_acc[kb, r, c] = dec
+                    if k < n:
+                        if integration == 0:
+                            dx = 0.5 * (v[c] + nxt[c]) * dt
+                        elif integration == 1:
+                            dx = v[c] * dt
+                        else:
+                            dx = nxt[c] * dt
+                        p[c] = p[c] + dx
+                        acc[r, c] = dec
+                        v[c] = nxt[c]
+                if k < n:
+                    hi = -math.inf
+                    lo = math.inf
+                    nan = False
+                    for c in range(V):
+                        x = p[c]
+                        if x != x:
+                            nan = True
+                        if x > hi:
+                            hi = x
+                        if x < lo:
+                            lo = x
+                    span[r] = math.nan if nan or V == 0 else hi - lo
+
+
+if numba is not None:
+    @_jit
+    def flush(buf, out, k0, m):
+        """``out[:, :, k0:k0 + m] = buf[:m].transpose(1, 2, 0)``: a block of ``m`` steps of (B, R, V)
+        trace buffers written into the (R, V, steps) traces, 8 vehicles at a time (one cache line
+        of ``buf`` per step, 8 contiguous runs of ``out``)."""
+        R, V = buf.shape[1], buf.shape[2]
+        for r in range(R):
+            for c0 in range(0, V, 8):
+                c1 = min(c0 + 8, V)
+                for c in range(c0, c1):
+                    o = out[r, c]
+                    for j in range(m):
+                        o[k0 + j] = buf[j, r, c]
 
 
 def _check_inputs() -> tuple[np.ndarray, np.ndarray]:
