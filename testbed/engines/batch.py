@@ -619,24 +619,25 @@ class _Batch:
         with np.errstate(invalid="ignore"):
             span = pos.max(axis=1) - pos.min(axis=1)
         times = self.times.tolist()
+        orders = np.tile(np.arange(V, dtype=np.intp), (R, 1))
         step, flush = kernels.step, kernels.flush
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
+        a = args
+        first = (a["n"], a["dt"], a["integration"], a["two"], pos, spd, acc, a["length"], a["eq_len"], span, orders)
+        middle = (*b, b_int, a["rec"], a["sens_of_d"], a["sens_range"], a["gap_std"], a["speed_std"], a["noise"],
+                  a["noisy_gap"], a["noisy_speed"], a["use_v2x"])
+        last = (ring, a["times_ext"], a["l_timeout_eps"], a["l_range"], a["l_mode"], a["l_length"], a["tx"],
+                a["rx"], a["recv"], a["recv_of_d"], a["inbound"], a["driven"], a["policy"], a["assoc"], a["cap"],
+                a["free_gap"], a["model_of_d"], a["P"], a["iadm_codes"], a["idm_codes"], a["iadm_ints"],
+                a["idm_ints"], a["scripted"], a["script_speed"])
         for k in range(n + 1):
             t = times[k]
             kb = k % B
             if chan is not None:
                 chan.send(k, t, pos, span)
                 store = chan.deliver(k)
-            step(k, t, args["n"], args["dt"], args["integration"], args["two"], pos, spd, acc, args["length"],
-                 args["eq_len"], span, kb, *b, b_int, args["rec"],
-                 args["sens_of_d"], args["sens_range"], args["gap_std"], args["speed_std"], args["noise"],
-                 args["noisy_gap"], args["noisy_speed"],
-                 args["use_v2x"], store, ring, args["times_ext"], args["l_timeout_eps"], args["l_range"],
-                 args["l_mode"], args["l_length"], args["tx"], args["rx"], args["recv"], args["recv_of_d"],
-                 args["inbound"], args["driven"], args["policy"], args["assoc"], args["cap"], args["free_gap"],
-                 args["model_of_d"], args["P"], args["iadm_codes"], args["idm_codes"], args["iadm_ints"],
-                 args["idm_ints"], args["scripted"], args["script_speed"])
+            step(k, t, *first, kb, *middle, store, *last)
             if kb == B - 1 or k == n:
                 for key, bk in buf.items():
                     flush(bk, out[key], k - kb, kb + 1)

@@ -90,25 +90,38 @@ if numba is not None:
         return t, p, q
 
     @_inline
-    def _less(a, b):
-        """numpy's sort order: NaN after every number."""
-        return a < b or (b != b and a == a)
+    def _before(x, i, j):
+        """Whether vehicle ``i`` comes before ``j`` in numpy's stable argsort of ``x``: by value, NaN
+        after every number, ties (and NaNs) in column order. A total order, so every sort that
+        uses it gives ``argsort(x, kind='stable')``, whatever order it starts from."""
+        a, b = x[i], x[j]
+        if a < b:
+            return True
+        if a > b:
+            return False
+        an, bn = a != a, b != b
+        if an != bn:
+            return bn  # the number first
+        return i < j  # equal, or both NaN
 
     @_inline
     def _argsort_row(x, order, tmp):
-        """Stable argsort of ``x`` into ``order`` (numpy's ``kind='stable'``, NaN last)."""
+        """``order`` (a permutation of the columns, last step's order) sorted by ``_before``:
+        insertion sort (about V comparisons where the order changed little), a merge sort if it
+        has to move more than 4 V elements."""
         V = x.size
-        for i in range(V):
-            order[i] = i
-        if V <= 32:  # insertion sort
-            for i in range(1, V):
-                j = order[i]
-                xj = x[j]
-                m = i
-                while m > 0 and _less(xj, x[order[m - 1]]):
-                    order[m] = order[m - 1]
-                    m -= 1
-                order[m] = j
+        moves = 0
+        for q in range(1, V):
+            j = order[q]
+            m = q
+            while m > 0 and _before(x, j, order[m - 1]):
+                order[m] = order[m - 1]
+                m -= 1
+            order[m] = j
+            moves += q - m
+            if moves > 4 * V + 16:
+                break
+        if moves <= 4 * V + 16:
             return
         width = 1  # bottom-up merge sort
         src, dst = order, tmp
@@ -119,7 +132,7 @@ if numba is not None:
                 hi = min(lo + 2 * width, V)
                 i, j, o = lo, mid, lo
                 while i < mid and j < hi:
-                    if _less(x[src[j]], x[src[i]]):
+                    if _before(x, src[j], src[i]):
                         dst[o] = src[j]
                         j += 1
                     else:
@@ -236,7 +249,7 @@ if numba is not None:
         return nxt, codes[bound]
 
     @_jit
-    def step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span,
+    def step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders,
              kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
              sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
@@ -245,14 +258,15 @@ if numba is not None:
              model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
              scripted, script_speed):
         """Step ``k`` (time ``t``) of every replica; ``pos``, ``spd``, ``acc`` (R, V) advanced in place
-        to step k + 1 (k < n) and ``span`` (R) set to their max - min (NaN if one is NaN)."""
+        to step k + 1 (k < n) and ``span`` (R) set to their max - min (NaN if one is NaN).
+        ``orders`` (R, V): each row's order of positions at the last step (any permutation at the
+        first), sorted in place."""
         R, V = pos.shape
         L = tx.size
         nd = driven.size
         depth_mask = ring.shape[0] - 1
         for _ in range(1):  # one chunk of replicas (a parallel split would give the same bits)
             r0, r1 = 0, R
-            order = np.empty(V, dtype=np.intp)
             tmp = np.empty(V, dtype=np.intp)
             lead = np.empty(V, dtype=np.intp)
             a = np.empty(V)
@@ -273,6 +287,7 @@ if numba is not None:
                         ring[slot, 1, r, c] = v[c]
                         ring[slot, 2, r, c] = acc[r, c]
                 # the true leader: the next vehicle in the stable order of positions
+                order = orders[r]
                 _argsort_row(p, order, tmp)
                 for q in range(V - 1):
                     lead[order[q]] = order[q + 1]
@@ -289,7 +304,7 @@ if numba is not None:
                         b_lspd[kb, r, c] = math.nan
                 # may the sensor's leader be the true one? (sense_arrays: equal lengths, no two gaps can tie)
                 true_ok = False
-                if V > 16 and eq_len[r]:
+                if V > 1 and eq_len[r]:
                     s0, s1 = order[0], order[V - 1]
                     bound = max(abs(a[s0]), abs(a[s1])) + max(abs(p[s0]), abs(p[s1]))
                     tol = 2.0 * np.spacing(2.0 * bound)
@@ -345,7 +360,7 @@ if numba is not None:
                     rd_spd = math.nan
                     si = sens_of_d[i]
                     if si >= 0:
-                        if V <= 16 or not true_ok:
+                        if not true_ok:
                             sl_, sg = _scan_ahead(p, a, c, V)
                         else:
                             sl_ = lead[c]
