@@ -1,0 +1,170 @@
+"""The batch engine's compiled kernel (testbed/engines/kernels.py) against its numpy path, byte for byte.
+
+Each case runs ``run_batch`` twice, the kernel forced on (``kernel=True``: an error if it cannot run)
+and forced off, and compares every trace array's bytes, the links' statistics and the fingerprints
+(tests/fingerprint.py). The cases cover what the kernel re-expresses: both controllers and every
+alternative reading of IADM and IDM, the three extrapolations and fusion policies, sensor noise,
+unequal lengths, the integration rules, lossy links, a blackout, overtaking (the order of positions
+changing) and replicas of different parameters in one batch. Then the kernel's own parts: its sort
+against numpy's stable argsort, the self-check of tanh / pow, and the choice (environment variable,
+a model without a kernel, a test's replacement of an array step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from fingerprint import of_result
+
+from testbed.config.scenario import load_scenario
+from testbed.engines import kernels
+from testbed.engines.batch import BatchError, _Batch, run_batch
+from testbed.engines.inprocess import run_inprocess
+from vehicles import registry
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not installed (the numpy path is used)")
+
+CAVS = ("cav1", "cav2", "cav3", "cav4")
+IADM_ALT = ["decel_sign=positive", "negative_radicand=ignore", "decel_limit=b_max", "constrained_when=dec_binding",
+            "speed_equal_tol_mps=0.05", "aggressiveness=0.3"]
+
+
+def _each(vids, *settings) -> list[str]:
+    return [f"vehicles.{v}.{s}" for v in vids for s in settings]
+
+
+CASES = {
+    "paper-platoon": ("paper-platoon", ["duration_s=40"]),
+    "lossy-v2x": ("lossy-v2x", ["duration_s=40"]),
+    "mixed-traffic": ("mixed-traffic", ["duration_s=40"]),
+    "v2x-blackout": ("v2x-blackout", []),
+    "stop": ("stop", []),
+    "free-road": ("free-road", ["duration_s=20"]),
+    "iadm readings, extrapolations, policies": ("lossy-v2x", [
+        "duration_s=30", *(f"vehicles.cav1.controller.{s}" for s in IADM_ALT[:3]),
+        *(f"vehicles.cav2.controller.{s}" for s in IADM_ALT[3:]),
+        "vehicles.cav1.v2x.extrapolation=constant_accel", "vehicles.cav2.v2x.extrapolation=constant_speed",
+        "vehicles.cav2.fusion.policy=sensor_first", "vehicles.cav3.fusion.policy=min",
+        "vehicles.cav4.fusion.free_gap=infinite", "channel.latency.kind=uniform", "channel.latency.low_s=0.0",
+        "channel.latency.high_s=0.3"]),
+    "idm, noise, lengths, euler": ("paper-platoon", [
+        "duration_s=30", "integration=euler", *_each(("cav2", "cav4"), "controller.model=idm"),
+        "vehicles.cav4.controller.decel_limit=b_max", "vehicles.cav2.controller.accel_exponent=2.5",
+        *_each(CAVS, "sensor.gap_noise_std_m=0.5", "sensor.speed_noise_std_mps=0.2"),
+        "vehicles.cav3.length_m=7.5", "channel.pdr.value=0.7"]),
+    "semi-implicit, sensor only": ("paper-platoon", [
+        "duration_s=30", "integration=semi_implicit", *_each(CAVS, "v2x=null")]),
+}
+
+
+def _raw(results) -> list[dict]:
+    """Every trace array's bytes and every link's statistics, per run."""
+    out = []
+    for res in results:
+        view = res.batch
+        arrays = {key: np.ascontiguousarray(a[view.row]).tobytes() for key, a in view.arrays.items()}
+        out.append({"arrays": arrays, "links": {k: repr(link.stats()) for k, link in res.links.items()}})
+    return out
+
+
+def _both(scenarios):
+    on = run_batch(scenarios, kernel=True)
+    off = run_batch(scenarios, kernel=False)
+    return on, off
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_kernel_on_equals_kernel_off_byte_for_byte(case):
+    name, overrides = CASES[case]
+    s = load_scenario(name, overrides)
+    on, off = _both([s, s.model_copy(update={"seed": s.seed + 1})])
+    assert _raw(on) == _raw(off)
+    assert [of_result(r) for r in on] == [of_result(r) for r in off]
+
+
+def test_kernel_equals_inprocess_on_replicas_of_different_parameters():
+    base = load_scenario("lossy-v2x", ["duration_s=20"])
+    variants = [base, load_scenario("lossy-v2x", ["duration_s=20", "seed=7", "vehicles.cav2.controller.max_accel_mps2=2.5",
+                                                   "vehicles.cav3.fusion.policy=min", "channel.pdr.value=0.5"])]
+    on = run_batch(variants, kernel=True)
+    assert [of_result(r) for r in on] == [of_result(run_inprocess(s)) for s in variants]
+
+
+def test_overtaking_reorders_positions_and_stays_exact():
+    # the last vehicle sees nothing (no sensor, no V2X) and drives at 40 m/s through the platoon:
+    # positions cross four times, the sort starts from an order that is no longer right
+    s = load_scenario("mixed-traffic", ["duration_s=60", "vehicles.cav4.sensor=null", "vehicles.cav4.v2x=null",
+                                        "vehicles.cav4.controller.free_flow_speed_mps=40"])
+    on, off = _both([s])
+    position = on[0].batch.arrays["position_m"][0]
+    order = np.argsort(position, axis=0, kind="stable")
+    assert int((order[:, 1:] != order[:, :-1]).any(axis=0).sum()) == 4
+    assert _raw(on) == _raw(off)
+    assert of_result(on[0]) == of_result(run_inprocess(s))
+
+
+def test_the_sort_is_numpys_stable_argsort_from_any_start():
+    rng = np.random.default_rng(3)
+    for V in (1, 2, 5, 31, 33, 200):
+        for _ in range(20):
+            x = rng.choice([0.0, -0.0, 1.0, 2.5, math.nan, math.inf, -math.inf, 3.0], V)
+            if rng.random() < 0.5:
+                x = rng.standard_normal(V)
+            order = rng.permutation(V).astype(np.intp)
+            kernels._argsort_row(x, order, np.empty(V, dtype=np.intp))
+            assert order.tolist() == np.argsort(x, kind="stable").tolist()
+
+
+def test_the_compiled_tanh_and_pow_are_pythons():
+    assert kernels.kernel_is_exact()
+    x = np.array([0.3, 1e-20, 21.9, 0.5493, 2.0 ** -56, 3.7])
+    t, p, q = kernels._tanh_pow(x, np.full(x.size, 4.0), 2.0)
+    assert t.tolist() == [math.tanh(v) for v in x.tolist()]
+    assert p.tolist() == [v ** 4.0 for v in x.tolist()]
+    assert q.tolist() == [v ** 2.0 for v in x.tolist()]
+
+
+def test_the_environment_variable_chooses(monkeypatch):
+    s = load_scenario("paper-platoon", ["duration_s=2"])
+    monkeypatch.setenv(kernels.ENV, "0")
+    assert not _Batch([s], True).kernel
+    monkeypatch.setenv(kernels.ENV, "1")
+    assert _Batch([s], True).kernel
+    monkeypatch.setenv(kernels.ENV, "yes")
+    with pytest.raises(ValueError, match="TESTBED_BATCH_KERNEL='yes'"):
+        _Batch([s], True)
+    monkeypatch.delenv(kernels.ENV)
+    assert _Batch([s], True).kernel and not _Batch([s], True, kernel=False).kernel
+
+
+def test_a_model_without_a_kernel_uses_the_numpy_path():
+    s = load_scenario("cacc-platoon", ["duration_s=2"])
+    assert not _Batch([s], True).kernel
+    with pytest.raises(BatchError, match="no kernel for the controller models"):
+        run_batch([s], kernel=True)
+
+
+def test_a_replaced_array_step_is_not_bypassed(monkeypatch):
+    iadm = registry.get("iadm")
+    monkeypatch.setitem(registry._MODELS, "iadm", dataclasses.replace(iadm, step_arrays=lambda *a: iadm.step_arrays(*a)))
+    assert not _Batch([load_scenario("paper-platoon", ["duration_s=2"])], True).kernel
+
+
+@pytest.mark.parametrize("lengths", ["equal", "unequal"])
+def test_a_long_lane_sorts_and_senses_exactly(lengths):
+    # 60 vehicles: the merge sort at the first step (column order is the reverse of the positions'),
+    # the sensor's leader as the true one (equal lengths) or by the scalar's scan (unequal)
+    from bench.common import lane_raw  # noqa: PLC0415 - the benchmark's lane
+    from testbed.config.scenario import scenario_from_raw  # noqa: PLC0415
+
+    raw = lane_raw(60, connected=False, duration_s=5.0)
+    if lengths == "unequal":
+        for i, v in enumerate(raw["vehicles"]):
+            v["length_m"] = 4.0 + (i % 3)
+    s = scenario_from_raw(raw)
+    on, off = _both([s])
+    assert _raw(on) == _raw(off)
+    assert of_result(on[0]) == of_result(run_inprocess(s))
