@@ -5,7 +5,9 @@ CAV with a random registered controller and random params within their bounds, r
 fusion settings, a random channel (PDR, Bernoulli or Gilbert-Elliott drops, five latency kinds)
 and a random seed; trajectories, metrics and controller internals must be equal (the fingerprints
 of tests/fingerprint.py). A failing scenario is shrunk and printed as its ``--set`` overrides.
-A broken twin (an array step one ulp off) fails the same check.
+A broken twin (an array step one ulp off) fails the same check. The compiled kernel
+(testbed/engines/kernels.py) runs where every CAV's model has one; a second property draws only
+those models (IADM, IDM) and forces it on.
 """
 
 from __future__ import annotations
@@ -13,11 +15,13 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from fingerprint import of_result
 from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 from test_registry import params_strategy
 
+from testbed.engines import kernels
 from testbed.engines.batch import run_batch
 from testbed.engines.inprocess import run_inprocess
 from testbed.config.scenario import ScenarioError, load_scenario
@@ -27,13 +31,14 @@ BASE = "lossy-v2x"
 CAVS = ("cav1", "cav2", "cav3", "cav4")
 
 
-def _controller(vid: str):
+def _controller(vid: str, models=None):
     def overrides(params) -> list[str]:
         fields = dataclasses.asdict(params) if dataclasses.is_dataclass(params) else vars(params)
         return [f"vehicles.{vid}.controller.model={params.model}",
                 *(f"vehicles.{vid}.controller.{k}={v!r}" for k, v in fields.items() if k != "model")]
 
-    return st.one_of(*(params_strategy(m) for m in registry.models())).map(overrides)
+    models = registry.models() if models is None else [registry.get(m) for m in models]
+    return st.one_of(*(params_strategy(m) for m in models)).map(overrides)
 
 
 LATENCY = st.one_of(
@@ -58,22 +63,22 @@ PER_CAV = st.tuples(st.sampled_from(["none", "constant_speed", "constant_accel"]
 
 
 @st.composite
-def scenarios(draw) -> list[str]:
+def scenarios(draw, models=None) -> list[str]:
     ov = ["duration_s=20", f"seed={draw(st.integers(0, 10_000))}", f"channel.pdr.value={draw(st.floats(0.3, 1.0))!r}"]
     ov += draw(DROPS) + draw(LATENCY)
     for vid in CAVS:
-        ov += draw(_controller(vid))
+        ov += draw(_controller(vid, models))
         extrapolation, policy = draw(PER_CAV)
         ov += [f"vehicles.{vid}.v2x.extrapolation={extrapolation}", f"vehicles.{vid}.fusion.policy={policy}"]
     return ov
 
 
-def _both(overrides: list[str]):
+def _both(overrides: list[str], kernel=None):
     try:
         s = load_scenario(BASE, overrides)
     except ScenarioError:
         reject()  # e.g. a PDR that no burst process of that mean length can give
-    return of_result(run_inprocess(s)), of_result(run_batch([s])[0])
+    return of_result(run_inprocess(s)), of_result(run_batch([s], kernel=kernel)[0])
 
 
 @settings(max_examples=25, deadline=None, derandomize=True,  # the same examples in every CI run
@@ -82,6 +87,16 @@ def _both(overrides: list[str]):
 def test_batch_equals_inprocess_on_random_scenarios(overrides):
     inprocess, batch = _both(overrides)
     assert batch == inprocess, "batch != inprocess for --set " + " --set ".join(overrides)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not installed (the numpy path is used)")
+@settings(max_examples=15, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(scenarios(models=("iadm", "idm")))
+def test_the_compiled_kernel_equals_inprocess_on_random_scenarios(overrides):
+    # the models with a kernel only, so that every example runs it (kernel=True: never the numpy path)
+    inprocess, batch = _both(overrides, kernel=True)
+    assert batch == inprocess, "batch (kernel) != inprocess for --set " + " --set ".join(overrides)
 
 
 def test_a_broken_twin_fails_the_property(monkeypatch):
