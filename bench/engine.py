@@ -4,7 +4,11 @@ A single lane of N = 4, 100, 1000 vehicles (a scripted lead and N - 1 IDM follow
 spacing, no V2X: the pure engine), 200 s at 0.1 s. The same lane runs in Eclipse SUMO (the plain
 ``sumo`` binary, start-up subtracted, and ``libsumo`` in this process); the ratio ours / SUMO is
 reported per N. Then 1,000 replicas of ``paper-platoon`` (seeds 0..999) in the batch engine, as a
-sweep calls it.
+sweep calls it. The batch engine runs twice per figure: with its compiled kernel
+(``testbed.engines.kernels``, numba; the goals are its figures) and with the numpy path; the
+kernel's compile or cache-load time is timed apart (once per process; numba's cache keeps the
+compiled code between processes), and so is each run's CPU time beside its wall time (the machine
+may be shared: the load average is in the JSON).
 
 A vehicle-step is one vehicle advanced by one step (ours: N x (steps + 1) decisions). The in-process
 engine is a Python loop over vehicles (~35 us per vehicle-step), so at large N it is timed over fewer
@@ -48,27 +52,68 @@ def _batch_engine():
     return run_batch, None
 
 
-def _batch(run_batch, n: int, duration_s: float) -> dict:
-    s = lane_scenario(n, connected=False, duration_s=duration_s)
+def _kernel_load(run_batch) -> dict:
+    """numba's import, the kernel's self-check and its compile (or cache load), timed once."""
+    import os
+
+    from testbed.config.scenario import load_scenario
+
     started = time.perf_counter()
-    run_batch([s], record_internals=False, lists=False)
-    wall = time.perf_counter() - started
+    try:
+        from testbed.engines import kernels
+    except Exception as exc:  # noqa: BLE001
+        return {"available": False, "why": f"{type(exc).__name__}: {exc}"}
+    imported = time.perf_counter()
+    ok = kernels.available()
+    checked = time.perf_counter()
+    if not ok:
+        return {"available": False, "why": "numba missing or its tanh / pow differ from Python's here",
+                "import_s": imported - started}
+    run_batch([load_scenario("paper-platoon", ["duration_s=1"])], kernel=True)  # compiles or loads the cache
+    run_batch([bench_lane(2, 1.0)], kernel=True)
+    done = time.perf_counter()
+    return {"available": True, "import_s": imported - started, "check_s": checked - imported,
+            "compile_or_cache_load_s": done - checked, "numba": getattr(kernels.numba, "__version__", None),
+            "cache_dir": os.environ.get("NUMBA_CACHE_DIR")}
+
+
+def bench_lane(n: int, duration_s: float):
+    return lane_scenario(n, connected=False, duration_s=duration_s)
+
+
+def _timed(run_batch, scenarios, kernel) -> tuple[float, float]:
+    started, cpu = time.perf_counter(), time.process_time()
+    run_batch(scenarios, record_internals=False, lists=False, kernel=kernel)
+    return time.perf_counter() - started, time.process_time() - cpu
+
+
+def _batch(run_batch, n: int, duration_s: float, kernel: bool = True) -> dict:
+    s = bench_lane(n, duration_s)
+    wall, cpu = _timed(run_batch, [s], kernel)
     vs = n * (s.n_steps + 1)
-    return {"n": n, "duration_s": duration_s, "steps_measured": s.n_steps + 1, "wall_s": wall,
-            "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall}
+    return {"n": n, "duration_s": duration_s, "steps_measured": s.n_steps + 1, "kernel": kernel, "wall_s": wall,
+            "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall, "vehicle_steps_per_cpu_s": vs / cpu}
 
 
-def _replicas(run_batch, count: int) -> dict:
+def _replicas(run_batch, count: int, kernel: bool = True) -> dict:
     from testbed.config.scenario import load_scenario
 
     base = load_scenario("paper-platoon")
     scenarios = [base.model_copy(update={"seed": i}) for i in range(count)]
-    started = time.perf_counter()
-    run_batch(scenarios, record_internals=False, lists=False)
-    wall = time.perf_counter() - started
+    wall, cpu = _timed(run_batch, scenarios, kernel)
     vs = count * len(base.vehicles) * (base.n_steps + 1)
-    return {"replicas": count, "vehicles": len(base.vehicles), "steps": base.n_steps + 1, "wall_s": wall,
-            "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall}
+    return {"replicas": count, "vehicles": len(base.vehicles), "steps": base.n_steps + 1, "kernel": kernel,
+            "wall_s": wall, "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall,
+            "vehicle_steps_per_cpu_s": vs / cpu}
+
+
+def _load() -> list[float] | None:
+    import os
+
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def _ratio(a, b):
@@ -81,6 +126,15 @@ def run(*, quick: bool, log=print) -> dict:
     notes = [] if batch_error is None else [batch_error]
     if sumo.available() is None:
         notes.append("SUMO not installed (pip install -e '.[bench]'): SUMO figures not available")
+    kernel = None
+    if run_batch is not None:
+        kernel = _kernel_load(run_batch)
+        if kernel["available"]:
+            log(f"  engine: batch kernel: numba import {kernel['import_s']:.2f} s, check {kernel['check_s']:.2f} s, "
+                f"compile or cache load {kernel['compile_or_cache_load_s']:.2f} s")
+        else:
+            notes.append(f"batch kernel not available ({kernel['why']}): the numpy path's figures only")
+    use_kernel = bool(kernel and kernel["available"])
     rows = []
     for n in cfg["ns"]:
         row = {"n": n}
@@ -88,8 +142,11 @@ def run(*, quick: bool, log=print) -> dict:
         log(f"  engine N={n}: inprocess {row['inprocess']['vehicle_steps_per_s']:,.0f} veh-steps/s")
         if run_batch is not None:
             try:
-                row["batch"] = _batch(run_batch, n, cfg["duration_s"])
-                log(f"  engine N={n}: batch {row['batch']['vehicle_steps_per_s']:,.0f} veh-steps/s")
+                row["batch_numpy"] = _batch(run_batch, n, cfg["duration_s"], kernel=False)
+                row["batch"] = _batch(run_batch, n, cfg["duration_s"]) if use_kernel else row["batch_numpy"]
+                log(f"  engine N={n}: batch {row['batch']['vehicle_steps_per_s']:,.0f} veh-steps/s "
+                    f"(kernel {use_kernel}; numpy path {row['batch_numpy']['vehicle_steps_per_s']:,.0f}; "
+                    f"load {_load()})")
             except Exception as exc:  # noqa: BLE001
                 row["batch"] = None
                 notes.append(f"batch engine failed at N={n}: {type(exc).__name__}: {exc}")
@@ -108,12 +165,14 @@ def run(*, quick: bool, log=print) -> dict:
                         "inprocess_over_libsumo": _ratio(row["inprocess"]["vehicle_steps_per_s"], ls),
                         "batch_over_libsumo": _ratio(b, ls)}
         rows.append(row)
-    replicas = None
+    replicas = replicas_numpy = None
     if run_batch is not None:
         try:
-            replicas = _replicas(run_batch, cfg["replicas"])
+            replicas_numpy = _replicas(run_batch, cfg["replicas"], kernel=False)
+            replicas = _replicas(run_batch, cfg["replicas"]) if use_kernel else replicas_numpy
             log(f"  engine: {cfg['replicas']} x paper-platoon in batch: "
-                f"{replicas['vehicle_steps_per_s']:,.0f} veh-steps/s")
+                f"{replicas['vehicle_steps_per_s']:,.0f} veh-steps/s (cpu {replicas['cpu_s']:.2f} s of "
+                f"{replicas['wall_s']:.2f} s; numpy path {replicas_numpy['vehicle_steps_per_s']:,.0f}; load {_load()})")
         except Exception as exc:  # noqa: BLE001
             notes.append(f"batch replicas failed: {type(exc).__name__}: {exc}")
     big = rows[-1]
@@ -125,8 +184,9 @@ def run(*, quick: bool, log=print) -> dict:
                                "paper-platoon", "vehicle-steps/s", 10e6, higher_is_better=True,
                                value=None if replicas is None else replicas["vehicle_steps_per_s"]),
     }
-    return {"figures": {"config": cfg, "lanes": rows, "paper_platoon_replicas": replicas}, "goals": goals,
-            "notes": notes}
+    return {"figures": {"config": cfg, "kernel": kernel, "lanes": rows, "paper_platoon_replicas": replicas,
+                        "paper_platoon_replicas_numpy": replicas_numpy, "load_avg_end": _load()},
+            "goals": goals, "notes": notes}
 
 
 def table(result: dict) -> list[tuple[str, str]]:
@@ -143,9 +203,20 @@ def table(result: dict) -> list[tuple[str, str]]:
         r = row["ratio"]
         out.append((f"N={n} ratio batch/SUMO binary, inprocess/SUMO binary",
                     f"{_x(r['batch_over_sumo_binary'])}, {_x(r['inprocess_over_sumo_binary'])}"))
+        bn = (row.get("batch_numpy") or {}).get("vehicle_steps_per_s")
+        if bn is not None and bn != b:
+            out.append((f"N={n} batch numpy path (no kernel) veh-steps/s", _k(bn)))
     rep = f.get("paper_platoon_replicas")
     out.append((f"{f['config']['replicas']} x paper-platoon, batch veh-steps/s",
                 _k(None if rep is None else rep["vehicle_steps_per_s"])))
+    rn = f.get("paper_platoon_replicas_numpy")
+    if rn is not None and rn is not rep and rep is not None:
+        out.append((f"{f['config']['replicas']} x paper-platoon, batch numpy path / per CPU-second with the kernel",
+                    f"{_k(rn['vehicle_steps_per_s'])} / {_k(rep['vehicle_steps_per_cpu_s'])}"))
+    k = f.get("kernel") or {}
+    if k.get("available"):
+        out.append(("batch kernel: numba import / check / compile or cache load",
+                    f"{k['import_s']:.2f} / {k['check_s']:.2f} / {k['compile_or_cache_load_s']:.2f} s"))
     return out
 
 

@@ -61,7 +61,6 @@ from channel.models import (
 from channel.seeding import Purpose
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
-from testbed.engines import kernels
 from vehicles import registry
 from vehicles.exact import filled, pymax
 from vehicles.perception import (
@@ -249,7 +248,9 @@ class _Batch:
     def _use_kernel(self, kernel: bool | None) -> bool:
         """Whether ``run`` steps with the compiled kernel (``testbed.engines.kernels``): asked for
         (``kernel``, else the ``TESTBED_BATCH_KERNEL`` environment variable), numba importable and
-        exact here, and every controller one with a kernel (IADM, IDM as registered)."""
+        exact here, and every controller one with a kernel (IADM, IDM as registered). numba is
+        imported here, at the first batch, not with this module."""
+        from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
         if kernel is None:
             kernel = kernels.wanted()
         if kernel is False:
@@ -402,6 +403,7 @@ class _Batch:
 
     def _kernel_args(self, b_int: np.ndarray) -> dict:
         """The constant arguments of ``kernels.step`` (layout, parameters, pre-drawn noise)."""
+        from testbed.engines import kernels  # noqa: PLC0415
         R, V, nd = self.R, self.V, len(self.driven)
         pos_in = lambda sub: np.array([sub.index(c) if c in sub else -1 for c in self.driven], dtype=np.intp)
         none2 = np.zeros((R, 0))
@@ -605,6 +607,8 @@ class _Batch:
         """``run``'s step loop with the compiled kernel: per step the channel's send and deliver
         (numpy), then ``kernels.step`` for everything else; the trace buffers written out as in
         ``run``."""
+        from testbed.engines import kernels  # noqa: PLC0415
+
         R, V, n = self.R, self.V, self.n
         B = len(buf["position_m"])
         keys = ["int:" + key for key in INTERNAL_KEYS]

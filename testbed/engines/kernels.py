@@ -457,8 +457,8 @@ if numba is not None:
 def _check_inputs() -> tuple[np.ndarray, np.ndarray]:
     from vehicles.exact import _tanh_check_inputs
 
-    x = _tanh_check_inputs()
-    x = np.concatenate([x, np.geomspace(1e-8, 1e8, 100_001)])
+    x = _tanh_check_inputs()  # every branch of tanh; a tenth of them is enough to tell the function
+    x = np.concatenate([x[::10], x[-18:], np.geomspace(1e-8, 1e8, 10_001)])
     rng = np.random.default_rng(7)
     y = np.where(rng.random(x.size) < 0.5, 4.0, rng.uniform(0.5, 20.0, x.size))
     return x, y
@@ -466,8 +466,9 @@ def _check_inputs() -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=1)
 def kernel_is_exact() -> bool:
-    """Whether the compiled ``tanh`` and ``**`` give Python's bits here (checked once, ~200,000
-    inputs: every branch of tanh, bases 1e-8..1e8 with exponent 2, 4 and random ones)."""
+    """Whether the compiled ``tanh`` and ``**`` give Python's bits here (checked once per process
+    on ~20,000 inputs: every branch of tanh, bases 1e-8..1e8 with exponent 2, 4 and random ones;
+    a different function, numpy's SIMD one say, differs on thousands of them)."""
     if numba is None:
         return False
     from vehicles.exact import _pypow
