@@ -107,6 +107,27 @@ def _replicas(run_batch, count: int, kernel: bool = True) -> dict:
             "vehicle_steps_per_cpu_s": vs / cpu}
 
 
+def _with_threads(n: int, f, *args):
+    """``f(run_batch, ...)`` with the batch kernel's step on ``n`` threads (``TESTBED_BATCH_THREADS``),
+    after a warm-up run (its compile or cache load is not timed)."""
+    import os
+
+    from testbed.engines.kernels import THREADS_ENV
+
+    before = os.environ.get(THREADS_ENV)
+    os.environ[THREADS_ENV] = str(n)
+    try:
+        from testbed.config.scenario import load_scenario
+
+        args[0]([load_scenario("paper-platoon", ["duration_s=1"])], kernel=True)  # compiles the threaded step
+        return f(*args)
+    finally:
+        if before is None:
+            os.environ.pop(THREADS_ENV, None)
+        else:
+            os.environ[THREADS_ENV] = before
+
+
 def _load() -> list[float] | None:
     import os
 
@@ -165,11 +186,15 @@ def run(*, quick: bool, log=print) -> dict:
                         "inprocess_over_libsumo": _ratio(row["inprocess"]["vehicle_steps_per_s"], ls),
                         "batch_over_libsumo": _ratio(b, ls)}
         rows.append(row)
-    replicas = replicas_numpy = None
+    replicas = replicas_numpy = replicas_threads = None
     if run_batch is not None:
         try:
             replicas_numpy = _replicas(run_batch, cfg["replicas"], kernel=False)
             replicas = _replicas(run_batch, cfg["replicas"]) if use_kernel else replicas_numpy
+            if use_kernel:
+                replicas_threads = _with_threads(2, _replicas, run_batch, cfg["replicas"])
+                log(f"  engine: {cfg['replicas']} x paper-platoon, kernel on 2 threads: "
+                    f"{replicas_threads['vehicle_steps_per_s']:,.0f} veh-steps/s (load {_load()})")
             log(f"  engine: {cfg['replicas']} x paper-platoon in batch: "
                 f"{replicas['vehicle_steps_per_s']:,.0f} veh-steps/s (cpu {replicas['cpu_s']:.2f} s of "
                 f"{replicas['wall_s']:.2f} s; numpy path {replicas_numpy['vehicle_steps_per_s']:,.0f}; load {_load()})")
@@ -185,7 +210,8 @@ def run(*, quick: bool, log=print) -> dict:
                                value=None if replicas is None else replicas["vehicle_steps_per_s"]),
     }
     return {"figures": {"config": cfg, "kernel": kernel, "lanes": rows, "paper_platoon_replicas": replicas,
-                        "paper_platoon_replicas_numpy": replicas_numpy, "load_avg_end": _load()},
+                        "paper_platoon_replicas_numpy": replicas_numpy,
+                        "paper_platoon_replicas_2_threads": replicas_threads, "load_avg_end": _load()},
             "goals": goals, "notes": notes}
 
 
@@ -213,6 +239,10 @@ def table(result: dict) -> list[tuple[str, str]]:
     if rn is not None and rn is not rep and rep is not None:
         out.append((f"{f['config']['replicas']} x paper-platoon, batch numpy path / per CPU-second with the kernel",
                     f"{_k(rn['vehicle_steps_per_s'])} / {_k(rep['vehicle_steps_per_cpu_s'])}"))
+    rt = f.get("paper_platoon_replicas_2_threads")
+    if rt is not None:
+        out.append((f"{f['config']['replicas']} x paper-platoon, batch kernel on 2 threads veh-steps/s",
+                    _k(rt["vehicle_steps_per_s"])))
     k = f.get("kernel") or {}
     if k.get("available"):
         out.append(("batch kernel: numba import / check / compile or cache load",

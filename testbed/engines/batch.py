@@ -47,6 +47,8 @@ Pure core: no Zenoh, Rerun, MCAP or YAML.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
 import time
 from collections.abc import Sequence
@@ -624,11 +626,17 @@ class _Batch:
             span = pos.max(axis=1) - pos.min(axis=1)
         times = self.times.tolist()
         orders = np.tile(np.arange(V, dtype=np.intp), (R, 1))
-        step, flush = kernels.step, kernels.flush
+        workers = kernels.threads()
+        if workers > 1:
+            kernels.numba.set_num_threads(min(workers, kernels.numba.config.NUMBA_NUM_THREADS))
+        step = kernels.step_threads if workers > 1 else kernels.step
+        flush = kernels.flush
+        chunks = min(R, workers)
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
         a = args
-        first = (a["n"], a["dt"], a["integration"], a["two"], pos, spd, acc, a["length"], a["eq_len"], span, orders)
+        first = (a["n"], a["dt"], a["integration"], a["two"], pos, spd, acc, a["length"], a["eq_len"], span, orders,
+                 chunks)
         middle = (*b, b_int, a["rec"], a["sens_of_d"], a["sens_range"], a["gap_std"], a["speed_std"], a["noise"],
                   a["noisy_gap"], a["noisy_speed"], a["use_v2x"])
         last = (ring, a["times_ext"], a["l_timeout_eps"], a["l_range"], a["l_mode"], a["l_length"], a["tx"],
@@ -709,6 +717,21 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         size = -(-len(idx) // parts)
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
-            for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
-                out[i] = res
+            with _no_gc():
+                for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
+                    out[i] = res
     return out  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def _no_gc():
+    """Python's cyclic garbage collector off while a batch runs: a batch makes tens of thousands of
+    acyclic objects (traces, links, results) and each collection of the older generations walks
+    every object of the process (the scenarios of a sweep): 0.2-1.5 s of 1,000 paper-platoons."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()

@@ -29,6 +29,7 @@ import os
 import numpy as np
 
 ENV = "TESTBED_BATCH_KERNEL"  # "0": numpy path; "1": the kernel (an error if it cannot run); unset: auto
+THREADS_ENV = "TESTBED_BATCH_THREADS"  # threads of the kernel's step (default 1: a sweep runs processes)
 
 try:  # the numpy path is the fallback where numba is not installed
     import numba
@@ -67,6 +68,15 @@ def wanted() -> bool | None:
     if v in ("0", "1"):
         return v == "1"
     raise ValueError(f"{ENV}={v!r}: allowed values are 0 (numpy path), 1 (the compiled kernel), auto or unset")
+
+
+def threads() -> int:
+    """The threads ``step_threads`` splits the replicas over (``THREADS_ENV``, default 1: one
+    thread, ``step``); the same bits for any number."""
+    v = os.environ.get(THREADS_ENV, "").strip() or "1"
+    if not v.isdigit() or int(v) < 1:
+        raise ValueError(f"{THREADS_ENV}={v!r}: allowed values are whole numbers >= 1")
+    return int(v)
 
 
 def available() -> bool:
@@ -248,8 +258,7 @@ if numba is not None:
             bint[ints[3], kb, r, c] = fspeed
         return nxt, codes[bound]
 
-    @_jit
-    def step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders,
+    def _step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
              kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
              sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
@@ -265,8 +274,8 @@ if numba is not None:
         L = tx.size
         nd = driven.size
         depth_mask = ring.shape[0] - 1
-        for _ in range(1):  # one chunk of replicas (a parallel split would give the same bits)
-            r0, r1 = 0, R
+        for ch in numba.prange(chunks):  # replicas are independent: any split gives the same bits
+            r0, r1 = ch * R // chunks, (ch + 1) * R // chunks
             tmp = np.empty(V, dtype=np.intp)
             lead = np.empty(V, dtype=np.intp)
             a = np.empty(V)
@@ -437,6 +446,9 @@ if numba is not None:
                             lo = x
                     span[r] = math.nan if nan or V == 0 else hi - lo
 
+
+    step = _jit(_step)  # one thread (numba.prange is range here)
+    step_threads = functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)(_step)
 
 if numba is not None:
     @_jit

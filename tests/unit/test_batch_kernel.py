@@ -168,3 +168,15 @@ def test_a_long_lane_sorts_and_senses_exactly(lengths):
     on, off = _both([s])
     assert _raw(on) == _raw(off)
     assert of_result(on[0]) == of_result(run_inprocess(s))
+
+
+def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
+    s = load_scenario("lossy-v2x", ["duration_s=10"])
+    scenarios = [s.model_copy(update={"seed": i}) for i in range(5)]  # 5 replicas over 2 threads: uneven chunks
+    one = _raw(run_batch(scenarios, kernel=True))
+    monkeypatch.setenv(kernels.THREADS_ENV, "2")
+    assert kernels.threads() == 2
+    assert _raw(run_batch(scenarios, kernel=True)) == one
+    monkeypatch.setenv(kernels.THREADS_ENV, "0")
+    with pytest.raises(ValueError, match="TESTBED_BATCH_THREADS='0'"):
+        kernels.threads()
