@@ -42,6 +42,11 @@ The only difference left: where two V2X senders give exactly the same extrapolat
 engine keeps the one it received first, this engine the one whose link comes first; an exact tie of
 two different vehicles' floating-point gaps does not happen in practice.
 
+Where numba is installed and every controller is IADM or IDM, the step after the channel's send
+and deliver is one call of a compiled kernel (``testbed.engines.kernels``: the same operations in
+the same order, the same bytes; ``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's
+numpy body is the fallback and the reference the kernel is tested against.
+
 Pure core: no Zenoh, Rerun, MCAP or YAML.
 """
 

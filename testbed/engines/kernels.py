@@ -1,23 +1,32 @@
 """The batch engine's fused step: one compiled pass over every replica and vehicle per step (numba).
 
 ``step`` does, for one step of every replica, what ``testbed.engines.batch._Batch.run``'s numpy body
-does in ~150 array calls: the true leader (a stable sort of the positions), the sensor's leader
-(``sense_arrays``: the scalar's scan, or the true leader where no two gaps can round equal), the
-sensor noise, the V2X estimate from the ring of beacons (``_Batch._v2x``), the fusion
-(``fuse_arrays``), the controllers' step (IADM and IDM: ``iadm_step_arrays``, ``idm_step_arrays``),
-the trace buffers and the integration. The channel (``channel.arrays.ChannelArrays``) stays numpy:
-the engine calls its ``send`` / ``deliver`` between two kernel calls.
+does in ~150 array calls: the true leader (the order of positions, re-sorted from the last step's
+order), the sensor's leader (``sense_arrays``: the true leader where no two gaps can round equal,
+else the scalar's scan), the sensor noise, the V2X estimate from the ring of beacons
+(``_Batch._v2x``), the fusion (``fuse_arrays``), the controllers' step (IADM and IDM:
+``iadm_step_arrays``, ``idm_step_arrays``, every alternative reading), the trace buffers and the
+integration. The channel (``channel.arrays.ChannelArrays``) stays numpy: the engine calls its
+``send`` / ``deliver`` between two kernel calls (~2 % of a step in the profile). ``flush`` writes a
+block of trace buffers into the (replicas, vehicles, steps) traces. ``step_threads`` is ``step``
+over ``TESTBED_BATCH_THREADS`` threads, each a chunk of replicas (the same bytes for any split).
 
-Bit equality with the scalar models: the kernel is compiled without ``fastmath`` and does each
-float operation of the scalar code in its order (IEEE ``+ - * /`` and ``sqrt`` are exact);
-``math.tanh`` and ``**`` compile to calls of the C library's ``tanh`` and ``pow``, which CPython's
+Bit equality with the scalar models: the kernel is compiled without ``fastmath`` and with numba's
+default error model, and does each float operation of the scalar code in its order (IEEE
+``+ - * /`` and ``sqrt`` are exact, and LLVM neither reassociates nor fuses a multiply-add without
+fast-math flags); ``math.tanh`` and ``**`` compile to calls of the C library's ``tanh`` and ``pow``
+(numba's ``unary_math_extern("tanh")`` and the ``llvm.pow`` intrinsic), which CPython's
 ``math.tanh`` and float ``**`` call too. IDM's ``(s_safe / gap) ** 2`` takes its exponent as an
-argument, so LLVM cannot rewrite ``pow(x, 2.0)`` as ``x * x`` (which rounds differently).
-``kernel_is_exact`` checks both functions against Python's once per process; where they differ
-(or numba is missing) the engine keeps its numpy path.
+argument, so LLVM cannot rewrite ``pow(x, 2.0)`` as ``x * x``. ``kernel_is_exact`` checks both
+functions against Python's once per process; where they differ (or numba is missing) the engine
+keeps its numpy path. tests/unit/test_batch_kernel.py compares the two paths byte for byte.
 
-Only ``testbed.engines.batch`` imports this module: a vehicle process never loads numba.
-Pure core: numba, numpy and math.
+Compiled code is cached (``cache=True``): in ``__pycache__`` beside this file, or where that is not
+writable numba's user-wide cache (``~/.cache/numba``) or ``NUMBA_CACHE_DIR``. A first run in a
+fresh cache compiles for ~10 s; later processes load it in well under a second.
+
+Only ``testbed.engines.batch`` imports this module, at its first batch: a vehicle process never
+loads numba. Pure core: numba, numpy and math.
 """
 
 from __future__ import annotations
@@ -467,13 +476,26 @@ if numba is not None:
 
 
 def _check_inputs() -> tuple[np.ndarray, np.ndarray]:
-    from vehicles.exact import _tanh_check_inputs
-
-    x = _tanh_check_inputs()  # every branch of tanh; a tenth of them is enough to tell the function
-    x = np.concatenate([x[::10], x[-18:], np.geomspace(1e-8, 1e8, 10_001)])
-    rng = np.random.default_rng(7)
+    """Inputs spanning every branch of tanh (|x| < 2**-55, < 1, < 22, beyond; the specials) and
+    bases 1e-8..1e8 for pow, with exponent 4 or a random one in 0.5..20."""
+    rng = np.random.default_rng(20240611)
+    x = np.concatenate([
+        rng.standard_normal(4000) * 3.0, rng.uniform(-25.0, 25.0, 2000), rng.random(1000) * 1e-4,
+        np.exp(rng.uniform(-60.0, 3.5, 2000)), -np.exp(rng.uniform(-60.0, 3.5, 500)),
+        [0.0, -0.0, 1.0, -1.0, 22.0, -22.0, 2.0**-55, 2.0**-56, np.inf, -np.inf, np.nan,
+         np.nextafter(1.0, 0.0), np.nextafter(22.0, 0.0), 1e-300, 5e-324, 19.0, 19.1, 0.5493],
+        np.geomspace(1e-8, 1e8, 10_001)])
     y = np.where(rng.random(x.size) < 0.5, 4.0, rng.uniform(0.5, 20.0, x.size))
     return x, y
+
+
+def _pypow(x: float, y: float) -> float:
+    """Python's ``x ** y`` for floats, with the C library's answers where Python raises."""
+    try:
+        r = x ** y
+        return math.nan if isinstance(r, complex) else r
+    except (OverflowError, ZeroDivisionError):
+        return math.inf
 
 
 @functools.lru_cache(maxsize=1)
@@ -483,8 +505,6 @@ def kernel_is_exact() -> bool:
     a different function, numpy's SIMD one say, differs on thousands of them)."""
     if numba is None:
         return False
-    from vehicles.exact import _pypow
-
     x, y = _check_inputs()
     t, _, _ = _tanh_pow(x, y, 2.0)
     want_t = np.array([math.tanh(v) for v in x.tolist()])
