@@ -55,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import mmap
 import time
 from collections.abc import Sequence
 
@@ -84,6 +85,23 @@ BOUND_NAMES = (*registry.bound_names(), "script")  # every registered model's, a
 B_SCRIPT = BOUND_NAMES.index("script")
 MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch sizes batches by it)
 BLOCK = 64  # steps buffered before the traces are written out (replica-major) in one copy
+
+
+POPULATE_BYTES = 16 * 2**20  # a trace array at least this large is mapped with its pages populated
+
+
+def _trace_array(shape: tuple, dtype=float) -> np.ndarray:
+    """An uninitialised array for a batch's traces. A large one is an anonymous mapping with
+    ``MAP_POPULATE`` (Linux): the kernel supplies all its pages in one call instead of a page
+    fault at each first write during the step loop (hundreds of MB of traces: 0.08-1.2 s of
+    faults on this VM, 0.15-0.18 s populated). Elsewhere, or small: ``np.empty``."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    populate = getattr(mmap, "MAP_POPULATE", None)
+    if size < POPULATE_BYTES or populate is None:
+        return np.empty(shape, dtype)
+    m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    return np.frombuffer(m, dtype=dtype).reshape(shape)
 
 
 class BatchError(ValueError):
@@ -470,14 +488,14 @@ class _Batch:
         B = min(BLOCK, n1)
         lead_t = np.int16 if V < 32000 else np.int32
         fl = ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps")
-        out = {key: np.empty((R, V, n1)) for key in fl}
+        out = {key: _trace_array((R, V, n1)) for key in fl}
         buf = {key: np.empty((B, R, V)) for key in fl}
-        out["leader"], buf["leader"] = np.empty((R, V, n1), lead_t), np.empty((B, R, V), lead_t)
-        out["source"], buf["source"] = np.empty((R, V, n1), np.int8), np.full((B, R, V), SCRIPT, np.int8)
-        out["bound"], buf["bound"] = np.empty((R, V, n1), np.int8), np.full((B, R, V), B_SCRIPT, np.int8)
+        out["leader"], buf["leader"] = _trace_array((R, V, n1), lead_t), np.empty((B, R, V), lead_t)
+        out["source"], buf["source"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), SCRIPT, np.int8)
+        out["bound"], buf["bound"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), B_SCRIPT, np.int8)
         if self.record_internals:
             for key in INTERNAL_KEYS:
-                out["int:" + key] = np.empty((R, V, n1))
+                out["int:" + key] = _trace_array((R, V, n1))
                 buf["int:" + key] = np.full((B, R, V), math.nan)
         b_pos, b_spd, b_acc, b_gap, b_lspd = (buf[key] for key in fl)
         b_lead, b_src, b_bound = buf["leader"], buf["source"], buf["bound"]

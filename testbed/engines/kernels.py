@@ -196,39 +196,39 @@ if numba is not None:
         return bi, bv
 
     @_inline
-    def _iadm_terms(speed, fspeed, s_fgap, P, dt):
-        amax, bmax, kk, s0 = P[0], P[1], P[2], P[3]
+    def _iadm_terms(speed, fspeed, s_fgap, P, r, i, dt):
+        amax, bmax, kk, s0 = P[r, i, 0], P[r, i, 1], P[r, i, 2], P[r, i, 3]
         d = (speed - fspeed) * dt
         s_safe = s0 + speed * dt + (d if d > 0.0 else 0.0)
         s_net = s_fgap - s_safe
         adv = abs(fspeed - speed)
-        x = adv if adv > P[8] else abs(s_net)
+        x = adv if adv > P[r, i, 8] else abs(s_net)
         th = math.tanh(kk * x)
         a_comf = amax * th
         b = bmax * th
-        b_comf = -b if P[5] != 0.0 else b
+        b_comf = -b if P[r, i, 5] != 0.0 else b
         v_acc = speed + a_comf * dt
         radicand = fspeed * fspeed - 2.0 * b_comf * s_net
         if radicand >= 0.0:
             v_dec = math.sqrt(radicand)
         else:
-            v_dec = 0.0 if P[6] != 0.0 else math.inf
+            v_dec = 0.0 if P[r, i, 6] != 0.0 else math.inf
         return s_safe, s_net, a_comf, b_comf, v_acc, v_dec
 
     @_inline
-    def _iadm(speed, s_fgap, lspeed, has, P, dt, codes, ints, bint, kb, r, c, rec):
+    def _iadm(speed, s_fgap, lspeed, has, P, i, dt, codes, ints, bint, kb, r, c, rec):
         """``vehicles.iadm.iadm_step_arrays`` for one element: (speed_next, bound code)."""
-        v_free = P[4]
+        v_free = P[r, i, 4]
         fspeed = lspeed if has else v_free
-        s_safe, s_net, a_comf, b_comf, v_acc, v_dec = _iadm_terms(speed, fspeed, s_fgap, P, dt)
-        if has and P[9] != 0.0 and v_dec >= v_free:
+        s_safe, s_net, a_comf, b_comf, v_acc, v_dec = _iadm_terms(speed, fspeed, s_fgap, P, r, i, dt)
+        if has and P[r, i, 9] != 0.0 and v_dec >= v_free:
             fspeed = v_free
-            s_safe, s_net, a_comf, b_comf, v_acc, v_dec = _iadm_terms(speed, fspeed, s_fgap, P, dt)
+            s_safe, s_net, a_comf, b_comf, v_acc, v_dec = _iadm_terms(speed, fspeed, s_fgap, P, r, i, dt)
         m = v_free if v_free < v_acc else v_acc
         nxt = v_dec if v_dec < m else m
         bound = 0 if nxt == v_acc else (1 if nxt == v_free else 2)
-        if P[7] != 0.0:
-            limit = speed - P[1] * dt
+        if P[r, i, 7] != 0.0:
+            limit = speed - P[r, i, 1] * dt
             if nxt < limit:
                 nxt, bound = limit, 3
         if nxt < 0.0:
@@ -245,9 +245,9 @@ if numba is not None:
         return nxt, codes[bound]
 
     @_inline
-    def _idm(speed, s_fgap, lspeed, has, P, dt, two, codes, ints, bint, kb, r, c, rec):
+    def _idm(speed, s_fgap, lspeed, has, P, i, dt, two, codes, ints, bint, kb, r, c, rec):
         """``vehicles.idm.idm_step_arrays`` for one element: (speed_next, bound code)."""
-        amax, bmax, s0, v0, T, delta, lim, min_gap, two_sqrt_ab = P[0], P[1], P[2], P[3], P[4], P[5], P[6], P[7], P[8]
+        amax, bmax, s0, v0, T, delta, lim, min_gap, two_sqrt_ab = P[r, i, 0], P[r, i, 1], P[r, i, 2], P[r, i, 3], P[r, i, 4], P[r, i, 5], P[r, i, 6], P[r, i, 7], P[r, i, 8]
         fspeed = lspeed if has else v0
         dv = speed - fspeed
         dyn = speed * T + speed * dv / two_sqrt_ab
@@ -286,14 +286,19 @@ if numba is not None:
         for ch in numba.prange(chunks):  # replicas are independent: any split gives the same bits
             r0, r1 = ch * R // chunks, (ch + 1) * R // chunks
             tmp = np.empty(V, dtype=np.intp)
+            order = np.empty(V, dtype=np.intp)
+            p = np.empty(V)
+            v = np.empty(V)
             lead = np.empty(V, dtype=np.intp)
             a = np.empty(V)
             nxt = np.empty(V)
             est_gap = np.empty(max(1, inbound.shape[0]))
             est_spd = np.empty(max(1, inbound.shape[0]))
             for r in range(r0, r1):
-                p = pos[r]
-                v = spd[r]
+                for c in range(V):  # the row in scratch arrays (no array views in the loop)
+                    p[c] = pos[r, c]
+                    v[c] = spd[r, c]
+                    order[c] = orders[r, c]
                 for c in range(V):
                     b_pos[kb, r, c] = p[c]
                     b_spd[kb, r, c] = v[c]
@@ -305,8 +310,9 @@ if numba is not None:
                         ring[slot, 1, r, c] = v[c]
                         ring[slot, 2, r, c] = acc[r, c]
                 # the true leader: the next vehicle in the stable order of positions
-                order = orders[r]
                 _argsort_row(p, order, tmp)
+                for c in range(V):
+                    orders[r, c] = order[c]
                 for q in range(V - 1):
                     lead[order[q]] = order[q + 1]
                 if V:
@@ -420,9 +426,9 @@ if numba is not None:
                     b_src[kb, r, c] = src
                     sp0 = v[c]
                     if model_of_d[i] == IADM:
-                        nx, bd = _iadm(sp0, s_fgap, lsp, has, P[r, i], dt, iadm_codes, iadm_ints, b_int, kb, r, c, rec)
+                        nx, bd = _iadm(sp0, s_fgap, lsp, has, P, i, dt, iadm_codes, iadm_ints, b_int, kb, r, c, rec)
                     else:
-                        nx, bd = _idm(sp0, s_fgap, lsp, has, P[r, i], dt, two, idm_codes, idm_ints, b_int, kb, r, c,
+                        nx, bd = _idm(sp0, s_fgap, lsp, has, P, i, dt, two, idm_codes, idm_ints, b_int, kb, r, c,
                                       rec)
                     nxt[c] = nx
                     b_bound[kb, r, c] = bd
@@ -439,8 +445,10 @@ if numba is not None:
                         else:
                             dx = nxt[c] * dt
                         p[c] = p[c] + dx
+                        pos[r, c] = p[c]
                         acc[r, c] = dec
                         v[c] = nxt[c]
+                        spd[r, c] = v[c]
                 if k < n:
                     hi = -math.inf
                     lo = math.inf

@@ -180,3 +180,21 @@ def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
     monkeypatch.setenv(kernels.THREADS_ENV, "0")
     with pytest.raises(ValueError, match="TESTBED_BATCH_THREADS='0'"):
         kernels.threads()
+
+
+def test_large_trace_arrays_are_populated_mappings():
+    import mmap  # noqa: PLC0415
+
+    from testbed.engines.batch import POPULATE_BYTES, _trace_array  # noqa: PLC0415
+
+    big = _trace_array((4, 5, POPULATE_BYTES // 16), np.int16)  # 2.5 x the threshold
+    assert big.shape == (4, 5, POPULATE_BYTES // 16) and big.dtype == np.int16 and big.flags.writeable
+    big[3, 4, -1] = -7
+    assert int(big[3, 4, -1]) == -7
+    owner = big
+    while isinstance(owner, np.ndarray):
+        owner = owner.base
+    owner = getattr(owner, "obj", owner)  # a memoryview of the mapping
+    assert isinstance(owner, mmap.mmap) == hasattr(mmap, "MAP_POPULATE")
+    small = _trace_array((2, 3), float)
+    assert small.shape == (2, 3) and small.base is None
