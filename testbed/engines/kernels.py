@@ -267,7 +267,8 @@ if numba is not None:
             bint[ints[3], kb, r, c] = fspeed
         return nxt, codes[bound]
 
-    def _step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
+    @_jit
+    def _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
              kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
              sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
@@ -275,15 +276,12 @@ if numba is not None:
              driven, policy, assoc, cap, free_gap,
              model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
              scripted, script_speed):
-        """Step ``k`` (time ``t``) of every replica; ``pos``, ``spd``, ``acc`` (R, V) advanced in place
-        to step k + 1 (k < n) and ``span`` (R) set to their max - min (NaN if one is NaN).
-        ``orders`` (R, V): each row's order of positions at the last step (any permutation at the
-        first), sorted in place."""
+        """Step ``k`` of the replicas of chunk ``ch`` of ``chunks`` (``step``'s arguments)."""
         R, V = pos.shape
         L = tx.size
         nd = driven.size
         depth_mask = ring.shape[0] - 1
-        for ch in numba.prange(chunks):  # replicas are independent: any split gives the same bits
+        if True:  # one chunk of replicas
             r0, r1 = ch * R // chunks, (ch + 1) * R // chunks
             tmp = np.empty(V, dtype=np.intp)
             order = np.empty(V, dtype=np.intp)
@@ -464,8 +462,36 @@ if numba is not None:
                     span[r] = math.nan if nan or V == 0 else hi - lo
 
 
-    step = _jit(_step)  # one thread (numba.prange is range here)
-    step_threads = functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)(_step)
+    @_jit
+    def step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
+             kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
+             sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
+             use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
+             recv, recv_of_d, inbound,
+             driven, policy, assoc, cap, free_gap,
+             model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
+             scripted, script_speed):
+        """Step ``k`` (time ``t``) of every replica; ``pos``, ``spd``, ``acc`` (R, V) advanced in place
+        to step k + 1 (k < n) and ``span`` (R) set to their max - min (NaN if one is NaN).
+        ``orders`` (R, V): each row's order of positions at the last step (any permutation at the
+        first), sorted in place. The replicas in ``chunks`` chunks, one after the other."""
+        for ch in range(chunks):
+            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints, scripted, script_speed)
+
+    @functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)
+    def step_threads(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
+             kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
+             sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
+             use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
+             recv, recv_of_d, inbound,
+             driven, policy, assoc, cap, free_gap,
+             model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
+             scripted, script_speed):
+        """``step`` with its chunks of replicas on numba's threads (independent replicas: the same
+        bytes for any split). A function of its own, not a second dispatcher of ``step``'s: numba's
+        cache keys a compiled function by its name and signature, not by ``parallel``."""
+        for ch in numba.prange(chunks):
+            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints, scripted, script_speed)
 
 if numba is not None:
     @_jit
