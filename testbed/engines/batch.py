@@ -42,12 +42,20 @@ The only difference left: where two V2X senders give exactly the same extrapolat
 engine keeps the one it received first, this engine the one whose link comes first; an exact tie of
 two different vehicles' floating-point gaps does not happen in practice.
 
+Where numba is installed and every controller is IADM or IDM, the step after the channel's send
+and deliver is one call of a compiled kernel (``testbed.engines.kernels``: the same operations in
+the same order, the same bytes; ``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's
+numpy body is the fallback and the reference the kernel is tested against.
+
 Pure core: no Zenoh, Rerun, MCAP or YAML.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import math
+import mmap
 import time
 from collections.abc import Sequence
 
@@ -77,6 +85,23 @@ BOUND_NAMES = (*registry.bound_names(), "script")  # every registered model's, a
 B_SCRIPT = BOUND_NAMES.index("script")
 MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch sizes batches by it)
 BLOCK = 64  # steps buffered before the traces are written out (replica-major) in one copy
+
+
+POPULATE_BYTES = 16 * 2**20  # a trace array at least this large is mapped with its pages populated
+
+
+def _trace_array(shape: tuple, dtype=float) -> np.ndarray:
+    """An uninitialised array for a batch's traces. A large one is an anonymous mapping with
+    ``MAP_POPULATE`` (Linux): the kernel supplies all its pages in one call instead of a page
+    fault at each first write during the step loop (hundreds of MB of traces: 0.08-1.2 s of
+    faults on this VM, 0.15-0.18 s populated). Elsewhere, or small: ``np.empty``."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    populate = getattr(mmap, "MAP_POPULATE", None)
+    if size < POPULATE_BYTES or populate is None:
+        return np.empty(shape, dtype)
+    m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    return np.frombuffer(m, dtype=dtype).reshape(shape)
 
 
 class BatchError(ValueError):
@@ -205,7 +230,8 @@ def _replica_bytes(s: Scenario, record_internals: bool) -> int:
 class _Batch:
     """One layout's replicas, stepped together."""
 
-    def __init__(self, scenarios: list[Scenario], record_internals: bool, lists: bool = True) -> None:
+    def __init__(self, scenarios: list[Scenario], record_internals: bool, lists: bool = True,
+                 kernel: bool | None = None) -> None:
         self.lists = lists
         self.all_specs = [vehicle_specs(s) for s in scenarios]
         keys = {self._key(s, sp) for s, sp in zip(scenarios, self.all_specs)}
@@ -242,6 +268,30 @@ class _Batch:
         self.need_leader_accel = any("leader_accel_mps2" in m.inputs for m, *_ in self.controllers)
         times_next = [t + self.dt for t in self.times.tolist()]
         self.script_speed = {c: _unique_profile_speeds(scenarios, c, times_next) for c in self.scripted}
+        self.kernel = self._use_kernel(kernel)
+
+    def _use_kernel(self, kernel: bool | None) -> bool:
+        """Whether ``run`` steps with the compiled kernel (``testbed.engines.kernels``): asked for
+        (``kernel``, else the ``TESTBED_BATCH_KERNEL`` environment variable), numba importable and
+        exact here, and every controller one with a kernel (IADM, IDM as registered). numba is
+        imported here, at the first batch, not with this module."""
+        from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
+        if kernel is None:
+            kernel = kernels.wanted()
+        if kernel is False:
+            return False
+        why = None
+        if not kernels.available():
+            why = "numba is not installed or its tanh / pow differ from Python's here"
+        else:
+            missing = [m.name for m, *_ in self.controllers if kernels.model_code(m) is None]
+            if missing:
+                why = f"no kernel for the controller models {missing}"
+        if why is None:
+            return True
+        if kernel is True:
+            raise BatchError(f"run_batch(kernel=True) / {kernels.ENV}=1: {why}")
+        return False
 
     @staticmethod
     def _key(s: Scenario, specs) -> tuple:
@@ -376,6 +426,56 @@ class _Batch:
                 out["leader_accel_mps2"] = np.where(fresh, est_accel_d[:, idx], math.nan)
         return out
 
+    def _kernel_args(self, b_int: np.ndarray) -> dict:
+        """The constant arguments of ``kernels.step`` (layout, parameters, pre-drawn noise)."""
+        from testbed.engines import kernels  # noqa: PLC0415
+        R, V, nd = self.R, self.V, len(self.driven)
+        pos_in = lambda sub: np.array([sub.index(c) if c in sub else -1 for c in self.driven], dtype=np.intp)
+        none2 = np.zeros((R, 0))
+        ns = len(self.sens)
+        noisy = self.noisy_gap or self.noisy_speed
+        P = np.zeros((R, nd, kernels.N_PARAMS))
+        model_of_d = np.full(nd, -1, dtype=np.intp)
+        codes = {kernels.IADM: np.zeros(5, np.int8), kernels.IDM: np.zeros(3, np.int8)}
+        pos_in_d = {c: i for i, c in enumerate(self.driven)}
+        for model, cols, params, mcodes in self.controllers:
+            code = kernels.model_code(model)
+            idx = [pos_in_d[c] for c in cols]
+            model_of_d[idx] = code
+            codes[code] = mcodes
+            for j, name in enumerate(kernels.FIELDS[code]):
+                P[:, idx, j] = np.broadcast_to(np.asarray(getattr(params, name), dtype=float), (R, len(cols)))
+        ints = {code: np.array([INTERNAL_KEYS.index(key) for key in keys], dtype=np.intp)
+                for code, keys in kernels.INTERNALS.items()}
+        if self.use_v2x:
+            inbound = [[l for l, b in enumerate(self.rx) if b == c] for c in self.recv]
+            width = max(1, max(len(x) for x in inbound))
+            inb = np.array([x + [-1] * (width - len(x)) for x in inbound], dtype=np.intp)
+            mode = np.where(self.l_none, 0, np.where(self.l_accel, 2, 1)).astype(np.int8)
+            v2x = dict(times_ext=self.times_ext, l_timeout_eps=self.l_timeout_eps, l_range=self.l_range,
+                       l_mode=mode, l_length=np.ascontiguousarray(self.l_length, dtype=float),
+                       recv=np.asarray(self.recv, np.intp), inbound=inb)
+        else:
+            v2x = dict(times_ext=np.array([-math.inf]), l_timeout_eps=none2, l_range=none2,
+                       l_mode=np.zeros((R, 0), np.int8), l_length=none2, recv=np.zeros(0, np.intp),
+                       inbound=np.zeros((0, 1), np.intp))
+        return dict(
+            n=self.n, dt=self.dt, integration={"ballistic": 0, "euler": 1}.get(self.integration, 2), two=2.0,
+            length=np.ascontiguousarray(self.length), eq_len=(self.length == self.length[:, :1]).all(axis=1),
+            b_int=b_int, rec=self.record_internals,
+            sens_of_d=pos_in(self.sens), sens_range=self.sens_range if ns else none2,
+            gap_std=self.gap_std if ns else none2, speed_std=self.speed_std if ns else none2,
+            noise=self.noise if noisy else np.zeros((1, 1, 1, 2)),
+            noisy_gap=self.noisy_gap, noisy_speed=self.noisy_speed, use_v2x=self.use_v2x,
+            tx=np.asarray(self.tx, np.intp), rx=np.asarray(self.rx, np.intp), recv_of_d=pos_in(self.recv), **v2x,
+            driven=np.asarray(self.driven, np.intp), policy=np.ascontiguousarray(self.policy, np.intp),
+            assoc=np.ascontiguousarray(self.assoc), cap=self.cap, free_gap=self.free_gap,
+            model_of_d=model_of_d, P=P, iadm_codes=codes[kernels.IADM], idm_codes=codes[kernels.IDM],
+            iadm_ints=ints[kernels.IADM], idm_ints=ints[kernels.IDM],
+            scripted=np.asarray(self.scripted, np.intp),
+            script_speed=(np.stack([self.script_speed[c] for c in self.scripted]) if self.scripted
+                          else np.zeros((0, R, self.n + 1))))
+
     def run(self) -> list[RunResult]:
         started = time.perf_counter()
         R, V, n, dt = self.R, self.V, self.n, self.dt
@@ -388,14 +488,14 @@ class _Batch:
         B = min(BLOCK, n1)
         lead_t = np.int16 if V < 32000 else np.int32
         fl = ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps")
-        out = {key: np.empty((R, V, n1)) for key in fl}
+        out = {key: _trace_array((R, V, n1)) for key in fl}
         buf = {key: np.empty((B, R, V)) for key in fl}
-        out["leader"], buf["leader"] = np.empty((R, V, n1), lead_t), np.empty((B, R, V), lead_t)
-        out["source"], buf["source"] = np.empty((R, V, n1), np.int8), np.full((B, R, V), SCRIPT, np.int8)
-        out["bound"], buf["bound"] = np.empty((R, V, n1), np.int8), np.full((B, R, V), B_SCRIPT, np.int8)
+        out["leader"], buf["leader"] = _trace_array((R, V, n1), lead_t), np.empty((B, R, V), lead_t)
+        out["source"], buf["source"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), SCRIPT, np.int8)
+        out["bound"], buf["bound"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), B_SCRIPT, np.int8)
         if self.record_internals:
             for key in INTERNAL_KEYS:
-                out["int:" + key] = np.empty((R, V, n1))
+                out["int:" + key] = _trace_array((R, V, n1))
                 buf["int:" + key] = np.full((B, R, V), math.nan)
         b_pos, b_spd, b_acc, b_gap, b_lspd = (buf[key] for key in fl)
         b_lead, b_src, b_bound = buf["leader"], buf["source"], buf["bound"]
@@ -426,6 +526,10 @@ class _Batch:
         lead = np.empty((R, V), dtype=np.intp)
         times = self.times.tolist()
         length = self.length
+        if self.kernel:
+            self._run_kernel(chan, pos, spd, acc, buf, out, ring if use_v2x else np.zeros((1, 3, 1, 1)))
+            wall = (time.perf_counter() - started) / R
+            return self._results(chan, out, wall)
         for k in range(n1):
             t = times[k]
             kb = k % B
@@ -524,6 +628,55 @@ class _Batch:
         wall = (time.perf_counter() - started) / R
         return self._results(chan, out, wall)
 
+    def _run_kernel(self, chan, pos, spd, acc, buf, out, ring) -> None:
+        """``run``'s step loop with the compiled kernel: per step the channel's send and deliver
+        (numpy), then ``kernels.step`` for everything else; the trace buffers written out as in
+        ``run``."""
+        from testbed.engines import kernels  # noqa: PLC0415
+
+        R, V, n = self.R, self.V, self.n
+        B = len(buf["position_m"])
+        keys = ["int:" + key for key in INTERNAL_KEYS]
+        if self.record_internals:  # one (keys, B, R, V) array, the buffers views into it
+            b_int = np.full((len(keys), B, R, V), math.nan)
+            for i, key in enumerate(keys):
+                buf[key] = b_int[i]
+        else:
+            b_int = np.zeros((1, 1, 1, 1))
+        args = self._kernel_args(b_int)
+        store = np.full(1, -1, dtype=np.intp)
+        with np.errstate(invalid="ignore"):
+            span = pos.max(axis=1) - pos.min(axis=1)
+        times = self.times.tolist()
+        orders = np.tile(np.arange(V, dtype=np.intp), (R, 1))
+        workers = kernels.threads()
+        if workers > 1:
+            kernels.numba.set_num_threads(min(workers, kernels.numba.config.NUMBA_NUM_THREADS))
+        step = kernels.step_threads if workers > 1 else kernels.step
+        flush = kernels.flush
+        chunks = min(R, workers)
+        b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
+                                  "leader", "source", "bound")]
+        a = args
+        first = (a["n"], a["dt"], a["integration"], a["two"], pos, spd, acc, a["length"], a["eq_len"], span, orders,
+                 chunks)
+        middle = (*b, b_int, a["rec"], a["sens_of_d"], a["sens_range"], a["gap_std"], a["speed_std"], a["noise"],
+                  a["noisy_gap"], a["noisy_speed"], a["use_v2x"])
+        last = (ring, a["times_ext"], a["l_timeout_eps"], a["l_range"], a["l_mode"], a["l_length"], a["tx"],
+                a["rx"], a["recv"], a["recv_of_d"], a["inbound"], a["driven"], a["policy"], a["assoc"], a["cap"],
+                a["free_gap"], a["model_of_d"], a["P"], a["iadm_codes"], a["idm_codes"], a["iadm_ints"],
+                a["idm_ints"], a["scripted"], a["script_speed"])
+        for k in range(n + 1):
+            t = times[k]
+            kb = k % B
+            if chan is not None:
+                chan.send(k, t, pos, span)
+                store = chan.deliver(k)
+            step(k, t, *first, kb, *middle, store, *last)
+            if kb == B - 1 or k == n:
+                for key, bk in buf.items():
+                    flush(bk, out[key], k - kb, kb + 1)
+
     def _results(self, chan, out, wall) -> list[RunResult]:
         R, L = self.R, len(self.links)
         ids = tuple(self.ids) + (None,)
@@ -555,7 +708,8 @@ class _Batch:
 
 
 def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, lists: bool = True,
-              max_replicas: int | None = None, memory_bytes: int = MEMORY_BUDGET_BYTES) -> list[RunResult]:
+              max_replicas: int | None = None, memory_bytes: int = MEMORY_BUDGET_BYTES,
+              kernel: bool | None = None) -> list[RunResult]:
     """Run every scenario, stepping those of one layout together; results in the input order.
 
     The replicas of one layout go into as few array batches as ``memory_bytes`` (the working set
@@ -564,7 +718,10 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
     (``compute_metrics`` does not read them); ``lists=False`` keeps the numeric trace series as
     numpy arrays (views into one replica-major array) and ``leader`` / ``source`` / ``bound`` as
     ``Labels`` (read-only sequences of names) instead of lists (same values; ``compute_metrics``
-    accepts both, and it saves the conversion).
+    accepts both, and it saves the conversion). ``kernel``: step with the compiled kernel
+    (``testbed.engines.kernels``, numba) where every controller has one, True (an error where it
+    cannot), False (the numpy path); None: the ``TESTBED_BATCH_KERNEL`` environment variable
+    ("0", "1"), else the kernel where it can run. Both give the same bits.
     """
     groups: dict[tuple, list[int]] = {}
     for i, s in enumerate(scenarios):
@@ -583,6 +740,21 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         size = -(-len(idx) // parts)
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
-            for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists).run()):
-                out[i] = res
+            with _no_gc():
+                for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
+                    out[i] = res
     return out  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def _no_gc():
+    """Python's cyclic garbage collector off while a batch runs: a batch makes tens of thousands of
+    acyclic objects (traces, links, results) and each collection of the older generations walks
+    every object of the process (the scenarios of a sweep): 0.2-1.5 s of 1,000 paper-platoons."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
