@@ -18,14 +18,15 @@ A Dataset for Comparable Evaluation of Misbehavior Detection in VANETs", SecureC
 ``constant_position``, ``constant_position_offset``, ``random_position``, ``constant_speed``,
 ``constant_speed_offset``, ``random_speed``, ``eventual_stop``; ``phantom_braking`` (a beacon of a
 hard braking that does not happen); ``replay`` (re-broadcast of a victim's received beacon);
-``sybil`` (fake identities, VeReMi Extension's "traffic congestion Sybil"); and the outsider
-``jam`` (no beacon of its own: it acts on the channel's links, ``jam_windows``).
+``sybil`` (fake identities, VeReMi Extension's "traffic congestion Sybil"); ``flood`` (``count``
+extra copies of its own beacon per step, under sequence numbers of their own, ``flood_seq``); and
+the outsider ``jam`` (no beacon of its own: it acts on the channel's links, ``jam_windows``).
 
 Rules every engine relies on:
 
 * Lies apply to what the radio sends; the vehicle's own truth and control never change, and the
   channel's range is the radio's TRUE distance, whatever a beacon claims.
-* The beacons of one step are returned extras first (replayed, sybil), the attacker's own beacon
+* The beacons of one step are returned extras first (replayed, sybil, flood copies), the attacker's own beacon
   (possibly lying) LAST: a vehicle process publishes them in this order, so a channel that has the
   transmitter's own beacon of step k has its extras of k too (one publisher's order is kept).
 * Random draws come only from ``rng_for(seed, Purpose.ATTACK, attacker id)``, one generator per
@@ -177,6 +178,36 @@ class Sybil:
     until_s: _U = INF
 
 
+FLOOD_SEQ_BASE = 1 << 40  # a flood copy's sequence number: above every real one (a real seq is the step index)
+FLOOD_SEQ_STRIDE = 1 << 20  # per step: room for the copies of every flood of a vehicle (each at most 1000)
+
+
+@params
+class Flood:
+    """A flood: during the window the attacker's radio sends, besides its own beacon, ``count``
+    copies of it (same claim, same generation time), each under its own sequence number
+    ``flood_seq(seq, j)`` that no real beacon has (real ones are the step index ``seq``), each signed
+    and sent as any beacon: it takes its links' draws, the channel and every receiver verify it."""
+
+    kind: Literal["flood"]
+    vehicle: str  # the flooding radio (an insider: an outsider without credentials is refused by the bus)
+    count: Annotated[int, Ge(1), Le(1000)] = 10
+    from_s: _T = 0.0
+    until_s: _U = INF
+
+
+def flood_seq(seq: int, j: int) -> int:
+    """The sequence number of the ``j``-th (0-based, over the vehicle's active floods in order)
+    flood copy of the beacon ``seq``: FLOOD_SEQ_BASE + seq * FLOOD_SEQ_STRIDE + j. Distinct from every
+    real seq (< FLOOD_SEQ_BASE: 2^40 steps) and from every other copy, increasing in sending order."""
+    return FLOOD_SEQ_BASE + seq * FLOOD_SEQ_STRIDE + j
+
+
+def is_flood_copy(b: Beacon) -> bool:
+    """Whether ``b`` carries a flood copy's sequence number (``flood_seq``)."""
+    return b.seq >= FLOOD_SEQ_BASE
+
+
 @params
 class JamLink:
     """One directed link a jam hits; ``*`` matches every vehicle."""
@@ -202,9 +233,10 @@ class Jam:
 
 
 ATTACK_TYPES = (ConstantPosition, ConstantPositionOffset, RandomPosition, ConstantSpeed, ConstantSpeedOffset,
-                RandomSpeed, EventualStop, PhantomBraking, Replay, Sybil, Jam)  # by ``kind``: ``attackers:``
+                RandomSpeed, EventualStop, PhantomBraking, Replay, Sybil, Flood, Jam)  # by ``kind``: ``attackers:``
 INSIDER_KINDS = ("constant_position", "constant_position_offset", "random_position", "constant_speed",
-                 "constant_speed_offset", "random_speed", "eventual_stop", "phantom_braking", "replay", "sybil")
+                 "constant_speed_offset", "random_speed", "eventual_stop", "phantom_braking", "replay", "sybil",
+                 "flood")
 OUTSIDER_KINDS = ("jam",)
 RANDOM_KINDS = ("random_position", "random_speed")
 
@@ -349,6 +381,7 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
     rng, states = memory
     states = list(states)
     extras: list[Beacon] = []
+    flood = 0  # copies of its own beacon to send after the loop (of the beacon as the lies leave it)
     for i, a in enumerate(spec.attacks):
         kind = a.kind
         if kind == "replay":  # records the victim's beacons even before its window
@@ -390,6 +423,10 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
             for j, fake in enumerate(sybil_ids(a), start=1):
                 extras.append(Beacon(fake, seq, t_s, state.position_m + sign * j * a.spacing_m, state.speed_mps,
                                      state.accel_mps2, spec.length_m))
+        elif kind == "flood":
+            flood += a.count
+    if flood:
+        extras.extend(_with(beacon, seq=flood_seq(beacon.seq, j)) for j in range(flood))
     return extras + [beacon], (rng, tuple(states))
 
 
@@ -399,7 +436,8 @@ def made_by(attack, sender: str, t_s: float) -> bool:
     Insider lies: the attacker's beacons inside the window. Sybil: the fake identities' beacons
     inside the window (the attacker's own beacon is honest). Replay: the victim's beacons
     generated at ``t_s`` with ``t_s + delay_s`` inside the window (a copy of them may be replayed;
-    the genuine copy carries the same claim). A jam makes no beacon."""
+    the genuine copy carries the same claim). Flood: the attacker's beacons inside the window (its
+    own and the copies: they claim the same). A jam makes no beacon."""
     kind = attack.kind
     if kind == "jam":
         return False

@@ -197,7 +197,7 @@ class Lockstep(ChannelSteps):
         self.gone: dict[str, float] = {}  # token gone, grace running: {id: wall time}
         self.state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
         self.readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
-        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil) before its own beacon
+        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil, flood) before its own beacon
 
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
@@ -224,8 +224,8 @@ class Lockstep(ChannelSteps):
             if got is None:
                 return
             b = got[0]
-            if b.sender != key_last:  # an attacker's extra (replay, sybil): sent before its own beacon
-                self.extras.setdefault(key_last, []).append(got)
+            if b.sender != key_last or attacks.is_flood_copy(b):  # an attacker's extra (replay, sybil,
+                self.extras.setdefault(key_last, []).append(got)  # flood copy): sent before its own beacon
                 return
             if b.seq < k_now or b.sender in self.beacons.get(b.seq, ()):
                 self.dropped["tx_stale_or_duplicate"] += 1
@@ -505,7 +505,7 @@ class Realtime(ChannelSteps):
         # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link. With
         # attackers, per link too: the arrays hold one packet per link per step, and no jam delay
         self.vectorised = vectorised and delivery == "receiver" and not s.attackers
-        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil) before its own beacon
+        self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil, flood) before its own beacon
         if self.vectorised:
             self.vec = VecLinks(s, self.ids, list(self.links))
             self.index = {vid: i for i, vid in enumerate(self.ids)}
@@ -593,7 +593,8 @@ class Realtime(ChannelSteps):
         if got is None:
             return
         b, auth = got
-        if b.sender != item.key:  # an attacker's extra (replay, sybil): goes out with its own beacon
+        if b.sender != item.key or attacks.is_flood_copy(b):  # an attacker's extra (replay, sybil, flood
+            # copy): goes out with its own beacon
             self.extras.setdefault(item.key, []).append(got)
             return
         if b.seq <= self.last_seq.get(b.sender, -1):
