@@ -34,6 +34,7 @@ ATTACKS = {
     "replay": "vehicle: cav2, victim: cav1, delay_s: 2",
     "sybil": "vehicle: cav1, count: 2, side: behind, spacing_m: 8",
     "jam": "vehicle: cav1",
+    "flood": "vehicle: cav1, count: 3",
 }
 # the attacks that change the followers when nothing detects them (the others: see the asserts)
 HARMFUL = {"constant_position_offset", "random_position", "constant_speed", "constant_speed_offset",
@@ -74,8 +75,11 @@ def test_attack_recorded_detected_and_measured(kind, baseline):
     if kind in HARMFUL:
         assert change_mps > 5.0, (kind, change_mps)
         assert gap_m < base_gap_m - 1.5, (kind, gap_m, base_gap_m)
-    else:  # cav1 claims to be behind everyone (ignored: behind), or a 2 s old copy (older than the store's)
+    else:  # cav1 claims to be behind everyone (ignored: behind), or a 2 s old copy (older than the store's),
+        # or copies of its true beacon (flood)
         assert change_mps < 0.5 and gap_m > base_gap_m - 0.1, (kind, change_mps, gap_m)
+    if kind == "flood":  # the copies claim the truth: no trajectory changes (lossless links here)
+        assert all(off.traces[v].position_m == baseline.traces[v].position_m for v in off.traces)
     trust = m_on["misbehaviour"]["total"]["trust"]
     if kind in NO_DETECTOR:
         assert trust["tp"] == 0  # nothing an attacker signed reached a detector as a lie
@@ -85,6 +89,16 @@ def test_attack_recorded_detected_and_measured(kind, baseline):
     # detected: the first distrust 0.5 s or less after the attack began, and the harm gone
     assert trust["tp"] > 0, kind
     assert 0 < trust["time_to_detect_s"]["0"] <= 0.5, (kind, trust["time_to_detect_s"])
+    if kind == "flood":
+        # beacon_rate catches it: the store's beacon of cav1 is a copy (sent first, kept: same time),
+        # its seq 2^20 ahead of the last one's at every step; each of the 3 detecting followers flags
+        # all 400 beacons of the window, and the first real one after it (seq going back: 3 fp)
+        rate = m_on["misbehaviour"]["total"]["beacon_rate"]
+        assert (rate["tp"], rate["fn"], rate["fp"], rate["time_to_detect_s"]["0"]) == (1200, 0, 3, 0.1)
+        # distrust 0.2 s in; after the window trust recovers 0.02 per beacon from 0: 25 more steps
+        assert (trust["tp"], trust["fn"], trust["fp"]) == (1197, 3, 75)
+        # detection costs a little: cav1's true beacons are dropped, its followers fall back to the radar
+        assert 0.0 < _max_speed_change_mps(on, baseline) < 0.5
     if kind == "sybil":  # two fake vehicles in the gap: detection halves the harm, it does not undo it
         assert _min_gap_m(on) > gap_m + 3.0, (_min_gap_m(on), gap_m)
     else:

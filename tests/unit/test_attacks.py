@@ -131,6 +131,52 @@ def test_sybil_places_fake_identities_behind_with_its_speed():
     assert attacks.identities(specs_l) == {"cav1": frozenset({"ghost1", "ghost2", "ghost3"})}
 
 
+def test_flood_sends_copies_of_its_beacon_under_seqs_no_real_beacon_has():
+    _, specs = spec_with("{kind: flood, vehicle: cav1, count: 3, from_s: 1, until_s: 2}",
+                         "{kind: constant_position_offset, vehicle: cav1, offset_m: 4, from_s: 1.5}")
+    spec = specs["cav1"]
+    assert len(sent(spec, 0.9)[0]) == 1 and len(sent(spec, 2.0)[0]) == 1  # [from_s, until_s)
+    out, _ = sent(spec, 1.0)
+    own = out[-1]
+    assert (own.sender, own.seq, own.position_m) == ("cav1", 10, 100.0)  # its own beacon last, unchanged
+    base = attacks.FLOOD_SEQ_BASE + 10 * attacks.FLOOD_SEQ_STRIDE
+    assert [b.seq for b in out[:-1]] == [base, base + 1, base + 2] == [attacks.flood_seq(10, j) for j in range(3)]
+    assert all(b == attacks._with(own, seq=b.seq) for b in out[:-1])  # the same claim, time and sender
+    assert all(attacks.is_flood_copy(b) for b in out[:-1]) and not attacks.is_flood_copy(own)
+    out, _ = sent(spec, 1.5)  # a copy of what the radio sends: the lie too
+    assert [b.position_m for b in out] == [104.0] * 4
+    # no copy's seq is another step's copy or any real seq (a real seq is the step: < 2^40)
+    seqs = [b.seq for k in range(10, 20) for b in sent(spec, k / 10, k=k)[0]]
+    assert len(set(seqs)) == len(seqs) == 40
+    assert min(b for b in seqs if b >= attacks.FLOOD_SEQ_BASE) > 2**40 - 1
+    specs_l = list(specs.values())
+    assert attacks.malicious(specs_l, "cav1", 1.0) and not attacks.malicious(specs_l, "cav1", 0.9)
+    assert not attacks.malicious(specs_l, "cav2", 1.0)
+    assert attacks.identities(specs_l) == {}  # it claims no other id
+
+
+def test_two_floods_of_one_vehicle_number_their_copies_on():
+    _, specs = spec_with("{kind: flood, vehicle: cav1, count: 2}", "{kind: flood, vehicle: cav1, count: 1000}")
+    out, _ = sent(specs["cav1"], 1.0)
+    assert [b.seq for b in out[:-1]] == [attacks.flood_seq(10, j) for j in range(1002)]
+    assert out[-2].seq < attacks.flood_seq(11, 0)
+
+
+def test_flood_in_process_every_copy_takes_its_links_draws_and_nothing_changes():
+    from testbed.engines.inprocess import run_inprocess
+
+    base = run_inprocess(load_scenario("paper-platoon", ["duration_s=10"]))
+    r = run_inprocess(load_scenario("paper-platoon", ["duration_s=10",
+                                                      "attackers=[{kind: flood, vehicle: cav2, count: 4, from_s: 2, until_s: 5}]"]))
+    for (a, b), link in r.links.items():
+        want = base.links[(a, b)].stats()
+        got = link.stats()
+        extra = 4 * 30 if a == "cav2" else 0  # four copies per step of 2..5 s on each of its links
+        assert (got.sent, got.delivered) == (want.sent + extra, want.delivered + extra), (a, b)
+    assert all(r.traces[v].position_m == base.traces[v].position_m for v in r.traces)
+    assert all(r.traces[v].speed_mps == base.traces[v].speed_mps for v in r.traces)
+
+
 def test_jam_windows_and_delays_per_link():
     s, specs = spec_with("{kind: jam, from_s: 1, until_s: 2, links: [{sender: cav1, receiver: '*'}]}",
                          "{kind: jam, vehicle: cav4, from_s: 3, delay_s: 0.25}")
@@ -168,7 +214,12 @@ def test_jam_drops_and_delays_in_process():
     ("{kind: phantom_braking, vehicle: cav1, accel_mps2: 3}", "attackers.0.accel_mps2: Input should be less than"),
     ("{kind: sybil, vehicle: cav1, prefix: cav, count: 2}", "attackers.0.prefix: the fake identities cav1, cav2"),
     ("{kind: jam, links: [{sender: cav9}]}", "attackers.0.links.0.sender: unknown vehicle 'cav9'"),
-    ("{kind: flood, vehicle: cav1}", "attackers.0"),
+    ("{kind: flud, vehicle: cav1}", "attackers.0: Input tag 'flud' found using 'kind' does not match"),
+    ("{kind: flood, vehicle: cav1, count: 0}", "attackers.0.count: Input should be greater than or equal to 1"),
+    ("{kind: flood, vehicle: cav1, count: 1001}", "attackers.0.count: Input should be less than or equal to 1000"),
+    ("{kind: flood, vehicle: nobody}", "attackers.0.vehicle: unknown vehicle 'nobody'"),
+    ("{kind: flood, count: 3}", "attackers.0.vehicle: Field required"),
+    ("{kind: flood, vehicle: cav1, from_s: 3, until_s: 2}", "attackers.0.until_s: must be after from_s (3)"),
 ])
 def test_scenario_errors_name_the_field(entry, message):
     with pytest.raises(ScenarioError) as exc:
