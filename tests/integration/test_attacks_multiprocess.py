@@ -98,3 +98,28 @@ def test_realtime_channel_gives_the_inprocess_link_numbers_for_replay_and_a_dela
         assert got[f"{a}->{b}"]["latency_s"]["max"] == pytest.approx(st.latency_s["max"], abs=1e-9), (a, b)
     assert want[("cav3", "cav4")].stats().sent == 51 + 31  # its own beacons and one replay per step of 2..5 s
     assert want[("lead", "cav1")].stats().latency_s["max"] == pytest.approx(0.3)  # 0.1 drawn + 0.2 jammed
+
+
+def test_lockstep_flood_equals_inprocess_and_every_copy_is_verified(tmp_path):
+    """A flood (vehicles/attacks.py): lockstep equals in process bit for bit; each copy is signed by
+    the attacker, verified by the channel and by each receiver it reaches, and recorded."""
+    s = load_scenario("paper-platoon", ["duration_s=6", "attackers=[{kind: flood, vehicle: cav1, count: 3, "
+                                        "from_s: 2, until_s: 4}]"])
+    metrics = run_multiprocess(s, tmp_path / "run", mode="lockstep", rerun="none")
+    want = of_result(run_inprocess(s))
+    assert of_run_dir(tmp_path / "run") == {"trajectories": want["trajectories"], "metrics": want["metrics"]}
+    copies = 3 * 20  # three per step of 2..4 s
+    procs = metrics["processes"]
+    assert procs["channel"]["signing"]["verified"] == 5 * 61 + copies  # every own beacon and every copy
+    assert procs["cav1"]["signing"]["signed"] == 61 + copies
+    for vid in ("lead", "cav2", "cav3", "cav4"):  # four senders' 60 delivered beacons (the last step's are
+        assert procs[vid]["signing"]["verified"] == 4 * 60 + copies, vid  # sent after the last delivery), + the copies
+        assert sum(procs[vid]["signing"][r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired",
+                                                       "replayed")) == 0, vid
+    assert procs["cav1"]["signing"]["verified"] == 4 * 60
+    records = read_mcap(tmp_path / "run" / "run.mcap").records
+    got = [r.obj() for r in records if r.topic == "/attacks"]
+    assert [(a["kind"], a["attacker"], a["params"]) for a in got] == [("flood", "cav1", {"count": 3})]
+    assert sum(r.topic == "/tx/cav1" for r in records) == 61 + copies  # the copies claim cav1: on its /tx
+    assert sum(r.topic == "/rx/cav2/cav1" for r in records) == 60 + copies
+    assert not [r.obj() for r in records if r.topic == "/events" and r.obj()["kind"].startswith("burst")]
