@@ -166,8 +166,8 @@ def test_flood_in_process_every_copy_takes_its_links_draws_and_nothing_changes()
     from testbed.engines.inprocess import run_inprocess
 
     base = run_inprocess(load_scenario("paper-platoon", ["duration_s=10"]))
-    r = run_inprocess(load_scenario("paper-platoon", ["duration_s=10",
-                                                      "attackers=[{kind: flood, vehicle: cav2, count: 4, from_s: 2, until_s: 5}]"]))
+    flood = "attackers=[{kind: flood, vehicle: cav2, count: 4, from_s: 2, until_s: 5}]"
+    r = run_inprocess(load_scenario("paper-platoon", ["duration_s=10", flood]))
     for (a, b), link in r.links.items():
         want = base.links[(a, b)].stats()
         got = link.stats()
