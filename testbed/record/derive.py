@@ -59,6 +59,7 @@ class EventDeriver:
 
     def __init__(self, scenario) -> None:
         self.dt = scenario.step_s
+        self.n_steps = scenario.n_steps  # a sender's own beacons are numbered by step: 0..n_steps
         self.steps = Steps(scenario)
         self.source: dict[str, str] = {}
         self.max_seq: dict[tuple[str, str], int] = {}
@@ -106,6 +107,8 @@ class EventDeriver:
     def _rx(self, m: dict) -> list[Record]:
         link = (m["sender"], m["receiver"])
         seq = m["beacon"]["seq"]
+        if not 0 <= seq <= self.n_steps:  # not in the sender's sequence (a flood copy, a forgery): no loss count
+            return []
         last = self.max_seq.get(link)
         if last is not None and seq <= last:
             return []

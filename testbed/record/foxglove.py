@@ -97,6 +97,7 @@ class FoxgloveChannels:
 
     def __init__(self, scenario) -> None:
         self.dt = scenario.step_s
+        self.n_steps = scenario.n_steps  # a sender's own beacons are numbered by step: 0..n_steps
         self.specs = vehicle_specs(scenario)
         self.ids = [v.id for v in self.specs]
         self.known = frozenset(self.ids)
@@ -157,6 +158,8 @@ class FoxgloveChannels:
     def _rx(self, m: dict) -> None:
         link = (m["sender"], m["receiver"])
         seq = m["beacon"]["seq"]
+        if not 0 <= seq <= self.n_steps:  # not in the sender's sequence (a flood copy, a forgery): no loss count
+            return
         last = self.max_seq.get(link)
         if last is not None and seq <= last:
             return  # overtaken or repeated: drawn when it first came
