@@ -79,6 +79,17 @@ def _lag_factor(p: PloegParams, dt: float) -> float:
     return math.exp(-dt / p.actuator_lag_s) if p.lag == "exact" else 1.0 - dt / p.actuator_lag_s
 
 
+def ploeg_problems(p: PloegParams, step_s: float) -> list[str]:
+    """The euler lag a' = a + dt (u_c - a) / tau weighs the old acceleration by 1 - dt / tau: for
+    dt / tau > 2 that is below -1 and the acceleration oscillates with a growing amplitude (the run
+    diverges to inf), so such a tau is refused at that step (``exact`` is stable for every tau)."""
+    if p.lag == "euler" and p.actuator_lag_s > 0 and step_s / p.actuator_lag_s > 2.0:
+        return [f"actuator_lag_s: the euler lag is unstable for step_s / actuator_lag_s > 2 (got {step_s:g} / "
+                f"{p.actuator_lag_s:g} = {step_s / p.actuator_lag_s:.3g}): use actuator_lag_s >= {step_s / 2:g}, "
+                "lag: exact, or a shorter step_s"]
+    return []
+
+
 def ploeg_step(speed_mps, s_fgap_m, leader_speed_mps, p: PloegParams, dt_s, extra) -> PloegTerms:
     """One Ploeg CACC decision (module docstring); ``extra``: accel_mps2, v2x_fresh, leader_accel_mps2, memory."""
     u, v_prev, est = extra["memory"]
@@ -181,4 +192,5 @@ MODEL = register(ControllerModel(
                            "actuator lag), degrading to a sensor estimate and a larger time gap without V2X",
     inputs=("accel_mps2", "v2x_fresh", "leader_accel_mps2"),
     memory=(("u", 0.0), ("leader_speed", math.nan), ("accel_estimate", 0.0)), fallback="v2x_fallback",
+    problems=ploeg_problems,
 ))

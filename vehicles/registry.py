@@ -77,6 +77,9 @@ class ControllerModel:
     inputs: tuple[str, ...] = ()  # extra inputs, out of EXTRA_INPUTS (the extension: module docstring)
     memory: tuple[tuple[str, float], ...] = ()  # per-vehicle memory: (name, initial value)
     fallback: str | None = None  # the internal that is 1.0 while the controller runs degraded
+    # the problems of its parameters at a step length (``(params, step_s) -> ['field: why', ...]``):
+    # a scenario's checks name them (e.g. a discretisation that is unstable at that step)
+    problems: Callable[[Any, float], list[str]] | None = None
 
     @property
     def extended(self) -> bool:

@@ -250,7 +250,7 @@ def compute_metrics(result: RunResult, *, vehicles: dict | None = None) -> dict:
             "gap_error_l2": g_l2,
             "collisions": sum(1 for v in vehicles.values() if v["collided"]),
             "min_gap_m": min(gaps) if gaps else None,
-            "max_abs_jerk_mps3": max(jerks) if jerks else 0.0,
+            "max_abs_jerk_mps3": max((j for j in jerks if j is not None), default=None if jerks else 0.0),
             "string_stability": string_stability(result, arrays, times),
         },
         "vehicles": vehicles,

@@ -442,6 +442,10 @@ def check_semantics(s: Scenario) -> list[str]:
             want = "scripted" if v.role == "scripted" else " or ".join(registry.names())
             problems.append(f"vehicles.{v.id}.controller.model: role {v.role} needs {want}, "
                             f"got {v.controller.model}")
+        if not scripted and v.controller.model in registry.names():
+            check = registry.get(v.controller.model).problems
+            for problem in (check(v.controller, s.step_s) if check is not None else ()):
+                problems.append(f"vehicles.{v.id}.controller.{problem}")
         if v.role == "human" and v.sensor is None:
             problems.append(f"vehicles.{v.id}.sensor: a human-driven vehicle needs a sensor (its eyes)")
     by_pos = sorted(s.vehicles, key=lambda v: v.initial_position_m)

@@ -85,3 +85,16 @@ def test_a_blackout_degrades_without_collision():
     tr = a.traces["cav3"]
     assert set(tr.internals["v2x_fallback"]) == {1.0}
     assert tr.gap_m[-1] == pytest.approx(2.0 + 1.5 * 15.0, abs=0.5)  # at 120 s the leader drives 15 m/s
+
+
+def test_an_unstable_euler_lag_is_refused_naming_the_field():
+    # 1 - dt / tau < -1 makes the acceleration oscillate and grow: such a tau is refused at that step
+    from testbed.config.scenario import ScenarioError, load_scenario
+
+    sets = ["vehicles.*.controller.model=ploeg", "vehicles.*.controller.lag=euler"]
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("paper-platoon", [*sets, "vehicles.cav2.controller.actuator_lag_s=0.0499"])
+    assert any(p.startswith("vehicles.cav2.controller.actuator_lag_s: the euler lag is unstable") for p in err.value.problems)
+    assert len(err.value.problems) == 1
+    load_scenario("paper-platoon", [*sets, "vehicles.*.controller.actuator_lag_s=0.05"])  # dt / tau = 2: not growing
+    load_scenario("paper-platoon", ["vehicles.*.controller.model=ploeg", "vehicles.*.controller.actuator_lag_s=0.001"])
