@@ -4,7 +4,7 @@ without it (docs/security.md "Attacks", docs/misbehaviour.md).
 
 The platoon is paper-platoon's with IDM followers (IADM hardly reacts to a false gap while the
 speeds are right: its response to the position lies is measured in the attack-detection sweep), the
-attack from 30 s to 70 s, in process (the multi-process runs of the same attacks equal these:
+attack from 30 s to 70 s of an 80 s run, in process (the multi-process runs of the same attacks equal these:
 tests/integration/test_attacks_multiprocess.py, test_misbehaviour_multiprocess.py).
 """
 
@@ -43,7 +43,7 @@ NO_DETECTOR = {"jam", "replay"}  # an outsider's jam leaves no beacon to check; 
 
 
 def _run(sets: list[str]):
-    s = load_scenario("paper-platoon", IDM + sets)
+    s = load_scenario("paper-platoon", ["duration_s=80", *IDM, *sets])
     r = run_inprocess(s)
     return r, compute_metrics(r)
 
