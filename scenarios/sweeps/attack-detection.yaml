@@ -13,7 +13,7 @@
 #   braking     phantom braking: its beacons report a hard deceleration from its speed at 30 s
 #   sybil       two fake vehicles 8 m apart behind cav1 (in the gap its follower keeps)
 # To add an attack: one more value (an `attackers` list) with its label. 80 s (the attack runs 50 s
-# of it), a channel of PDR 0.9 so the seeds differ. 7 attacks x 2 x 4 controllers x 2 seeds = 112
+# of it), a channel of PDR 0.9 so the seeds differ. 7 attacks x 2 x 5 controllers x 2 seeds = 140
 # runs, in process (the batch engine does not step attackers).
 name: attack-detection
 description: >-
@@ -37,7 +37,7 @@ grid:
       - [{kind: phantom_braking, vehicle: cav1, from_s: 30}]
       - [{kind: sybil, vehicle: cav1, count: 2, side: behind, spacing_m: 8, from_s: 30}]
   - {name: detection, path: vehicles.*.misbehaviour.enabled, values: [false, true]}
-  - {name: controller, path: vehicles.*.controller.model, values: [iadm, idm, acc, cacc]}
+  - {name: controller, path: vehicles.*.controller.model, values: [iadm, idm, acc, cacc, ploeg]}
 seeds: 2
 report:
   compare: detection

@@ -236,7 +236,7 @@ def test_labels_name_the_values_and_pick_them():
     spec, folder = sweep.read_sweep("attack-detection", grid={"attack": ["stop", "sybil"]})
     cells, _, _, _ = sweep.expand(spec, folder)
     assert [g.labels for g in spec.grid][0] == ["stop", "sybil"]
-    assert {c.labels["attack"] for c in cells} == {"stop", "sybil"} and len(cells) == 2 * 2 * 4
+    assert {c.labels["attack"] for c in cells} == {"stop", "sybil"} and len(cells) == 2 * 2 * 5
     stop = next(c for c in cells if c.labels["attack"] == "stop")
     assert [a.kind for a in stop.scenario.attackers] == ["eventual_stop"]
     spec, _ = sweep.read_sweep("attack-detection", grid={"attack": [[]]})  # raw values: the labels go
