@@ -104,3 +104,22 @@ def test_attack_recorded_detected_and_measured(kind, baseline):
     else:
         assert _min_gap_m(on) > base_gap_m - 0.1, (kind, _min_gap_m(on), base_gap_m)
         assert _max_speed_change_mps(on, baseline) < 1.5, (kind, _max_speed_change_mps(on, baseline))
+
+
+def test_every_attack_is_in_the_recording(tmp_path):
+    # one in-process run with each attack in a window of its own: the MCAP's /attacks holds them all
+    import subprocess
+    import sys
+
+    from testbed.record.mcap_io import read_mcap
+
+    entries = [f"{{kind: {kind}, {ATTACKS[kind]}, from_s: {2 + 2 * i}, until_s: {3 + 2 * i}}}"
+               for i, kind in enumerate(sorted(ATTACKS))]
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "inprocess", "--rerun", "none",
+                        "--set", "duration_s=30", "--set", f"attackers=[{', '.join(entries)}]", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    got = [r.obj() for r in read_mcap(out / "run.mcap").records if r.topic == "/attacks"]
+    assert [a["kind"] for a in got] == sorted(ATTACKS)
+    assert [(a["from_s"], a["until_s"]) for a in got] == [(2.0 + 2 * i, 3.0 + 2 * i) for i in range(len(ATTACKS))]
