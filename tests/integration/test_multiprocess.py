@@ -117,9 +117,10 @@ def events_of(run: Path) -> list[dict]:
 
 @pytest.mark.parametrize("scenario", ["paper-platoon", "lossy-v2x"])
 def test_lockstep_equals_inprocess(tmp_path, scenario):
-    ref = inprocess_run(load_scenario(scenario), tmp_path / "inprocess")
+    # the first 60 s through the CLI (the whole runs in lockstep: tests/e2e/test_fingerprints.py)
+    ref = inprocess_run(load_scenario(scenario, ["duration_s=60"]), tmp_path / "inprocess")
     out = tmp_path / "lockstep"
-    p = subprocess.run([sys.executable, "-m", "testbed", "run", scenario, "--mode", "lockstep",
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", scenario, "--mode", "lockstep", "--duration-s", "60",
                         "--rerun", "none", "--out", str(out)],
                        capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert p.returncode == 0, p.stderr
