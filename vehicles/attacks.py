@@ -39,7 +39,9 @@ Pure core: no Zenoh, Rerun, MCAP or YAML.
 from __future__ import annotations
 
 import math
+import typing
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Annotated, Literal
 
 from vehicles._config import Ge, Gt, Le, params
@@ -234,10 +236,9 @@ class Jam:
 
 ATTACK_TYPES = (ConstantPosition, ConstantPositionOffset, RandomPosition, ConstantSpeed, ConstantSpeedOffset,
                 RandomSpeed, EventualStop, PhantomBraking, Replay, Sybil, Flood, Jam)  # by ``kind``: ``attackers:``
-INSIDER_KINDS = ("constant_position", "constant_position_offset", "random_position", "constant_speed",
-                 "constant_speed_offset", "random_speed", "eventual_stop", "phantom_braking", "replay", "sybil",
-                 "flood")
-OUTSIDER_KINDS = ("jam",)
+KINDS = tuple(typing.get_args(typing.get_type_hints(a)["kind"])[0] for a in ATTACK_TYPES)  # their ``kind`` tags
+OUTSIDER_KINDS = ("jam",)  # attacks on the channel, not by a vehicle's radio
+INSIDER_KINDS = tuple(k for k in KINDS if k not in OUTSIDER_KINDS)
 RANDOM_KINDS = ("random_position", "random_speed")
 
 
@@ -248,7 +249,7 @@ def active(attack, t_s: float) -> bool:
 
 def is_insider(attack) -> bool:
     """An attack carried out by a vehicle's radio (not a jam on the channel)."""
-    return attack.kind != "jam"
+    return attack.kind not in OUTSIDER_KINDS
 
 
 def sybil_ids(attack) -> tuple[str, ...]:
@@ -343,13 +344,6 @@ def initial_memory(spec, seed: int) -> tuple:
     return (rng, (None,) * len(spec.attacks))
 
 
-def _with(b: Beacon, **kw) -> Beacon:
-    f = {"sender": b.sender, "seq": b.seq, "gen_time_s": b.gen_time_s, "position_m": b.position_m,
-         "speed_mps": b.speed_mps, "accel_mps2": b.accel_mps2, "length_m": b.length_m}
-    f.update(kw)
-    return Beacon(**f)
-
-
 def _replay(a, t_s: float, st, store: Mapping[str, Beacon]) -> tuple[Beacon | None, tuple]:
     """The beacon a replay sends at ``t_s`` (None: none new) and its state: (history of (t seen,
     beacon) of the victim, generation time of the last replayed)."""
@@ -392,23 +386,23 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
         if not active(a, t_s):
             continue
         if kind == "constant_position":
-            beacon = _with(beacon, position_m=a.position_m)
+            beacon = replace(beacon, position_m=a.position_m)
         elif kind == "constant_position_offset":
-            beacon = _with(beacon, position_m=beacon.position_m + a.offset_m)
+            beacon = replace(beacon, position_m=beacon.position_m + a.offset_m)
         elif kind == "random_position":
             u = float(rng.random())
-            beacon = _with(beacon, position_m=beacon.position_m + (a.offset_min_m + u * (a.offset_max_m - a.offset_min_m)))
+            beacon = replace(beacon, position_m=beacon.position_m + (a.offset_min_m + u * (a.offset_max_m - a.offset_min_m)))
         elif kind == "constant_speed":
-            beacon = _with(beacon, speed_mps=a.speed_mps)
+            beacon = replace(beacon, speed_mps=a.speed_mps)
         elif kind == "constant_speed_offset":
-            beacon = _with(beacon, speed_mps=beacon.speed_mps + a.offset_mps)
+            beacon = replace(beacon, speed_mps=beacon.speed_mps + a.offset_mps)
         elif kind == "random_speed":
             u = float(rng.random())
-            beacon = _with(beacon, speed_mps=a.min_mps + u * (a.max_mps - a.min_mps))
+            beacon = replace(beacon, speed_mps=a.min_mps + u * (a.max_mps - a.min_mps))
         elif kind == "eventual_stop":
             if states[i] is None:
                 states[i] = state.position_m
-            beacon = _with(beacon, position_m=states[i], speed_mps=0.0, accel_mps2=0.0)
+            beacon = replace(beacon, position_m=states[i], speed_mps=0.0, accel_mps2=0.0)
         elif kind == "phantom_braking":
             if states[i] is None:
                 states[i] = (t_s, state.position_m, state.speed_mps)
@@ -416,7 +410,7 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
             acc = a.accel_mps2
             tau = min(t_s - t0, v0 / -acc)
             speed = max(0.0, v0 + acc * tau)
-            beacon = _with(beacon, position_m=p0 + v0 * tau + 0.5 * acc * tau * tau, speed_mps=speed,
+            beacon = replace(beacon, position_m=p0 + v0 * tau + 0.5 * acc * tau * tau, speed_mps=speed,
                            accel_mps2=acc if speed > 0.0 else 0.0)
         elif kind == "sybil":
             sign = 1.0 if a.side == "ahead" else -1.0
@@ -426,7 +420,7 @@ def transmit(spec, state: KinState, seq: int, t_s: float, memory: tuple,
         elif kind == "flood":
             flood += a.count
     if flood:
-        extras.extend(_with(beacon, seq=flood_seq(beacon.seq, j)) for j in range(flood))
+        extras.extend(replace(beacon, seq=flood_seq(beacon.seq, j)) for j in range(flood))
     return extras + [beacon], (rng, tuple(states))
 
 

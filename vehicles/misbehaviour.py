@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from vehicles._config import Ge, Gt, Le, params
-from vehicles.perception import Beacon, SensorReading
+from vehicles.perception import Beacon, SensorReading, extrapolate
 
 DETECTORS = ("sensor_gap", "sensor_speed", "position_jump", "speed_jump", "speed_bound", "accel_bound",
              "beacon_rate")
@@ -146,8 +146,8 @@ class Own:
 def claimed_now(b: Beacon, now_s: float) -> tuple[float, float, float]:
     """(position, speed, age) the sender claims for now: its beacon at constant acceleration."""
     age = max(0.0, now_s - b.gen_time_s)
-    speed = max(0.0, b.speed_mps + b.accel_mps2 * age)
-    return b.position_m + 0.5 * (b.speed_mps + speed) * age, speed, age
+    position, speed = extrapolate(b, age, "constant_accel")
+    return position, speed, age
 
 
 def new_beacons(state: DetectorState, store: Mapping[str, Beacon]) -> list[Beacon]:

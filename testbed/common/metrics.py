@@ -273,14 +273,11 @@ def compute_metrics(result: RunResult, *, vehicles: dict | None = None) -> dict:
 def attack_list(s) -> list[dict]:
     """The run's attacks as ground truth: kind, attacker, window [from_s, until_s) (None: no end) and
     the attack's own parameters."""
-    import dataclasses
-
     out = []
     for a in s.attackers:
-        fields = {f.name: getattr(a, f.name) for f in dataclasses.fields(a)}
-        rest = {k: v for k, v in fields.items() if k not in ("kind", "vehicle", "from_s", "until_s")}
+        rest = {k: v for k, v in _plain(a).items() if k not in ("kind", "vehicle", "from_s", "until_s")}
         out.append({"kind": a.kind, "attacker": a.vehicle, "from_s": float(a.from_s), "until_s": _f(a.until_s),
-                    "params": {k: _plain(v) for k, v in rest.items()}})
+                    "params": rest})
     return out
 
 
@@ -303,15 +300,12 @@ def _rates(c: dict) -> dict:
 def misbehaviour_metrics(result: RunResult) -> dict:
     """Per receiving vehicle with detection and per detector (``vehicles.misbehaviour.SCORED``; ``trust``:
     the sender distrusted after the beacon): TP/FP/TN/FN over the beacons it checked, each labelled by
-    ``vehicles.attacks.malicious`` at its generation time, TPR, FPR, and ``time_to_detect_s`` per attack
+    the run's attacks (``vehicles.attacks.made_by``, whose union is ``malicious``) at its generation time, TPR, FPR, and ``time_to_detect_s`` per attack
     whose beacons it checked (by its index in metrics.json's ``attacks``: the first step time at which it flagged a
     beacon of that attack (``attacks.made_by``: the attacker's lies, its sybil ids, a replay's victim),
     less the attack's start; None: never). ``total``: the counts
     summed over the receivers, and per attack the earliest detection by any receiver."""
-    from testbed.config.scenario import vehicle_specs
-
     s = result.scenario
-    specs = vehicle_specs(s)
     times = result.times_s
     labels = [(str(i), a) for i, a in enumerate(s.attackers)]
     per: dict[str, dict] = {}
@@ -325,16 +319,14 @@ def misbehaviour_metrics(result: RunResult) -> dict:
             if d is None:
                 continue
             for v in d.verdicts:
-                truth = attack_models.malicious(specs, v.sender, v.gen_time_s)
+                # the attacks that may have made this beacon (their union: ``attacks.malicious``)
+                made = [(name, a) for name, a in labels if attack_models.made_by(a, v.sender, v.gen_time_s)]
+                truth = bool(made)
                 flagged = set(v.flags) | ({TRUST} if v.distrusted else set())
                 for det in SCORED:
                     hit = det in flagged
                     counts[det]["tp" if truth and hit else "fn" if truth else "fp" if hit else "tn"] += 1
-                if not truth:
-                    continue
-                for name, a in labels:
-                    if not attack_models.made_by(a, v.sender, v.gen_time_s):
-                        continue
+                for name, a in made:
                     for det in SCORED:
                         got = first[det].get(name)
                         if det in flagged and got is None:

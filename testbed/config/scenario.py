@@ -312,9 +312,7 @@ def _kinds(union: Any) -> set[str]:
 # Tags of the discriminated unions (controller models, channel model kinds): pydantic puts them in
 # error locations, but they are not fields the user wrote.
 _UNION_TAGS = set(CONTROLLER_TYPES).union(*(_kinds(u) for u in (PdrModel, DropsModel, LatencyModel)),
-                                          (f.default for m in attack_models.ATTACK_TYPES
-                                           for f in [m.__dataclass_fields__["kind"]] if isinstance(f.default, str)),
-                                          attack_models.INSIDER_KINDS, attack_models.OUTSIDER_KINDS)
+                                          attack_models.KINDS)
 
 
 def _format_errors(exc: ValidationError, raw: dict) -> list[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -141,7 +142,7 @@ def test_flood_sends_copies_of_its_beacon_under_seqs_no_real_beacon_has():
     assert (own.sender, own.seq, own.position_m) == ("cav1", 10, 100.0)  # its own beacon last, unchanged
     base = attacks.FLOOD_SEQ_BASE + 10 * attacks.FLOOD_SEQ_STRIDE
     assert [b.seq for b in out[:-1]] == [base, base + 1, base + 2] == [attacks.flood_seq(10, j) for j in range(3)]
-    assert all(b == attacks._with(own, seq=b.seq) for b in out[:-1])  # the same claim, time and sender
+    assert all(b == dataclasses.replace(own, seq=b.seq) for b in out[:-1])  # the same claim, time and sender
     assert all(attacks.is_flood_copy(b) for b in out[:-1]) and not attacks.is_flood_copy(own)
     out, _ = sent(spec, 1.5)  # a copy of what the radio sends: the lie too
     assert [b.position_m for b in out] == [104.0] * 4
