@@ -235,11 +235,23 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                     t0 = time.time() + START_LEAD_S
                     t0_holder["t0"] = t0
                     pub_start.put(encode_start(t0, mode))
-                    end_wait = t0 + time_at(n, dt) + max(2.0, 10 * dt)
+                    # Past the run's nominal end, wait while states still come in: an overloaded run
+                    # that falls behind its clock finishes late and is judged by the fidelity guard
+                    # (timing_degraded); only a run that stops making progress fails.
+                    stall_s = max(2.0, 10 * dt)
+                    end_wait = t0 + time_at(n, dt) + stall_s
+                    seen = sum(len(states[vid]) for vid in vids)
                     while any(n not in states[vid] for vid in vids):  # a lost one: its ghost's
+                        if (now_seen := sum(len(states[vid]) for vid in vids)) > seen:
+                            seen = now_seen
+                            end_wait = max(end_wait, time.time() + stall_s)
                         if time.time() > end_wait:
                             late = [vid for vid in vids if n not in states[vid]]
-                            raise RunFailed(f"real-time run: the last states of {late} did not come in time")
+                            raise RunFailed(f"real-time run: the last states of {late} did not come in time "
+                                            f"(none came for {stall_s:.1f} s)")
+                        if time.monotonic() > deadline:
+                            raise RunFailed(f"run wall-clock limit {opts.max_wall_s:.0f} s reached waiting "
+                                            f"for the last states")
                         if CHANNEL in lost:
                             if taken_next[0] == 0:
                                 taken_next[0] = min((max(states[v], default=-1) + 1 for v in vids), default=0)
