@@ -434,19 +434,26 @@ class _Batch:
         none2 = np.zeros((R, 0))
         ns = len(self.sens)
         noisy = self.noisy_gap or self.noisy_speed
-        P = np.zeros((R, nd, kernels.N_PARAMS))
+        # per driven vehicle: its model's code, its parameter columns (P: as wide as this batch's
+        # models need), its memory (M, from the model's initial memory); per model code its bound
+        # codes (-> BOUND_NAMES) and its internals' rows of b_int
+        present = [kernels.model_code(model) for model, *_ in self.controllers]
+        P = np.zeros((R, nd, max([len(kernels.FIELDS[code]) for code in present], default=1)))
+        M = np.zeros((R, nd, kernels.N_MEMORY))
         model_of_d = np.full(nd, -1, dtype=np.intp)
-        codes = {kernels.IADM: np.zeros(5, np.int8), kernels.IDM: np.zeros(3, np.int8)}
+        codes = np.zeros((len(kernels.FIELDS), max(len(m.bounds) for m in registry.models())), np.int8)
         pos_in_d = {c: i for i, c in enumerate(self.driven)}
-        for model, cols, params, mcodes in self.controllers:
-            code = kernels.model_code(model)
+        for code, (model, cols, params, mcodes) in zip(present, self.controllers):
             idx = [pos_in_d[c] for c in cols]
             model_of_d[idx] = code
-            codes[code] = mcodes
-            for j, name in enumerate(kernels.FIELDS[code]):
-                P[:, idx, j] = np.broadcast_to(np.asarray(getattr(params, name), dtype=float), (R, len(cols)))
-        ints = {code: np.array([INTERNAL_KEYS.index(key) for key in keys], dtype=np.intp)
-                for code, keys in kernels.INTERNALS.items()}
+            codes[code, :len(mcodes)] = mcodes
+            for j, col in enumerate(kernels.columns(code, params, self.dt)):
+                P[:, idx, j] = np.broadcast_to(np.asarray(col, dtype=float), (R, len(cols)))
+            for j, value in enumerate(model.initial_memory()):
+                M[:, idx, j] = value
+        ints = np.zeros((len(kernels.INTERNALS), max(map(len, kernels.INTERNALS.values()))), np.intp)
+        for code, keys in kernels.INTERNALS.items():
+            ints[code, :len(keys)] = [INTERNAL_KEYS.index(key) for key in keys]
         if self.use_v2x:
             inbound = [[l for l, b in enumerate(self.rx) if b == c] for c in self.recv]
             width = max(1, max(len(x) for x in inbound))
@@ -470,8 +477,7 @@ class _Batch:
             tx=np.asarray(self.tx, np.intp), rx=np.asarray(self.rx, np.intp), recv_of_d=pos_in(self.recv), **v2x,
             driven=np.asarray(self.driven, np.intp), policy=np.ascontiguousarray(self.policy, np.intp),
             assoc=np.ascontiguousarray(self.assoc), cap=self.cap, free_gap=self.free_gap,
-            model_of_d=model_of_d, P=P, iadm_codes=codes[kernels.IADM], idm_codes=codes[kernels.IDM],
-            iadm_ints=ints[kernels.IADM], idm_ints=ints[kernels.IDM],
+            model_of_d=model_of_d, P=P, codes=codes, ints=ints, M=M,
             scripted=np.asarray(self.scripted, np.intp),
             script_speed=(np.stack([self.script_speed[c] for c in self.scripted]) if self.scripted
                           else np.zeros((0, R, self.n + 1))))
@@ -664,8 +670,8 @@ class _Batch:
                   a["noisy_gap"], a["noisy_speed"], a["use_v2x"])
         last = (ring, a["times_ext"], a["l_timeout_eps"], a["l_range"], a["l_mode"], a["l_length"], a["tx"],
                 a["rx"], a["recv"], a["recv_of_d"], a["inbound"], a["driven"], a["policy"], a["assoc"], a["cap"],
-                a["free_gap"], a["model_of_d"], a["P"], a["iadm_codes"], a["idm_codes"], a["iadm_ints"],
-                a["idm_ints"], a["scripted"], a["script_speed"])
+                a["free_gap"], a["model_of_d"], a["P"], a["codes"], a["ints"], a["M"], a["scripted"],
+                a["script_speed"])
         for k in range(n + 1):
             t = times[k]
             kb = k % B

@@ -46,27 +46,78 @@ except ImportError:  # pragma: no cover - numba is a dependency
     numba = None
 
 # the models with a kernel: their codes in the kernel, their parameter columns in ``P``
-IADM, IDM = 0, 1
+IADM, IDM, ACC, CACC, PLOEG = range(5)
 IADM_FIELDS = ("max_accel_mps2", "max_decel_mps2", "aggressiveness", "standstill_gap_m", "free_flow_speed_mps",
                "decel_negative", "radicand_zero", "decel_limit", "speed_equal_tol_mps", "dec_binding")
 IDM_FIELDS = ("max_accel_mps2", "max_decel_mps2", "standstill_gap_m", "free_flow_speed_mps", "time_headway_s",
               "accel_exponent", "decel_limit", "min_gap_m", "two_sqrt_ab")
+# SUMO's ACC law's gains and thresholds (``vehicles.acc.acc_law``), a block of P in this order: ACC's own
+# (P[8:17]) and CACC's ACC fallback (P[20:29], ``CACCArrays.acc``)
+ACC_LAW = ("speed_control_gain", "gap_closing_gain_speed", "gap_closing_gain_space", "gap_gain_speed",
+           "gap_gain_space", "collision_gain_speed", "collision_gain_space", "speed_control_above_m",
+           "gap_control_below_m")
+_SUMO_COMMON = ("time_gap_s", "desired_speed_mps", "max_speed_mps", "min_gap_m", "max_accel_mps2", "max_decel_mps2",
+                "emergency_decel_mps2", "leader_decel_mps2")  # P[0:8] of ACC and CACC
+ACC_FIELDS = (*_SUMO_COMMON, *ACC_LAW, "emergency_override_mps", "xiao", "cap")
+CACC_FIELDS = (*_SUMO_COMMON, "speed_control_gain", "gap_closing_gain_gap", "gap_closing_gain_gap_dot",
+               "gap_gain_gap", "gap_gain_gap_dot", "collision_gain_gap", "collision_gain_gap_dot",
+               "speed_control_min_gap_m", "speed_control_time_gap_s", "gap_control_time_gap_s",
+               "emergency_override_mps", "acc_time_gap_s", *("acc." + g for g in ACC_LAW), "cap")
+PLOEG_FIELDS = ("time_gap_s", "standstill_gap_m", "kp_per_s2", "kd_per_s", "desired_speed_mps", "cruise_gain_per_s",
+                "max_accel_mps2", "max_decel_mps2", "degraded_time_gap_s", "estimate_filter_s", "lag_k",
+                "sensor_estimate")
 IADM_INTERNALS = ("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps", "v_acc_mps", "v_dec_mps", "a_comf_mps2",
                   "b_comf_mps2")
 IDM_INTERNALS = ("s_fgap_m", "s_safe_m", "s_net_m", "fspeed_mps")
-N_PARAMS = max(len(IADM_FIELDS), len(IDM_FIELDS))
-FIELDS = {IADM: IADM_FIELDS, IDM: IDM_FIELDS}
-INTERNALS = {IADM: IADM_INTERNALS, IDM: IDM_INTERNALS}
+ACC_INTERNALS = ("s_fgap_m", "desired_accel_mps2", "spacing_error_m", "v_safe_mps")
+CACC_INTERNALS = (*ACC_INTERNALS, "v2x_fallback")
+PLOEG_INTERNALS = ("s_fgap_m", "desired_accel_mps2", "spacing_error_m", "leader_accel_mps2", "v2x_fallback")
+FIELDS = {IADM: IADM_FIELDS, IDM: IDM_FIELDS, ACC: ACC_FIELDS, CACC: CACC_FIELDS, PLOEG: PLOEG_FIELDS}
+INTERNALS = {IADM: IADM_INTERNALS, IDM: IDM_INTERNALS, ACC: ACC_INTERNALS, CACC: CACC_INTERNALS,
+             PLOEG: PLOEG_INTERNALS}
+N_PARAMS = max(map(len, FIELDS.values()))
+N_MEMORY = 3  # the widest memory (Ploeg's: u, the leader speed of the step before, the estimate)
+ACC_NUMERICAL_EPS = 0.001  # vehicles.acc.NUMERICAL_EPS (SUMO's; a test pins them equal)
+ACC_EMERGENCY_DECEL_AMPLIFIER = 1.2  # vehicles.acc.EMERGENCY_DECEL_AMPLIFIER
+
+
+def _step_arrays_by_code() -> dict:
+    from vehicles.acc import acc_step_arrays  # noqa: PLC0415 - the models' modules, at the first batch
+    from vehicles.cacc import cacc_step_arrays  # noqa: PLC0415
+    from vehicles.iadm import iadm_step_arrays  # noqa: PLC0415
+    from vehicles.idm import idm_step_arrays  # noqa: PLC0415
+    from vehicles.ploeg import ploeg_step_arrays  # noqa: PLC0415
+
+    return {IADM: iadm_step_arrays, IDM: idm_step_arrays, ACC: acc_step_arrays, CACC: cacc_step_arrays,
+            PLOEG: ploeg_step_arrays}
 
 
 def model_code(model) -> int | None:
     """The kernel's code of a registered controller model (``vehicles.registry.ControllerModel``),
-    None where it has no kernel: a model other than IADM and IDM, or one whose array step is not
-    the registered one (a test's replacement)."""
-    from vehicles.iadm import iadm_step_arrays
-    from vehicles.idm import idm_step_arrays
+    None where it has no kernel: a model other than the built-ins (IADM, IDM, ACC, CACC, Ploeg),
+    or one whose array step is not the registered one (a test's replacement)."""
+    return {id(f): code for code, f in _step_arrays_by_code().items()}.get(id(model.step_arrays))
 
-    return {id(iadm_step_arrays): IADM, id(idm_step_arrays): IDM}.get(id(model.step_arrays))
+
+def columns(code: int, params, dt: float) -> list:
+    """The parameter columns ``P[:, vehicles, j]`` of a model's vehicles, in ``FIELDS[code]``
+    order, from its array params (``model.arrays(...)``; switches as 1.0 / 0.0): IADM's and IDM's
+    attributes; ACC's ``f`` fields, its gap margin and cap switches; CACC's ``f`` fields, its
+    fallback's gains (``acc``) and cap switch; Ploeg's ``f`` fields, its lag's weight at ``dt``
+    (``PloegArrays.lag_k``: ``math.exp`` in Python, not compiled) and its estimate switch."""
+    if code in (IADM, IDM):
+        return [getattr(params, name) for name in FIELDS[code]]
+    special = {"xiao": lambda: getattr(params, "xiao"), "cap": lambda: params.cap,
+               "lag_k": lambda: params.lag_k(dt), "sensor_estimate": lambda: params.sensor_estimate}
+    out = []
+    for name in FIELDS[code]:
+        if name in special:
+            out.append(special[name]())
+        elif name.startswith("acc."):
+            out.append(params.acc[name[4:]])
+        else:
+            out.append(params.f[name])
+    return out
 
 
 def wanted() -> bool | None:
@@ -267,6 +318,234 @@ if numba is not None:
             bint[ints[3], kb, r, c] = fspeed
         return nxt, codes[bound]
 
+    # ------------------------------------------------------------ SUMO's ACC and CACC, Ploeg's CACC
+    # Python's ``min(a, b)`` / ``max(a, b)`` (``vehicles.exact.pymin`` / ``pymax``): ``b`` only if
+    # strictly smaller / larger (ties and NaN keep ``a``), the argument order as the scalar writes it.
+    @_inline
+    def _pmin(a, b):
+        return b if b < a else a
+
+    @_inline
+    def _pmax(a, b):
+        return b if b > a else a
+
+    @_inline
+    def _brake_gap(speed, decel, dt):
+        """``vehicles.acc.brake_gap`` (SUMO's ``brakeGapEuler``)."""
+        red = decel * dt
+        steps = np.trunc(speed / red)
+        return dt * (steps * speed - red * steps * (steps + 1.0) / 2.0)
+
+    @_inline
+    def _safe_stop_speed(gap, decel, headway, dt):
+        """``vehicles.acc.safe_stop_speed`` (SUMO's ``maximumSafeStopSpeedEuler``)."""
+        g = gap - ACC_NUMERICAL_EPS
+        if g <= 0.0:
+            return 0.0
+        b = decel * dt
+        t, s = headway, dt
+        n = np.floor(0.5 - ((t + math.sqrt(s * s + 4.0 * (s * (2.0 * g / b - t) + t * t)) * -0.5) / s))
+        h = 0.5 * n * (n - 1) * b * s + n * b * t
+        r = (g - h) / (n * s + t)
+        return n * b + r
+
+    @_inline
+    def _emergency_decel(gap, speed, leader_speed, leader_decel, b_emergency):
+        """``vehicles.acc.emergency_decel`` (SUMO's ``calculateEmergencyDeceleration``)."""
+        if gap <= 0.0:
+            return b_emergency
+        b1 = 0.5 * speed * speed / (gap + 0.5 * leader_speed * leader_speed / leader_decel)
+        if b1 <= leader_decel:
+            return b1
+        return 0.5 * (speed * speed - leader_speed * leader_speed) / gap
+
+    @_inline
+    def _safe_follow_speed(gap, speed, leader_speed, decel, leader_decel, b_emergency, headway, dt, on_insertion):
+        """``vehicles.acc.safe_follow_speed`` (SUMO's ``maximumSafeFollowSpeed``, Euler)."""
+        if gap >= 0.0:
+            x = _safe_stop_speed(gap + _brake_gap(leader_speed, _pmax(decel, leader_decel), dt), decel, headway, dt)
+        else:
+            x = _pmax(speed - b_emergency * dt, 0.0)
+        if decel != b_emergency and not on_insertion:
+            orig = (speed - x) / dt
+            if orig > decel + ACC_NUMERICAL_EPS:
+                safe = ACC_EMERGENCY_DECEL_AMPLIFIER * _emergency_decel(gap, speed, leader_speed, leader_decel,
+                                                                        b_emergency)
+                safe = _pmin(_pmax(safe, decel), orig)
+                x = _pmax(speed - safe * dt, 0.0)
+        return x
+
+    @_inline
+    def _lane_speed(speed, v_des, v_max, a_max, b, dt):
+        """``vehicles.acc.lane_speed``."""
+        max_next = _pmin(speed + a_max * dt, v_max)
+        return _pmin(max_next, _pmax(v_des, _pmax(0.0, speed - b * dt)))
+
+    @_inline
+    def _finalize(speed, v_pos, v_des, v_max, a_max, b, b_emergency, dt):
+        """``vehicles.acc.finalize`` (SUMO's ``finalizeSpeed``)."""
+        v_min = _pmin(_pmax(0.0, speed - b * dt), _pmax(v_pos, _pmax(0.0, speed - b_emergency * dt)))
+        a_cap = (_pmax(v_des, v_pos) - speed) / dt
+        return _pmax(v_min, _pmin(_pmin(speed + a_cap * dt, _pmin(speed + a_max * dt, v_max)), v_pos))
+
+    @_inline
+    def _acc_law(gap2pred, speed, leader_speed, v_des, mode, P, r, i, o, time_gap, xiao):
+        """``vehicles.acc.acc_law``: (a, e, code, new mode); the gains in ``P[r, i, o:o + 9]``
+        (``ACC_LAW``'s order)."""
+        v_err = speed - v_des
+        if gap2pred > P[r, i, o + 7]:
+            use_speed, new_mode = True, 0.0
+        elif gap2pred < P[r, i, o + 8]:
+            use_speed, new_mode = False, 1.0
+        else:
+            use_speed, new_mode = mode == 0.0, mode
+        if use_speed:
+            return P[r, i, o] * v_err, math.nan, 0, new_mode  # SPEED
+        d0 = 0.0
+        if xiao:
+            d0 = _pmax(0.0, _pmin(75.0 / speed - 5.0, 2.0)) if speed != 0.0 else 2.0
+        e = gap2pred - time_gap * speed - d0
+        dv = leader_speed - speed
+        if abs(e) < 0.2 and abs(v_err) < 0.1:
+            return P[r, i, o + 3] * dv + P[r, i, o + 4] * e, e, 1, new_mode  # GAP
+        if e < 0.0:
+            return P[r, i, o + 5] * dv + P[r, i, o + 6] * e, e, 3, new_mode  # COLLISION
+        return P[r, i, o + 1] * dv + P[r, i, o + 2] * e, e, 2, new_mode  # CLOSING
+
+    @_inline
+    def _acc(speed, s_fgap, lspeed, has, P, i, dt, codes, ints, bint, kb, r, c, rec, M):
+        """``vehicles.acc.acc_step_arrays`` for one element: (speed_next, bound code); its mode in ``M``."""
+        v_des, v_max, a_max, b, b_e = P[r, i, 1], P[r, i, 2], P[r, i, 4], P[r, i, 5], P[r, i, 6]
+        v_lane = _lane_speed(speed, v_des, v_max, a_max, b, dt)
+        if not has:
+            nxt = _finalize(speed, v_lane, v_des, v_max, a_max, b, b_e, dt)
+            code = 5 if nxt == v_lane else (7 if nxt < v_lane else 8)  # FREE, ACCEL_LIMIT, DECEL_LIMIT
+            a, e, v_safe = math.nan, math.nan, math.nan
+        else:
+            gap2pred = s_fgap - P[r, i, 3]
+            a, e, code, new_mode = _acc_law(gap2pred, speed, lspeed, v_des, M[r, i, 0], P, r, i, 8, P[r, i, 0],
+                                            P[r, i, 18] != 0.0)
+            v_acc = _pmax(0.0, speed + a * dt)
+            v_safe = _safe_follow_speed(gap2pred, speed, lspeed, b, P[r, i, 7], b_e, P[r, i, 0], dt, False)
+            if P[r, i, 19] != 0.0 and v_safe + P[r, i, 17] < v_acc:
+                v_acc, code = v_safe + P[r, i, 17], 4  # CAP
+            v_pos = v_acc
+            if v_lane < v_pos:
+                v_pos, code = v_lane, 6  # LIMIT
+            nxt = _finalize(speed, v_pos, v_des, v_max, a_max, b, b_e, dt)
+            if nxt != v_pos:
+                code = 7 if nxt < v_pos else 8
+            M[r, i, 0] = new_mode
+        if rec:
+            bint[ints[0], kb, r, c] = s_fgap
+            bint[ints[1], kb, r, c] = a
+            bint[ints[2], kb, r, c] = e
+            bint[ints[3], kb, r, c] = v_safe
+        return nxt, codes[code]
+
+    @_inline
+    def _cacc(speed, s_fgap, lspeed, has, P, i, dt, codes, ints, bint, kb, r, c, rec, M, accel, fresh):
+        """``vehicles.cacc.cacc_step_arrays`` for one element: (speed_next, bound code); its mode in ``M``."""
+        v = speed
+        v_des, v_max, a_max, b, b_e = P[r, i, 1], P[r, i, 2], P[r, i, 4], P[r, i, 5], P[r, i, 6]
+        v_lane = _lane_speed(v, v_des, v_max, a_max, b, dt)
+        if not has:
+            nxt = _finalize(v, v_lane, v_des, v_max, a_max, b, b_e, dt)
+            code = 6 if nxt == v_lane else (8 if nxt < v_lane else 9)  # FREE, ACCEL_LIMIT, DECEL_LIMIT
+            desired, err, v_safe, fallback = math.nan, math.nan, math.nan, 0.0
+        else:
+            mode = M[r, i, 0]
+            time_gap_s = P[r, i, 0]
+            gap2pred = s_fgap - P[r, i, 3]
+            v_err = v - v_des
+            time_gap = gap2pred / _pmax(0.001, v)
+            e = gap2pred - time_gap_s * v
+            if time_gap > P[r, i, 16] and e > P[r, i, 15]:
+                gap_law, new_mode = False, 0.0
+            elif time_gap < P[r, i, 17]:
+                gap_law, new_mode = True, 1.0
+            else:
+                gap_law, new_mode = mode != 0.0, mode
+            if not gap_law:
+                law, err, code = v + P[r, i, 8] * v_err * dt, math.nan, 0  # CRUISE
+            elif not fresh:
+                a, err, _, _ = _acc_law(gap2pred, v, lspeed, v_des, 0.0, P, r, i, 20, P[r, i, 19], True)
+                law, code = _pmax(0.0, v + a * dt), 1  # FALLBACK
+            else:
+                err = e
+                e_dot = lspeed - v - time_gap_s * accel
+                if 0.0 < e < 0.2 and v_err < 0.1:
+                    law, code = v + P[r, i, 11] * e + P[r, i, 12] * e_dot, 2  # C_GAP
+                elif e < 0.0:
+                    law, code = v + P[r, i, 13] * e + P[r, i, 14] * e_dot, 4  # C_COLLISION
+                else:
+                    law, code = v + P[r, i, 9] * e + P[r, i, 10] * e_dot, 3  # C_CLOSING
+            if dt < 0.1:
+                law = v + (law - v) * 10.0 * dt
+            law = _pmax(0.0, law)
+            desired = (law - v) / dt
+            v_safe = _safe_follow_speed(gap2pred, v, lspeed, b, P[r, i, 7], b_e, time_gap_s, dt, True)
+            override = _pmin(P[r, i, 18], gap2pred)
+            if P[r, i, 29] != 0.0 and v_safe + override < law:
+                law, code = _pmax(0.0, v_safe + override), 5  # CAP
+            v_pos = law
+            if v_lane < v_pos:
+                v_pos, code = v_lane, 7  # speed_limit
+            nxt = _finalize(v, v_pos, v_des, v_max, a_max, b, b_e, dt)
+            if nxt != v_pos:
+                code = 8 if nxt < v_pos else 9
+            fallback = 0.0 if fresh else 1.0
+            M[r, i, 0] = new_mode
+        if rec:
+            bint[ints[0], kb, r, c] = s_fgap
+            bint[ints[1], kb, r, c] = desired
+            bint[ints[2], kb, r, c] = err
+            bint[ints[3], kb, r, c] = v_safe
+            bint[ints[4], kb, r, c] = fallback
+        return nxt, codes[code]
+
+    @_inline
+    def _ploeg(speed, s_fgap, lspeed, has, P, i, dt, codes, ints, bint, kb, r, c, rec, M, accel, fresh, l_accel):
+        """``vehicles.ploeg.ploeg_step_arrays`` for one element: (speed_next, bound code); its memory
+        (u, the leader speed of the step before, the acceleration estimate) in ``M``."""
+        u, v_prev, est = M[r, i, 0], M[r, i, 1], M[r, i, 2]
+        v, a = speed, accel
+        cruise = P[r, i, 5] * (P[r, i, 4] - v)
+        if not has:
+            cmd, code, e, a_l, fallback = cruise, 3, math.nan, math.nan, 0.0  # FREE
+            u_new, v_prev_new, est_new = cruise, math.nan, est
+        else:
+            raw = (lspeed - v_prev) / dt if v_prev == v_prev else 0.0
+            est_new = est + dt / (P[r, i, 9] + dt) * (raw - est)
+            if fresh:
+                h, a_l, code, fallback = P[r, i, 0], l_accel, 0, 0.0  # PLOEG
+            else:
+                h, code, fallback = P[r, i, 8], 1, 1.0  # DEGRADED
+                a_l = est_new if P[r, i, 11] != 0.0 else 0.0
+            e = s_fgap - (P[r, i, 1] + h * v)
+            e_dot = lspeed - v - h * a
+            u_new = u + dt * (-u + P[r, i, 2] * e + P[r, i, 3] * e_dot + a_l) / h
+            cmd = u_new
+            if cruise < cmd:
+                cmd, code = cruise, 2  # CRUISE
+            v_prev_new = lspeed
+        if cmd > P[r, i, 6]:
+            cmd, code = P[r, i, 6], 4  # ACCEL_LIMIT
+        elif cmd < -P[r, i, 7]:
+            cmd, code = -P[r, i, 7], 5  # DECEL_LIMIT
+        a_next = cmd + (a - cmd) * P[r, i, 10]
+        nxt = v + a_next * dt
+        if nxt < 0.0:
+            nxt, code = 0.0, 6  # STOP
+        M[r, i, 0], M[r, i, 1], M[r, i, 2] = u_new, v_prev_new, est_new
+        if rec:
+            bint[ints[0], kb, r, c] = s_fgap
+            bint[ints[1], kb, r, c] = cmd
+            bint[ints[2], kb, r, c] = e
+            bint[ints[3], kb, r, c] = a_l
+            bint[ints[4], kb, r, c] = fallback
+        return nxt, codes[code]
+
     @_jit
     def _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
              kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
@@ -274,7 +553,7 @@ if numba is not None:
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
              recv, recv_of_d, inbound,
              driven, policy, assoc, cap, free_gap,
-             model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
+             model_of_d, P, codes, ints, M,
              scripted, script_speed):
         """Step ``k`` of the replicas of chunk ``ch`` of ``chunks`` (``step``'s arguments)."""
         R, V = pos.shape
@@ -292,6 +571,7 @@ if numba is not None:
             nxt = np.empty(V)
             est_gap = np.empty(max(1, inbound.shape[0]))
             est_spd = np.empty(max(1, inbound.shape[0]))
+            est_acc = np.empty(max(1, inbound.shape[0]))
             for r in range(r0, r1):
                 for c in range(V):  # the row in scratch arrays (no array views in the loop)
                     p[c] = pos[r, c]
@@ -341,6 +621,7 @@ if numba is not None:
                         own = p[recv[w]]
                         best = math.inf
                         bs_best = math.nan
+                        ba_best = math.nan
                         for m in range(inbound.shape[1]):
                             l = inbound[w, m]
                             if l < 0:
@@ -369,8 +650,10 @@ if numba is not None:
                             if position > own and gap <= l_range[r, l] and gap < best:
                                 best = gap
                                 bs_best = speed
+                                ba_best = ring[sl, 2, r, s]
                         est_gap[w] = best
                         est_spd[w] = bs_best
+                        est_acc[w] = ba_best  # the beacon's own acceleration (V2XEstimate.accel_mps2)
                 # the scripted vehicles' next speed
                 for j in range(scripted.size):
                     nxt[scripted[j]] = script_speed[j, r, k]
@@ -397,12 +680,14 @@ if numba is not None:
                     est_ok = False
                     eg = math.inf
                     es = math.nan
+                    ea = math.nan
                     ri = recv_of_d[i]
                     if use_v2x and ri >= 0:
-                        eg, es = est_gap[ri], est_spd[ri]
+                        eg, es, ea = est_gap[ri], est_spd[ri], est_acc[ri]
                         est_ok = eg < math.inf
-                    # fuse_arrays
+                    # fuse_arrays; what it keeps of the estimate is vehicles.vehicle.v2x_fresh
                     est_ok = est_ok and not (sensed and rd_gap < eg - assoc[r, i])
+                    fresh = est_ok
                     if est_ok:
                         gap, lsp, src = eg, es, 0
                     else:
@@ -423,11 +708,22 @@ if numba is not None:
                         s_fgap, lsp, src = free_gap[r, i], math.nan, 3
                     b_src[kb, r, c] = src
                     sp0 = v[c]
-                    if model_of_d[i] == IADM:
-                        nx, bd = _iadm(sp0, s_fgap, lsp, has, P, i, dt, iadm_codes, iadm_ints, b_int, kb, r, c, rec)
-                    else:
-                        nx, bd = _idm(sp0, s_fgap, lsp, has, P, i, dt, two, idm_codes, idm_ints, b_int, kb, r, c,
+                    m = model_of_d[i]
+                    if m == IADM:
+                        nx, bd = _iadm(sp0, s_fgap, lsp, has, P, i, dt, codes[IADM], ints[IADM], b_int, kb, r, c,
+                                       rec)
+                    elif m == IDM:
+                        nx, bd = _idm(sp0, s_fgap, lsp, has, P, i, dt, two, codes[IDM], ints[IDM], b_int, kb, r, c,
                                       rec)
+                    elif m == ACC:
+                        nx, bd = _acc(sp0, s_fgap, lsp, has, P, i, dt, codes[ACC], ints[ACC], b_int, kb, r, c, rec,
+                                      M)
+                    elif m == CACC:
+                        nx, bd = _cacc(sp0, s_fgap, lsp, has, P, i, dt, codes[CACC], ints[CACC], b_int, kb, r, c,
+                                       rec, M, acc[r, c], fresh)
+                    else:
+                        nx, bd = _ploeg(sp0, s_fgap, lsp, has, P, i, dt, codes[PLOEG], ints[PLOEG], b_int, kb, r,
+                                        c, rec, M, acc[r, c], fresh, ea if fresh else math.nan)
                     nxt[c] = nx
                     b_bound[kb, r, c] = bd
                 # the acceleration decided and the integration
@@ -469,14 +765,14 @@ if numba is not None:
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
              recv, recv_of_d, inbound,
              driven, policy, assoc, cap, free_gap,
-             model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
+             model_of_d, P, codes, ints, M,
              scripted, script_speed):
         """Step ``k`` (time ``t``) of every replica; ``pos``, ``spd``, ``acc`` (R, V) advanced in place
         to step k + 1 (k < n) and ``span`` (R) set to their max - min (NaN if one is NaN).
         ``orders`` (R, V): each row's order of positions at the last step (any permutation at the
         first), sorted in place. The replicas in ``chunks`` chunks, one after the other."""
         for ch in range(chunks):
-            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints, scripted, script_speed)
+            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, codes, ints, M, scripted, script_speed)
 
     @functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)
     def step_threads(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
@@ -485,13 +781,13 @@ if numba is not None:
              use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
              recv, recv_of_d, inbound,
              driven, policy, assoc, cap, free_gap,
-             model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints,
+             model_of_d, P, codes, ints, M,
              scripted, script_speed):
         """``step`` with its chunks of replicas on numba's threads (independent replicas: the same
         bytes for any split). A function of its own, not a second dispatcher of ``step``'s: numba's
         cache keys a compiled function by its name and signature, not by ``parallel``."""
         for ch in numba.prange(chunks):
-            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, iadm_codes, idm_codes, iadm_ints, idm_ints, scripted, script_speed)
+            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, codes, ints, M, scripted, script_speed)
 
 if numba is not None:
     @_jit

@@ -2,8 +2,10 @@
 
 Each case runs ``run_batch`` twice, the kernel forced on (``kernel=True``: an error if it cannot run)
 and forced off, and compares every trace array's bytes, the links' statistics and the fingerprints
-(tests/fingerprint.py). The cases cover what the kernel re-expresses: both controllers and every
-alternative reading of IADM and IDM, the three extrapolations and fusion policies, sensor noise,
+(tests/fingerprint.py). The cases cover what the kernel re-expresses: every built-in controller
+(IADM, IDM, SUMO's ACC and CACC, Ploeg's CACC) with every alternative reading of each, their
+memories (control modes, Ploeg's state), CACC's ACC fallback and Ploeg's degraded mode on lossy
+links, every model in one batch, the three extrapolations and fusion policies, sensor noise,
 unequal lengths, the integration rules, lossy links, a blackout, overtaking (the order of positions
 changing) and replicas of different parameters in one batch. Then the kernel's own parts: its sort
 against numpy's stable argsort, the self-check of tanh / pow, and the choice (environment variable,
@@ -36,6 +38,56 @@ def _each(vids, *settings) -> list[str]:
     return [f"vehicles.{v}.{s}" for v in vids for s in settings]
 
 
+# the platoons of SUMO's ACC / CACC and Ploeg's CACC: gaps that start far (ACC's speed control and
+# its 100-120 m band, CACC's cruise), close (collision avoidance, the safety cap), a short sensor
+# without V2X (no leader: free), lossy links (CACC's ACC fallback, Ploeg degraded)
+FAR_AND_CLOSE = ["vehicles.cav1.initial_position_m=-60", "vehicles.cav2.initial_position_m=-40",
+                 "vehicles.cav3.initial_position_m=-50", "vehicles.cav4.initial_position_m=-170"]
+LOSSY = ["channel.pdr.value=0.6", "channel.latency.kind=uniform", "channel.latency.low_s=0.0",
+         "channel.latency.high_s=0.3"]
+HARD_STOP = "vehicles.lead.controller.profile=[{start_s: 5, target_mps: 0, accel_mps2: 8}]"
+SUMO_AND_PLOEG_CASES = {
+    "acc": ("cacc-platoon", [*_each(CAVS, "controller.model=acc")]),
+    "acc readings, far and close, free": ("cacc-platoon", [
+        "duration_s=120", *_each(CAVS, "controller.model=acc"), *FAR_AND_CLOSE,
+        "vehicles.cav1.controller.gap_margin=none", "vehicles.cav2.controller.safety_cap=none",
+        "vehicles.cav3.controller.speed_control_above_m=60", "vehicles.cav3.controller.gap_control_below_m=30",
+        "vehicles.cav4.sensor.range_m=40", "vehicles.cav4.v2x=null", "vehicles.cav4.controller.desired_speed_mps=30",
+        *_each(CAVS, "sensor.gap_noise_std_m=0.3"), "vehicles.cav2.length_m=7.0"]),
+    "cacc": ("cacc-platoon", []),
+    "cacc lossy, readings, far and close, 0.05 s": ("cacc-platoon", [
+        "duration_s=100", "step_s=0.05", *LOSSY, *FAR_AND_CLOSE, "vehicles.cav2.controller.safety_cap=none",
+        "vehicles.cav3.controller.acc_gap_closing_gain_space=0.1", "vehicles.cav3.controller.acc_time_gap_s=1.4",
+        "vehicles.cav4.sensor.range_m=40", "vehicles.cav4.v2x.range_m=40",
+        "vehicles.cav1.v2x.extrapolation=constant_accel", "vehicles.cav2.v2x.extrapolation=constant_speed",
+        "vehicles.cav3.fusion.policy=min", "vehicles.cav4.fusion.policy=sensor_first",
+        *_each(CAVS, "sensor.speed_noise_std_mps=0.1")]),
+    "ploeg": ("ploeg-platoon", []),
+    "ploeg lossy, readings, far and close, euler": ("ploeg-platoon", [
+        "duration_s=100", "integration=euler", *LOSSY, *FAR_AND_CLOSE, "vehicles.cav1.controller.lag=euler",
+        "vehicles.cav2.controller.actuator_lag_s=0", "vehicles.cav3.controller.degraded_leader_accel=zero",
+        "vehicles.cav4.controller.estimate_filter_s=0", "vehicles.cav4.sensor.range_m=40",
+        "vehicles.cav4.v2x.range_m=40", "vehicles.cav1.v2x.extrapolation=constant_accel",
+        "vehicles.cav2.v2x.extrapolation=constant_speed", "vehicles.cav3.fusion.policy=min",
+        *_each(CAVS, "sensor.gap_noise_std_m=0.3")]),
+    **{f"{m}: hard stop": ("stop", [HARD_STOP, "vehicles.cav1.initial_position_m=22",
+                                     f"vehicles.cav1.controller={{model: {m}}}"]) for m in ("cacc", "ploeg")},
+    "acc: hard stop from 30 m/s, weak collision gains (the safety cap)": ("stop", [
+        HARD_STOP, "vehicles.cav1.initial_speed_mps=30",
+        "vehicles.cav1.controller={model: acc, collision_gain_space: 0.1, collision_gain_speed: 0.05}"]),
+    "ploeg: creeping up to a standing vehicle (stop)": ("stop", [
+        "duration_s=20", "vehicles.lead.initial_speed_mps=0", "vehicles.lead.controller.profile=[]",
+        "vehicles.cav1.initial_position_m=30", "vehicles.cav1.initial_speed_mps=3",
+        "vehicles.cav1.controller={model: ploeg}"]),
+    "every model in one batch": ("cacc-platoon", [
+        "duration_s=100", *LOSSY, "vehicles.cav1.controller.model=acc", "vehicles.cav3.controller.model=ploeg",
+        "vehicles.cav4.controller={model: idm}", "vehicles.cav2.initial_position_m=30"]),
+    "every model in one batch, iadm": ("cacc-platoon", [
+        "duration_s=60", "vehicles.cav1.controller={model: iadm}", "vehicles.cav2.controller.model=ploeg",
+        "vehicles.cav4.controller.model=acc", "vehicles.cav2.v2x.extrapolation=constant_accel"]),
+}
+
+
 CASES = {
     "paper-platoon": ("paper-platoon", ["duration_s=40"]),
     "lossy-v2x": ("lossy-v2x", ["duration_s=40"]),
@@ -57,6 +109,9 @@ CASES = {
         "vehicles.cav3.length_m=7.5", "channel.pdr.value=0.7"]),
     "semi-implicit, sensor only": ("paper-platoon", [
         "duration_s=30", "integration=semi_implicit", *_each(CAVS, "v2x=null")]),
+    # SUMO's ACC, SUMO's CACC and Ploeg's CACC (their memories: the control mode; u, the leader speed
+    # of the step before and the estimate) and every alternative reading of theirs
+    **SUMO_AND_PLOEG_CASES,
 }
 
 
@@ -85,12 +140,54 @@ def test_kernel_on_equals_kernel_off_byte_for_byte(case):
     assert [of_result(r) for r in on] == [of_result(r) for r in off]
 
 
+def test_the_cases_reach_every_bound_of_acc_cacc_and_ploeg():
+    # what the cases above compare is worth comparing: together they reach every term that can
+    # bind each of these models' decisions (accel_limit of ACC and CACC, finalizeSpeed's v + a_cap
+    # dt rounding below v_pos, aside) and both sides of the fallback / degraded flag
+    hit: dict[str, set] = {}
+    for name, overrides in SUMO_AND_PLOEG_CASES.values():
+        s = load_scenario(name, overrides)
+        for res in run_batch([s, s.model_copy(update={"seed": s.seed + 1})], kernel=True):
+            for v in s.vehicles:
+                if v.role != "scripted":
+                    trace = res.traces[v.id]
+                    hit.setdefault(v.controller.model, set()).update(trace.bound)
+                    if v.controller.model in ("cacc", "ploeg"):
+                        hit[v.controller.model].update(f"fallback={x}" for x in trace.internals["v2x_fallback"])
+    for model in ("acc", "cacc", "ploeg"):
+        want = {b for b in registry.get(model).bounds if not (model != "ploeg" and b == "accel_limit")}
+        if model != "acc":
+            want |= {"fallback=0.0", "fallback=1.0"}
+        assert want <= hit[model], (model, sorted(want - hit[model]))
+    assert {"iadm", "idm", "acc", "cacc", "ploeg"} <= set(hit)
+
+
+def test_the_models_constants_are_the_kernels():
+    from vehicles import acc  # noqa: PLC0415
+
+    assert kernels.ACC_NUMERICAL_EPS == acc.NUMERICAL_EPS
+    assert kernels.ACC_EMERGENCY_DECEL_AMPLIFIER == acc.EMERGENCY_DECEL_AMPLIFIER
+    for code, keys in kernels.INTERNALS.items():  # the kernel records each model's internals, no other
+        model = next(m for m in registry.models() if kernels.model_code(m) == code)
+        assert set(keys) == set(model.internals), model.name
+        assert len(model.memory) <= kernels.N_MEMORY
+
+
 def test_kernel_equals_inprocess_on_replicas_of_different_parameters():
     base = load_scenario("lossy-v2x", ["duration_s=20"])
     variants = [base, load_scenario("lossy-v2x", ["duration_s=20", "seed=7", "vehicles.cav2.controller.max_accel_mps2=2.5",
                                                    "vehicles.cav3.fusion.policy=min", "channel.pdr.value=0.5"])]
     on = run_batch(variants, kernel=True)
     assert [of_result(r) for r in on] == [of_result(run_inprocess(s)) for s in variants]
+
+
+@pytest.mark.parametrize("case", ["cacc lossy, readings, far and close, 0.05 s",
+                                  "ploeg lossy, readings, far and close, euler", "every model in one batch"])
+def test_kernel_equals_inprocess_for_the_sumo_and_ploeg_models(case):
+    name, overrides = SUMO_AND_PLOEG_CASES[case]
+    s = load_scenario(name, [*overrides, "duration_s=40"])
+    on = run_batch([s], kernel=True)
+    assert of_result(on[0]) == of_result(run_inprocess(s))
 
 
 def test_overtaking_reorders_positions_and_stays_exact():
@@ -140,10 +237,20 @@ def test_the_environment_variable_chooses(monkeypatch):
     assert _Batch([s], True).kernel and not _Batch([s], True, kernel=False).kernel
 
 
-def test_a_model_without_a_kernel_uses_the_numpy_path():
+def test_every_built_in_controller_has_a_kernel():
+    built_in = [m for m in registry.models() if m.params.__module__ in registry.BUILTIN]
+    assert sorted(m.name for m in built_in) == ["acc", "cacc", "iadm", "idm", "ploeg"]
+    assert sorted(kernels.model_code(m) for m in built_in) == list(range(5))
+    for name in ("cacc-platoon", "ploeg-platoon"):
+        assert _Batch([load_scenario(name, ["duration_s=2"])], True).kernel
+
+
+def test_a_model_without_a_kernel_uses_the_numpy_path(monkeypatch):
+    cacc = registry.get("cacc")
+    monkeypatch.setitem(registry._MODELS, "cacc", dataclasses.replace(cacc, step_arrays=lambda *a: cacc.step_arrays(*a)))
     s = load_scenario("cacc-platoon", ["duration_s=2"])
     assert not _Batch([s], True).kernel
-    with pytest.raises(BatchError, match="no kernel for the controller models"):
+    with pytest.raises(BatchError, match=r"no kernel for the controller models \['cacc'\]"):
         run_batch([s], kernel=True)
 
 
