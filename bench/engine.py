@@ -4,7 +4,8 @@ A single lane of N = 4, 100, 1000 vehicles (a scripted lead and N - 1 IDM follow
 spacing, no V2X: the pure engine), 200 s at 0.1 s. The same lane runs in Eclipse SUMO (the plain
 ``sumo`` binary, start-up subtracted, and ``libsumo`` in this process); the ratio ours / SUMO is
 reported per N. Then 1,000 replicas of ``paper-platoon`` (seeds 0..999) in the batch engine, as a
-sweep calls it. The batch engine runs twice per figure: with its compiled kernel
+sweep calls it, and as many of ``cacc-platoon`` and ``ploeg-platoon`` (SUMO's CACC, Ploeg's CACC:
+the controllers with a memory, kernel and numpy path alike). The batch engine runs twice per figure: with its compiled kernel
 (``testbed.engines.kernels``, numba; the goals are its figures) and with the numpy path; the
 kernel's compile or cache-load time is timed apart (once per process; numba's cache keeps the
 compiled code between processes), and so is each run's CPU time beside its wall time (the machine
@@ -71,6 +72,8 @@ def _kernel_load(run_batch) -> dict:
                 "import_s": imported - started}
     run_batch([load_scenario("paper-platoon", ["duration_s=1"])], kernel=True)  # compiles or loads the cache
     run_batch([bench_lane(2, 1.0)], kernel=True)
+    for name in CONTROLLER_SCENARIOS:
+        run_batch([load_scenario(name, ["duration_s=1"])], kernel=True)
     done = time.perf_counter()
     return {"available": True, "import_s": imported - started, "check_s": checked - imported,
             "compile_or_cache_load_s": done - checked, "numba": getattr(kernels.numba, "__version__", None),
@@ -95,16 +98,33 @@ def _batch(run_batch, n: int, duration_s: float, kernel: bool = True) -> dict:
             "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall, "vehicle_steps_per_cpu_s": vs / cpu}
 
 
-def _replicas(run_batch, count: int, kernel: bool = True) -> dict:
+CONTROLLER_SCENARIOS = ("cacc-platoon", "ploeg-platoon")  # replicas of each, kernel and numpy path
+
+
+def _replicas(run_batch, count: int, kernel: bool = True, scenario: str = "paper-platoon") -> dict:
     from testbed.config.scenario import load_scenario
 
-    base = load_scenario("paper-platoon")
+    base = load_scenario(scenario)
     scenarios = [base.model_copy(update={"seed": i}) for i in range(count)]
     wall, cpu = _timed(run_batch, scenarios, kernel)
     vs = count * len(base.vehicles) * (base.n_steps + 1)
-    return {"replicas": count, "vehicles": len(base.vehicles), "steps": base.n_steps + 1, "kernel": kernel,
-            "wall_s": wall, "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall,
-            "vehicle_steps_per_cpu_s": vs / cpu}
+    return {"scenario": scenario, "replicas": count, "vehicles": len(base.vehicles), "steps": base.n_steps + 1,
+            "kernel": kernel, "wall_s": wall, "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall,
+            "vehicle_steps_per_cpu_s": vs / cpu, "load_avg": _load()}
+
+
+def _controller_replicas(run_batch, count: int, use_kernel: bool, log) -> dict:
+    """``CONTROLLER_SCENARIOS`` x ``count`` replicas, the numpy path and (where it runs) the kernel."""
+    out = {}
+    for name in CONTROLLER_SCENARIOS:
+        row = {"numpy": _replicas(run_batch, count, kernel=False, scenario=name)}
+        row["kernel"] = _replicas(run_batch, count, scenario=name) if use_kernel else None
+        k = row["kernel"]
+        log(f"  engine: {count} x {name} in batch: kernel "
+            f"{'n/a' if k is None else format(k['vehicle_steps_per_s'], ',.0f')}, numpy path "
+            f"{row['numpy']['vehicle_steps_per_s']:,.0f} veh-steps/s (load {_load()})")
+        out[name] = row
+    return out
 
 
 def _with_threads(n: int, f, *args):
@@ -200,6 +220,12 @@ def run(*, quick: bool, log=print) -> dict:
                 f"{replicas['wall_s']:.2f} s; numpy path {replicas_numpy['vehicle_steps_per_s']:,.0f}; load {_load()})")
         except Exception as exc:  # noqa: BLE001
             notes.append(f"batch replicas failed: {type(exc).__name__}: {exc}")
+    controllers = None
+    if run_batch is not None:
+        try:
+            controllers = _controller_replicas(run_batch, cfg["replicas"], use_kernel, log)
+        except Exception as exc:  # noqa: BLE001
+            notes.append(f"batch replicas of {', '.join(CONTROLLER_SCENARIOS)} failed: {type(exc).__name__}: {exc}")
     big = rows[-1]
     goals = {
         "batch_vs_sumo_n1000": goal(f"batch engine >= 3x SUMO's plain binary at N = {big['n']}",
@@ -211,7 +237,8 @@ def run(*, quick: bool, log=print) -> dict:
     }
     return {"figures": {"config": cfg, "kernel": kernel, "lanes": rows, "paper_platoon_replicas": replicas,
                         "paper_platoon_replicas_numpy": replicas_numpy,
-                        "paper_platoon_replicas_2_threads": replicas_threads, "load_avg_end": _load()},
+                        "paper_platoon_replicas_2_threads": replicas_threads,
+                        "controller_replicas": controllers, "load_avg_end": _load()},
             "goals": goals, "notes": notes}
 
 
@@ -243,6 +270,10 @@ def table(result: dict) -> list[tuple[str, str]]:
     if rt is not None:
         out.append((f"{f['config']['replicas']} x paper-platoon, batch kernel on 2 threads veh-steps/s",
                     _k(rt["vehicle_steps_per_s"])))
+    for name, row in (f.get("controller_replicas") or {}).items():
+        kv = (row.get("kernel") or {}).get("vehicle_steps_per_s")
+        out.append((f"{f['config']['replicas']} x {name}, batch kernel / numpy path veh-steps/s",
+                    f"{_k(kv)} / {_k(row['numpy']['vehicle_steps_per_s'])}"))
     k = f.get("kernel") or {}
     if k.get("available"):
         out.append(("batch kernel: numba import / check / compile or cache load",

@@ -4,9 +4,14 @@
 does in ~150 array calls: the true leader (the order of positions, re-sorted from the last step's
 order), the sensor's leader (``sense_arrays``: the true leader where no two gaps can round equal,
 else the scalar's scan), the sensor noise, the V2X estimate from the ring of beacons
-(``_Batch._v2x``), the fusion (``fuse_arrays``), the controllers' step (IADM and IDM:
-``iadm_step_arrays``, ``idm_step_arrays``, every alternative reading), the trace buffers and the
-integration. The channel (``channel.arrays.ChannelArrays``) stays numpy: the engine calls its
+(``_Batch._v2x``), the fusion (``fuse_arrays``), the controllers' step (every built-in model, each
+with every alternative reading: ``iadm_step_arrays``, ``idm_step_arrays``, SUMO's ACC and CACC
+``acc_step_arrays`` / ``cacc_step_arrays``, Ploeg's ``ploeg_step_arrays``), the trace buffers and
+the integration. The models with a memory keep it in ``M`` (replicas, driven vehicles, 3): ACC's and
+CACC's control mode, Ploeg's (u, the leader speed of the step before, the estimate), from
+``initial_memory()``, updated in place as the numpy path replaces its arrays; their extra inputs
+are the kernel's own: the acceleration of the last step (``acc``), ``v2x_fresh`` (the estimate that
+fusion keeps) and the chosen beacon's acceleration (Ploeg's ``leader_accel_mps2``). The channel (``channel.arrays.ChannelArrays``) stays numpy: the engine calls its
 ``send`` / ``deliver`` between two kernel calls (~2 % of a step in the profile). ``flush`` writes a
 block of trace buffers into the (replicas, vehicles, steps) traces. ``step_threads`` is ``step``
 over ``TESTBED_BATCH_THREADS`` threads, each a chunk of replicas (the same bytes for any split).
@@ -17,7 +22,11 @@ default error model, and does each float operation of the scalar code in its ord
 fast-math flags); ``math.tanh`` and ``**`` compile to calls of the C library's ``tanh`` and ``pow``
 (numba's ``unary_math_extern("tanh")`` and the ``llvm.pow`` intrinsic), which CPython's
 ``math.tanh`` and float ``**`` call too. IDM's ``(s_safe / gap) ** 2`` takes its exponent as an
-argument, so LLVM cannot rewrite ``pow(x, 2.0)`` as ``x * x``. ``kernel_is_exact`` checks both
+argument, so LLVM cannot rewrite ``pow(x, 2.0)`` as ``x * x``. SUMO's ACC / CACC and Ploeg's CACC
+need nothing else: ``+ - * /``, ``sqrt``, ``floor`` / ``trunc`` (exact) and Python's ``min`` /
+``max`` with their ties and NaN (``_pmin`` / ``_pmax``, the arguments in the scalar's order); the
+only transcendental, Ploeg's lag weight ``exp(-dt / tau)``, is ``PloegArrays.lag_k`` computed in
+Python (``columns``). ``kernel_is_exact`` checks both
 functions against Python's once per process; where they differ (or numba is missing) the engine
 keeps its numpy path. tests/unit/test_batch_kernel.py compares the two paths byte for byte.
 

@@ -20,8 +20,11 @@ import math
 import numpy as np
 import pytest
 from fingerprint import of_result
+from hypothesis import HealthCheck, given, reject, settings
+from test_batch_property import BASE as random_base
+from test_batch_property import scenarios as random_scenarios
 
-from testbed.config.scenario import load_scenario
+from testbed.config.scenario import ScenarioError, load_scenario
 from testbed.engines import kernels
 from testbed.engines.batch import BatchError, _Batch, run_batch
 from testbed.engines.inprocess import run_inprocess
@@ -138,6 +141,23 @@ def test_kernel_on_equals_kernel_off_byte_for_byte(case):
     on, off = _both([s, s.model_copy(update={"seed": s.seed + 1})])
     assert _raw(on) == _raw(off)
     assert [of_result(r) for r in on] == [of_result(r) for r in off]
+
+
+@settings(max_examples=15, deadline=None, derandomize=True,  # the same examples in every CI run
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(random_scenarios())
+def test_kernel_equals_numpy_path_on_random_scenarios(overrides):
+    # test_batch_property's random platoons (every registered controller with random params, random
+    # V2X, fusion and channel): the kernel runs wherever the models have one (all built-ins), so its
+    # property against inprocess no longer reaches the numpy path; this one ties the two, byte for byte
+    try:
+        s = load_scenario(random_base, overrides)
+    except ScenarioError:
+        reject()
+    if not _Batch([s], True).kernel:
+        reject()  # a model registered from outside, without a kernel
+    on, off = _both([s])
+    assert _raw(on) == _raw(off), "kernel != numpy path for --set " + " --set ".join(overrides)
 
 
 def test_the_cases_reach_every_bound_of_acc_cacc_and_ploeg():
