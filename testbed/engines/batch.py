@@ -659,8 +659,8 @@ class _Batch:
         if workers > 1:
             kernels.numba.set_num_threads(min(workers, kernels.numba.config.NUMBA_NUM_THREADS))
         step = kernels.step_threads if workers > 1 else kernels.step
-        flush = kernels.flush
         chunks = min(R, workers)
+        flush = (lambda bk, o, k0, m: kernels.flush_threads(bk, o, k0, m, chunks)) if chunks > 1 else kernels.flush
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
         a = args

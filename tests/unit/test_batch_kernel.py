@@ -298,8 +298,10 @@ def test_a_long_lane_sorts_and_senses_exactly(lengths):
 
 
 def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
-    s = load_scenario("lossy-v2x", ["duration_s=10"])
-    scenarios = [s.model_copy(update={"seed": i}) for i in range(5)]  # 5 replicas over 2 threads: uneven chunks
+    name, overrides = SUMO_AND_PLOEG_CASES["every model in one batch"]  # the memories too (M, per replica)
+    scenarios = [s.model_copy(update={"seed": i})  # 5 replicas over 2 threads: uneven chunks
+                 for s in (load_scenario("lossy-v2x", ["duration_s=10"]), load_scenario(name, [*overrides, "duration_s=10"]))
+                 for i in range(5)]
     one = _raw(run_batch(scenarios, kernel=True))
     monkeypatch.setenv(kernels.THREADS_ENV, "2")
     assert kernels.threads() == 2
