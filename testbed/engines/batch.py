@@ -655,12 +655,7 @@ class _Batch:
             span = pos.max(axis=1) - pos.min(axis=1)
         times = self.times.tolist()
         orders = np.tile(np.arange(V, dtype=np.intp), (R, 1))
-        workers = kernels.threads()
-        if workers > 1:
-            kernels.numba.set_num_threads(min(workers, kernels.numba.config.NUMBA_NUM_THREADS))
-        step = kernels.step_threads if workers > 1 else kernels.step
-        chunks = min(R, workers)
-        flush = (lambda bk, o, k0, m: kernels.flush_threads(bk, o, k0, m, chunks)) if chunks > 1 else kernels.flush
+        step, flush, chunks = kernels.step, kernels.flush, 1  # threads: run_batch's sub-batches (_run_part)
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
         a = args
@@ -747,9 +742,33 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
             with _no_gc():
-                for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
+                for i, res in zip(part, _run_part([scenarios[i] for i in part], record_internals, lists, kernel)):
                     out[i] = res
     return out  # type: ignore[return-value]
+
+
+def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, kernel: bool | None) -> list[RunResult]:
+    """One batch's replicas. On ``TESTBED_BATCH_THREADS`` = T > 1 threads (``kernels.threads``;
+    not for ``kernel=False``): T sub-batches of consecutive replicas, each built and stepped in a
+    thread of its own, with no barrier between them: the kernel and its write-out release the GIL
+    (``nogil``), the channel's numpy and the set-up run under it, interleaved with the other
+    threads' kernels. The replicas are independent (every draw per replica, every array row per
+    replica), so the results are the same bytes for any split, as for run_batch's own batches. (A
+    fork-join of numba threads per step, the former ``step_threads``, waited at every one of its
+    2,001 barriers for the slower thread: on a loaded machine 23 s of step for 3 s serial.)"""
+    workers = 1
+    if kernel is not False and len(scenarios) > 1:
+        from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
+        workers = min(kernels.threads(), len(scenarios))
+    if workers == 1:
+        return _Batch(scenarios, record_internals, lists, kernel).run()
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    R = len(scenarios)
+    subs = [scenarios[w * R // workers:(w + 1) * R // workers] for w in range(workers)]
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch") as pool:
+        futures = [pool.submit(lambda sub=sub: _Batch(sub, record_internals, lists, kernel).run()) for sub in subs]
+        return [res for f in futures for res in f.result()]
 
 
 @contextlib.contextmanager

@@ -13,9 +13,9 @@ CACC's control mode, Ploeg's (u, the leader speed of the step before, the estima
 are the kernel's own: the acceleration of the last step (``acc``), ``v2x_fresh`` (the estimate that
 fusion keeps) and the chosen beacon's acceleration (Ploeg's ``leader_accel_mps2``). The channel (``channel.arrays.ChannelArrays``) stays numpy: the engine calls its
 ``send`` / ``deliver`` between two kernel calls (~2 % of a step in the profile). ``flush`` writes a
-block of trace buffers into the (replicas, vehicles, steps) traces. ``step_threads`` and
-``flush_threads`` are ``step`` and ``flush`` over ``TESTBED_BATCH_THREADS`` threads, each a chunk of
-replicas (the same bytes for any split).
+block of trace buffers into the (replicas, vehicles, steps) traces. Both release the GIL
+(``nogil``): on ``TESTBED_BATCH_THREADS`` threads ``run_batch`` steps as many sub-batches of
+replicas in threads of their own (``testbed.engines.batch._run_part``; the same bytes for any split).
 
 Bit equality with the scalar models: the kernel is compiled without ``fastmath`` and with numba's
 default error model, and does each float operation of the scalar code in its order (IEEE
@@ -48,7 +48,7 @@ import os
 import numpy as np
 
 ENV = "TESTBED_BATCH_KERNEL"  # "0": numpy path; "1": the kernel (an error if it cannot run); unset: auto
-THREADS_ENV = "TESTBED_BATCH_THREADS"  # threads of the kernel's step (default 1: a sweep runs processes)
+THREADS_ENV = "TESTBED_BATCH_THREADS"  # threads stepping a batch's replicas (default 1: a sweep runs processes)
 
 try:  # the numpy path is the fallback where numba is not installed
     import numba
@@ -141,8 +141,8 @@ def wanted() -> bool | None:
 
 
 def threads() -> int:
-    """The threads ``step_threads`` splits the replicas over (``THREADS_ENV``, default 1: one
-    thread, ``step``); the same bits for any number."""
+    """The threads ``run_batch`` splits a batch's replicas over (``THREADS_ENV``, default 1: one
+    thread), each a sub-batch stepped by ``step``; the same bits for any number."""
     v = os.environ.get(THREADS_ENV, "").strip() or "1"
     if not v.isdigit() or int(v) < 1:
         raise ValueError(f"{THREADS_ENV}={v!r}: allowed values are whole numbers >= 1")
@@ -784,47 +784,20 @@ if numba is not None:
         for ch in range(chunks):
             _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, codes, ints, M, scripted, script_speed)
 
-    @functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)
-    def step_threads(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
-             kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
-             sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
-             use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
-             recv, recv_of_d, inbound,
-             driven, policy, assoc, cap, free_gap,
-             model_of_d, P, codes, ints, M,
-             scripted, script_speed):
-        """``step`` with its chunks of replicas on numba's threads (independent replicas: the same
-        bytes for any split). A function of its own, not a second dispatcher of ``step``'s: numba's
-        cache keys a compiled function by its name and signature, not by ``parallel``."""
-        for ch in numba.prange(chunks):
-            _chunk(ch, k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks, kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec, sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed, use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx, recv, recv_of_d, inbound, driven, policy, assoc, cap, free_gap, model_of_d, P, codes, ints, M, scripted, script_speed)
-
 if numba is not None:
-    @_inline
-    def _flush_rows(buf, out, k0, m, r0, r1):
-        V = buf.shape[2]
-        for r in range(r0, r1):
+    @_jit
+    def flush(buf, out, k0, m):
+        """``out[:, :, k0:k0 + m] = buf[:m].transpose(1, 2, 0)``: a block of ``m`` steps of (B, R, V)
+        trace buffers written into the (R, V, steps) traces, 8 vehicles at a time (one cache line
+        of ``buf`` per step, 8 contiguous runs of ``out``)."""
+        R, V = buf.shape[1], buf.shape[2]
+        for r in range(R):
             for c0 in range(0, V, 8):
                 c1 = min(c0 + 8, V)
                 for c in range(c0, c1):
                     o = out[r, c]
                     for j in range(m):
                         o[k0 + j] = buf[j, r, c]
-
-    @_jit
-    def flush(buf, out, k0, m):
-        """``out[:, :, k0:k0 + m] = buf[:m].transpose(1, 2, 0)``: a block of ``m`` steps of (B, R, V)
-        trace buffers written into the (R, V, steps) traces, 8 vehicles at a time (one cache line
-        of ``buf`` per step, 8 contiguous runs of ``out``)."""
-        _flush_rows(buf, out, k0, m, 0, buf.shape[1])
-
-    @functools.partial(numba.njit, cache=True, fastmath=False, nogil=True, parallel=True)
-    def flush_threads(buf, out, k0, m, chunks):
-        """``flush`` with the replicas in ``chunks`` chunks on numba's threads (a copy: the same
-        bytes for any split)."""
-        R = buf.shape[1]
-        for ch in numba.prange(chunks):
-            _flush_rows(buf, out, k0, m, ch * R // chunks, (ch + 1) * R // chunks)
 
 
 def _check_inputs() -> tuple[np.ndarray, np.ndarray]:

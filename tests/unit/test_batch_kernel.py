@@ -305,7 +305,10 @@ def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
     one = _raw(run_batch(scenarios, kernel=True))
     monkeypatch.setenv(kernels.THREADS_ENV, "2")
     assert kernels.threads() == 2
-    assert _raw(run_batch(scenarios, kernel=True)) == one
+    threaded = run_batch(scenarios, kernel=True)
+    assert _raw(threaded) == one
+    # each layout's 5 replicas as sub-batches of 2 and 3, one thread each
+    assert [len({id(r.batch.arrays) for r in threaded[j:j + 5]}) for j in (0, 5)] == [2, 2]
     monkeypatch.setenv(kernels.THREADS_ENV, "0")
     with pytest.raises(ValueError, match="TESTBED_BATCH_THREADS='0'"):
         kernels.threads()
