@@ -26,9 +26,9 @@ from bench.common import goal, lane_scenario
 
 NAME = "engine"
 FULL = {"ns": (4, 100, 1000), "duration_s": 200.0, "inprocess_max_vehicle_steps": 300_000,
-        "replicas": 1000, "sumo_repeats": 3}
+        "replicas": 1000, "controller_replicas": 1000, "sumo_repeats": 3}
 QUICK = {"ns": (4, 100, 1000), "duration_s": 10.0, "inprocess_max_vehicle_steps": 30_000,
-         "replicas": 100, "sumo_repeats": 1}
+         "replicas": 100, "controller_replicas": 20, "sumo_repeats": 1}
 
 
 def _inprocess(n: int, duration_s: float, max_vehicle_steps: int) -> dict:
@@ -128,8 +128,8 @@ def _controller_replicas(run_batch, count: int, use_kernel: bool, log) -> dict:
 
 
 def _with_threads(n: int, f, *args):
-    """``f(run_batch, ...)`` with the batch kernel's step on ``n`` threads (``TESTBED_BATCH_THREADS``),
-    after a warm-up run (its compile or cache load is not timed)."""
+    """``f(run_batch, ...)`` with a batch's replicas on ``n`` threads (``TESTBED_BATCH_THREADS``: as
+    many sub-batches, each stepped by the kernel in a thread of its own), after a warm-up run."""
     import os
 
     from testbed.engines.kernels import THREADS_ENV
@@ -139,7 +139,7 @@ def _with_threads(n: int, f, *args):
     try:
         from testbed.config.scenario import load_scenario
 
-        args[0]([load_scenario("paper-platoon", ["duration_s=1"])], kernel=True)  # compiles the threaded step
+        args[0]([load_scenario("paper-platoon", ["duration_s=1"])] * 2, kernel=True)  # the threads' first run
         return f(*args)
     finally:
         if before is None:
@@ -223,7 +223,7 @@ def run(*, quick: bool, log=print) -> dict:
     controllers = None
     if run_batch is not None:
         try:
-            controllers = _controller_replicas(run_batch, cfg["replicas"], use_kernel, log)
+            controllers = _controller_replicas(run_batch, cfg["controller_replicas"], use_kernel, log)
         except Exception as exc:  # noqa: BLE001
             notes.append(f"batch replicas of {', '.join(CONTROLLER_SCENARIOS)} failed: {type(exc).__name__}: {exc}")
     big = rows[-1]
@@ -272,7 +272,7 @@ def table(result: dict) -> list[tuple[str, str]]:
                     _k(rt["vehicle_steps_per_s"])))
     for name, row in (f.get("controller_replicas") or {}).items():
         kv = (row.get("kernel") or {}).get("vehicle_steps_per_s")
-        out.append((f"{f['config']['replicas']} x {name}, batch kernel / numpy path veh-steps/s",
+        out.append((f"{f['config']['controller_replicas']} x {name}, batch kernel / numpy path veh-steps/s",
                     f"{_k(kv)} / {_k(row['numpy']['vehicle_steps_per_s'])}"))
     k = f.get("kernel") or {}
     if k.get("available"):
