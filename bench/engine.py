@@ -4,8 +4,8 @@ A single lane of N = 4, 100, 1000 vehicles (a scripted lead and N - 1 IDM follow
 spacing, no V2X: the pure engine), 200 s at 0.1 s. The same lane runs in Eclipse SUMO (the plain
 ``sumo`` binary, start-up subtracted, and ``libsumo`` in this process); the ratio ours / SUMO is
 reported per N. Then 1,000 replicas of ``paper-platoon`` (seeds 0..999) in the batch engine, as a
-sweep calls it, and as many of ``cacc-platoon`` and ``ploeg-platoon`` (SUMO's CACC, Ploeg's CACC:
-the controllers with a memory, kernel and numpy path alike). The batch engine runs twice per figure: with its compiled kernel
+sweep calls it, and of ``cacc-platoon`` and ``ploeg-platoon`` (SUMO's CACC, Ploeg's CACC: the
+controllers with a memory). The batch engine runs twice per figure: with its compiled kernel
 (``testbed.engines.kernels``, numba; the goals are its figures) and with the numpy path; the
 kernel's compile or cache-load time is timed apart (once per process; numba's cache keeps the
 compiled code between processes), and so is each run's CPU time beside its wall time (the machine

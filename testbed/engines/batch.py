@@ -43,9 +43,10 @@ engine keeps the one it received first, this engine the one whose link comes fir
 two different vehicles' floating-point gaps does not happen in practice.
 
 Where numba is installed and every controller is a built-in model (IADM, IDM, ACC, CACC, Ploeg),
-the step after the channel's send and deliver is one call of a compiled kernel (``testbed.engines.kernels``: the same operations in
-the same order, the same bytes; ``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's
-numpy body is the fallback and the reference the kernel is tested against.
+the step after the channel's send and deliver is one call of a compiled kernel
+(``testbed.engines.kernels``: the same operations in the same order, the same bytes;
+``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's numpy body is the fallback and the
+reference the kernel is tested against.
 
 Pure core: no Zenoh, Rerun, MCAP or YAML.
 """
@@ -273,8 +274,8 @@ class _Batch:
     def _use_kernel(self, kernel: bool | None) -> bool:
         """Whether ``run`` steps with the compiled kernel (``testbed.engines.kernels``): asked for
         (``kernel``, else the ``TESTBED_BATCH_KERNEL`` environment variable), numba importable and
-        exact here, and every controller one with a kernel (the built-in models as registered). numba is
-        imported here, at the first batch, not with this module."""
+        exact here, and every controller one with a kernel (the built-in models as registered).
+        numba is imported here, at the first batch, not with this module."""
         from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
         if kernel is None:
             kernel = kernels.wanted()

@@ -11,8 +11,9 @@ the integration. The models with a memory keep it in ``M`` (replicas, driven veh
 CACC's control mode, Ploeg's (u, the leader speed of the step before, the estimate), from
 ``initial_memory()``, updated in place as the numpy path replaces its arrays; their extra inputs
 are the kernel's own: the acceleration of the last step (``acc``), ``v2x_fresh`` (the estimate that
-fusion keeps) and the chosen beacon's acceleration (Ploeg's ``leader_accel_mps2``). The channel (``channel.arrays.ChannelArrays``) stays numpy: the engine calls its
-``send`` / ``deliver`` between two kernel calls (~2 % of a step in the profile). ``flush`` writes a
+fusion keeps) and the chosen beacon's acceleration (Ploeg's ``leader_accel_mps2``). The channel
+(``channel.arrays.ChannelArrays``) stays numpy: the engine calls its ``send`` / ``deliver`` between
+two kernel calls (~2 % of a step in the profile). ``flush`` writes a
 block of trace buffers into the (replicas, vehicles, steps) traces. Both release the GIL
 (``nogil``): on ``TESTBED_BATCH_THREADS`` threads ``run_batch`` steps as many sub-batches of
 replicas in threads of their own (``testbed.engines.batch._run_part``; the same bytes for any split).

@@ -267,7 +267,8 @@ def test_every_built_in_controller_has_a_kernel():
 
 def test_a_model_without_a_kernel_uses_the_numpy_path(monkeypatch):
     cacc = registry.get("cacc")
-    monkeypatch.setitem(registry._MODELS, "cacc", dataclasses.replace(cacc, step_arrays=lambda *a: cacc.step_arrays(*a)))
+    replaced = dataclasses.replace(cacc, step_arrays=lambda *a: cacc.step_arrays(*a))
+    monkeypatch.setitem(registry._MODELS, "cacc", replaced)
     s = load_scenario("cacc-platoon", ["duration_s=2"])
     assert not _Batch([s], True).kernel
     with pytest.raises(BatchError, match=r"no kernel for the controller models \['cacc'\]"):
@@ -299,9 +300,8 @@ def test_a_long_lane_sorts_and_senses_exactly(lengths):
 
 def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
     name, overrides = SUMO_AND_PLOEG_CASES["every model in one batch"]  # the memories too (M, per replica)
-    scenarios = [s.model_copy(update={"seed": i})  # 5 replicas over 2 threads: uneven chunks
-                 for s in (load_scenario("lossy-v2x", ["duration_s=10"]), load_scenario(name, [*overrides, "duration_s=10"]))
-                 for i in range(5)]
+    layouts = (load_scenario("lossy-v2x", ["duration_s=10"]), load_scenario(name, [*overrides, "duration_s=10"]))
+    scenarios = [s.model_copy(update={"seed": i}) for s in layouts for i in range(5)]  # 2 threads: uneven chunks
     one = _raw(run_batch(scenarios, kernel=True))
     monkeypatch.setenv(kernels.THREADS_ENV, "2")
     assert kernels.threads() == 2
