@@ -42,10 +42,11 @@ The only difference left: where two V2X senders give exactly the same extrapolat
 engine keeps the one it received first, this engine the one whose link comes first; an exact tie of
 two different vehicles' floating-point gaps does not happen in practice.
 
-Where numba is installed and every controller is IADM or IDM, the step after the channel's send
-and deliver is one call of a compiled kernel (``testbed.engines.kernels``: the same operations in
-the same order, the same bytes; ``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's
-numpy body is the fallback and the reference the kernel is tested against.
+Where numba is installed and every controller is a built-in model (IADM, IDM, ACC, CACC, Ploeg),
+the step after the channel's send and deliver is one call of a compiled kernel
+(``testbed.engines.kernels``: the same operations in the same order, the same bytes;
+``run_batch(kernel=)``, ``TESTBED_BATCH_KERNEL``); this module's numpy body is the fallback and the
+reference the kernel is tested against.
 
 Pure core: no Zenoh, Rerun, MCAP or YAML.
 """
@@ -273,8 +274,8 @@ class _Batch:
     def _use_kernel(self, kernel: bool | None) -> bool:
         """Whether ``run`` steps with the compiled kernel (``testbed.engines.kernels``): asked for
         (``kernel``, else the ``TESTBED_BATCH_KERNEL`` environment variable), numba importable and
-        exact here, and every controller one with a kernel (IADM, IDM as registered). numba is
-        imported here, at the first batch, not with this module."""
+        exact here, and every controller one with a kernel (the built-in models as registered).
+        numba is imported here, at the first batch, not with this module."""
         from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
         if kernel is None:
             kernel = kernels.wanted()
@@ -434,19 +435,26 @@ class _Batch:
         none2 = np.zeros((R, 0))
         ns = len(self.sens)
         noisy = self.noisy_gap or self.noisy_speed
-        P = np.zeros((R, nd, kernels.N_PARAMS))
+        # per driven vehicle: its model's code, its parameter columns (P: as wide as this batch's
+        # models need), its memory (M, from the model's initial memory); per model code its bound
+        # codes (-> BOUND_NAMES) and its internals' rows of b_int
+        present = [kernels.model_code(model) for model, *_ in self.controllers]
+        P = np.zeros((R, nd, max([len(kernels.FIELDS[code]) for code in present], default=1)))
+        M = np.zeros((R, nd, kernels.N_MEMORY))
         model_of_d = np.full(nd, -1, dtype=np.intp)
-        codes = {kernels.IADM: np.zeros(5, np.int8), kernels.IDM: np.zeros(3, np.int8)}
+        codes = np.zeros((len(kernels.FIELDS), max(len(m.bounds) for m in registry.models())), np.int8)
         pos_in_d = {c: i for i, c in enumerate(self.driven)}
-        for model, cols, params, mcodes in self.controllers:
-            code = kernels.model_code(model)
+        for code, (model, cols, params, mcodes) in zip(present, self.controllers):
             idx = [pos_in_d[c] for c in cols]
             model_of_d[idx] = code
-            codes[code] = mcodes
-            for j, name in enumerate(kernels.FIELDS[code]):
-                P[:, idx, j] = np.broadcast_to(np.asarray(getattr(params, name), dtype=float), (R, len(cols)))
-        ints = {code: np.array([INTERNAL_KEYS.index(key) for key in keys], dtype=np.intp)
-                for code, keys in kernels.INTERNALS.items()}
+            codes[code, :len(mcodes)] = mcodes
+            for j, col in enumerate(kernels.columns(code, params, self.dt)):
+                P[:, idx, j] = np.broadcast_to(np.asarray(col, dtype=float), (R, len(cols)))
+            for j, value in enumerate(model.initial_memory()):
+                M[:, idx, j] = value
+        ints = np.zeros((len(kernels.INTERNALS), max(map(len, kernels.INTERNALS.values()))), np.intp)
+        for code, keys in kernels.INTERNALS.items():
+            ints[code, :len(keys)] = [INTERNAL_KEYS.index(key) for key in keys]
         if self.use_v2x:
             inbound = [[l for l, b in enumerate(self.rx) if b == c] for c in self.recv]
             width = max(1, max(len(x) for x in inbound))
@@ -470,8 +478,7 @@ class _Batch:
             tx=np.asarray(self.tx, np.intp), rx=np.asarray(self.rx, np.intp), recv_of_d=pos_in(self.recv), **v2x,
             driven=np.asarray(self.driven, np.intp), policy=np.ascontiguousarray(self.policy, np.intp),
             assoc=np.ascontiguousarray(self.assoc), cap=self.cap, free_gap=self.free_gap,
-            model_of_d=model_of_d, P=P, iadm_codes=codes[kernels.IADM], idm_codes=codes[kernels.IDM],
-            iadm_ints=ints[kernels.IADM], idm_ints=ints[kernels.IDM],
+            model_of_d=model_of_d, P=P, codes=codes, ints=ints, M=M,
             scripted=np.asarray(self.scripted, np.intp),
             script_speed=(np.stack([self.script_speed[c] for c in self.scripted]) if self.scripted
                           else np.zeros((0, R, self.n + 1))))
@@ -649,12 +656,7 @@ class _Batch:
             span = pos.max(axis=1) - pos.min(axis=1)
         times = self.times.tolist()
         orders = np.tile(np.arange(V, dtype=np.intp), (R, 1))
-        workers = kernels.threads()
-        if workers > 1:
-            kernels.numba.set_num_threads(min(workers, kernels.numba.config.NUMBA_NUM_THREADS))
-        step = kernels.step_threads if workers > 1 else kernels.step
-        flush = kernels.flush
-        chunks = min(R, workers)
+        step, flush, chunks = kernels.step, kernels.flush, 1  # threads: run_batch's sub-batches (_run_part)
         b = [buf[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
                                   "leader", "source", "bound")]
         a = args
@@ -664,8 +666,8 @@ class _Batch:
                   a["noisy_gap"], a["noisy_speed"], a["use_v2x"])
         last = (ring, a["times_ext"], a["l_timeout_eps"], a["l_range"], a["l_mode"], a["l_length"], a["tx"],
                 a["rx"], a["recv"], a["recv_of_d"], a["inbound"], a["driven"], a["policy"], a["assoc"], a["cap"],
-                a["free_gap"], a["model_of_d"], a["P"], a["iadm_codes"], a["idm_codes"], a["iadm_ints"],
-                a["idm_ints"], a["scripted"], a["script_speed"])
+                a["free_gap"], a["model_of_d"], a["P"], a["codes"], a["ints"], a["M"], a["scripted"],
+                a["script_speed"])
         for k in range(n + 1):
             t = times[k]
             kb = k % B
@@ -741,9 +743,33 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
             with _no_gc():
-                for i, res in zip(part, _Batch([scenarios[i] for i in part], record_internals, lists, kernel).run()):
+                for i, res in zip(part, _run_part([scenarios[i] for i in part], record_internals, lists, kernel)):
                     out[i] = res
     return out  # type: ignore[return-value]
+
+
+def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, kernel: bool | None) -> list[RunResult]:
+    """One batch's replicas. On ``TESTBED_BATCH_THREADS`` = T > 1 threads (``kernels.threads``;
+    not for ``kernel=False``): T sub-batches of consecutive replicas, each built and stepped in a
+    thread of its own, with no barrier between them: the kernel and its write-out release the GIL
+    (``nogil``), the channel's numpy and the set-up run under it, interleaved with the other
+    threads' kernels. The replicas are independent (every draw per replica, every array row per
+    replica), so the results are the same bytes for any split, as for run_batch's own batches. (A
+    fork-join of numba threads per step, the former ``step_threads``, waited at every one of its
+    2,001 barriers for the slower thread: on a loaded machine 23 s of step for 3 s serial.)"""
+    workers = 1
+    if kernel is not False and len(scenarios) > 1:
+        from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
+        workers = min(kernels.threads(), len(scenarios))
+    if workers == 1:
+        return _Batch(scenarios, record_internals, lists, kernel).run()
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    R = len(scenarios)
+    subs = [scenarios[w * R // workers:(w + 1) * R // workers] for w in range(workers)]
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch") as pool:
+        futures = [pool.submit(lambda sub=sub: _Batch(sub, record_internals, lists, kernel).run()) for sub in subs]
+        return [res for f in futures for res in f.result()]
 
 
 @contextlib.contextmanager
