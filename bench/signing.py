@@ -12,12 +12,15 @@ a vehicle verifies per step (the in-process engine's deliveries, mean and max ov
 steps: the channel's range and losses decide it, not N - 1) and what that costs against the 0.1 s
 step: a vehicle signs one and checks that many; the channel verifies N per step. Last, the wall
 time of a short lockstep run of paper-platoon with signing on and off (the channel and every
-vehicle verify, each in its own process).
+vehicle verify, each in its own process), and lockstep runs of the N = 20 lane with
+``security.verify`` ``on_demand`` and ``all``: a vehicle process's CPU per step (its own
+``time.process_time`` over its steps) and the signatures it verified per step.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import statistics
 import tempfile
@@ -114,6 +117,51 @@ def lockstep_wall(duration_s: float) -> dict:
     return out
 
 
+def vehicle_cpu(n: int, duration_s: float) -> dict:
+    """Lockstep runs of the single lane of ``n`` with ``security.verify`` ``on_demand`` and ``all``:
+    per vehicle step, the CPU of a vehicle process over its steps (its log's ``CPU ... over the
+    steps``: ``time.process_time``, start-up excluded) and the signatures it verified (its final
+    state's counts), and whether the two runs' trajectories are the same."""
+    import json
+    import re
+
+    from testbed.config.scenario import scenario_from_raw
+    from testbed.engines.lockstep import run_multiprocess
+
+    out: dict = {}
+    trajectories = {}
+    for verify in ("on_demand", "all"):
+        raw = lane_raw(n, duration_s=duration_s)
+        raw["security"] = {"verify": verify}
+        s = scenario_from_raw(raw)
+        steps = s.n_steps + 1
+        with tempfile.TemporaryDirectory() as d:
+            run_dir = Path(d) / "run"
+            t = time.perf_counter()
+            run_multiprocess(s, run_dir, max_wall_s=900)
+            wall = time.perf_counter() - t
+            trajectories[verify] = (run_dir / "trajectories.csv").read_bytes()
+            counts = json.loads((run_dir / "procs" / "coordinator.json").read_text())["signing"]
+            cpu = {}
+            for v in s.vehicles:
+                m = re.search(r"CPU ([0-9.]+) s over the steps", (run_dir / "procs" / f"{v.id}.log").read_text())
+                cpu[v.id] = float(m.group(1)) if m else math.nan
+        followers = [v.id for v in s.vehicles if v.role != "scripted"]
+        ms = sorted(cpu[v] / steps * 1e3 for v in followers)
+        verified = [counts[v]["verified"] / steps for v in followers]
+        skipped = [counts[v].get("skipped", 0) / steps for v in followers]
+        out[verify] = {"vehicle_cpu_ms_per_step_median": ms[len(ms) // 2], "vehicle_cpu_ms_per_step_max": ms[-1],
+                       "lead_cpu_ms_per_step": cpu["lead"] / steps * 1e3,
+                       "verified_per_step_mean": statistics.fmean(verified),
+                       "verified_per_step_max": max(verified),
+                       "skipped_per_step_mean": statistics.fmean(skipped),
+                       "lead_verified_per_step": counts["lead"]["verified"] / steps, "wall_s": wall,
+                       "steps": steps}
+    out["same_trajectories"] = trajectories["on_demand"] == trajectories["all"]
+    out["n"] = n
+    return out
+
+
 def run(*, quick: bool, log=print) -> dict:
     load = os.getloadavg()
     log(f"   load avg {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores: figures rise with it)")
@@ -140,8 +188,16 @@ def run(*, quick: bool, log=print) -> dict:
     wall = lockstep_wall(10.0 if quick else 20.0)
     log(f"   lockstep paper-platoon: {wall['on']['wall_s']:.2f} s signed, {wall['off']['wall_s']:.2f} s unsigned "
         f"(same trajectories: {wall['same_trajectories']})")
+    cpu = vehicle_cpu(20, 10.0 if quick else 30.0)
+    for verify in ("on_demand", "all"):
+        c = cpu[verify]
+        log(f"   N = 20 lockstep, verify {verify:9s}: a follower's CPU {c['vehicle_cpu_ms_per_step_median']:.2f} ms "
+            f"per step (median; max {c['vehicle_cpu_ms_per_step_max']:.2f}), {c['verified_per_step_mean']:.2f} "
+            f"verifications per step (max {c['verified_per_step_max']:.2f}), {c['skipped_per_step_mean']:.2f} "
+            f"skipped; the lead {c['lead_cpu_ms_per_step']:.2f} ms, {c['lead_verified_per_step']:.2f} verified")
+    log(f"   (same trajectories: {cpu['same_trajectories']})")
     figures = {"load_avg_at_start": list(load), "step_s": STEP_S, "per_beacon": pb, "per_n": per_n,
-               "lockstep_paper_platoon": wall}
+               "lockstep_paper_platoon": wall, "verify_on_demand_n20": cpu}
     notes = ["per-step costs are per-beacon medians (worst: p99s) times the beacons a vehicle is handed per step "
              "in the in-process run of the single lane; a vehicle's 'check' includes the window and replay memory"]
     return {"figures": figures, "goals": {}, "notes": notes}
@@ -158,4 +214,10 @@ def table(result: dict) -> list[tuple[str, str]]:
                      f"{d['beacons_per_step_mean']:.1f} beacons)"))
     w = f["lockstep_paper_platoon"]
     rows.append(("lockstep paper-platoon wall, signed / unsigned", f"{w['on']['wall_s']:.1f} / {w['off']['wall_s']:.1f} s"))
+    c = f.get("verify_on_demand_n20")
+    if c:
+        for verify in ("on_demand", "all"):
+            rows.append((f"N = 20 lockstep, verify {verify}: a follower's CPU / verifications per step",
+                         f"{c[verify]['vehicle_cpu_ms_per_step_median']:.2f} ms / "
+                         f"{c[verify]['verified_per_step_mean']:.2f}"))
     return rows

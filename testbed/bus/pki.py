@@ -29,7 +29,13 @@ The freshness window is measured on the run's clock (simulated time in lockstep,
 the receiver's V2X timeout (``V2XParams.timeout_s``) when it is checked, the age past which
 ``vehicles.perception.v2x_estimate`` ignores a beacon anyway, so dropping it cannot change a
 number; or when it is more than ``FUTURE_TOLERANCE_S`` (plus a step) younger than the receiver's
-clock. The replay memory holds only the (sender, sequence) pairs inside the window.
+clock. The replay memory holds only the (sender, sequence) pairs inside the window; it is kept
+and pruned per sender, so one sender's checks never depend on another's.
+
+``check`` is ``precheck`` (unsigned, unknown signer, window: no cryptography) then ``finish``
+(replay, signature). A vehicle that verifies on demand (``security.verify: on_demand``,
+testbed/procs/ondemand.py) prechecks every beacon as it comes in and finishes, in arrival order,
+only the beacons of the senders its controller reads.
 """
 
 from __future__ import annotations
@@ -215,7 +221,7 @@ class Verifier:
         self.wall = wall
         self.counts = {"verified": 0, **{r: 0 for r in REASONS}}
         self.accepted: dict[str, dict[int, float]] = {}  # per sender: seq -> generation time, inside the window
-        self._pruned_at = -float("inf")
+        self._pruned_at: dict[str, float] = {}  # per sender: when its replay memory was last pruned
 
     @classmethod
     def from_document(cls, doc: dict, **kw) -> Verifier:
@@ -247,7 +253,14 @@ class Verifier:
 
     def check(self, beacon, auth, now_s: float) -> str | None:
         """None if ``beacon`` is accepted at the receiver's run-clock time ``now_s`` (and remembered
-        against replays), else the reason it is dropped (counted)."""
+        against replays), else the reason it is dropped (counted): ``precheck`` then ``finish``."""
+        reason = self.precheck(beacon, auth, now_s)
+        return reason if reason is not None else self.finish(beacon, auth, now_s)
+
+    def precheck(self, beacon, auth, now_s: float) -> str | None:
+        """The stateless, cheap part of ``check`` at ``now_s`` (counted): ``unsigned``,
+        ``unknown_signer``, ``expired`` (the freshness window). A receiver that verifies on demand
+        runs it on every beacon as it comes in, and ``finish`` later, only on what it reads."""
         if auth is None:
             return self._drop("unsigned")
         signer = auth[0]
@@ -256,6 +269,14 @@ class Verifier:
         age = now_s - beacon.gen_time_s
         if age > self.window_s + 1e-9 or -age > self.future_s:
             return self._drop("expired")
+        return None
+
+    def finish(self, beacon, auth, now_s: float) -> str | None:
+        """The rest of ``check`` of a beacon that passed ``precheck`` at ``now_s`` (its arrival):
+        ``replayed`` (against this sender's accepted beacons), then the signature (counted). Its
+        outcome depends only on the earlier ``finish`` calls for the same sender (the replay memory
+        is kept and pruned per sender), so a receiver may finish one sender's beacons later than
+        another's, in their arrival order, and get what ``check`` on arrival gives."""
         seen = self.accepted.get(beacon.sender)
         if seen is not None and beacon.seq in seen:
             return self._drop("replayed")
@@ -263,17 +284,18 @@ class Verifier:
         if reason is not None:
             return self._drop(reason)
         self.counts["verified"] += 1
-        self.accepted.setdefault(beacon.sender, {})[beacon.seq] = beacon.gen_time_s
-        if now_s - self._pruned_at > self.window_s:  # forget what the window refuses anyway
-            self._prune(now_s)
+        if seen is None:
+            seen = self.accepted[beacon.sender] = {}
+        seen[beacon.seq] = beacon.gen_time_s
+        if now_s - self._pruned_at.get(beacon.sender, -float("inf")) > self.window_s:
+            self._prune(beacon.sender, seen, now_s)  # forget what the window refuses anyway
         return None
 
-    def _prune(self, now_s: float) -> None:
+    def _prune(self, sender: str, seqs: dict[int, float], now_s: float) -> None:
         limit = now_s - self.window_s - 1e-9 - 1e-6
-        for seqs in self.accepted.values():
-            for seq in [q for q, g in seqs.items() if g < limit]:
-                del seqs[seq]
-        self._pruned_at = now_s
+        for seq in [q for q, g in seqs.items() if g < limit]:
+            del seqs[seq]
+        self._pruned_at[sender] = now_s
 
 
 def decode_sig(text) -> bytes | None:

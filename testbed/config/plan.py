@@ -47,6 +47,7 @@ class Plan:
     vehicles: tuple[VehicleSpec, ...]
     seed: int = 0  # the scenario's seed (the attackers' random streams: vehicles/attacks.py)
     signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
+    verify: str = "on_demand"  # signing on: a vehicle verifies what it reads ("on_demand") or "all" it is handed
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -96,7 +97,7 @@ def _decode(value):
 def dumps(plan: Plan) -> str:
     body = {"format": FORMAT, "name": plan.name, "step_s": plan.step_s, "n_steps": plan.n_steps,
             "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles],
-            "signing": bool(plan.signing), "seed": int(plan.seed)}
+            "signing": bool(plan.signing), "verify": str(plan.verify), "seed": int(plan.seed)}
     return json.dumps(body, indent=1) + "\n"
 
 
@@ -109,7 +110,13 @@ def loads(text: str) -> Plan:
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
                 integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True,
-                seed=int(data.get("seed", 0)))
+                verify=_verify(data.get("verify", "on_demand")), seed=int(data.get("seed", 0)))
+
+
+def _verify(value) -> str:
+    if value not in ("on_demand", "all"):
+        raise PlanError(f"verify: 'on_demand' or 'all', got {value!r}")
+    return value
 
 
 def write_plan(plan: Plan, path: Path) -> Path:

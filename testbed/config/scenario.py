@@ -123,10 +123,14 @@ class TimingConfig(_Strict):
 class SecurityConfig(_Strict):
     """The security of a multi-process run's messages (docs/security.md). ``signing``: every vehicle
     signs its beacons (ECDSA P-256 with a run CA's short-lived certificate) and every receiver
-    verifies them; ``false`` (YAML ``off`` is false too) takes the cost out of a study. The
-    in-process and batch engines have no bus and ignore it."""
+    verifies them; ``false`` (YAML ``off`` is false too) takes the cost out of a study. ``verify``
+    (signing on): ``on_demand`` (the default) a vehicle checks the signature of a beacon only when
+    its step reads it (the same trajectories, bit for bit: testbed/procs/ondemand.py); ``all``
+    checks every beacon it is handed as it comes in. The in-process and batch engines have no bus
+    and ignore it."""
 
     signing: bool = True
+    verify: Literal["on_demand", "all"] = "on_demand"
 
 
 Attacker = Annotated[Union[attack_models.ATTACK_TYPES], Field(discriminator="kind")]  # noqa: UP007
@@ -569,5 +573,6 @@ def vehicle_specs(s: Scenario) -> list[VehicleSpec]:
 def plan_of(s: Scenario) -> Plan:
     """What the vehicle processes of a run of ``s`` need of it, as plain data (testbed/config/plan.py)."""
     return Plan(name=s.name, step_s=s.step_s, n_steps=s.n_steps, integration=s.integration,
-                vehicles=tuple(vehicle_specs(s)), signing=s.security.signing, seed=s.seed)
+                vehicles=tuple(vehicle_specs(s)), signing=s.security.signing,
+                verify=s.security.verify, seed=s.seed)
 

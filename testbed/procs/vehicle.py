@@ -28,7 +28,11 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
 Signed beacons (``security.signing``, docs/security.md): with its signing file
 (``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks every beacon it is
 handed (``pki.Verifier``: signature of the run CA's certificate, freshness window on the run's
-clock, replays) before the controller's store sees it; its final state carries the counts.
+clock, replays) before the controller's store sees it; its final state carries the counts. With
+``security.verify: on_demand`` (the default) a beacon is prechecked (signed, certified, fresh) as
+it comes in and its signature (and replay) checked only when the step reads it, before the
+decision (testbed/procs/ondemand.py: the same trajectories as ``all``, which checks each as it
+comes in); the counts add ``skipped``, the beacons never read.
 
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
@@ -40,6 +44,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import time
 
 from channel.due import DUE_EPS_S
 from testbed.bus import keys
@@ -50,6 +55,7 @@ from testbed.common.trace import INTERNAL_KEYS, VehicleTrace, record
 from testbed.config.plan import Plan, time_at
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
+from testbed.procs.ondemand import MODES, OnDemand, needs_all
 from vehicles.kinematics import KinState, integrate
 from vehicles.perception import NO_READING, Beacon, newest_beacons
 from vehicles import attacks
@@ -72,7 +78,7 @@ class VehicleSteps:
     dropped inputs, and the publishing of truth, beacon and state."""
 
     def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
-                 integration: str, *, signer=None, verifier=None, seed: int = 0) -> None:
+                 integration: str, *, signer=None, verifier=None, seed: int = 0, verify: str = "on_demand") -> None:
         self.spec = spec
         self.signer = signer  # testbed.bus.pki.Signer: signs this vehicle's beacons (None: signing off)
         self.verifier = verifier  # testbed.bus.pki.Verifier: checks the beacons that come in (None: off)
@@ -89,11 +95,18 @@ class VehicleSteps:
         self.replay_keep_s = max((a.delay_s for a in spec.attacks if a.kind == "replay"), default=0.0) + 1.0
         self.victim_auth: dict[tuple[str, int], tuple[float, object]] = {}  # (sender, seq) -> (gen time, auth)
         self.dropped = 0
+        if verify not in MODES:
+            raise ValueError(f"verify: one of {', '.join(MODES)}, got {verify!r}")
+        # security.verify on_demand: beacons prechecked as they come in, their signatures checked
+        # only when the step reads them (testbed/procs/ondemand.py); None: each checked as it comes in
+        self.ondemand = OnDemand.of(spec, verifier, self.keep_victim_auth) \
+            if verifier is not None and verify == "on_demand" and not needs_all(spec) else None
 
     @classmethod
     def for_plan(cls, plan: Plan, vehicle_id: str, **kw):
         """The steps of vehicle ``vehicle_id`` of ``plan`` (KeyError if there is none); ``kw``: its
-        ``signer`` and ``verifier`` (signed beacons)."""
+        ``signer`` and ``verifier`` (signed beacons); ``verify``: the plan's unless given."""
+        kw.setdefault("verify", plan.verify)
         return cls(plan.spec(vehicle_id), frozenset(plan.ids), plan.step_s, plan.n_steps, plan.integration,
                    seed=plan.seed, **kw)
 
@@ -135,7 +148,8 @@ class VehicleSteps:
 
     def accept(self, beacons, auth, now_s: float) -> list:
         """The ``beacons`` (with their ``auth``, per beacon) that pass the verifier at run-clock time
-        ``now_s``; all of them when signing is off. The others are counted by reason."""
+        ``now_s``; all of them when signing is off. The others are counted by reason. (Verify on
+        demand: ``take_on_demand``.)"""
         verifier = self.verifier
         if verifier is None:
             return list(beacons)
@@ -149,17 +163,33 @@ class VehicleSteps:
                     self.keep_victim_auth(b, a)
         return out
 
+    def take_on_demand(self, beacons, auth, now_s: float) -> None:
+        """Verify on demand: the ``beacons`` handed over at run-clock ``now_s`` prechecked and due
+        into the store at once (lockstep), their signatures left until a step reads them."""
+        od = self.ondemand
+        store = self.store
+        for b, a in zip(beacons, auth or (None,) * len(beacons)):
+            p = od.arrive(b, a, now_s)
+            if p is not None:
+                store = od.due(store, p)
+        self.store = store
+
     def signing_counts(self) -> dict | None:
-        """The final state's ``signing``: beacons signed, verified and dropped by reason (None: off)."""
+        """The final state's ``signing``: beacons signed, verified, dropped by reason, and skipped
+        (never read, so never verified: verify on demand) (None: off)."""
         if self.verifier is None and self.signer is None:
             return None
         counts = {"signed": self.signed}
         if self.verifier is not None:
             counts.update(self.verifier.counts)
+            counts["skipped"] = 0 if self.ondemand is None else self.ondemand.counts()["skipped"]
         return counts
 
     def decide(self, t: float, reading) -> Decision:
-        """Decide on ``reading`` and the beacon store at t, and record the step."""
+        """Decide on ``reading`` and the beacon store at t, and record the step (verify on demand:
+        the beacons the step reads are verified first)."""
+        if self.ondemand is not None:
+            self.store = self.ondemand.settle(self.store, self.state.position_m, t)
         decision = decide(self.spec, self.state, t, self.step_s, reading, self.store, self.memory)
         self.memory = decision.memory
         record(self.trace, self.state, decision, NO_LEADER, self.step_s)
@@ -215,9 +245,12 @@ class Lockstep(VehicleSteps):
         t = self.send(bus, k)
         rx = self.wait_for(bus, "rx", k)
         if rx.beacons:
-            got = self.accept(rx.beacons, rx.auth, t)
-            if got:
-                self.store = newest_beacons(self.store, got)
+            if self.ondemand is not None:
+                self.take_on_demand(rx.beacons, rx.auth, t)
+            else:
+                got = self.accept(rx.beacons, rx.auth, t)
+                if got:
+                    self.store = newest_beacons(self.store, got)
         decision = self.decide(t, rx.reading)
         final = k == self.n_steps
         bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=final,
@@ -228,9 +261,11 @@ class Lockstep(VehicleSteps):
     def run(self, bus: Bus) -> int:
         """The whole run: the coordinator's start, every step, then the wait for its stop."""
         self.wait_for(bus, "start", 0)
+        cpu0 = time.process_time()
         for k in range(self.n_steps + 1):  # the channel's rx of k is the barrier: no tick message per step
             self.step(bus, k)
-        log(self.spec.id, f"done: {self.n_steps + 1} steps, {self.dropped} messages dropped")
+        log(self.spec.id, f"done: {self.n_steps + 1} steps, {self.dropped} messages dropped, "
+                          f"CPU {time.process_time() - cpu0:.3f} s over the steps")
         wait_stop(bus)
         return 0
 
@@ -245,27 +280,28 @@ class Realtime(VehicleSteps):
         self.errors: dict[str, list[float]] = {}  # per sender: applied - due latency of each beacon
         self.late: dict[str, int] = {}  # per sender: beacons that came in after their due time
         self.pending: list[tuple[float, int, Beacon]] = []  # held beacons: (due time, arrival order, beacon)
-        self.released: list[tuple[float, Beacon]] = []  # released, not yet in the store: (due time, beacon)
+        self.released: list[tuple[float, Beacon, int]] = []  # released, not in the store: (due time, beacon, order)
+        self.prechecked: dict[int, object] = {}  # verify on demand: arrival order -> its ondemand.Pending
         self.seen: set[tuple[str, int]] = set()  # (sender, seq) of every beacon taken in
         self.n_taken = 0
         self.readings: dict[int, object] = {}  # sensor readings by step, not yet used
         self.missed_sensor = 0
         self.lates: list[float] = []  # per step: how late it began against its slot
 
-    def release(self, beacon: Beacon, due_s: float, now_unix_s: float) -> None:
+    def release(self, beacon: Beacon, due_s: float, now_unix_s: float, order: int = -1) -> None:
         """Beacon (due at ``due_s`` on the run's clock) released at wall time ``now_unix_s``: its
         applied latency (release - (t0 + generation)) against its due latency is measured; it goes
         into the store before the first decision at a step time >= its due time."""
         gen = beacon.gen_time_s
         self.errors.setdefault(beacon.sender, []).append((now_unix_s - (self.t0 + gen)) - (due_s - gen))
-        self.released.append((due_s, beacon))
+        self.released.append((due_s, beacon, order))
 
     def release_due(self, now_unix_s: float, due_limit_s: float = -math.inf) -> None:
         """Release every held beacon due by ``now_unix_s`` (wall) or by ``due_limit_s`` (run clock)."""
         pending, t0 = self.pending, self.t0
         while pending and (t0 + pending[0][0] <= now_unix_s or pending[0][0] <= due_limit_s):
-            due_s, _, beacon = heapq.heappop(pending)
-            self.release(beacon, due_s, now_unix_s)
+            due_s, order, beacon = heapq.heappop(pending)
+            self.release(beacon, due_s, now_unix_s, order)
 
     def take_delivery(self, item: Item, now_unix_s: float) -> None:
         """A delivery taken in at ``now_unix_s``: each new beacon is held until its due time
@@ -276,13 +312,18 @@ class Realtime(VehicleSteps):
             self.dropped += 1
             return
         t0, arrived = self.t0, item.arrived_unix_s
-        verifier = self.verifier
+        verifier, od = self.verifier, self.ondemand
         auth = m.auth or (None,) * len(m.beacons)
         for beacon, due_s, a in zip(m.beacons, m.due_s, auth):
             if beacon.sender == self.spec.id:  # its own beacon: forged
                 self.dropped += 1
                 continue
-            if verifier is not None:  # signed, fresh on the run's clock, not a replay (pki.Verifier)
+            if od is not None:  # verify on demand: signed, certified, fresh now; the rest if it is read
+                p = od.arrive(beacon, a, now_unix_s - t0)
+                if p is None:
+                    continue
+                self.prechecked[self.n_taken] = p
+            elif verifier is not None:  # signed, fresh on the run's clock, not a replay (pki.Verifier)
                 if verifier.check(beacon, a, now_unix_s - t0) is not None:
                     continue
                 if self.replay_victims:
@@ -297,7 +338,7 @@ class Realtime(VehicleSteps):
             if arrived > t0 + due_s:
                 self.late[beacon.sender] = late + 1
             if m.timing == "timed" or t0 + due_s <= now_unix_s:
-                self.release(beacon, due_s, now_unix_s)
+                self.release(beacon, due_s, now_unix_s, self.n_taken)
             else:
                 heapq.heappush(self.pending, (due_s, self.n_taken, beacon))
             self.n_taken += 1
@@ -347,10 +388,17 @@ class Realtime(VehicleSteps):
     def absorb(self, t_s: float) -> None:
         """Into the store: the released beacons due by step time ``t_s`` (the engine's ``pop_due(t_k)``)."""
         limit = t_s + DUE_EPS_S
-        now = [b for due_s, b in self.released if due_s <= limit]
+        now = [r for r in self.released if r[0] <= limit]
         if now:
-            self.store = newest_beacons(self.store, now)
-            self.released = [(due_s, b) for due_s, b in self.released if due_s > limit]
+            od = self.ondemand
+            if od is None:
+                self.store = newest_beacons(self.store, [b for _, b, _ in now])
+            else:
+                store, prechecked = self.store, self.prechecked
+                for _, _, order in now:
+                    store = od.due(store, prechecked.pop(order))
+                self.store = store
+            self.released = [r for r in self.released if r[0] > limit]
 
     def step(self, bus: Bus, k: int) -> None:
         """Step k: sort what comes in (releasing held beacons on time) until its slot, the beacons
@@ -417,7 +465,7 @@ def signing_of(plan: Plan, vehicle_id: str) -> dict:
     window_s = spec.v2x.timeout_s if spec.v2x is not None else pki.DEFAULT_WINDOW_S
     verifier = pki.Verifier.from_document(doc, window_s=window_s, step_s=plan.step_s)
     signer = pki.Signer.from_document(doc, vehicle_id) if spec.connected else None
-    return {"signer": signer, "verifier": verifier}
+    return {"signer": signer, "verifier": verifier, "verify": plan.verify}
 
 
 def main(opts: ProcOptions, vehicle_id: str) -> int:

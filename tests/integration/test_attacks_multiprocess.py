@@ -113,10 +113,11 @@ def test_lockstep_flood_equals_inprocess_and_every_copy_is_verified(tmp_path):
     assert procs["channel"]["signing"]["verified"] == 5 * 61 + copies  # every own beacon and every copy
     assert procs["cav1"]["signing"]["signed"] == 61 + copies
     for vid in ("lead", "cav2", "cav3", "cav4"):  # four senders' 60 delivered beacons (the last step's are
-        assert procs[vid]["signing"]["verified"] == 4 * 60 + copies, vid  # sent after the last delivery), + the copies
-        assert sum(procs[vid]["signing"][r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired",
-                                                       "replayed")) == 0, vid
-    assert procs["cav1"]["signing"]["verified"] == 4 * 60
+        got = procs[vid]["signing"]  # sent after the last delivery), + the copies: each verified, or never read
+        assert got["verified"] + got["skipped"] == 4 * 60 + copies, vid  # (skipped: security.verify on_demand)
+        assert sum(got[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired", "replayed")) == 0, vid
+    assert procs["cav2"]["signing"]["verified"] >= 60 + copies  # it reads cav1 (its predecessor): every copy
+    assert procs["cav1"]["signing"]["verified"] + procs["cav1"]["signing"]["skipped"] == 4 * 60
     records = read_mcap(tmp_path / "run" / "run.mcap").records
     got = [r.obj() for r in records if r.topic == "/attacks"]
     assert [(a["kind"], a["attacker"], a["params"]) for a in got] == [("flood", "cav1", {"count": 3})]

@@ -17,6 +17,7 @@ import json
 import threading
 import time
 
+import pytest
 import zenoh
 from test_bus_security import RUN_TIMEOUT_S, inprocess_run, same_run, scenario
 
@@ -128,16 +129,20 @@ def test_signing_off_runs_and_the_early_copies_then_win(tmp_path):
     assert (ref / "trajectories.csv").read_bytes() != (forged / "trajectories.csv").read_bytes()
 
 
-def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
+@pytest.mark.parametrize("verify", ["on_demand", "all"])
+def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path, verify):
     """Real time, router ``insecure``: after the coordinator's start an outside session hands cav2
     forged deliveries on ``rx/cav2`` for the first half of the run (the channel's own message
     type), each step: a stopped cav1 just ahead, unsigned and signed with another CA's key, and a
-    replay of every real delivery it sees. cav2 drops each beacon and counts it by reason."""
+    replay of every real delivery it sees. cav2 drops each beacon and counts it by reason: with
+    ``security.verify: all`` every one; on demand (the default) every forgery (cav1's: the
+    predecessor, which it reads) and every replay of cav1's beacons (of the senders it does not
+    read, only those of their first beacons: testbed/procs/ondemand.py)."""
     from testbed.bus.messages import Delivery, decode_delivery, decode_start, encode_delivery
 
-    s = load_scenario("paper-platoon", ["duration_s=12"])
+    s = load_scenario("paper-platoon", ["duration_s=12", f"security.verify={verify}"])
     other = pki.Signer.from_document(pki.signing_document(pki.run_pki("x", ["cav1"]), "cav1"), "cav1")
-    sent = {"unsigned": 0, "bad_signature": 0, "replayed": 0}
+    sent = {"unsigned": 0, "bad_signature": 0, "replayed": 0, "replayed_cav1": 0}
     state: dict = {"t0": None, "stop": threading.Event(), "seen": set()}
     lock = threading.Lock()
     names = {v.id for v in s.vehicles}
@@ -162,6 +167,7 @@ def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
                     return
                 state["seen"].add(raw)
                 sent["replayed"] += len(d.beacons)
+                sent["replayed_cav1"] += sum(b.sender == "cav1" for b in d.beacons)
             z.put(rx, raw, congestion_control=BLOCK)
 
         def forge() -> None:
@@ -199,7 +205,10 @@ def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path):
     got = m["processes"]["cav2"]["signing"]
     assert sent["unsigned"] >= 10 and sent["replayed"] >= 10, sent
     assert got["unsigned"] == sent["unsigned"] and got["bad_signature"] == sent["bad_signature"], json.dumps([got, sent])
-    assert got["replayed"] == sent["replayed"], (got, sent)
+    if verify == "all":
+        assert got["replayed"] == sent["replayed"] and got["skipped"] == 0, (got, sent)
+    else:
+        assert sent["replayed_cav1"] <= got["replayed"] < sent["replayed"] and got["skipped"] > 0, (got, sent)
     assert got["unknown_signer"] == got["expired"] == 0 and got["verified"] > 0, got
     assert m["platoon"]["collisions"] == 0
     for vid in names - {"cav2"}:  # nobody else was sent a forgery

@@ -209,7 +209,10 @@ def signed_rx(keys, view, vid="cav2"):
     return Rx(vid, view.k, tuple(got), view.readings[vid], tuple(signer(keys, b.sender).sign(b) for b in got))
 
 
-def test_the_vehicle_drops_forged_beacons_and_decides_as_the_engine(paper, run_keys, other_keys):
+@pytest.mark.parametrize("verify", ["all", "on_demand"])
+def test_the_vehicle_drops_forged_beacons_and_decides_as_the_engine(verify, paper, run_keys, other_keys):
+    """With ``security.verify`` ``all`` and ``on_demand`` (cav2 reads cav1's beacons, whose forgeries
+    and replays these are: dropped and counted the same; on demand the others are skipped)."""
     s, result, views = paper
     bus = FakeBus()
     bus.feed("start", encode_start(2000.0, "lockstep"))
@@ -225,7 +228,7 @@ def test_the_vehicle_drops_forged_beacons_and_decides_as_the_engine(paper, run_k
         bus.feed("rx", encode_rx(Rx("cav2", view.k, tuple(p[0] for p in pairs), rx.reading,
                                     tuple(p[1] for p in pairs))), "cav2")
     bus.feed("ctl", encode_ctl("stop", "done"))
-    v = Lockstep.for_scenario(s, "cav2", signer=signer(run_keys, "cav2"), verifier=verifier(run_keys))
+    v = Lockstep.for_scenario(s, "cav2", signer=signer(run_keys, "cav2"), verifier=verifier(run_keys), verify=verify)
     assert run_main("cav2", partial(v.run, bus)) == 0
     got = [decode_state(p, {"cav2"}) for p in bus.published("state")]
     trace = result.traces["cav2"]
@@ -233,8 +236,11 @@ def test_the_vehicle_drops_forged_beacons_and_decides_as_the_engine(paper, run_k
     n = s.n_steps + 1
     delivered = sum(len(view.delivered["cav2"]) for view in views)
     replays = sum(1 for view in views[:-1] for b in view.delivered["cav2"] if b.sender == "cav1")
-    assert got[-1].signing == {"signed": n, "verified": delivered, "unsigned": n, "bad_signature": n,
-                               "unknown_signer": 0, "expired": 0, "replayed": replays}
+    counts = dict(got[-1].signing)
+    verified, skipped = counts.pop("verified"), counts.pop("skipped")
+    assert counts == {"signed": n, "unsigned": n, "bad_signature": n, "unknown_signer": 0, "expired": 0,
+                      "replayed": replays}
+    assert verified + skipped == delivered and (skipped == 0) == (verify == "all"), (verified, skipped)
     assert all(m.signing is None for m in got[:-1])
     for p in bus.published("tx"):  # its own beacons are signed by it
         b, a = decode_beacon_auth(p, {"cav2"})
@@ -243,7 +249,7 @@ def test_the_vehicle_drops_forged_beacons_and_decides_as_the_engine(paper, run_k
 
 def test_the_realtime_vehicle_checks_each_delivered_beacon_on_the_run_clock(run_keys, other_keys):
     s = load_scenario("paper-platoon", ["duration_s=1"])
-    v = Realtime.for_scenario(s, "cav2", verifier=verifier(run_keys))
+    v = Realtime.for_scenario(s, "cav2", verifier=verifier(run_keys), verify="all")  # on demand: test_verify_on_demand.py
     bus = FakeBus(now_unix_s=2000.0)
     v.t0 = 2000.0
     real = dataclasses.replace(B, seq=2, gen_time_s=0.2)
