@@ -11,6 +11,7 @@ import uuid
 
 import pytest
 from proctools import live_processes
+from terminal import on_a_terminal
 
 MARK = "TESTBED_TEST_SESSION"
 os.environ.setdefault(MARK, uuid.uuid4().hex)
@@ -27,3 +28,14 @@ def no_process_left_behind():
     yield
     left = [(pid, cmd) for pid, cmd in processes_of_this_session() if "pytest" not in cmd]
     assert left == [], f"processes left behind by the test suite: {left}"
+
+
+@pytest.fixture(scope="session")
+def paper_on_a_terminal(tmp_path_factory):
+    """One ``testbed paper --out DIR`` (14 runs and the figures, the suite's dearest single command),
+    run once as a person runs it: stderr on a pseudo-terminal (the progress bar), stdout on a pipe.
+    tests/e2e/test_cli.py reads its files and stdout, tests/e2e/test_progress.py what the terminal showed.
+    Returns (DIR, the CompletedProcess: ``stderr`` is what the terminal showed)."""
+    cwd = tmp_path_factory.mktemp("paper")
+    out = cwd / "paper"
+    return out, on_a_terminal(["paper", "--out", str(out)], cwd)

@@ -2,8 +2,8 @@
 
 The CLI runs as ``python -m testbed`` in a subprocess (which also checks that entry point), and for
 the many small error cases in process through ``testbed.cli.main``. The two expensive runs (one
-``testbed run paper-platoon`` and one ``testbed paper``) are module-scoped fixtures that several
-tests read.
+``testbed run paper-platoon`` and one ``testbed paper``) are fixtures that several tests read; the
+``testbed paper`` run is the suite's one (tests/conftest.py), whose terminal tests/e2e/test_progress.py reads.
 """
 
 from __future__ import annotations
@@ -361,11 +361,10 @@ def test_unknown_mode_is_a_usage_error(capsys):
 
 # ---------------------------------------------------------------- paper
 @pytest.fixture(scope="module")
-def paper(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
-    cwd = tmp_path_factory.mktemp("paper")
-    out = cwd / "paper"
-    p = cli("paper", "--out", str(out), cwd=cwd)
-    return out, p
+def paper(paper_on_a_terminal) -> tuple[Path, subprocess.CompletedProcess]:
+    """``testbed paper --out DIR`` in a subprocess (tests/conftest.py: run once for the suite, stderr on a
+    terminal for tests/e2e/test_progress.py; its stdout, the tables and claims, on a pipe)."""
+    return paper_on_a_terminal
 
 
 @pytest.fixture(scope="module")

@@ -3,35 +3,18 @@ losses on a terminal (a pseudo-terminal here), and nothing when stderr is not on
 
 from __future__ import annotations
 
-import fcntl
-import os
-import pty
-import struct
 import subprocess
 import sys
-import termios
+
+from terminal import on_a_terminal
 
 ARGS = ["run", "lossy-v2x", "--mode", "lockstep", "--duration-s", "40", "--rerun", "none"]
 
 
 def _on_a_terminal(argv: list[str], cwd) -> tuple[int, str]:
     """Run ``python -m testbed ARGV`` with stderr on a 120-column pseudo-terminal; (status, what it showed)."""
-    master, slave = pty.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    p = subprocess.Popen([sys.executable, "-m", "testbed", *argv], stdin=subprocess.DEVNULL,
-                         stdout=subprocess.DEVNULL, stderr=slave, cwd=cwd)
-    os.close(slave)
-    chunks = []
-    while True:
-        try:
-            data = os.read(master, 65536)
-        except OSError:  # EIO: the child closed its end
-            break
-        if not data:
-            break
-        chunks.append(data)
-    os.close(master)
-    return p.wait(timeout=300), b"".join(chunks).decode("utf-8", "replace")
+    p = on_a_terminal(argv, cwd)
+    return p.returncode, p.stderr
 
 
 def test_a_multiprocess_run_shows_progress_on_a_terminal(tmp_path):
@@ -56,11 +39,12 @@ def test_no_progress_when_quiet_or_not_a_terminal(tmp_path):
     assert "real time" not in p.stderr and "\r" not in p.stderr
 
 
-def test_testbed_paper_shows_its_runs_on_a_terminal(tmp_path):
-    code, shown = _on_a_terminal(["paper", "--out", str(tmp_path / "paper")], tmp_path)
+def test_testbed_paper_shows_its_runs_on_a_terminal(paper_on_a_terminal):
+    out, p = paper_on_a_terminal  # `testbed paper --out DIR`, stderr on a terminal (tests/conftest.py)
+    code, shown = p.returncode, p.stderr
     assert code == 0, shown[-2000:]
     lines = [x for x in shown.replace("\r", "\n").splitlines() if x.startswith("testbed paper: ")]
     assert lines, shown[-2000:]
     assert any(x.startswith("testbed paper: 14/14 |") for x in lines), lines[-3:]
     assert any(x.endswith(", variant sensor_first") for x in lines), lines[-3:]
-    assert (tmp_path / "paper" / "paper.json").is_file()
+    assert (out / "paper.json").is_file()
