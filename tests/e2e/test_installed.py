@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -42,11 +43,15 @@ def installed(tmp_path_factory) -> dict:
     src, dist, venv = base / "src", base / "dist", base / "venv"
     shutil.copytree(ROOT, src, ignore=IGNORE)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)],
-                           capture_output=True, text=True, env=env, timeout=600)
+    # the fresh venv is made while the wheel builds (neither needs the other)
+    making = subprocess.Popen([sys.executable, "-m", "venv", str(venv)])
+    try:
+        build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(dist), str(src)],
+                               capture_output=True, text=True, env=env, timeout=600)
+    finally:
+        assert making.wait(timeout=120) == 0
     assert build.returncode == 0, build.stderr
     (wheel,) = dist.glob("v2x_testbed-*.whl")
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     pip = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(wheel)],
                          capture_output=True, text=True, env=env, timeout=900)
     assert pip.returncode == 0, pip.stderr
@@ -63,6 +68,13 @@ def _run(installed: dict, *argv: str, timeout: float = 300) -> subprocess.Comple
     cmd = [str(installed["venv"] / "bin" / argv[0]), *argv[1:]]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=installed["cwd"], env=installed["env"],
                           timeout=timeout)
+
+
+def _run_each(installed: dict, argvs: list[tuple[str, ...]]) -> list[subprocess.CompletedProcess]:
+    """``_run`` of each argv, a few at a time (independent commands, each in a process of its own),
+    the results in the order of ``argvs``."""
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        return list(pool.map(lambda argv: _run(installed, *argv), argvs))
 
 
 def test_the_wheel_holds_every_package_and_data_file(installed):
@@ -85,18 +97,17 @@ def test_version_and_every_builtin_scenario_validates(installed):
     assert p.returncode == 0 and p.stdout.strip() == f"testbed {version('v2x-testbed')}", p.stderr
     names = sorted(f.stem for f in (ROOT / "scenarios").glob("*.yaml"))
     assert "paper-platoon" in names
-    for name in names:
-        for how in (["testbed"], ["python", "-m", "testbed"]):
-            p = _run(installed, *how, "validate", name)
-            assert p.returncode == 0, f"{' '.join(how)} validate {name}: {p.stderr}"
-            assert p.stdout.startswith(f"ok: {name}: "), p.stdout
+    cases = [(name, how) for name in names for how in (("testbed",), ("python", "-m", "testbed"))]
+    for (name, how), p in zip(cases, _run_each(installed, [(*how, "validate", name) for name, how in cases])):
+        assert p.returncode == 0, f"{' '.join(how)} validate {name}: {p.stderr}"
+        assert p.stdout.startswith(f"ok: {name}: "), p.stdout
 
 
 def test_every_compose_role_imports(installed):
-    for role in ROLES:
-        p = _run(installed, "testbed", role, "--help")
-        assert p.returncode == 0 and "usage: testbed" in p.stdout, f"{role}: {p.stderr}"
-    p = _run(installed, "rerun", "--help")  # what the viewer starts
+    *roles, p = _run_each(installed, [*(("testbed", role, "--help") for role in ROLES),
+                                      ("rerun", "--help")])  # the last: what the viewer starts
+    for role, q in zip(ROLES, roles):
+        assert q.returncode == 0 and "usage: testbed" in q.stdout, f"{role}: {q.stderr}"
     assert p.returncode == 0 and "--serve-web" in p.stdout, p.stderr
 
 
