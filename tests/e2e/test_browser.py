@@ -21,7 +21,13 @@ import pytest
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
          "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-         "--disable-sync"]
+         "--disable-sync",
+         # the viewer's WebAssembly runs on V8's baseline compiler alone: the same code, without the
+         # optimising re-compilation of the whole module in the background (about 10 s of CPU on 2 cores)
+         "--js-flags=--no-wasm-tier-up"]
+# SwiftShader draws on the CPU, so every frame (and screenshot) costs in proportion to the pixels:
+# 1280 x 800 is 0.64 of the 1600 x 1000 once used, and the recording still fills the panels
+VIEWPORT = {"width": 1280, "height": 800}
 RENDER_TIMEOUT_S = 150.0
 MIN_PIXELS = 400  # of the recording's own colours
 
@@ -54,31 +60,36 @@ def test_the_web_viewer_renders_a_finished_run(tmp_path):
     from testbed.record.viewer import WebViewer
 
     run = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "testbed", "run", "lossy-v2x", "--duration-s", "40", "--rerun", "save",
-                        "--out", str(run)], capture_output=True, text=True, timeout=180)
-    assert p.returncode == 0, p.stderr
+    recording = subprocess.Popen([sys.executable, "-m", "testbed", "run", "lossy-v2x", "--duration-s", "40", "--rerun",
+                                  "save", "--out", str(run)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     shot = tmp_path / "viewer.png"
-    with WebViewer((run / "run.rrd",), log=tmp_path / "viewer.log") as viewer:
-        assert viewer.url.startswith("http://127.0.0.1:")
+    try:
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch_persistent_context(
-                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True,
-                viewport={"width": 1600, "height": 1000})
+            browser = pw.chromium.launch_persistent_context(  # started while the run records
+                str(tmp_path / "profile"), executable_path=CHROMIUM, args=FLAGS, headless=True, viewport=VIEWPORT)
             try:
-                page = browser.new_page()
-                page.goto(viewer.url, timeout=RENDER_TIMEOUT_S * 1000)
-                page.wait_for_selector("canvas", timeout=RENDER_TIMEOUT_S * 1000)
-                deadline = time.monotonic() + RENDER_TIMEOUT_S
-                pixels = 0
-                while time.monotonic() < deadline:  # poll the rendering (no readiness event in a canvas)
-                    page.screenshot(path=str(shot))
-                    pixels = recording_pixels(shot)
-                    if pixels >= MIN_PIXELS:
-                        page.wait_for_timeout(2000)  # let the last panels fill in for the artifact
+                _, err = recording.communicate(timeout=180)
+                assert recording.returncode == 0, err
+                with WebViewer((run / "run.rrd",), log=tmp_path / "viewer.log") as viewer:
+                    assert viewer.url.startswith("http://127.0.0.1:")
+                    page = browser.new_page()
+                    page.goto(viewer.url, timeout=RENDER_TIMEOUT_S * 1000)
+                    page.wait_for_selector("canvas", timeout=RENDER_TIMEOUT_S * 1000)
+                    deadline = time.monotonic() + RENDER_TIMEOUT_S
+                    pixels = 0
+                    while time.monotonic() < deadline:  # poll the rendering (no readiness event in a canvas)
                         page.screenshot(path=str(shot))
-                        break
-                    page.wait_for_timeout(1000)
+                        pixels = recording_pixels(shot)
+                        if pixels >= MIN_PIXELS:
+                            page.wait_for_timeout(2000)  # let the last panels fill in for the artifact
+                            page.screenshot(path=str(shot))
+                            break
+                        page.wait_for_timeout(1000)
             finally:
                 browser.close()
+    finally:
+        if recording.poll() is None:
+            recording.kill()
+            recording.wait()
     shutil.copyfile(shot, artifact_path())
     assert pixels >= MIN_PIXELS, f"the viewer did not render the recording (screenshot: {artifact_path()})"
