@@ -9,6 +9,10 @@ import sys
 from terminal import on_a_terminal
 
 ARGS = ["run", "lossy-v2x", "--mode", "lockstep", "--duration-s", "40", "--rerun", "none"]
+# the controls (--quiet; stderr on a pipe): the same run, shorter. On a terminal the bar and its real-time
+# factor are there from the first steps on (tqdm redraws every 0.25 s), so 10 s of lockstep is long enough
+# to show them; the controls show none
+CONTROL_ARGS = [*ARGS[:5], "10", *ARGS[6:]]
 
 
 def _on_a_terminal(argv: list[str], cwd) -> tuple[int, str]:
@@ -31,9 +35,9 @@ def test_a_multiprocess_run_shows_progress_on_a_terminal(tmp_path):
 
 
 def test_no_progress_when_quiet_or_not_a_terminal(tmp_path):
-    code, shown = _on_a_terminal([*ARGS, "--out", str(tmp_path / "quiet"), "--quiet"], tmp_path)
+    code, shown = _on_a_terminal([*CONTROL_ARGS, "--out", str(tmp_path / "quiet"), "--quiet"], tmp_path)
     assert code == 0 and "real time" not in shown, shown[-2000:]
-    p = subprocess.run([sys.executable, "-m", "testbed", *ARGS, "--out", str(tmp_path / "pipe")],
+    p = subprocess.run([sys.executable, "-m", "testbed", *CONTROL_ARGS, "--out", str(tmp_path / "pipe")],
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "real time" not in p.stderr and "\r" not in p.stderr
