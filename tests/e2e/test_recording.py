@@ -36,15 +36,25 @@ def _testbed(*argv: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.Completed
 def runs(tmp_path_factory) -> dict[str, Path]:
     """paper-platoon, 30 s: lockstep with --rerun save; inprocess with save and with none."""
     root = tmp_path_factory.mktemp("recording")
-    out = {}
-    for name, mode, rerun in (("lockstep", "lockstep", "save"), ("inprocess", "inprocess", "save"),
-                              ("norerun", "inprocess", "none")):
-        out[name] = root / name
-        started = time.perf_counter()
-        p = _testbed("run", "paper-platoon", "--mode", mode, "--duration-s", str(DURATION_S), "--rerun", rerun,
-                    "--out", str(out[name]))
-        assert p.returncode == 0, p.stderr
-        print(f"{name}: {time.perf_counter() - started:.2f} s")
+    out, procs = {}, {}
+    started = time.perf_counter()
+    try:  # the three at once: the lockstep run's processes wait on each other's messages much of the time
+        for name, mode, rerun in (("lockstep", "lockstep", "save"), ("inprocess", "inprocess", "save"),
+                                  ("norerun", "inprocess", "none")):
+            out[name] = root / name
+            procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", mode, "--duration-s",
+                 str(DURATION_S), "--rerun", rerun, "--out", str(out[name])],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for name, p in procs.items():
+            _, err = p.communicate(timeout=RUN_TIMEOUT_S)
+            assert p.returncode == 0, err
+            print(f"{name}: {time.perf_counter() - started:.2f} s")
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     return out
 
 
