@@ -11,6 +11,7 @@ import uuid
 
 import pytest
 from proctools import live_processes
+from reduced_sweep import run_reduced
 from terminal import on_a_terminal
 
 MARK = "TESTBED_TEST_SESSION"
@@ -39,3 +40,12 @@ def paper_on_a_terminal(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("paper")
     out = cwd / "paper"
     return out, on_a_terminal(["paper", "--out", str(out)], cwd)
+
+
+@pytest.fixture(scope="session")
+def reduced_sweep(tmp_path_factory):
+    """The reduced sweep of tests/reduced_sweep.py, run once for the suite through the command line
+    (``--jobs 2``): tests/e2e/test_sweep.py checks its files and progress bar, test_parquet_tables.py
+    its tables, test_dask_sweep.py compares the Dask executor's results.csv with it.
+    Returns (the folder of ``reduced.yaml``, the sweep's folder, the CompletedProcess)."""
+    return run_reduced(tmp_path_factory.mktemp("sweep"))

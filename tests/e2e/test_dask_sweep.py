@@ -1,7 +1,7 @@
 """A sweep on a local Dask cluster loses no run when a worker is killed mid-sweep (issue #20).
 
 Two helper processes each start a ``distributed.LocalCluster`` of two single-threaded workers on
-127.0.0.1 and run the reduced sweep of tests/e2e/test_sweep.py (15 cells x 2 seeds, one cell per
+127.0.0.1 and run the reduced sweep of tests/reduced_sweep.py (15 cells x 2 seeds, one cell per
 chunk) on it. As soon as the first chunk's cell is written, the helper SIGKILLs a worker that is
 running a chunk at that moment (the scheduler's ``processing`` says which):
 
@@ -10,7 +10,8 @@ running a chunk at that moment (the scheduler's ``processing`` says which):
 * with ``allowed-failures: 0`` the lost chunk fails (``KilledWorker``): the sweep exits 1, keeps
   every finished cell, and the same command run again resumes with the cells that are missing.
 
-Both give ``results.csv`` byte-identical to the local executor's. dask is in the test extra: this
+Both give ``results.csv`` byte-identical to the local executor's (the suite's run of the same grid,
+tests/conftest.py). dask is in the test extra: this
 test fails, not skips, without it.
 """
 
@@ -23,16 +24,10 @@ from pathlib import Path
 
 import distributed  # noqa: F401 - the test extra has it; a missing dask is a failure, not a skip
 import yaml
+from reduced_sweep import BASE_SET, GRID  # 15 feasible cells x 2 seeds
 
 from testbed.studies import sweep
 
-BASE_SET = {"duration_s": 25, "metrics.stability_window_s": [10, 25],
-            "channel.drops": {"kind": "gilbert_elliott", "mean_burst_len": 1}}
-GRID = [
-    {"name": "controller", "path": "vehicles.*.controller.model", "values": ["iadm", "idm", "acc", "cacc", "ploeg"]},
-    {"name": "pdr", "path": "channel.pdr.value", "values": [1.0, 0.4]},
-    {"name": "burst", "path": "channel.drops.mean_burst_len", "values": [1, 5]},
-]  # 15 feasible cells x 2 seeds
 
 HELPER = """
 import json, os, signal, sys
@@ -90,10 +85,10 @@ def _helper(tmp_path: Path, sweep_file: Path, out: Path, allowed_failures: int) 
     return p.returncode, json.loads(lines[-1])
 
 
-def test_killed_worker_loses_no_run_and_a_failed_chunk_resumes(tmp_path):
+def test_killed_worker_loses_no_run_and_a_failed_chunk_resumes(tmp_path, reduced_sweep):
     path = _sweep_file(tmp_path)
-    local = tmp_path / "local"
-    assert sweep.run_sweep(str(path), local, jobs=1, quiet=True, runs_per_chunk=2).status == 0
+    _, local, p = reduced_sweep  # the same grid and seeds on the local executor (tests/conftest.py)
+    assert p.returncode == 0, p.stderr
     expected = (local / "results.csv").read_bytes()
     assert expected.count(b"\n") == 1 + 30
 

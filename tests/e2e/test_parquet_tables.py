@@ -1,6 +1,6 @@
 """End to end: the tidy Parquet tables of a sweep and of single runs (docs/recording.md "Tables").
 
-A reduced sweep (the grid of tests/e2e/test_sweep.py: five controllers x two PDRs x two burst
+A reduced sweep (tests/reduced_sweep.py, the suite's one run of it: five controllers x two PDRs x two burst
 lengths, one combination infeasible, 2 seeds, 25 s) writes metrics.parquet and links.parquet that
 pandas.read_parquet loads as one frame each, with the documented columns, dtypes and row counts,
 and the numbers of results.csv. A single run's tables (in-process through the CLI, and one lockstep
@@ -12,27 +12,17 @@ from __future__ import annotations
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from testbed.cli import main as cli_main
 from testbed.common.tables import flatten, split_metric
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import run_multiprocess
 
-GRID = [
-    {"name": "controller", "path": "vehicles.*.controller.model", "values": ["iadm", "idm", "acc", "cacc", "ploeg"]},
-    {"name": "pdr", "path": "channel.pdr.value", "values": [1.0, 0.4]},
-    {"name": "burst", "path": "channel.drops.mean_burst_len", "values": [1, 5]},
-]
-SET = {"duration_s": 25, "metrics.stability_window_s": [10, 25],
-       "channel.drops": {"kind": "gilbert_elliott", "mean_burst_len": 1}}
 RUNS, VEHICLES, LINKS = 15 * 2, 5, 5 * 4  # 15 feasible cells x 2 seeds; paper-perturbation: 5 vehicles
 VEHICLE_METRICS = ["min_gap_m", "min_ttc_s", "max_abs_accel_mps2", "max_abs_jerk_mps3", "rms_jerk_mps3",
                    "time_by_source_s.v2x", "time_by_source_s.sensor", "time_by_source_s.fused",
@@ -55,17 +45,13 @@ def _same(a, b) -> bool:
 
 
 @pytest.fixture(scope="module")
-def swept(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("tables-sweep")
-    spec = {"name": "reduced", "scenario": "paper-perturbation", "set": SET, "grid": GRID, "seeds": 2,
-            "infeasible": "skip"}
-    (tmp / "reduced.yaml").write_text(yaml.safe_dump(spec, sort_keys=False), encoding="utf-8")
-    p = subprocess.run([sys.executable, "-m", "testbed.studies.sweep", str(tmp / "reduced.yaml"), "--out",
-                        str(tmp / "out"), "--jobs", "1", "--quiet"], capture_output=True, text=True, timeout=300)
+def swept(reduced_sweep):
+    """The reduced sweep (tests/reduced_sweep.py), the suite's one run of it (tests/conftest.py)."""
+    _, out, p = reduced_sweep
     assert p.returncode == 0, p.stderr
-    with (tmp / "out" / "results.csv").open(newline="", encoding="utf-8") as fh:
+    with (out / "results.csv").open(newline="", encoding="utf-8") as fh:
         results = list(csv.DictReader(fh))
-    return tmp / "out", results
+    return out, results
 
 
 def test_sweep_metrics_load_as_one_tidy_frame(swept):

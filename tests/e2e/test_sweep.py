@@ -17,30 +17,12 @@ import sys
 from pathlib import Path
 
 import pytest
-import yaml
+from reduced_sweep import BASE_SET, GRID, MODELS, cli, write_sweep
 
 from testbed.common.metrics import compute_metrics, platoon_ttc_exposure_s
 from testbed.config.scenario import load_scenario
 from testbed.engines.inprocess import run_inprocess
 from testbed.studies import sweep
-
-BASE_SET = {"duration_s": 25, "metrics.stability_window_s": [10, 25],
-            "channel.drops": {"kind": "gilbert_elliott", "mean_burst_len": 1}}
-MODELS = ["iadm", "idm", "acc", "cacc", "ploeg"]
-GRID = [
-    {"name": "controller", "path": "vehicles.*.controller.model", "values": MODELS},
-    {"name": "pdr", "path": "channel.pdr.value", "values": [1.0, 0.4]},
-    {"name": "burst", "path": "channel.drops.mean_burst_len", "values": [1, 5]},
-]  # pdr 0.4 x burst 1 is infeasible: 15 cells run, 5 are skipped
-OVERVIEW = {"overview": {"x": "pdr"}}
-
-
-def write_sweep(tmp_path: Path, name="reduced", **fields) -> Path:
-    spec = {"name": name, "scenario": "paper-perturbation", "set": BASE_SET, "grid": GRID,
-            "seeds": 2, "infeasible": "skip", **fields}
-    path = tmp_path / f"{name}.yaml"
-    path.write_text(yaml.safe_dump(spec, sort_keys=False), encoding="utf-8")
-    return path
 
 
 def read_csv(path: Path) -> tuple[list[str], list[dict]]:
@@ -50,19 +32,11 @@ def read_csv(path: Path) -> tuple[list[str], list[dict]]:
     return list(reader.fieldnames), rows
 
 
-def cli(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    """``python -m testbed.studies.sweep`` in a subprocess: whatever processes it spawns (worker pools,
-    Dask nannies, multiprocessing's resource tracker) end with it."""
-    return subprocess.run([sys.executable, "-m", "testbed.studies.sweep", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout, check=False)
-
-
 @pytest.fixture(scope="module")
-def reduced(tmp_path_factory):
-    """One reduced sweep run on two local worker processes (the default executor)."""
-    tmp = tmp_path_factory.mktemp("sweep")
-    out = tmp / "out"
-    p = cli(str(write_sweep(tmp, report=OVERVIEW)), "--out", str(out), "--jobs", "2", cwd=tmp)
+def reduced(reduced_sweep):
+    """One reduced sweep run on two local worker processes (the default executor; the suite's one,
+    tests/conftest.py, which test_parquet_tables.py and test_dask_sweep.py read too)."""
+    tmp, out, p = reduced_sweep
     assert p.returncode == 0, p.stderr
     assert "reduced: 100%" in p.stderr and "30/30" in p.stderr  # the progress bar, on stderr
     return tmp, out
