@@ -25,6 +25,7 @@ from testbed.common.signals import POLL_S, StopSignal, received
 
 STEP_TIMEOUT_S = 30.0  # a process gives up when nothing it waits for comes for this long
 CONNECT_TIMEOUT_S = 30.0
+PROFILE_VAR = "TESTBED_PROFILE_DIR"  # run_main: profile each process's main thread into this folder
 
 
 class ProcessExit(Exception):
@@ -36,19 +37,77 @@ class ProcessExit(Exception):
         self.reason = reason
 
 
+class Fifo(queue.Queue):
+    """The inbox queue: a ``queue.Queue`` whose ``put`` wakes a waiting ``take`` only for an item the
+    consumer needs now, so a process is not woken once per message (each wake-up is a context
+    switch and a GIL hand-over, and on a busy machine a wait for a core: docs/performance.md,
+    "lockstep").
+
+    Items of a ``quiet`` kind never wake it (they are taken with the next item that does, or at the
+    poll timeout); items of a ``counted`` kind wake it once ``want`` of them came since it began to
+    wait (``take(timeout, want)``); any other item wakes it at once. With the defaults (nothing quiet
+    or counted) it is a plain ``queue.Queue``. An item's kind is ``item.kind`` (``busio.Item``) or
+    ``item[0]`` (a tuple).
+    """
+
+    def __init__(self, *, quiet=(), counted=()) -> None:
+        super().__init__()
+        self.quiet = frozenset(quiet)
+        self.counted = frozenset(counted)
+        self._want = 1
+        self._counted_in = 0
+        self._woke = False
+        self._every = False  # the consumer waits for any item (``take(..., every=True)``)
+
+    def put(self, item, block: bool = True, timeout: float | None = None) -> None:
+        kind = item[0] if type(item) is tuple else getattr(item, "kind", None)
+        with self.mutex:
+            self.queue.append(item)
+            self.unfinished_tasks += 1
+            if not self._every:
+                if kind in self.quiet:
+                    return
+                if kind in self.counted:
+                    self._counted_in += 1
+                    if self._counted_in < self._want:
+                        return
+            self._woke = True
+            self.not_empty.notify()
+
+    def take(self, timeout: float, want: int = 1, every: bool = False):
+        """The next item: at once if one is queued, else after waiting (at most ``timeout``) for a
+        waking item (``want``: counted items to wait for; ``every``: any item wakes it).
+        ``queue.Empty`` if none came."""
+        with self.not_empty:
+            if not self.queue:
+                self._want, self._counted_in, self._woke, self._every = max(1, want), 0, False, every
+                end = time.monotonic() + timeout
+                while not self._woke:
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.not_empty.wait(left)
+                self._want, self._every = 1, False
+                if not self.queue:
+                    raise queue.Empty
+            return self.queue.popleft()
+
+
 class Inbox:
     """Items from Zenoh callbacks, with deadlines, signals and a parent watch.
 
     Callers put items of their own shape on ``q`` (the vehicle and the channel ``busio.Item``s,
-    through ``busio.feeder``).
+    through ``busio.feeder``). ``quiet`` / ``counted``: kinds that do not wake the process at once
+    (``Fifo``); ``expect(n)``: the next wait needs ``n`` counted items before it is worth waking.
     """
 
-    def __init__(self, *, max_wall_s: float, step_timeout_s: float = STEP_TIMEOUT_S) -> None:
-        self.q: queue.Queue = queue.Queue()
+    def __init__(self, *, max_wall_s: float, step_timeout_s: float = STEP_TIMEOUT_S, quiet=(), counted=()) -> None:
+        self.q: Fifo = Fifo(quiet=quiet, counted=counted)
         self.deadline = time.monotonic() + max_wall_s
         self.step_timeout_s = step_timeout_s
         self.parent = os.getppid()
         self.stop = StopSignal()
+        self.want = 1
 
     @property
     def signalled(self) -> int | None:
@@ -56,6 +115,10 @@ class Inbox:
 
     def install_signals(self) -> None:
         self.stop.install()
+
+    def expect(self, n: int) -> None:
+        """A hint for the next wait: ``n`` counted items must come before anything can be done."""
+        self.want = n
 
     def check(self, what: str) -> None:
         """Raise ProcessExit on a signal, the wall-clock limit or a dead parent (for loops that can
@@ -68,26 +131,28 @@ class Inbox:
             raise ProcessExit(1, "the launcher is gone")
 
     def get_until(self, wall_unix_s: float, what: str):
-        """The next item, or None once the wall clock reaches ``wall_unix_s`` (real-time loops)."""
+        """The next item, or None once the wall clock reaches ``wall_unix_s`` (real-time loops; any
+        item wakes this wait, quiet ones too: a deadline's caller sorts everything that came before it)."""
         while True:
             self.check(f"waiting for {what}")
             left = wall_unix_s - time.time()
             if left <= 0:
                 return None
             try:
-                return self.q.get(timeout=min(left, POLL_S))
+                return self.q.take(min(left, POLL_S), every=True)
             except queue.Empty:
                 continue
 
     def get(self, what: str) -> tuple[str, bytes]:
         """The next item; raises ProcessExit on a signal, a dead parent or a timeout."""
         waited_since = time.monotonic()
+        want, self.want = self.want, 1
         while True:
             self.check(f"waiting for {what}")
             if time.monotonic() - waited_since > self.step_timeout_s:
                 raise ProcessExit(1, f"nothing for {self.step_timeout_s:.0f} s while waiting for {what}")
             try:
-                return self.q.get(timeout=POLL_S)
+                return self.q.take(POLL_S, want)
             except queue.Empty:
                 continue
 
@@ -170,7 +235,22 @@ class ProcOptions:
 
 def run_main(name: str, body, run_dir: Path | None = None) -> int:
     """Run ``body()`` (returns the exit code) turning Zenoh errors, ProcessExit and a full disk
-    (writing into ``run_dir``) into exit codes."""
+    (writing into ``run_dir``) into exit codes.
+
+    ``$TESTBED_PROFILE_DIR`` (a study of the processes' costs, docs/performance.md "lockstep"):
+    ``body`` runs under cProfile (its main thread's CPU time only) and the profile goes to ``DIR/<name>.prof``."""
+    prof_dir = os.environ.get(PROFILE_VAR)
+    if prof_dir:
+        import cProfile
+
+        profile, plain = cProfile.Profile(time.thread_time), body  # CPU, not the waits
+
+        def body():
+            try:
+                return profile.runcall(plain)
+            finally:
+                Path(prof_dir).mkdir(parents=True, exist_ok=True)
+                profile.dump_stats(str(Path(prof_dir) / f"{name}.prof"))
     try:
         code = body()
     except OSError as exc:

@@ -51,6 +51,9 @@ class Bus(Protocol):
     def check(self, what: str) -> None:
         """Raise ProcessExit on a signal, the wall-clock limit or a dead parent."""
 
+    # optional: ``expect(n)``, a hint that the next ``get`` need not wake before ``n`` more items of
+    # the inbox's counted kinds came (``ZenohBus``: ``Inbox.expect``); callers use ``expect_of(bus)``
+
     def now(self) -> float:
         """The wall clock (Unix seconds)."""
 
@@ -78,11 +81,19 @@ class ZenohBus:
     def check(self, what: str) -> None:
         self.inbox.check(what)
 
+    def expect(self, n: int) -> None:
+        self.inbox.expect(n)
+
     def now(self) -> float:
         return time.time()
 
     def sleep_until(self, wall_unix_s: float) -> None:
         sleep_until(wall_unix_s)
+
+
+def expect_of(bus: Bus):
+    """``bus.expect`` where the bus has one, else a no-op (a test's fake bus)."""
+    return getattr(bus, "expect", None) or (lambda n: None)
 
 
 def feeder(inbox: Inbox, kind: str):

@@ -88,7 +88,8 @@ from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, decod
 from testbed.config.scenario import Scenario, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
-from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
+from testbed.procs.busio import (Bus, Item, ZenohBus, check_coordinator, expect_of, feeder, gone_feeder, on_ctl,
+                                 wait_stop)
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles import attacks
 from vehicles.kinematics import KinState, integrate
@@ -278,6 +279,10 @@ class Lockstep(ChannelSteps):
                 if item is None:
                     continue
             else:
+                # a truth wakes it only once every missing truth may be in (an attacker's extras and
+                # a later tick's only wake it early); a beacon at once, so its signature is checked
+                # while the others are still on their way
+                expect_of(bus)(sum(vid not in have_t for vid in live))
                 item = bus.get(f"truth and tx of tick {k}")
             self.take(bus, item, k)
 
@@ -893,7 +898,12 @@ def main(opts: ProcOptions, delivery: str = "receiver") -> int:
         log(NAME, str(exc))
         return 2
     steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier)
-    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
+    # lockstep: the main thread is woken by each beacon, by the truths once they may all be in, and
+    # never by a vehicle's state (kept only to step a lost vehicle as a ghost: sorted at the next
+    # wake-up): 5 wake-ups a tick for 5 vehicles instead of 15 (testbed.procs.Fifo)
+    lockstep = opts.mode != "realtime"
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s,
+                  quiet=("state",) if lockstep else (), counted=("truth",) if lockstep else ())
     inbox.install_signals()
 
     def body() -> int:

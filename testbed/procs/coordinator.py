@@ -47,7 +47,7 @@ from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
 from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, sense
-from testbed.procs import ProcessExit, ProcOptions, log, publisher, run_main
+from testbed.procs import Fifo, ProcessExit, ProcOptions, log, publisher, run_main
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles.kinematics import KinState, integrate
 
@@ -56,6 +56,7 @@ READY_TIMEOUT_S = 60.0
 FINAL_STATS_TIMEOUT_S = 10.0
 START_LEAD_S = 0.5  # real time: how far ahead of now step 0 is scheduled
 POLL_S = 0.2
+LOOKAHEAD_TICKS = 10  # lockstep: the coordinator is woken by the states of this many ticks at once
 TAKEOVER_POLL_S = 0.002  # real time without a channel: how often the coordinator looks for a due slot
 
 
@@ -83,7 +84,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     names = frozenset(vids)
     dt, n = s.step_s, s.n_steps
     wanted = {CHANNEL, *vids, *expect}
-    q: queue.Queue = queue.Queue()
+    # lockstep: woken by a batch of states (``LOOKAHEAD_TICKS`` ticks' worth), not by each one; any
+    # other item (a token, the stats, ...) wakes it at once (testbed.procs.Fifo)
+    q = Fifo(counted=("state",))
     stop = StopSignal()
     deadline = time.monotonic() + opts.max_wall_s
     dropped: Counter = Counter()
@@ -174,13 +177,14 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             return final_stats is not None
         return False
 
-    def qget(timeout_s: float):
-        """The next item (queue.Empty after ``timeout_s``); ProcessExit(0) once a signal came."""
+    def qget(timeout_s: float, want: int = 1):
+        """The next item (queue.Empty after ``timeout_s``); ProcessExit(0) once a signal came.
+        ``want``: how many states to wait for before it is worth waking."""
         if stop.signum is not None:
             raise ProcessExit(0, f"stopped by signal {stop.signum}")
-        return q.get(timeout=timeout_s)
+        return q.take(timeout_s, want)
 
-    def next_item(what: str, timeout_s: float):
+    def next_item(what: str, timeout_s: float, want: int = 1):
         waited = time.monotonic()
         while True:
             now = time.monotonic()
@@ -189,7 +193,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             if now - waited > timeout_s:
                 raise RunFailed(f"no answer for {timeout_s:.0f} s waiting for {what}")
             try:
-                return qget(POLL_S)
+                return qget(POLL_S, want)
             except queue.Empty:
                 continue
 
@@ -229,7 +233,10 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                 except queue.Empty:
                                     pass
                                 continue
-                            handle(next_item(f"the state of tick {k} from {pending}", opts.step_timeout_s),
+                            # nothing here is on a tick's critical path while the channel is up:
+                            # wake for the states of the next few ticks at once
+                            want = 1 if CHANNEL in lost else len(pending) + len(vids) * min(LOOKAHEAD_TICKS, n - k)
+                            handle(next_item(f"the state of tick {k} from {pending}", opts.step_timeout_s, want),
                                    pub_events, k)
                 else:
                     t0 = time.time() + START_LEAD_S

@@ -22,6 +22,7 @@ could not record, and at the end exits 1 saying how many steps of the run run.mc
 from __future__ import annotations
 
 import os
+import queue
 import time
 from pathlib import Path
 
@@ -39,6 +40,7 @@ DRAIN_S = 2.0  # after ctl: keep taking what is still in flight until quiet for 
 DRAIN_MAX_S = 60.0  # ... and the backlog already queued, at most this long in all
 QUIET_S = 0.2
 POLL_S = 0.25
+BATCH = 100  # lockstep: the writing thread is woken once this many messages came (or after POLL_S)
 
 
 def main(opts: ProcOptions, rerun: str) -> int:
@@ -65,13 +67,17 @@ def record(opts: ProcOptions, target) -> int:
     target = resolve(target, notes)
     for note in notes:
         log(NAME, f"note: {note}")
-    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s)
+    # lockstep: the run's messages wake the writing thread in batches (testbed.procs.Fifo); real time
+    # (a live viewer) and the end of the run (ctl, the coordinator's token) at once
+    batch = BATCH if opts.mode == "lockstep" else 1
+    inbox = Inbox(max_wall_s=opts.max_wall_s, step_timeout_s=opts.step_timeout_s, counted=("bus",))
     inbox.install_signals()
     q = inbox.q
     run_id = opts.run_id
 
     def on_sample(sample: zenoh.Sample) -> None:
-        q.put(("bus", (str(sample.key_expr), sample.payload.to_bytes())))
+        key = str(sample.key_expr)
+        q.put(("ctl" if key.endswith("/ctl") else "bus", (key, sample.payload.to_bytes())))
 
     def on_coordinator(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -117,9 +123,10 @@ def record(opts: ProcOptions, target) -> int:
                 if ctl_at is not None and ((q.empty() and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S))
                                            or now - ctl_at > DRAIN_MAX_S):
                     break
-                item = inbox.get_until(time.time() + (QUIET_S / 2 if ctl_at is not None else POLL_S),
-                                       "the run's messages")
-                if item is None:
+                inbox.check("waiting for the run's messages")
+                try:
+                    item = q.take(QUIET_S / 2 if ctl_at is not None else POLL_S, 1 if ctl_at is not None else batch)
+                except queue.Empty:
                     continue
                 last_item = time.monotonic()
                 if item[0] == "coordinator_gone":

@@ -31,8 +31,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import struct
+
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Message, MessageIndex, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -124,6 +127,45 @@ class _ReservedFile:
             self._release()
 
 
+_MESSAGE = struct.Struct("<BQHIQQ")  # a Message record's head: opcode, length, channel, sequence, log, publish time
+
+
+class _Writer(Writer):
+    """The mcap ``Writer`` with a faster ``add_message`` into a chunk (~40 % less CPU per message, a
+    recorder writes ~45 a tick: docs/performance.md "lockstep"): the same bookkeeping (statistics,
+    the chunk's times and message index) and the same bytes as ``Message.write`` (a record is its
+    opcode, its length, then the fields), checked by tests/unit/test_mcap_fast_writer.py; any other
+    case (no chunking, another version of the library's internals) is the library's own."""
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        chunk = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
+        finalize = getattr(self, "_Writer__maybe_finalize_chunk", None)
+        if buf is None or stats is None or finalize is None:
+            return super().add_message(channel_id, log_time, data, publish_time, sequence)
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        else:
+            stats.message_start_time = min(log_time, stats.message_start_time)
+        stats.message_end_time = max(log_time, stats.message_end_time)
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        if chunk.num_messages == 0:
+            chunk.message_start_time = log_time
+        else:
+            chunk.message_start_time = min(chunk.message_start_time, log_time)
+        chunk.message_end_time = max(chunk.message_end_time, log_time)
+        index = chunk.message_indices.get(channel_id)
+        if not index:
+            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buf.tell()))
+        chunk.num_messages += 1
+        buf.write(_MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        finalize()
+
+
 class McapWriter:
     """A run's ``run.mcap``; ``write(record)`` in any topic order, ``close()`` once at the end."""
 
@@ -132,7 +174,7 @@ class McapWriter:
         self.path = Path(path)
         self._fh = _ReservedFile(self.path, reserve_bytes)  # never over an existing recording (FileExistsError)
         self.reserve_error = self._fh.reserve_error
-        self._w = Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
+        self._w = _Writer(self._fh, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library="v2x-testbed")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -1,0 +1,47 @@
+"""The recorder's faster MCAP ``add_message`` (testbed/record/mcap_io.py ``_Writer``) writes the very
+bytes the mcap library's own ``Writer`` does: records, chunks, indexes and summary."""
+
+from __future__ import annotations
+
+import io
+import random
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from testbed.record.mcap_io import _Writer
+
+
+def _file(cls, *, chunk_size: int, seed: int = 1, n: int = 5000) -> bytes:
+    out = io.BytesIO()
+    w = cls(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+    w.start(profile="", library="v2x-testbed")
+    schema = w.register_schema("v2x.Truth", "jsonschema", b"{}")
+    channels = [w.register_channel(f"/truth/cav{i}", "json", schema) for i in range(7)]
+    rnd = random.Random(seed)
+    for _ in range(n):
+        t = rnd.randrange(0, 10**12)
+        w.add_message(rnd.choice(channels), log_time=t, data=rnd.randbytes(rnd.randrange(0, 400)),
+                      publish_time=t, sequence=rnd.randrange(2**32))
+    w.finish()
+    return out.getvalue()
+
+
+def test_the_fast_writer_writes_the_librarys_bytes():
+    for chunk_size in (1024, 256 * 1024):
+        ours = _file(_Writer, chunk_size=chunk_size)
+        assert ours == _file(Writer, chunk_size=chunk_size)
+        summary = make_reader(io.BytesIO(ours)).get_summary()
+        assert summary.statistics.message_count == 5000
+
+
+def test_without_chunks_it_is_the_librarys_own():
+    out_a, out_b = io.BytesIO(), io.BytesIO()
+    for cls, out in ((Writer, out_a), (_Writer, out_b)):
+        w = cls(out, use_chunking=False)
+        w.start(profile="", library="x")
+        c = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b"{}"))
+        for i in range(50):
+            w.add_message(c, log_time=i, data=b"{}", publish_time=i, sequence=i)
+        w.finish()
+    assert out_a.getvalue() == out_b.getvalue()
