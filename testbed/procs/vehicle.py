@@ -29,7 +29,7 @@ Signed beacons (``security.signing``, docs/security.md): with its signing file
 (``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks every beacon it is
 handed (``pki.Verifier``: signature of the run CA's certificate, freshness window on the run's
 clock, replays) before the controller's store sees it; its final state carries the counts. With
-``security.verify: on_demand`` (the default) a beacon is prechecked (signed, certified, fresh) as
+``security.verify: on_demand`` (opt-in; ``all`` is the default) a beacon is prechecked (signed, certified, fresh) as
 it comes in and its signature (and replay) checked only when the step reads it, before the
 decision (testbed/procs/ondemand.py: the same trajectories as ``all``, which checks each as it
 comes in); the counts add ``skipped``, the beacons never read.
