@@ -209,14 +209,14 @@ def test_detection_and_replay_victims_read_more(run_keys):
 
 
 def test_the_switch_is_parsed_and_travels_in_the_plan():
-    assert load_scenario("paper-platoon").security.verify == "on_demand"
-    s = load_scenario("paper-platoon", ["security.verify=all"])
-    assert s.security.verify == "all" and loads(dumps(plan_of(s))).verify == "all"
-    assert loads(dumps(plan_of(load_scenario("paper-platoon")))).verify == "on_demand"
+    assert load_scenario("paper-platoon").security.verify == "all"  # the default (docs/security.md)
+    s = load_scenario("paper-platoon", ["security.verify=on_demand"])
+    assert s.security.verify == "on_demand" and loads(dumps(plan_of(s))).verify == "on_demand"
+    assert loads(dumps(plan_of(load_scenario("paper-platoon")))).verify == "all"
     with pytest.raises(ScenarioError):
         load_scenario("paper-platoon", ["security.verify=some"])
     with pytest.raises(PlanError):
-        loads(dumps(plan_of(s)).replace('"verify": "all"', '"verify": "some"'))
+        loads(dumps(plan_of(s)).replace('"verify": "on_demand"', '"verify": "some"'))
 
 
 # --- the vehicle process over the fake bus ---------------------------------------------------------
@@ -254,7 +254,7 @@ def test_the_lockstep_vehicle_decides_as_the_engine_and_drops_the_predecessors_f
 
 
 def test_the_realtime_vehicle_verifies_on_demand(run_keys, other_keys):
-    s = load_scenario("paper-platoon", ["duration_s=1"])
+    s = load_scenario("paper-platoon", ["duration_s=1", "security.verify=on_demand"])
     v = Realtime.for_scenario(s, "cav2", verifier=verifier(run_keys))
     assert v.ondemand is not None
     v.t0 = 2000.0
