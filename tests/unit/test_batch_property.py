@@ -5,9 +5,10 @@ CAV with a random registered controller and random params within their bounds, r
 fusion settings, a random channel (PDR, Bernoulli or Gilbert-Elliott drops, five latency kinds)
 and a random seed; trajectories, metrics and controller internals must be equal (the fingerprints
 of tests/fingerprint.py). A failing scenario is shrunk and printed as its ``--set`` overrides.
-A broken twin (an array step one ulp off) fails the same check. The compiled kernel
-(testbed/engines/kernels.py) runs where every CAV's model has one; a second property draws only
-those models (IADM, IDM) and forces it on.
+A broken twin (an array step one ulp off) fails the same check. The first property runs the
+batch engine's numpy path (``kernel=False``); the second forces the compiled kernel
+(testbed/engines/kernels.py) on, which every built-in model has: each against the in-process
+engine.
 """
 
 from __future__ import annotations
@@ -85,16 +86,16 @@ def _both(overrides: list[str], kernel=None):
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(scenarios())
 def test_batch_equals_inprocess_on_random_scenarios(overrides):
-    inprocess, batch = _both(overrides)
+    inprocess, batch = _both(overrides, kernel=False)
     assert batch == inprocess, "batch != inprocess for --set " + " --set ".join(overrides)
 
 
 @pytest.mark.skipif(not kernels.available(), reason="numba not installed (the numpy path is used)")
 @settings(max_examples=15, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
-@given(scenarios(models=("iadm", "idm")))
+@given(scenarios())
 def test_the_compiled_kernel_equals_inprocess_on_random_scenarios(overrides):
-    # the models with a kernel only, so that every example runs it (kernel=True: never the numpy path)
+    # every model has a kernel: kernel=True, never the numpy path
     inprocess, batch = _both(overrides, kernel=True)
     assert batch == inprocess, "batch (kernel) != inprocess for --set " + " --set ".join(overrides)
 
