@@ -1,10 +1,15 @@
 """The live processes of this machine, read from /proc (shared by tests/conftest.py and the tests
-that check that a run leaves no process behind)."""
+that check that a run leaves no process behind), and the wait for a run's ``procs/bus.json``."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import time
 from pathlib import Path
+
+BUS_POLL_S = 0.02  # the stdlib has no file-creation wait (no inotify): a short poll, only here
 
 
 def live_processes(*, environ: bool = False) -> list[tuple[int, str, bytes]]:
@@ -27,3 +32,30 @@ def live_processes(*, environ: bool = False) -> list[tuple[int, str, bytes]]:
 def procs_with(text: str) -> list[int]:
     """Pids of live processes whose command line contains ``text``."""
     return [pid for pid, cmd, _ in live_processes() if text in cmd]
+
+
+def wait_for_bus_json(out: Path, proc: subprocess.Popen | None, timeout_s: float) -> dict:
+    """The parsed ``out/procs/bus.json`` of a multi-process run (``run_id``, ``endpoint``,
+    ``secure``): the launcher writes it (testbed/engines/lockstep.py, ``write_json_atomic``) once the
+    bus is up (its router started, or the endpoint it was given), before it starts the run's other
+    processes. It is written via a rename, so once the
+    file exists it is whole: a file that is not JSON is an error here, not a file being written.
+
+    Waits at most ``timeout_s``; fails (AssertionError naming the file) if ``proc``, the process
+    that runs the launcher (None: the launcher runs in this process), exits first (with its exit
+    code) or the time passes."""
+    bus = Path(out) / "procs" / "bus.json"
+    deadline = time.monotonic() + timeout_s
+    while not bus.exists():
+        if proc is not None and proc.poll() is not None and not bus.exists():  # it may write, then exit
+            raise AssertionError(f"{bus} never written: the run's process (pid {proc.pid}) exited "
+                                 f"first, exit code {proc.returncode}")
+        if time.monotonic() >= deadline:
+            running = "" if proc is None else f" (pid {proc.pid} still running)"
+            raise AssertionError(f"{bus} not written within {timeout_s:g} s{running}")
+        time.sleep(BUS_POLL_S)
+    text = bus.read_text(encoding="utf-8")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise AssertionError(f"{bus} is not JSON ({exc}): {text[:200]!r}") from None

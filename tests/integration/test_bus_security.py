@@ -16,12 +16,11 @@ import stat
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
 import zenoh
-from proctools import live_processes, procs_with
+from proctools import live_processes, procs_with, wait_for_bus_json
 
 from testbed.bus import keys
 from testbed.bus.credentials import ENV_VAR, SECRETS_DIR, read_credentials
@@ -237,11 +236,7 @@ def test_testbed_run_refuses_a_forged_cav1_beacon_from_outside(tmp_path):
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     attacker = Attacker()
     try:
-        deadline = time.monotonic() + 60
-        while not (out / "procs" / "bus.json").exists():
-            assert p.poll() is None and time.monotonic() < deadline, "the run never published procs/bus.json"
-            time.sleep(0.02)
-        bus = json.loads((out / "procs" / "bus.json").read_text())
+        bus = wait_for_bus_json(out, p, timeout_s=60)
         assert attacker.join(bus["endpoint"], "nobody") is None
         z = attacker.join(bus["endpoint"], "recorder", *read_credentials(out / SECRETS_DIR / "zenoh-recorder.json"))
         assert z is not None

@@ -18,9 +18,9 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
+from proctools import wait_for_bus_json
 from test_bus_security import RUN_TIMEOUT_S, inprocess_run, same_run
 
 from testbed.bus.credentials import SECRETS_DIR
@@ -56,20 +56,22 @@ sys.exit(main())
 
 
 class WrappedCav2:
-    """Starts the wrapped cav2 once the launcher has written the run's bus.json (its endpoint)."""
+    """Starts the wrapped cav2 once the launcher has written the run's bus.json (its endpoint);
+    ``close`` raises the wait's failure, if it failed, in the test's thread."""
 
     def __init__(self, out: Path) -> None:
         self.out = out
         self.proc: subprocess.Popen | None = None
+        self.error: AssertionError | None = None
         self.thread = threading.Thread(target=self._start, daemon=True)
         self.thread.start()
 
     def _start(self) -> None:
-        bus = self.out / "procs" / "bus.json"
-        deadline = time.monotonic() + 60
-        while not bus.exists() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        info = json.loads(bus.read_text())
+        try:  # the launcher is run_multiprocess, in this process: no process of its own to watch
+            info = wait_for_bus_json(self.out, None, timeout_s=60)
+        except AssertionError as exc:
+            self.error = exc
+            return
         argv = [sys.executable, "-P", "-c", WRAPPED_VEHICLE, "vehicle", "--run-dir", str(self.out),
                 "--run-id", info["run_id"], "--connect", info["endpoint"], "--mode", "lockstep",
                 "--max-wall-s", f"{RUN_TIMEOUT_S + 30:.0f}", "--step-timeout-s", f"{STEP_TIMEOUT_S:g}",
@@ -81,6 +83,8 @@ class WrappedCav2:
 
     def close(self) -> int | None:
         self.thread.join(timeout=70)
+        if self.error is not None:
+            raise self.error
         if self.proc is None:
             return None
         try:
