@@ -1,5 +1,6 @@
 """Shared pieces of the benchmarks: the machine description, JSON results, the single-lane scenario,
-and a sampler of the resident memory of a run's child processes.
+a periodic sampler in a thread (``Sampler``) and one of the resident memory of a run's child
+processes.
 
 Pure helpers: no benchmark runs here. Every figure a benchmark writes goes through ``write_result``,
 which stamps it with ``machine()`` (CPU, cores, RAM, OS, Python, package versions, git commit) so a
@@ -8,6 +9,7 @@ number is never separated from where it was measured.
 
 from __future__ import annotations
 
+import abc
 import json
 import math
 import os
@@ -250,28 +252,23 @@ def procs_of_run(run_id: str) -> dict[int, str]:
     return out
 
 
-class RssSampler:
-    """Samples VmRSS, PSS and USS (``_mem_kib``) of every process of run ``run_id`` every ``every_s``
-    in a thread; keeps the peak of each per process (``peak_kib``: VmRSS; ``peak_pss_kib``,
-    ``peak_uss_kib``)."""
+class Sampler(abc.ABC):
+    """Calls ``sample()`` in a daemon thread while entered (``with``): once at ``__enter__``, then
+    ``every_s`` after the end of each (a wait on the stop event, which ``__exit__`` sets, so it ends
+    the wait at once); ``__exit__`` then waits up to 5 s for a sample under way."""
 
-    def __init__(self, run_id: str, every_s: float = 1.0) -> None:
-        self.run_id, self.every_s = run_id, every_s
-        self.peak_kib: dict[str, int] = {}
-        self.peak_pss_kib: dict[str, int] = {}
-        self.peak_uss_kib: dict[str, int] = {}
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
+    @abc.abstractmethod
+    def sample(self) -> None:
+        """One sample, taken in the sampler's thread."""
+
     def _loop(self) -> None:
         while not self._stop.is_set():
-            for pid, name in procs_of_run(self.run_id).items():
-                mem = _mem_kib(pid)
-                if mem is None:
-                    continue
-                for key, peaks in (("rss", self.peak_kib), ("pss", self.peak_pss_kib), ("uss", self.peak_uss_kib)):
-                    if key in mem and mem[key] > peaks.get(name, 0):
-                        peaks[name] = mem[key]
+            self.sample()
             self._stop.wait(self.every_s)
 
     def __enter__(self):
@@ -281,6 +278,28 @@ class RssSampler:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
+
+
+class RssSampler(Sampler):
+    """Samples VmRSS, PSS and USS (``_mem_kib``) of every process of run ``run_id`` every ``every_s``
+    in a thread; keeps the peak of each per process (``peak_kib``: VmRSS; ``peak_pss_kib``,
+    ``peak_uss_kib``)."""
+
+    def __init__(self, run_id: str, every_s: float = 1.0) -> None:
+        super().__init__(every_s)
+        self.run_id = run_id
+        self.peak_kib: dict[str, int] = {}
+        self.peak_pss_kib: dict[str, int] = {}
+        self.peak_uss_kib: dict[str, int] = {}
+
+    def sample(self) -> None:
+        for pid, name in procs_of_run(self.run_id).items():
+            mem = _mem_kib(pid)
+            if mem is None:
+                continue
+            for key, peaks in (("rss", self.peak_kib), ("pss", self.peak_pss_kib), ("uss", self.peak_uss_kib)):
+                if key in mem and mem[key] > peaks.get(name, 0):
+                    peaks[name] = mem[key]
 
     def summary(self) -> dict:
         veh = sorted(v for k, v in self.peak_kib.items() if k.startswith("vehicle:"))

@@ -17,12 +17,11 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import threading
 import time
 import uuid
 from pathlib import Path
 
-from bench.common import goal, procs_of_run
+from bench.common import Sampler, goal, procs_of_run
 
 HZ = os.sysconf("SC_CLK_TCK")
 
@@ -51,37 +50,26 @@ def _cost(pid: int) -> tuple[float, int] | None:
     return cpu, switches
 
 
-class CpuSampler:
+class CpuSampler(Sampler):
     """Every ``every_s``, the CPU time and context switches of each process of run ``run_id``; ``per_tick``
     divides what each spent over the middle half of the tick loop (found from a vehicle's CPU: the
     samples in which it was busy) by the ticks in that window."""
 
     def __init__(self, run_id: str, every_s: float = 0.1) -> None:
-        self.run_id, self.every_s = run_id, every_s
+        super().__init__(every_s)
+        self.run_id = run_id
         self.samples: list[tuple[float, dict[str, tuple[float, int]]]] = []
         self.names: dict[int, str] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
 
-    def _loop(self) -> None:
-        while not self._stop.is_set():
-            if len(self.samples) % 10 == 0:  # the processes start over the first second or two
-                self.names.update(procs_of_run(self.run_id))
-            snap = {}
-            for pid, name in self.names.items():
-                got = _cost(pid)
-                if got is not None:
-                    snap[name] = got
-            self.samples.append((time.time(), snap))
-            self._stop.wait(self.every_s)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
+    def sample(self) -> None:
+        if len(self.samples) % 10 == 0:  # the processes start over the first second or two
+            self.names.update(procs_of_run(self.run_id))
+        snap = {}
+        for pid, name in self.names.items():
+            got = _cost(pid)
+            if got is not None:
+                snap[name] = got
+        self.samples.append((time.time(), snap))
 
     def per_tick(self, loop_start_unix_s: float, loop_s: float, ticks: int) -> dict | None:
         """Each process's CPU time (ms) and context switches per tick over the middle half of the
