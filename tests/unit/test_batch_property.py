@@ -5,10 +5,11 @@ CAV with a random registered controller and random params within their bounds, r
 fusion settings, a random channel (PDR, Bernoulli or Gilbert-Elliott drops, five latency kinds)
 and a random seed; trajectories, metrics and controller internals must be equal (the fingerprints
 of tests/fingerprint.py). A failing scenario is shrunk and printed as its ``--set`` overrides.
-A broken twin (an array step one ulp off) fails the same check. The first property runs the
-batch engine's numpy path (``kernel=False``); the second forces the compiled kernel
-(testbed/engines/kernels.py) on, which every built-in model has: each against the in-process
-engine.
+The first property runs the batch engine's numpy path (``kernel=False``) over every registered
+model; the second, on draws of the same kind, forces the compiled kernel (testbed/engines/kernels.py)
+on (``kernel=True``), which every built-in model has: each against the in-process engine. A broken
+twin (IADM's array step one ulp off, a replacement without a kernel, so the batch takes the numpy
+path) fails the same check.
 """
 
 from __future__ import annotations
@@ -86,6 +87,7 @@ def _both(overrides: list[str], kernel=None):
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(scenarios())
 def test_batch_equals_inprocess_on_random_scenarios(overrides):
+    """The numpy path (``kernel=False``) equals the in-process engine, every registered model."""
     inprocess, batch = _both(overrides, kernel=False)
     assert batch == inprocess, "batch != inprocess for --set " + " --set ".join(overrides)
 
@@ -95,12 +97,15 @@ def test_batch_equals_inprocess_on_random_scenarios(overrides):
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(scenarios())
 def test_the_compiled_kernel_equals_inprocess_on_random_scenarios(overrides):
-    # every model has a kernel: kernel=True, never the numpy path
+    """The compiled kernel (``kernel=True``: never the numpy path; every built-in model has one)
+    equals the in-process engine."""
     inprocess, batch = _both(overrides, kernel=True)
     assert batch == inprocess, "batch (kernel) != inprocess for --set " + " --set ".join(overrides)
 
 
 def test_a_broken_twin_fails_the_property(monkeypatch):
+    """IADM's array step one ulp off: the replacement has no kernel, so the batch runs the numpy
+    path, and its trajectories differ from the in-process engine's."""
     iadm = registry.get("iadm")
 
     def one_ulp_off(*args):
