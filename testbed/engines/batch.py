@@ -80,12 +80,13 @@ from vehicles.perception import (
     sense_arrays,
 )
 from vehicles.scripted import scripted_speed_mps
+from vehicles.vehicle import VehicleSpec
 
 MODE = "batch"
 BOUND_NAMES = (*registry.bound_names(), "script")  # every registered model's, and a scripted vehicle's
 B_SCRIPT = BOUND_NAMES.index("script")
 MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch sizes batches by it)
-BLOCK = 64  # steps buffered before the traces are written out (replica-major) in one copy
+BLOCK = 128  # steps buffered before the traces are written out (replica-major) in one copy
 
 
 POPULATE_BYTES = 16 * 2**20  # a trace array at least this large is mapped with its pages populated
@@ -183,11 +184,11 @@ def unbatchable(s: Scenario) -> str | None:
     return None
 
 
-def layout_key(s: Scenario) -> tuple:
-    """What replicas stepped together must share."""
+def layout_key(s: Scenario, specs: Sequence[VehicleSpec] | None = None) -> tuple:
+    """What replicas stepped together must share (``specs``: ``vehicle_specs(s)``, if known)."""
     return (s.step_s, s.n_steps, s.integration, tuple(
         (v.id, v.role, v.controller.model, v.connected, v.v2x is None, v.sensor is None)
-        for v in vehicle_specs(s)))
+        for v in (vehicle_specs(s) if specs is None else specs)))
 
 
 def _unique_profile_speeds(scenarios, col, times_next) -> np.ndarray:
@@ -212,10 +213,10 @@ def _ix(cols: Sequence[int]):
     return np.asarray(cols, dtype=np.intp)
 
 
-def _replica_bytes(s: Scenario, record_internals: bool) -> int:
+def _replica_bytes(s: Scenario, record_internals: bool, specs: Sequence[VehicleSpec] | None = None) -> int:
     """About what one replica of ``s`` holds while its batch runs (traces, channel records,
     pre-drawn draws), for sizing the batches."""
-    specs = vehicle_specs(s)
+    specs = vehicle_specs(s) if specs is None else specs
     V, n1 = len(specs), s.n_steps + 1
     per_vehicle = 5 * 8 + 2 + 2 + (8 * len(INTERNAL_KEYS) if record_internals else 0)
     links = [(a.id, b.id) for a in specs if a.connected for b in specs if b.id != a.id and b.v2x is not None]
@@ -232,10 +233,10 @@ class _Batch:
     """One layout's replicas, stepped together."""
 
     def __init__(self, scenarios: list[Scenario], record_internals: bool, lists: bool = True,
-                 kernel: bool | None = None) -> None:
+                 kernel: bool | None = None, specs: list | None = None) -> None:
         self.lists = lists
-        self.all_specs = [vehicle_specs(s) for s in scenarios]
-        keys = {self._key(s, sp) for s, sp in zip(scenarios, self.all_specs)}
+        self.all_specs = [vehicle_specs(s) for s in scenarios] if specs is None else specs
+        keys = {layout_key(s, sp) for s, sp in zip(scenarios, self.all_specs)}
         if len(keys) != 1:
             raise BatchError("run_batch: the scenarios of one batch must share their layout")
         self.scenarios = scenarios
@@ -293,11 +294,6 @@ class _Batch:
         if kernel is True:
             raise BatchError(f"run_batch(kernel=True) / {kernels.ENV}=1: {why}")
         return False
-
-    @staticmethod
-    def _key(s: Scenario, specs) -> tuple:
-        return (s.step_s, s.n_steps, s.integration, tuple(
-            (v.id, v.role, v.controller.model, v.connected, v.v2x is None, v.sensor is None) for v in specs))
 
     def _per_vehicle(self, f, cols=None) -> np.ndarray:
         cols = range(self.V) if cols is None else cols
@@ -500,9 +496,10 @@ class _Batch:
         out["leader"], buf["leader"] = _trace_array((R, V, n1), lead_t), np.empty((B, R, V), lead_t)
         out["source"], buf["source"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), SCRIPT, np.int8)
         out["bound"], buf["bound"] = _trace_array((R, V, n1), np.int8), np.full((B, R, V), B_SCRIPT, np.int8)
-        if self.record_internals:
-            for key in INTERNAL_KEYS:
-                out["int:" + key] = _trace_array((R, V, n1))
+        if self.record_internals:  # one (internals, R, V, steps) array, each internal's traces a view
+            self.internals = _trace_array((len(INTERNAL_KEYS), R, V, n1))
+            for i, key in enumerate(INTERNAL_KEYS):
+                out["int:" + key] = self.internals[i]
                 buf["int:" + key] = np.full((B, R, V), math.nan)
         b_pos, b_spd, b_acc, b_gap, b_lspd = (buf[key] for key in fl)
         b_lead, b_src, b_bound = buf["leader"], buf["source"], buf["bound"]
@@ -668,6 +665,14 @@ class _Batch:
                 a["rx"], a["recv"], a["recv_of_d"], a["inbound"], a["driven"], a["policy"], a["assoc"], a["cap"],
                 a["free_gap"], a["model_of_d"], a["P"], a["codes"], a["ints"], a["M"], a["scripted"],
                 a["script_speed"])
+        certain = _certain_channel(chan, n)
+        if certain is not None:  # the whole loop compiled: no step returns to Python
+            o = [out[key] for key in ("position_m", "speed_mps", "accel_mps2", "gap_m", "leader_speed_mps",
+                                      "leader", "source", "bound")]
+            o_int = self.internals if self.record_internals else np.zeros((1, 1, 1, 1))
+            kernels.run_steps(*certain, self.times, B, *o, o_int, *first, *middle,
+                              store if chan is None else chan.store, *last)
+            return
         for k in range(n + 1):
             t = times[k]
             kb = k % B
@@ -726,15 +731,17 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
     ("0", "1"), else the kernel where it can run. Both give the same bits.
     """
     groups: dict[tuple, list[int]] = {}
-    for i, s in enumerate(scenarios):
+    for s in scenarios:
         why = unbatchable(s)
         if why is not None:
             raise BatchError(f"scenario {s.name!r}: the batch engine does not step {why}: "
                              "run it with the inprocess engine")
-        groups.setdefault(layout_key(s), []).append(i)
+    specs = [vehicle_specs(s) for s in scenarios]  # once per scenario: the layout and the batch read them
+    for i, s in enumerate(scenarios):
+        groups.setdefault(layout_key(s, specs[i]), []).append(i)
     out: list[RunResult | None] = [None] * len(scenarios)
     for idx in groups.values():
-        per = _replica_bytes(scenarios[idx[0]], record_internals)
+        per = _replica_bytes(scenarios[idx[0]], record_internals, specs[idx[0]])
         size = max(1, memory_bytes // max(1, per))
         if max_replicas is not None:
             size = min(size, max_replicas)
@@ -743,12 +750,34 @@ def run_batch(scenarios: Sequence[Scenario], *, record_internals: bool = True, l
         for start in range(0, len(idx), size):
             part = idx[start:start + size]
             with _no_gc():
-                for i, res in zip(part, _run_part([scenarios[i] for i in part], record_internals, lists, kernel)):
+                for i, res in zip(part, _run_part([scenarios[i] for i in part], record_internals, lists, kernel,
+                                                  [specs[i] for i in part])):
                     out[i] = res
     return out  # type: ignore[return-value]
 
 
-def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, kernel: bool | None) -> list[RunResult]:
+def _certain_channel(chan: ChannelArrays | None, n: int) -> tuple | None:
+    """The channel arguments of ``kernels.run_steps`` (chan_on, outcome, schedule, range_m,
+    range_min, due steps per latency group and send step, each slot's group) where ``chan`` needs
+    no draw while it runs: no drop model that can lose a packet (every PDR 1, no explicit
+    Gilbert-Elliott), every latency constant, no outage (only the range decides, from the
+    positions). None where it draws (the engine then calls ``send`` / ``deliver`` per step)."""
+    if chan is None:
+        z = np.zeros((1, 1))
+        return (False, z.astype(np.int8), z.astype(np.int16), np.zeros(1), np.zeros(1), z.astype(np.int64),
+                np.zeros(1, np.intp))
+    if chan.groups or chan.seq_slots.size or chan.has_outages:
+        return None
+    due = np.zeros((max(1, len(chan.const_groups)), n + 1), np.int64)
+    slot_group = np.zeros(chan.N, np.intp)
+    for g, (slots, due_steps) in enumerate(chan.const_groups):
+        due[g] = due_steps
+        slot_group[slice(None) if slots is None else slots] = g
+    return True, chan.outcome, chan.schedule, chan.range_m, chan.range_min, due, slot_group
+
+
+def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, kernel: bool | None,
+              specs: list | None = None) -> list[RunResult]:
     """One batch's replicas. On ``TESTBED_BATCH_THREADS`` = T > 1 threads (``kernels.threads``;
     not for ``kernel=False``): T sub-batches of consecutive replicas, each built and stepped in a
     thread of its own, with no barrier between them: the kernel and its write-out release the GIL
@@ -762,13 +791,15 @@ def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, ke
         from testbed.engines import kernels  # noqa: PLC0415 - numba's import: only where it runs
         workers = min(kernels.threads(), len(scenarios))
     if workers == 1:
-        return _Batch(scenarios, record_internals, lists, kernel).run()
+        return _Batch(scenarios, record_internals, lists, kernel, specs).run()
     from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
     R = len(scenarios)
-    subs = [scenarios[w * R // workers:(w + 1) * R // workers] for w in range(workers)]
+    cuts = [(w * R // workers, (w + 1) * R // workers) for w in range(workers)]
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch") as pool:
-        futures = [pool.submit(lambda sub=sub: _Batch(sub, record_internals, lists, kernel).run()) for sub in subs]
+        futures = [pool.submit(lambda a=a, b=b: _Batch(scenarios[a:b], record_internals, lists, kernel,
+                                                       None if specs is None else specs[a:b]).run())
+                   for a, b in cuts]
         return [res for f in futures for res in f.result()]
 
 

@@ -48,6 +48,8 @@ import os
 
 import numpy as np
 
+from channel.arrays import OUT_RANGE
+
 ENV = "TESTBED_BATCH_KERNEL"  # "0": numpy path; "1": the kernel (an error if it cannot run); unset: auto
 THREADS_ENV = "TESTBED_BATCH_THREADS"  # threads stepping a batch's replicas (default 1: a sweep runs processes)
 
@@ -789,16 +791,96 @@ if numba is not None:
     @_jit
     def flush(buf, out, k0, m):
         """``out[:, :, k0:k0 + m] = buf[:m].transpose(1, 2, 0)``: a block of ``m`` steps of (B, R, V)
-        trace buffers written into the (R, V, steps) traces, 8 vehicles at a time (one cache line
-        of ``buf`` per step, 8 contiguous runs of ``out``)."""
-        R, V = buf.shape[1], buf.shape[2]
+        trace buffers written into the (R, V, steps) traces, 8 vehicles at a time over the
+        flattened (replica, vehicle) axis (one cache line of ``buf`` per step holds them, whatever
+        V), each written as a contiguous run of ``m`` steps (for 5 vehicles a replica, 0.019 s per
+        float series of 1,000 paper-platoons against 0.042 s blocking by replica)."""
+        RV = buf.shape[1] * buf.shape[2]
+        b = buf.reshape(buf.shape[0], RV)
+        o = out.reshape(RV, out.shape[2])
+        for f0 in range(0, RV, 8):
+            f1 = min(f0 + 8, RV)
+            for f in range(f0, f1):
+                row = o[f]
+                for j in range(m):
+                    row[k0 + j] = b[j, f]
+
+
+if numba is not None:
+    @_jit
+    def _send_certain(k, n, pos, span, outcome, schedule, range_m, range_min, due, slot_group, tx, rx):
+        """``channel.arrays.ChannelArrays.send`` where no packet can be lost but out of range (every
+        link's PDR 1 with no drop model that draws, a constant latency, no outage): the slots out
+        of range get ``OUT_RANGE`` (``outcome``'s other slots stay ``OUT_DELIVERED``, its zeros), the others are scheduled at their latency group's due step. Distances as
+        ``send``: for every slot as soon as one replica's span exceeds its smallest range."""
+        R, V = pos.shape
+        L = tx.size
+        far = False
         for r in range(R):
-            for c0 in range(0, V, 8):
-                c1 = min(c0 + 8, V)
-                for c in range(c0, c1):
-                    o = out[r, c]
-                    for j in range(m):
-                        o[k0 + j] = buf[j, r, c]
+            if not (span[r] <= range_min[r]):
+                far = True
+                break
+        for r in range(R):
+            for l in range(L):
+                slot = r * L + l
+                if far and abs(pos[r, rx[l]] - pos[r, tx[l]]) > range_m[slot]:
+                    outcome[k, slot] = OUT_RANGE
+                    continue
+                d = due[slot_group[slot], k]
+                if d <= n:
+                    schedule[d, slot] = k
+
+    @_jit
+    def _deliver(k, schedule, store):
+        """``ChannelArrays.deliver``: the newest send step delivered so far per slot."""
+        row = schedule[k]
+        for i in range(store.size):
+            if row[i] > store[i]:
+                store[i] = row[i]
+
+    @_jit
+    def run_steps(chan_on, outcome, schedule, range_m, range_min, due, slot_group, times, B,
+                  o_pos, o_spd, o_acc, o_gap, o_lspd, o_lead, o_src, o_bound, o_int,
+                  n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
+                  b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
+                  sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
+                  use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
+                  recv, recv_of_d, inbound,
+                  driven, policy, assoc, cap, free_gap,
+                  model_of_d, P, codes, ints, M,
+                  scripted, script_speed):
+        """Every step of a batch in one call, where the channel needs no draw (``_send_certain``;
+        ``chan_on`` False: no links): per step the channel's send and deliver, ``step``, and each
+        block of ``B`` steps flushed into the traces ``o_*`` (``o_int``: (internals, R, V, steps),
+        written where ``rec``). The engine's Python loop does the same calls one step at a time;
+        here no step returns to Python, so nothing of a batch holds the GIL while it steps."""
+        for k in range(n + 1):
+            t = times[k]
+            kb = k % B
+            if chan_on:
+                _send_certain(k, n, pos, span, outcome, schedule, range_m, range_min, due, slot_group, tx, rx)
+                _deliver(k, schedule, store)
+            step(k, t, n, dt, integration, two, pos, spd, acc, length, eq_len, span, orders, chunks,
+                 kb, b_pos, b_spd, b_acc, b_gap, b_lspd, b_lead, b_src, b_bound, b_int, rec,
+                 sens_of_d, sens_range, gap_std, speed_std, noise, noisy_gap, noisy_speed,
+                 use_v2x, store, ring, times_ext, l_timeout_eps, l_range, l_mode, l_length, tx, rx,
+                 recv, recv_of_d, inbound,
+                 driven, policy, assoc, cap, free_gap,
+                 model_of_d, P, codes, ints, M,
+                 scripted, script_speed)
+            if kb == B - 1 or k == n:
+                k0, m = k - kb, kb + 1
+                flush(b_pos, o_pos, k0, m)
+                flush(b_spd, o_spd, k0, m)
+                flush(b_acc, o_acc, k0, m)
+                flush(b_gap, o_gap, k0, m)
+                flush(b_lspd, o_lspd, k0, m)
+                flush(b_lead, o_lead, k0, m)
+                flush(b_src, o_src, k0, m)
+                flush(b_bound, o_bound, k0, m)
+                if rec:
+                    for i in range(o_int.shape[0]):
+                        flush(b_int[i], o_int[i], k0, m)
 
 
 def _check_inputs() -> tuple[np.ndarray, np.ndarray]:

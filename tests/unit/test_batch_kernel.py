@@ -112,6 +112,11 @@ CASES = {
         "vehicles.cav3.length_m=7.5", "channel.pdr.value=0.7"]),
     "semi-implicit, sensor only": ("paper-platoon", [
         "duration_s=30", "integration=semi_implicit", *_each(CAVS, "v2x=null")]),
+    # a channel that draws nothing (PDR 1, constant latency) with links out of its 60 m range: the
+    # compiled channel of kernels.run_steps decides them (the far cavs start 70-130 m back)
+    "certain channel, out of range": ("paper-platoon", [
+        "duration_s=60", "channel.range_m=60", "vehicles.cav3.initial_position_m=-70",
+        "vehicles.cav4.initial_position_m=-130"]),
     # SUMO's ACC, SUMO's CACC and Ploeg's CACC (their memories: the control mode; u, the leader speed
     # of the step before and the estimate) and every alternative reading of theirs
     **SUMO_AND_PLOEG_CASES,
@@ -158,6 +163,31 @@ def test_kernel_equals_numpy_path_on_random_scenarios(overrides):
         reject()  # a model registered from outside, without a kernel
     on, off = _both([s])
     assert _raw(on) == _raw(off), "kernel != numpy path for --set " + " --set ".join(overrides)
+
+
+def test_a_channel_that_draws_nothing_runs_the_whole_loop_compiled(monkeypatch):
+    # kernels.run_steps (no step returns to Python) where the channel needs no draw, and only there:
+    # paper-platoon's links (PDR 1, 0.1 s) and no links at all (free-road) take it, lossy links do not; the
+    # out-of-range case above really loses packets to the range (and equals the numpy path there)
+    from testbed.engines import batch  # noqa: PLC0415
+
+    calls = []
+    real = kernels.run_steps
+    monkeypatch.setattr(kernels, "run_steps", lambda *a: calls.append(a[0]) or real(*a))
+    for name, overrides, fused in [("paper-platoon", ["duration_s=5"], [True]),
+                                   ("free-road", ["duration_s=5"], [False]),  # no links: chan_on False
+                                   ("lossy-v2x", ["duration_s=5"], []),
+                                   ("paper-platoon", ["duration_s=5", "channel.latency.kind=uniform",
+                                                      "channel.latency.low_s=0.0", "channel.latency.high_s=0.3"], [])]:
+        calls.clear()
+        run_batch([load_scenario(name, overrides)], kernel=True)
+        assert calls == fused, (name, overrides)
+    name, overrides = CASES["certain channel, out of range"]
+    res = run_batch([load_scenario(name, overrides)], kernel=True)[0]
+    stats = [link.stats() for link in res.links.values()]
+    assert sum(st.lost_range for st in stats) > 1000
+    assert sum(st.delivered for st in stats) > 1000
+    assert batch._certain_channel(None, 10)[0] is False
 
 
 def test_the_cases_reach_every_bound_of_acc_cacc_and_ploeg():
