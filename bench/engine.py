@@ -26,9 +26,9 @@ from bench.common import goal, lane_scenario
 
 NAME = "engine"
 FULL = {"ns": (4, 100, 1000), "duration_s": 200.0, "inprocess_max_vehicle_steps": 300_000,
-        "replicas": 1000, "controller_replicas": 1000, "sumo_repeats": 3}
+        "replicas": 1000, "replica_repeats": 3, "controller_replicas": 1000, "sumo_repeats": 3}
 QUICK = {"ns": (4, 100, 1000), "duration_s": 10.0, "inprocess_max_vehicle_steps": 30_000,
-         "replicas": 100, "controller_replicas": 20, "sumo_repeats": 1}
+         "replicas": 100, "replica_repeats": 1, "controller_replicas": 20, "sumo_repeats": 1}
 
 
 def _inprocess(n: int, duration_s: float, max_vehicle_steps: int) -> dict:
@@ -101,16 +101,20 @@ def _batch(run_batch, n: int, duration_s: float, kernel: bool = True) -> dict:
 CONTROLLER_SCENARIOS = ("cacc-platoon", "ploeg-platoon")  # replicas of each, kernel and numpy path
 
 
-def _replicas(run_batch, count: int, kernel: bool = True, scenario: str = "paper-platoon") -> dict:
+def _replicas(run_batch, count: int, kernel: bool = True, scenario: str = "paper-platoon", repeats: int = 1) -> dict:
+    """``count`` replicas of ``scenario`` (seeds 0..count-1) in one ``run_batch`` call, ``repeats``
+    times: the figures are the fastest run's (as SUMO's binary, ``timeit``), every wall time kept."""
     from testbed.config.scenario import load_scenario
 
     base = load_scenario(scenario)
     scenarios = [base.model_copy(update={"seed": i}) for i in range(count)]
-    wall, cpu = _timed(run_batch, scenarios, kernel)
+    runs = [_timed(run_batch, scenarios, kernel) for _ in range(max(1, repeats))]
+    wall, cpu = min(runs)
     vs = count * len(base.vehicles) * (base.n_steps + 1)
     return {"scenario": scenario, "replicas": count, "vehicles": len(base.vehicles), "steps": base.n_steps + 1,
-            "kernel": kernel, "wall_s": wall, "cpu_s": cpu, "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall,
-            "vehicle_steps_per_cpu_s": vs / cpu, "load_avg": _load()}
+            "kernel": kernel, "wall_s": wall, "cpu_s": cpu, "walls_s": [w for w, _ in runs],
+            "vehicle_steps": vs, "vehicle_steps_per_s": vs / wall, "vehicle_steps_per_cpu_s": vs / cpu,
+            "load_avg": _load()}
 
 
 def _controller_replicas(run_batch, count: int, use_kernel: bool, log) -> dict:
@@ -155,6 +159,12 @@ def _load() -> list[float] | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
         return None
+
+
+def _best(*runs) -> float | None:
+    """The highest vehicle-steps/s of the runs measured (None where none was)."""
+    figures = [r["vehicle_steps_per_s"] for r in runs if r is not None]
+    return max(figures) if figures else None
 
 
 def _ratio(a, b):
@@ -210,9 +220,11 @@ def run(*, quick: bool, log=print) -> dict:
     if run_batch is not None:
         try:
             replicas_numpy = _replicas(run_batch, cfg["replicas"], kernel=False)
-            replicas = _replicas(run_batch, cfg["replicas"]) if use_kernel else replicas_numpy
+            replicas = (_replicas(run_batch, cfg["replicas"], repeats=cfg["replica_repeats"]) if use_kernel
+                        else replicas_numpy)
             if use_kernel:
-                replicas_threads = _with_threads(2, _replicas, run_batch, cfg["replicas"])
+                replicas_threads = _with_threads(2, _replicas, run_batch, cfg["replicas"], True, "paper-platoon",
+                                                 cfg["replica_repeats"])
                 log(f"  engine: {cfg['replicas']} x paper-platoon, kernel on 2 threads: "
                     f"{replicas_threads['vehicle_steps_per_s']:,.0f} veh-steps/s (load {_load()})")
             log(f"  engine: {cfg['replicas']} x paper-platoon in batch: "
@@ -232,8 +244,9 @@ def run(*, quick: bool, log=print) -> dict:
                                     "ratio batch / sumo binary", 3.0, higher_is_better=True,
                                     value=big["ratio"]["batch_over_sumo_binary"]),
         "batch_replicas": goal(f"batch engine >= 10 M vehicle-steps/s over {cfg['replicas']} replicas of "
-                               "paper-platoon", "vehicle-steps/s", 10e6, higher_is_better=True,
-                               value=None if replicas is None else replicas["vehicle_steps_per_s"]),
+                               "paper-platoon on the machine's 2 cores (the better of 1 and 2 threads)",
+                               "vehicle-steps/s", 10e6, higher_is_better=True,
+                               value=_best(replicas, replicas_threads)),
     }
     return {"figures": {"config": cfg, "kernel": kernel, "lanes": rows, "paper_platoon_replicas": replicas,
                         "paper_platoon_replicas_numpy": replicas_numpy,
