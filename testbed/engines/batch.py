@@ -773,6 +773,8 @@ def _certain_channel(chan: ChannelArrays | None, n: int) -> tuple | None:
     for g, (slots, due_steps) in enumerate(chan.const_groups):
         due[g] = due_steps
         slot_group[slice(None) if slots is None else slots] = g
+    if not slot_group.any():  # one latency for every slot: the kernel fills a row per step
+        slot_group = slot_group[:0]
     return True, chan.outcome, chan.schedule, chan.range_m, chan.range_min, due, slot_group
 
 

@@ -811,22 +811,29 @@ if numba is not None:
     def _send_certain(k, n, pos, span, outcome, schedule, range_m, range_min, due, slot_group, tx, rx):
         """``channel.arrays.ChannelArrays.send`` where no packet can be lost but out of range (every
         link's PDR 1 with no drop model that draws, a constant latency, no outage): the slots out
-        of range get ``OUT_RANGE`` (``outcome``'s other slots stay ``OUT_DELIVERED``, its zeros), the others are scheduled at their latency group's due step. Distances as
-        ``send``: for every slot as soon as one replica's span exceeds its smallest range."""
-        R, V = pos.shape
+        of range get ``OUT_RANGE`` (``outcome``'s other slots stay ``OUT_DELIVERED``, its zeros),
+        the others are scheduled at their latency group's due step. Distances as ``send``: for
+        every slot as soon as one replica's span exceeds its smallest range. ``slot_group``: each
+        slot's latency group, or empty where every slot is in group 0 (one row fill per step)."""
+        R = pos.shape[0]
         L = tx.size
         far = False
         for r in range(R):
             if not (span[r] <= range_min[r]):
                 far = True
                 break
+        if not far and slot_group.size == 0:
+            d = due[0, k]
+            if d <= n:
+                schedule[d, :] = k
+            return
         for r in range(R):
             for l in range(L):
                 slot = r * L + l
                 if far and abs(pos[r, rx[l]] - pos[r, tx[l]]) > range_m[slot]:
                     outcome[k, slot] = OUT_RANGE
                     continue
-                d = due[slot_group[slot], k]
+                d = due[0 if slot_group.size == 0 else slot_group[slot], k]
                 if d <= n:
                     schedule[d, slot] = k
 
@@ -835,8 +842,7 @@ if numba is not None:
         """``ChannelArrays.deliver``: the newest send step delivered so far per slot."""
         row = schedule[k]
         for i in range(store.size):
-            if row[i] > store[i]:
-                store[i] = row[i]
+            store[i] = max(store[i], row[i])
 
     @_jit
     def run_steps(chan_on, outcome, schedule, range_m, range_min, due, slot_group, times, B,

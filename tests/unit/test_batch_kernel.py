@@ -117,6 +117,10 @@ CASES = {
     "certain channel, out of range": ("paper-platoon", [
         "duration_s=60", "channel.range_m=60", "vehicles.cav3.initial_position_m=-70",
         "vehicles.cav4.initial_position_m=-130"]),
+    # and with two latency groups (cav1 -> cav2 at 0.3 s, every other link 0.1 s): a due step per slot
+    "certain channel, two latencies, out of range": ("paper-platoon", [
+        "duration_s=60", "channel.range_m=60", "vehicles.cav4.initial_position_m=-130",
+        "channel.links=[{sender: cav1, receiver: cav2, latency: {kind: constant, value_s: 0.3}}]"]),
     # SUMO's ACC, SUMO's CACC and Ploeg's CACC (their memories: the control mode; u, the leader speed
     # of the step before and the estimate) and every alternative reading of theirs
     **SUMO_AND_PLOEG_CASES,
@@ -175,6 +179,7 @@ def test_a_channel_that_draws_nothing_runs_the_whole_loop_compiled(monkeypatch):
     real = kernels.run_steps
     monkeypatch.setattr(kernels, "run_steps", lambda *a: calls.append(a[0]) or real(*a))
     for name, overrides, fused in [("paper-platoon", ["duration_s=5"], [True]),
+                                   (*CASES["certain channel, two latencies, out of range"], [True]),
                                    ("free-road", ["duration_s=5"], [False]),  # no links: chan_on False
                                    ("lossy-v2x", ["duration_s=5"], []),
                                    ("paper-platoon", ["duration_s=5", "channel.latency.kind=uniform",
