@@ -13,7 +13,8 @@ a fixed 100 ms latency) runs in ``--mode realtime`` for N = 5, 20, 50 vehicles. 
 * step overruns (``step_overrun_count``) and the real-time factor, for context.
 
 N = 20 runs once more with ``security: {signing: off}`` (the full bench), so what signing costs the
-timing is measured beside the default (signed) run.
+timing is measured beside the default (signed) run, and once with ``security: {verify: on_demand}``
+(signed, each vehicle checking only what its decisions read).
 
 Each run also records the peak RSS of its processes (``bench.common.RssSampler``).
 """
@@ -28,24 +29,25 @@ from pathlib import Path
 from bench.common import RssSampler, goal, lane_scenario
 
 NAME = "realtime"
-FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,)}
-QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": ()}
+FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,), "on_demand_ns": (20,)}
+QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": (), "on_demand_ns": ()}
 
 
-def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: bool = True) -> dict:
+def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: bool = True,
+                 verify: str = "all") -> dict:
     """One real-time run of the single lane; the timing figures of its metrics.json."""
     from testbed.config.scenario import SecurityConfig
     from testbed.engines.lockstep import run_multiprocess
 
     s = lane_scenario(n, model=model, connected=True, duration_s=duration_s, name=f"bench-rt-{n}")
-    if not signing:
-        s = s.model_copy(update={"security": SecurityConfig(signing=False)})
+    if not signing or verify != "all":
+        s = s.model_copy(update={"security": SecurityConfig(signing=signing, verify=verify)})
     run_id = f"bench-rt-{n}-{uuid.uuid4().hex[:8]}"
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp, RssSampler(run_id) as rss:
         try:
             metrics = run_multiprocess(s, Path(tmp), mode="realtime", run_id=run_id)
         except Exception as exc:  # noqa: BLE001 - a run that cannot keep up is a result, not a crash
-            return {"n": n, "signing": signing, "duration_s": duration_s, "ok": False, "error": f"{type(exc).__name__}: {exc}"[:500],
+            return {"n": n, "signing": signing, "verify": verify, "duration_s": duration_s, "ok": False, "error": f"{type(exc).__name__}: {exc}"[:500],
                     "rss": rss.summary()}
     timing = metrics["timing"]
     errs = [lk.get("latency_error_p99_s") for lk in metrics["channel"]["links"].values()]
@@ -54,7 +56,7 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: boo
     steps = n * (s.n_steps + 1)
     overruns = timing.get("step_overrun_count")
     return {
-        "n": n, "signing": signing, "duration_s": duration_s, "ok": True, "steps": steps,
+        "n": n, "signing": signing, "verify": verify, "duration_s": duration_s, "ok": True, "steps": steps,
         "step_jitter_p99_s": timing.get("step_jitter_p99_s"), "step_jitter_max_s": timing.get("step_jitter_max_s"),
         "step_overrun_count": overruns,
         "step_overrun_fraction": None if overruns is None else overruns / steps,
@@ -71,9 +73,11 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: boo
 def run(*, quick: bool, log=print) -> dict:
     cfg = QUICK if quick else FULL
     rows = []
-    for n, signing in [(n, True) for n in cfg["ns"]] + [(n, False) for n in cfg["unsigned_ns"]]:
-        r = run_realtime(n, cfg["duration_s"], signing=signing)
-        n = f"{n} (unsigned)" if not signing else n
+    runs = ([(n, True, "all") for n in cfg["ns"]] + [(n, False, "all") for n in cfg["unsigned_ns"]]
+            + [(n, True, "on_demand") for n in cfg.get("on_demand_ns", ())])
+    for n, signing, verify in runs:
+        r = run_realtime(n, cfg["duration_s"], signing=signing, verify=verify)
+        n = _label(n, signing, verify)
         if r["ok"]:
             log(f"  realtime N={n}: jitter p99 {1e3 * r['step_jitter_p99_s']:.2f} ms, latency error p99 "
                 f"(worst link) {_ms(r['latency_error_p99_s_worst_link'])}, overruns {r['step_overrun_count']}, "
@@ -81,7 +85,8 @@ def run(*, quick: bool, log=print) -> dict:
         else:
             log(f"  realtime N={n}: failed: {r['error'][:200]}")
         rows.append(r)
-    at20 = next((r for r in rows if r["n"] == 20 and r["ok"] and r["signing"]), None)
+    at20 = next((r for r in rows if r["n"] == 20 and r["ok"] and r["signing"] and r.get("verify", "all") == "all"),
+                None)
     goals = {
         "jitter_n20": goal("step jitter p99 < 1 ms at N = 20", "step_jitter_p99_s", 1e-3, higher_is_better=False,
                            value=None if at20 is None else at20["step_jitter_p99_s"]),
@@ -92,6 +97,10 @@ def run(*, quick: bool, log=print) -> dict:
     return {"figures": {"config": cfg, "runs": rows}, "goals": goals, "notes": []}
 
 
+def _label(n, signing: bool, verify: str) -> str:
+    return f"{n} unsigned" if not signing else (f"{n} verify on_demand" if verify != "all" else str(n))
+
+
 def _ms(x) -> str:
     return "n/a" if x is None else f"{1e3 * x:.2f} ms"
 
@@ -99,7 +108,7 @@ def _ms(x) -> str:
 def table(result: dict) -> list[tuple[str, str]]:
     out = []
     for r in result["figures"]["runs"]:
-        n = r["n"] if r.get("signing", True) else f"{r['n']} unsigned"
+        n = _label(r["n"], r.get("signing", True), r.get("verify", "all"))
         if not r["ok"]:
             out.append((f"realtime N={n}", "failed: " + r["error"][:80]))
             continue

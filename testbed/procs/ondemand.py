@@ -40,6 +40,14 @@ A forged or replayed beacon of a sender that is read is finished and dropped and
 verify-all (a forgery that reuses the sequence number of a real beacon a skipped one carried may
 be counted ``bad_signature`` rather than ``replayed``: dropped either way).
 
+Checked as they come in: the senders the last decision read (those ``settle`` settled, and the
+sender of the entry the estimate picked: ``hot``) and the eager ones have each beacon finished in
+``arrive``, as verify-all does, instead of at the next decision. Finishing a sender's beacons in
+arrival order at their arrival times gives the same outcome whenever it happens (the replay
+memory is per sender), so the numbers do not change; what moves is when the check runs: in real
+time a receiver takes its bundles as they come in over the step, so its predecessor's checks no
+longer all run at the step's slot, when every vehicle wakes to decide (``early`` counts them).
+
 Counts: ``skipped``, the beacons that passed the precheck and were never finished (dropped
 unverified, or not read by the time of the count).
 """
@@ -111,6 +119,8 @@ class OnDemand:
     n_arrived: int = 0
     n_due: int = 0
     skipped: int = 0
+    hot: frozenset = frozenset()  # the senders the last decision read: verified as their beacons come in
+    early: int = 0  # beacons finished as they came in (``hot`` and ``eager`` senders)
 
     @classmethod
     def of(cls, spec: VehicleSpec, verifier, on_accept=None) -> OnDemand:
@@ -125,6 +135,9 @@ class OnDemand:
         p = Pending(beacon, auth, now_s, self.n_arrived)
         self.n_arrived += 1
         self.arrived.setdefault(beacon.sender, []).append(p)
+        if beacon.sender in self.hot or beacon.sender in self.eager:
+            self.early += len(self.arrived[beacon.sender])
+            self.finish(beacon.sender)  # now, not at the decision: the check off the step's slot
         return p
 
     def due(self, store: dict, p: Pending) -> dict:
@@ -220,18 +233,31 @@ class OnDemand:
                 if low is not None:
                     bounds.append((low, s))
             bounds.sort()
+            read = []
             for low, s in bounds:
                 if best is not None and low > best:
                     break
                 store = self.settle_sender(store, s)
+                read.append(s)
                 b = store.get(s)
                 g = None if b is None else gap_of(b, position_m, t_s, v2x)
                 if g is not None and (best is None or g < best):
                     best = g
+            self.hot = frozenset(read) | self._nearest(store, position_m, t_s, v2x)
             timeout = v2x.timeout_s
         else:
             timeout = self.verifier.window_s
         return self._drop_stale(store, t_s, timeout)
+
+    @staticmethod
+    def _nearest(store: dict, position_m: float, t_s: float, v2x) -> frozenset:
+        """The sender of the store's nearest entry (the one ``v2x_estimate`` picks), as a set."""
+        best, who = None, frozenset()
+        for s, b in store.items():
+            g = gap_of(b, position_m, t_s, v2x)
+            if g is not None and (best is None or g < best):
+                best, who = g, frozenset((s,))
+        return who
 
     def _drop_stale(self, store: dict, t_s: float, timeout_s: float) -> dict:
         """Candidates past the timeout at ``t_s`` (``v2x_estimate``'s test: never read again) are

@@ -92,6 +92,9 @@ def test_only_the_predecessor_is_verified_in_a_platoon(spec, run_keys):
     assert counts["verified"] == 10 + 3 * 7 and both.od.counts()["skipped"] == 40 - 31
     assert both.all_v.counts["verified"] == 40
     assert list(both.od_store) == list(both.all_store)  # the same order of senders
+    # from step 1 on cav1's beacons are checked as they come in (the sender the last decision
+    # read), not at the decision: in real time that moves them off the step's slot
+    assert both.od.hot == {"cav1"} and both.od.early == 9
 
 
 def test_a_forgery_claiming_to_be_nearer_is_verified_and_dropped(spec, run_keys, other_keys):
