@@ -445,7 +445,7 @@ def decode_stats(payload) -> dict | None:
 
 def encode_start(t0_unix_s: float, mode: str) -> bytes:
     """The coordinator's start: step k runs at wall time ``t0_unix_s + k * step_s`` (real time)."""
-    return _dump({"v": VERSION, "type": "start", "t0_unix_s": float(t0_unix_s), "mode": mode})
+    return _dump({"v": VERSION, "type": "start", "t0_unix_s": _f(t0_unix_s), "mode": mode})
 
 
 def decode_start(payload) -> tuple[float, str] | None:

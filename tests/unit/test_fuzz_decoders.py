@@ -591,3 +591,11 @@ def test_recorder_survives_what_the_fuzz_found(recording_factory, name):
 @example(("state", RECORDER_CRASHES["state t_s 1e300 (ns overflows)"][1]), "state/cav1")
 def test_recorder_survives_mutated_payloads(recording_factory, case, key):
     recorder_takes(recording_factory, key, case[1])
+
+
+@pytest.mark.parametrize("t0", [math.nan, math.inf, -math.inf])
+def test_a_start_with_a_non_finite_clock_is_refused_at_encoding(t0):
+    # orjson would write it as null, which every decoder refuses: the coordinator fails at the
+    # source instead of the vehicles dropping its start
+    with pytest.raises(ValueError, match="non-finite"):
+        M.encode_start(t0, "realtime")
