@@ -429,7 +429,7 @@ class ChannelArrays:
         out = self.outcome
         counts = [np.count_nonzero(out == code, axis=0).tolist()
                   for code in (OUT_DELIVERED, OUT_RANGE, OUT_OUTAGE, OUT_LOSS)]
-        hist = _burst_hists(out)
+        hist, mean_burst, max_burst = _burst_hists(out)
         chunk = max(1, 1_500_000 // n1)
         cols = np.arange(n1)
         for s0 in range(0, N, chunk):
@@ -447,12 +447,14 @@ class ChannelArrays:
             sent_at = np.full((S, n1), math.nan)
             sent_at[fill] = times[np.nonzero(dl)[1]]
             tdel = sent_at + drawn
-            hold = np.flatnonzero(~self.reorder[s0:s1])
-            if hold.size:  # held until the previous delivery: a running maximum
+            # held until the previous delivery: a running maximum, where the latency is drawn (with
+            # a constant one the delivery times grow with the send times: the maximum is the identity)
+            hold = np.flatnonzero(~self.reorder[s0:s1] & (rows >= 0))
+            if hold.size:
                 tdel[hold] = np.maximum.accumulate(tdel[hold], axis=1)
             applied = tdel - sent_at
             lat = summaries(applied, m, LATENCY_KEYS)
-            lat_drawn = summaries(drawn, m, LATENCY_KEYS)
+            lat_drawn = summaries(drawn, m, LATENCY_KEYS, constant=rows < 0)
             store = np.maximum.accumulate(self.schedule[:, s0:s1], axis=0).T.astype(np.intp)
             seen = store >= 0
             m_seen = seen.sum(axis=1)
@@ -461,20 +463,19 @@ class ChannelArrays:
             age = summaries(aoi, m_seen, AOI_KEYS)
             for i in range(S):
                 slot = s0 + i
-                h = hist.get(slot, {})
-                nb = sum(h.values())
                 delivered = counts[0][slot]
                 self._stats[slot] = LinkStats(
                     sent=n1, delivered=delivered, lost_range=counts[1][slot], lost_outage=counts[2][slot],
                     lost_loss=counts[3][slot], pdr=delivered / n1 if n1 else None,
-                    burst_hist=dict(sorted(h.items())),
-                    mean_burst_len=sum(k * v for k, v in h.items()) / nb if nb else None,
-                    max_burst_len=max(h) if h else 0,
+                    burst_hist=hist.get(slot, {}), mean_burst_len=mean_burst.get(slot),
+                    max_burst_len=max_burst.get(slot, 0),
                     latency_s=lat[i], latency_drawn_s=lat_drawn[i], aoi_s=age[i])
 
 
-def _burst_hists(outcome: np.ndarray) -> dict[int, dict[int, int]]:
-    """Every slot's burst histogram {length: count} of its lost packets, vectorised."""
+def _burst_hists(outcome: np.ndarray) -> tuple[dict[int, dict[int, int]], dict[int, float], dict[int, int]]:
+    """Every slot's burst histogram {length: count} of its lost packets (lengths in increasing
+    order), its mean burst length (sum of length x count / bursts: integers, then one division,
+    as ``Link.stats``) and its longest burst, vectorised; slots without a burst are absent."""
     n1, N = outcome.shape
     lost = np.ascontiguousarray((outcome != OUT_DELIVERED).T).astype(np.int8)
     pad = np.zeros((N, 1), dtype=np.int8)
@@ -483,32 +484,47 @@ def _burst_hists(outcome: np.ndarray) -> dict[int, dict[int, int]]:
     _, e_col = np.nonzero(edges == -1)
     width = n1 + 2
     keys, counts = np.unique(s_slot * width + (e_col - s_col), return_counts=True)
+    slots, lengths = np.divmod(keys, width)  # sorted by slot, then by length
     hist: dict[int, dict[int, int]] = {}
-    for key, count in zip(keys.tolist(), counts.tolist()):
-        hist.setdefault(key // width, {})[key % width] = count
-    return hist
+    mean: dict[int, float] = {}
+    longest: dict[int, int] = {}
+    if not keys.size:
+        return hist, mean, longest
+    starts = np.flatnonzero(np.r_[True, slots[1:] != slots[:-1]])
+    ends = np.r_[starts[1:], slots.size]
+    bursts = np.add.reduceat(counts, starts).tolist()
+    total = np.add.reduceat(lengths * counts, starts).tolist()  # int64: exact
+    lengths_l, counts_l = lengths.tolist(), counts.tolist()
+    for slot, a, b, nb, tot in zip(slots[starts].tolist(), starts.tolist(), ends.tolist(), bursts, total):
+        hist[slot] = dict(zip(lengths_l[a:b], counts_l[a:b]))
+        mean[slot] = tot / nb
+        longest[slot] = lengths_l[b - 1]
+    return hist, mean, longest
 
 
-def summaries(values: np.ndarray, m: np.ndarray, keys: tuple[str, ...]) -> list[dict]:
+def summaries(values: np.ndarray, m: np.ndarray, keys: tuple[str, ...], constant: np.ndarray | None = None) -> list[dict]:
     """``summary_exact`` of each row's first ``m`` values (the rest is padding), vectorised:
-    the same sort, the same percentile arithmetic, the same pairwise sum per row (rows of one
-    length summed together)."""
+    the same sort, the same percentile arithmetic, the same pairwise sum per row (each row's own
+    ``sum``, over its own length). ``constant``: rows whose values are all equal (a constant
+    drawn latency), used as they are: sorted already."""
     S = len(m)
-    out = [dict.fromkeys(keys) for _ in range(S)]
     some = m > 0
     if not some.any():
-        return out
-    ordered = np.sort(values, axis=1)  # NaN padding sorts last
+        return [dict.fromkeys(keys) for _ in range(S)]
+    if constant is not None and constant.any():
+        ordered = values.copy()
+        varies = np.flatnonzero(~constant)
+        if varies.size:
+            ordered[varies] = np.sort(values[varies], axis=1)  # NaN padding sorts last
+    else:
+        ordered = np.sort(values, axis=1)  # NaN padding sorts last
     rows = np.arange(S)
     last = np.maximum(m - 1, 0)
     cols: dict[str, list] = {}
     for k in keys:
-        if k == "mean":
-            mean = np.full(S, math.nan)
-            for length in np.unique(m[some]).tolist():
-                sel = np.flatnonzero(m == length)
-                mean[sel] = np.ascontiguousarray(values[sel, :length]).sum(axis=1) / length
-            cols[k] = mean.tolist()
+        if k == "mean":  # a row's pairwise sum is that of its own length: one sum per row
+            cols[k] = [float(row[:length].sum() / length) if length else math.nan
+                       for row, length in zip(values, m.tolist())]
         elif k == "max":
             cols[k] = ordered[rows, last].tolist()
         else:
@@ -524,9 +540,9 @@ def summaries(values: np.ndarray, m: np.ndarray, keys: tuple[str, ...]) -> list[
             with np.errstate(invalid="ignore"):
                 val = np.where(gamma >= 0.5, b - diff * (1 - gamma), a + diff * gamma)
             cols[k] = np.where(top, ordered[rows, last], val).tolist()
-    for i in np.flatnonzero(some).tolist():
-        out[i] = {k: cols[k][i] for k in keys}
-    return out
+    empty = dict.fromkeys(keys)
+    return [dict(zip(keys, row)) if has else dict(empty)
+            for has, row in zip(some.tolist(), zip(*(cols[k] for k in keys)))]
 
 
 def percentile_exact(sorted_values: np.ndarray, p: float) -> float:
