@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+import mmap
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,6 +208,24 @@ def _due_steps(k, tdel: np.ndarray, dt: float) -> np.ndarray:
         j = j - early
 
 
+POPULATE_BYTES = 16 * 2**20  # an array at least this large is mapped with its pages populated
+
+
+def populated_empty(shape: tuple, dtype=float) -> np.ndarray:
+    """An uninitialised array (``np.empty``'s contract). A large one is an anonymous mapping with
+    ``MAP_POPULATE`` (Linux): the kernel supplies all its pages in one call instead of a page
+    fault at each first write (the batch engine's traces, hundreds of MB: 0.08-1.2 s of faults on
+    this VM, 0.15-0.18 s populated; the loss uniforms of 400 lossy paper-perturbation runs, 205
+    MB: 0.6-0.7 -> 0.41-0.44 s for the channel's set-up). Elsewhere, or small: ``np.empty``."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    populate = getattr(mmap, "MAP_POPULATE", None)
+    if size < POPULATE_BYTES or populate is None:
+        return np.empty(shape, dtype)
+    m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    return np.frombuffer(m, dtype=dtype).reshape(shape)
+
+
 class ChannelArrays:
     """Every directed link of every replica: ``N = R * L`` slots, slot ``r * L + l``.
 
@@ -287,7 +306,7 @@ class ChannelArrays:
         groups = []
         for (kind, _), slots in keyed.items():
             per_packet = 1 if kind == "bernoulli" else 2
-            u = np.empty((len(slots), per_packet * (n + 1) + 1))
+            u = populated_empty((len(slots), per_packet * (n + 1) + 1))
             for row, i in enumerate(slots):
                 seed, a, b = names[i]
                 rng_cached(seed, Purpose.LINK_LOSS, a, b).random(out=u[row])

@@ -56,13 +56,12 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
-import mmap
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from channel.arrays import BatchLink, ChannelArrays, rng_cached
+from channel.arrays import BatchLink, ChannelArrays, populated_empty, rng_cached
 from channel.models import (
     LatencyConstant,
     PdrConstant,
@@ -89,21 +88,7 @@ MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch s
 BLOCK = 128  # steps buffered before the traces are written out (replica-major) in one copy
 
 
-POPULATE_BYTES = 16 * 2**20  # a trace array at least this large is mapped with its pages populated
-
-
-def _trace_array(shape: tuple, dtype=float) -> np.ndarray:
-    """An uninitialised array for a batch's traces. A large one is an anonymous mapping with
-    ``MAP_POPULATE`` (Linux): the kernel supplies all its pages in one call instead of a page
-    fault at each first write during the step loop (hundreds of MB of traces: 0.08-1.2 s of
-    faults on this VM, 0.15-0.18 s populated). Elsewhere, or small: ``np.empty``."""
-    dtype = np.dtype(dtype)
-    size = int(np.prod(shape)) * dtype.itemsize
-    populate = getattr(mmap, "MAP_POPULATE", None)
-    if size < POPULATE_BYTES or populate is None:
-        return np.empty(shape, dtype)
-    m = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
-    return np.frombuffer(m, dtype=dtype).reshape(shape)
+_trace_array = populated_empty  # a batch's traces: their pages supplied at once
 
 
 class BatchError(ValueError):

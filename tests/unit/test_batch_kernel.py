@@ -352,7 +352,8 @@ def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
 def test_large_trace_arrays_are_populated_mappings():
     import mmap  # noqa: PLC0415
 
-    from testbed.engines.batch import POPULATE_BYTES, _trace_array  # noqa: PLC0415
+    from channel.arrays import POPULATE_BYTES  # noqa: PLC0415
+    from testbed.engines.batch import _trace_array  # noqa: PLC0415
 
     big = _trace_array((4, 5, POPULATE_BYTES // 16), np.int16)  # 2.5 x the threshold
     assert big.shape == (4, 5, POPULATE_BYTES // 16) and big.dtype == np.int16 and big.flags.writeable
