@@ -88,6 +88,7 @@ MEMORY_BUDGET_BYTES = 1536 * 2**20  # one array batch's working set (run_batch s
 BLOCK = 128  # steps buffered before the traces are written out (replica-major) in one copy
 
 
+SUB_BATCHES_PER_THREAD = 4  # on T threads, 4 T sub-batches: a set-up (under the GIL) beside another one's step
 _trace_array = populated_empty  # a batch's traces: their pages supplied at once
 
 
@@ -782,7 +783,8 @@ def _run_part(scenarios: list[Scenario], record_internals: bool, lists: bool, ke
     from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
 
     R = len(scenarios)
-    cuts = [(w * R // workers, (w + 1) * R // workers) for w in range(workers)]
+    parts = min(R, workers * SUB_BATCHES_PER_THREAD)
+    cuts = [(w * R // parts, (w + 1) * R // parts) for w in range(parts)]
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch") as pool:
         futures = [pool.submit(lambda a=a, b=b: _Batch(scenarios[a:b], record_internals, lists, kernel,
                                                        None if specs is None else specs[a:b]).run())
