@@ -334,6 +334,8 @@ def test_a_long_lane_sorts_and_senses_exactly(lengths):
 
 
 def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
+    from testbed.engines import batch  # noqa: PLC0415
+
     name, overrides = SUMO_AND_PLOEG_CASES["every model in one batch"]  # the memories too (M, per replica)
     layouts = (load_scenario("lossy-v2x", ["duration_s=10"]), load_scenario(name, [*overrides, "duration_s=10"]))
     scenarios = [s.model_copy(update={"seed": i}) for s in layouts for i in range(5)]  # 2 threads: uneven chunks
@@ -342,7 +344,12 @@ def test_the_threaded_step_gives_the_same_bytes(monkeypatch):
     assert kernels.threads() == 2
     threaded = run_batch(scenarios, kernel=True)
     assert _raw(threaded) == one
-    # each layout's 5 replicas as sub-batches of 2 and 3, one thread each
+    # each layout's 5 replicas as 5 sub-batches (2 threads x SUB_BATCHES_PER_THREAD, at most one a replica)
+    assert batch.SUB_BATCHES_PER_THREAD == 4
+    assert [len({id(r.batch.arrays) for r in threaded[j:j + 5]}) for j in (0, 5)] == [5, 5]
+    monkeypatch.setattr(batch, "SUB_BATCHES_PER_THREAD", 1)  # one each: sub-batches of 2 and 3
+    threaded = run_batch(scenarios, kernel=True)
+    assert _raw(threaded) == one
     assert [len({id(r.batch.arrays) for r in threaded[j:j + 5]}) for j in (0, 5)] == [2, 2]
     monkeypatch.setenv(kernels.THREADS_ENV, "0")
     with pytest.raises(ValueError, match="TESTBED_BATCH_THREADS='0'"):
