@@ -41,8 +41,10 @@ verify-all (a forgery that reuses the sequence number of a real beacon a skipped
 be counted ``bad_signature`` rather than ``replayed``: dropped either way).
 
 Checked as they come in: the senders the last decision read (those ``settle`` settled, and the
-sender of the entry the estimate picked: ``hot``) and the eager ones have each beacon finished in
-``arrive``, as verify-all does, instead of at the next decision. Finishing a sender's beacons in
+sender of the entry the estimate picked: ``hot``), the eager ones, and the senders not yet in the
+store (their beacons up to the first accepted one are all finished anyway, by ``settle`` or when
+they go stale: at 0.5 s every vehicle would check every other's first beacons at one slot) have
+each beacon finished in ``arrive``, as verify-all does, instead of at a decision. Finishing a sender's beacons in
 arrival order at their arrival times gives the same outcome whenever it happens (the replay
 memory is per sender), so the numbers do not change; what moves is when the check runs: in real
 time a receiver takes its bundles as they come in over the step, so its predecessor's checks no
@@ -135,9 +137,10 @@ class OnDemand:
         p = Pending(beacon, auth, now_s, self.n_arrived)
         self.n_arrived += 1
         self.arrived.setdefault(beacon.sender, []).append(p)
-        if beacon.sender in self.hot or beacon.sender in self.eager:
-            self.early += len(self.arrived[beacon.sender])
-            self.finish(beacon.sender)  # now, not at the decision: the check off the step's slot
+        s = beacon.sender
+        if s in self.hot or s in self.eager or s not in self.first:
+            self.early += len(self.arrived[s])
+            self.finish(s)  # now, not at the decision: the check off the step's slot
         return p
 
     def due(self, store: dict, p: Pending) -> dict:
@@ -209,6 +212,8 @@ class OnDemand:
                 store = self.settle_sender(store, s)
             return store
         if not self.candidates:
+            if not self.hot and reads_estimate(spec):  # every beacon folded as it came in (a first step)
+                self.hot = self._nearest(store, position_m, t_s, spec.v2x)
             return store
         if reads_estimate(spec):
             v2x = spec.v2x

@@ -86,15 +86,16 @@ def test_only_the_predecessor_is_verified_in_a_platoon(spec, run_keys):
         est = both.step(0.1 * k, x, pairs)
         assert est.sender == "cav1"
     counts = both.od_v.counts
-    # cav1 every step; lead, cav3 and cav4 once: a sender without an entry has its beacons finished
-    # when the first falls out of the window (its first accepted one places it in the store's
-    # order), at t = 0.6 s the 7 of steps 0-6; the rest are skipped
-    assert counts["verified"] == 10 + 3 * 7 and both.od.counts()["skipped"] == 40 - 31
+    # cav1 every step; lead, cav3 and cav4 once: a sender not yet in the store has its beacons
+    # checked as they come in, up to its first accepted one (which places it in the store's order
+    # of senders); the rest are skipped
+    assert counts["verified"] == 10 + 3 and both.od.counts()["skipped"] == 40 - 13
     assert both.all_v.counts["verified"] == 40
     assert list(both.od_store) == list(both.all_store)  # the same order of senders
-    # from step 1 on cav1's beacons are checked as they come in (the sender the last decision
-    # read), not at the decision: in real time that moves them off the step's slot
-    assert both.od.hot == {"cav1"} and both.od.early == 9
+    # every one of them is checked as it comes in, not at a decision (in real time: off the step's
+    # slot): the first beacon of each sender (not in the store yet), then cav1's (the sender the
+    # last decision read)
+    assert both.od.hot == {"cav1"} and both.od.early == 4 + 9
 
 
 def test_a_forgery_claiming_to_be_nearer_is_verified_and_dropped(spec, run_keys, other_keys):
@@ -261,6 +262,17 @@ def test_the_realtime_vehicle_verifies_on_demand(run_keys, other_keys):
     v = Realtime.for_scenario(s, "cav2", verifier=verifier(run_keys))
     assert v.ondemand is not None
     v.t0 = 2000.0
+    # cav1 and lead known already: their first beacons (checked as they come in: not in the store yet)
+    known = (Beacon("cav1", 1, 0.1, 117.5, 25.0, -0.5, 5.0), Beacon("lead", 1, 0.1, 147.5, 25.0, 0.0, 5.0))
+    d0 = Delivery("cav2", known, (0.1,) * 2, (0.2,) * 2, "receiver",
+                  tuple(signer(run_keys, b.sender).sign(b) for b in known))
+    v.take_delivery(Item("rx", "cav2", encode_delivery(d0), 2000.15), 2000.15)
+    assert v.verifier.counts["verified"] == 2
+    v.release_due(2000.2)
+    v.absorb(0.2)
+    v.store = v.ondemand.settle(v.store, 97.5, 0.2)
+    assert v.store == dict(zip(("cav1", "lead"), known))
+    v.verifier.counts["verified"] = 0
     real = Beacon("cav1", 2, 0.2, 120.0, 25.0, -0.5, 5.0)
     forged = dataclasses.replace(real, position_m=-20.0)
     far = Beacon("lead", 2, 0.2, 150.0, 25.0, 0.0, 5.0)
@@ -268,12 +280,15 @@ def test_the_realtime_vehicle_verifies_on_demand(run_keys, other_keys):
     d = Delivery("cav2", (forged, forged, real, real, far), (0.1,) * 5, (0.3,) * 5, "receiver",
                  (None, signer(other_keys, "cav1").sign(forged), auth, auth, signer(run_keys, "lead").sign(far)))
     v.take_delivery(Item("rx", "cav2", encode_delivery(d), 2000.25), 2000.25)
-    assert v.verifier.counts["unsigned"] == 1 and v.verifier.counts["verified"] == 0  # prechecked only
+    # cav1, the sender the last decision read, checked as its beacons come in; lead's waits
+    assert v.ondemand.hot == {"cav1"}
+    assert v.verifier.counts["unsigned"] == 1 and v.verifier.counts["verified"] == 1
     v.release_due(2000.3)
     v.absorb(0.3)
     v.state = dataclasses.replace(v.state, position_m=100.0)
     v.store = v.ondemand.settle(v.store, 100.0, 0.3)
-    assert v.store == {"cav1": real}  # the forged copies did not take its place; lead not read
+    # the forged copies did not take cav1's place; lead not read (its entry the older one)
+    assert v.store == {"cav1": real, "lead": known[1]}
     assert v.verifier.counts == {"verified": 1, "unsigned": 1, "bad_signature": 1, "unknown_signer": 0,
                                  "expired": 0, "replayed": 1}
     assert v.signing_counts()["skipped"] == 1
