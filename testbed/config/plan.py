@@ -21,6 +21,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from testbed.config.names import CHANNEL
 from vehicles import registry
 from vehicles.vehicle import VehicleSpec
 
@@ -29,6 +30,12 @@ FORMAT = "v2x-testbed plan 1"
 
 class PlanError(ValueError):
     """A plan file that cannot be read back (another format, a type it may not build)."""
+
+
+def channel_names(n_shards: int) -> tuple[str, ...]:
+    """The channel processes of a run (their ``alive/<process>`` token and Zenoh user): ``channel``
+    alone, or ``channel-0`` ... ``channel-<n-1>`` for a channel of ``n_shards`` > 1 shards."""
+    return (CHANNEL,) if n_shards == 1 else tuple(f"{CHANNEL}-{i}" for i in range(n_shards))
 
 
 def time_at(step: int, step_s: float) -> float:

@@ -16,11 +16,12 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer
 
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
+from channel.shards import MAX_SHARDS, Partition, partition
 from testbed.config.names import PROCESS_NAMES
-from testbed.config.plan import Plan, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
+from testbed.config.plan import Plan, channel_names, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
 from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError, builtins, load, read_mapping
 from vehicles import registry
 from vehicles import attacks as attack_models
@@ -83,8 +84,28 @@ class LinkOverride(_Strict):
 
 
 class ChannelConfig(_Strict):
+    """The link models and, multi-process lockstep only, how many channel processes share the
+    receivers (``shards``, docs/multiprocess.md "A sharded channel": shard i decides the links and
+    sensor readings of the receivers whose start position is in its interval; ``shard_boundaries_m``
+    the ``shards - 1`` boundaries, default: the vehicles split as evenly as possible). The in-process
+    and batch engines have one channel and ignore both; so does the numbers' outcome (bit for bit)."""
+
     default: LinkModel = LinkModel()
     links: tuple[LinkOverride, ...] = ()
+    shards: Annotated[int, Field(ge=1, le=MAX_SHARDS)] = 1
+    shard_boundaries_m: tuple[Annotated[float, Field(ge=-1e6, le=1e6)], ...] | None = None
+
+    @model_serializer(mode="wrap")
+    def _unsharded_as_before(self, handler):
+        """One shard (the default) dumps exactly as before the field existed: ``scenario.yaml`` and
+        every id derived from the resolved scenario (a sweep's cell id) stay byte for byte the same."""
+        data = handler(self)
+        if isinstance(data, dict):
+            if data.get("shards") == 1:
+                data.pop("shards")
+            if data.get("shard_boundaries_m", ()) is None:
+                data.pop("shard_boundaries_m")
+        return data
 
 
 FAULT_ACTIONS = ("kill", "stop", "pause")  # SIGKILL; SIGTERM (a clean early stop); SIGSTOP, SIGCONT after pause_s
@@ -493,7 +514,43 @@ def check_semantics(s: Scenario) -> list[str]:
     seen = [(f.process, f.action) for f in s.faults if f.action != "pause"]
     for proc in sorted({p for p, _ in seen if sum(1 for q, _ in seen if q == p) > 1}):
         problems.append(f"faults: {proc!r} is killed or stopped more than once")
+    problems += _shard_problems(s, ids)
     return problems
+
+
+def _shard_problems(s: Scenario, ids: list[str]) -> list[str]:
+    """``channel.shards`` / ``channel.shard_boundaries_m``: a partition that can be made, and what a
+    sharded channel does not do yet (a lost process: no ghost, no sensor takeover)."""
+    c = s.channel
+    if c.shards == 1:
+        return [] if c.shard_boundaries_m is None else [
+            "channel.shard_boundaries_m: only with channel.shards > 1 (one shard has no boundary)"]
+    problems = []
+    if c.shards > len(ids):
+        return [f"channel.shards: at most one shard per vehicle: 1..{min(len(ids), MAX_SHARDS)}, got {c.shards}"]
+    try:
+        channel_partition(s)
+    except ValueError as exc:
+        field = "shard_boundaries_m" if c.shard_boundaries_m is not None else "shards"
+        problems.append(f"channel.{field}: {exc}")
+    taken = sorted(set(ids) & {n.lower() for n in channel_names(c.shards)})
+    for vid in taken:
+        problems.append(f"vehicles.{vid}.id: {vid!r} is the name of a channel shard process: choose another id")
+    for i, f in enumerate(s.faults):
+        if f.process == "channel":
+            problems.append(f"faults.{i}.process: with channel.shards > 1 there is no process 'channel' (the shards "
+                            f"are {', '.join(channel_names(c.shards))}; a lost shard is not handled yet)")
+        elif f.process != "recorder" and f.action != "pause":
+            problems.append(f"faults.{i}.process: with channel.shards > 1 a lost vehicle is not handled yet (no "
+                            f"ghost): a {f.action} of {f.process!r} needs channel.shards 1")
+    return problems
+
+
+def channel_partition(s: Scenario) -> Partition:
+    """The receivers (every vehicle: its ``rx`` carries its sensor reading) split over
+    ``channel.shards`` by their start positions (channel/shards.py); ValueError if it cannot be."""
+    return partition([v.id for v in s.vehicles], [v.initial_position_m for v in s.vehicles], s.channel.shards,
+                     s.channel.shard_boundaries_m)
 
 
 def load_scenario(source: str, overrides: list[str] = (), notes: list[str] | None = None) -> Scenario:
