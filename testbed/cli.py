@@ -120,6 +120,9 @@ def _process_parsers(sub) -> None:
                             help="real time: receiver (default: each vehicle holds a beacon until its due time "
                                  "on its own clock) or timed (the channel publishes at the due time, for "
                                  "receivers that do not hold, e.g. on other hosts)")
+            sp.add_argument("--shard", type=int, metavar="I",
+                            help="lockstep, a scenario with channel.shards N > 1: this process is shard I "
+                                 "(0..N-1), deciding only its receivers' links (docs/multiprocess.md)")
         if name == "coordinator":
             sp.add_argument("--expect", action="append", default=[], metavar="NAME",
                             help="also wait for this process's liveliness token before starting (repeatable)")
@@ -203,7 +206,7 @@ def cmd_process(args) -> int:
     if args.command == "channel":
         from testbed.procs.channel import main as channel_main
 
-        return channel_main(opts, delivery=args.delivery)
+        return channel_main(opts, delivery=args.delivery, shard=args.shard)
     if args.command == "recorder":
         from testbed.procs.recorder import main as recorder_main
 

@@ -4,7 +4,9 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 (``--auth-file``: one ``user:password`` line per process). The trust model of the testbed:
 
 * only the channel (and the coordinator, which hands out the sensor readings when the channel is
-  lost) publishes what reaches a vehicle: ``rx/**``, ``sensor/**``, ``channel/stats``;
+  lost) publishes what reaches a vehicle: ``rx/**``, ``sensor/**``, ``channel/stats``; a shard of
+  a sharded channel (``channel-<i>``, an extra user of the run) only its own receivers' ``rx``,
+  ``sensor`` and ``state`` (``shard_keys``) and ``channel/stats``;
 * only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>``; its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
@@ -48,10 +50,21 @@ def allowed_keys(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
     return []  # the recorder
 
 
-def acl(run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = ()) -> dict:
+def shard_keys(run_id: str, receivers: tuple[str, ...]) -> list[str]:
+    """What channel shard owning ``receivers`` may publish: their ``rx``, ``sensor`` and ``state``
+    (a ghost's, should one be stepped there) and ``channel/stats``."""
+    out = [keys.stats(run_id)]
+    for vid in receivers:
+        out += [keys.rx(run_id, vid), keys.sensor(run_id, vid), keys.state(run_id, vid)]
+    return out
+
+
+def acl(run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = (),
+        shards: dict[str, tuple[str, ...]] | None = None) -> dict:
     """Zenoh's ``access_control`` object for the run. ``extra_users`` (e.g. ``launcher``: the
     ``testbed run`` that hosts the router and waits for the processes) may observe and declare their
-    own token, and publish nothing."""
+    own token, and publish nothing, unless ``shards`` names one as a channel shard
+    (``{name: its receivers}``): it may publish its ``shard_keys``."""
     everyone = [*users(vehicle_ids), *extra_users]
     every_key = [keys.everything(run_id)]
     rules = [
@@ -66,7 +79,8 @@ def acl(run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = (
         mine = ["observe", "receive", f"token-{user}"]
         rules.append({"id": f"token-{user}", "permission": "allow", "flows": ["ingress"], "messages": _TOKEN,
                       "key_exprs": [keys.alive(run_id, user)]})
-        publish = allowed_keys(user, run_id, vehicle_ids)
+        publish = shard_keys(run_id, shards[user]) if user in (shards or {}) else \
+            allowed_keys(user, run_id, vehicle_ids)
         if publish:
             rules.append({"id": f"publish-{user}", "permission": "allow", "flows": ["ingress"], "messages": _DATA,
                           "key_exprs": publish})

@@ -12,7 +12,10 @@
 * ``state/<vehicle>``: what a vehicle did at tick k (true state + decision + internals); in
   lockstep it is also the acknowledgement of tick k; the channel publishes it for a ghost (a
   vehicle whose process was lost);
-* ``channel/stats``: the channel's per-link statistics (periodically and a final one);
+* ``channel/stats``: the channel's per-link statistics (periodically and a final one); with a
+  sharded channel (``channel.shards`` > 1) every shard ``channel-<i>`` publishes its own links'
+  stats here, the message naming the shard (``shard``: index, count, receivers), and a vehicle's
+  ``rx`` comes from the shard that owns it;
 * ``start``: the coordinator's start message (real time: the wall-clock origin of step 0);
 * ``events``: run events (process lost, collisions, takeovers);
 * ``summary``: the coordinator's final metrics (``metrics.json``), once, before its stop;
@@ -27,6 +30,7 @@ import re
 # (testbed/bus/access.py), so the launcher names them without importing the processes; a vehicle
 # id may not be one of them (testbed/config/names.py).
 from testbed.config.names import CHANNEL, COORDINATOR, RECORDER  # noqa: F401
+from testbed.config.plan import channel_names  # noqa: F401  (the channel's processes: one, or its shards)
 
 PREFIX = "v2x"
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")

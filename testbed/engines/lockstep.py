@@ -60,7 +60,7 @@ from testbed.bus.zenoh_conf import client_config, endpoint, free_port
 from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.config.names import LAUNCHER, ROUTER
 from testbed.config.plan import write_plan
-from testbed.config.scenario import Scenario, dump_yaml, plan_of, vehicle_specs
+from testbed.config.scenario import Scenario, channel_names, channel_partition, dump_yaml, plan_of, vehicle_specs
 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 20.0
@@ -130,7 +130,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
     ``insecure``: host the router without authentication and access control (docs/security.md).
     """
-    why = unrunnable_attack(s)
+    why = unrunnable_attack(s) or unrunnable_shards(s, mode)
     if why is not None:
         raise LockstepError(why)
     out = Path(out)
@@ -145,7 +145,10 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     unknown = sorted(set(external) - set(vids))
     if unknown:
         raise LockstepError(f"--external {', '.join(unknown)}: not a vehicle of {s.name} (have: {', '.join(vids)})")
-    names = [COORDINATOR, CHANNEL, RECORDER, *vids]
+    channels = channel_names(s.channel.shards)  # ``channel``, or its shards ``channel-<i>``
+    shard_receivers = {name: owned for name, owned in zip(channels, channel_partition(s).owned)} \
+        if len(channels) > 1 else {}
+    names = [COORDINATOR, *channels, RECORDER, *vids]
     events: queue.Queue = queue.Queue()
 
     def on_alive(sample: zenoh.Sample) -> None:
@@ -156,8 +159,10 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     info: dict = {"run_id": run_id, "mode": mode}
     router: subprocess.Popen | None = None
     run_secrets = None if connect is not None or insecure else \
-        write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,))
-    signing_files = write_signing_secrets(out, run_id, vids, valid_s=max_wall_s + 3600.0) \
+        write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER, *shard_receivers))
+    if run_secrets is not None and shard_receivers:
+        _shard_acl(run_secrets, run_id, vids, shard_receivers)
+    signing_files = write_signing_secrets(out, run_id, vids, valid_s=max_wall_s + 3600.0, channels=channels) \
         if s.security.signing else {}
     old_term = None
     bus_lost = False
@@ -181,9 +186,11 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             common = ["--run-dir", str(out), "--run-id", run_id, "--connect", ep, "--mode", mode,
                       "--max-wall-s", child_wall, "--step-timeout-s", f"{step_timeout_s:g}"]
             argvs = {COORDINATOR: [sys.executable, "-P", "-m", "testbed", "coordinator", *common, "--expect", RECORDER,
-                                   *(["--expect", LAUNCHER] if on_ready is not None else [])],
-                     CHANNEL: [sys.executable, "-P", "-m", "testbed", "channel", *common],
-                     RECORDER: [sys.executable, "-P", "-m", "testbed", "recorder", *common, "--rerun", rerun]}
+                                   *(["--expect", LAUNCHER] if on_ready is not None else [])]}
+            for i, name in enumerate(channels):  # one channel, or one process per shard
+                argvs[name] = [sys.executable, "-P", "-m", "testbed", "channel", *common,
+                               *(["--shard", str(i)] if len(channels) > 1 else [])]
+            argvs[RECORDER] = [sys.executable, "-P", "-m", "testbed", "recorder", *common, "--rerun", rerun]
             for vid in (v for v in vids if v not in external):
                 argvs[vid] = [sys.executable, "-P", "-m", "testbed", "vehicle", *common, "--id", vid,
                               "--plan", str(plan_path)]
@@ -209,7 +216,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                     if time.monotonic() > min(ready_by, deadline):
                         raise LockstepError(f"processes not up after {READY_TIMEOUT_S:.0f} s: "
                                             f"{sorted(set(names) - alive)}")
-                    _check_early_exit(children, procs_dir)
+                    _check_early_exit(children, procs_dir, channels=channels)
                     _check_router(router, coord, procs_dir)
                     try:
                         kind, who = events.get(timeout=POLL_S)
@@ -225,7 +232,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
                 while coord.poll() is None:
                     if time.monotonic() > deadline:
                         raise LockstepError(f"run wall-clock limit {max_wall_s:.0f} s reached")
-                    if _check_early_exit(children, procs_dir, fatal_only=True):
+                    if _check_early_exit(children, procs_dir, fatal_only=True, channels=channels):
                         break
                     _check_router(router, coord, procs_dir)
                     progress.show()
@@ -298,6 +305,7 @@ class _Progress:
 
         self.bar = RunProgress(f"{s.name} ({mode})", s.duration_s, quiet=quiet or not vids)
         self.dt, self.k, self.sent, self.delivered = s.step_s, 0, 0, 0
+        self.by_shard: dict = {}
         self.subs = []
         if self.bar.enabled:
             self.subs = [z.declare_subscriber(keys.truth(run_id, vids[0]), self._on_truth),
@@ -316,8 +324,12 @@ class _Progress:
         obj = decode_stats(sample.payload.to_bytes())
         if obj is not None:
             links = [link.get("stats") or {} for link in obj["links"]]
-            self.sent = sum(int(x.get("sent") or 0) for x in links)
-            self.delivered = sum(int(x.get("delivered") or 0) for x in links)
+            shard = obj.get("shard")  # a sharded channel: each shard's own links, summed over the shards
+            i = shard.get("index") if isinstance(shard, dict) else None
+            self.by_shard[i if isinstance(i, int) else None] = (sum(int(x.get("sent") or 0) for x in links),
+                                                                sum(int(x.get("delivered") or 0) for x in links))
+            self.sent = sum(x[0] for x in self.by_shard.values())
+            self.delivered = sum(x[1] for x in self.by_shard.values())
 
     def show(self) -> None:
         self.bar.update(self.k * self.dt, sent=self.sent, delivered=self.delivered)
@@ -378,13 +390,34 @@ def _lost(procs_dir: Path) -> dict[str, float]:
         return {}
 
 
-def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: float) -> dict[str, Path]:
+def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: float,
+                          channels: tuple[str, ...] = (CHANNEL,)) -> dict[str, Path]:
     """Signed beacons (docs/security.md): a run signing CA, a key pair and certificate per vehicle,
     into ``out/secrets/signing-<process>.json`` (0600) for every vehicle (its own key and every
-    certificate) and the channel (the certificates): {process: path}."""
+    certificate) and the channel, or each of its shards (the certificates): {process: path}."""
     from testbed.bus.pki import run_pki, write_signing_files
 
-    return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, CHANNEL])
+    return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, *channels])
+
+
+def unrunnable_shards(s: Scenario, mode: str) -> str | None:
+    """Why the multi-process runners cannot run ``s``'s sharded channel (None: they can): only in
+    lockstep (real time with shards is not built)."""
+    if s.channel.shards > 1 and mode != "lockstep":
+        return (f"channel.shards {s.channel.shards}: a sharded channel runs in lockstep only (real time with "
+                "shards is not built): --set channel.shards=1, or --mode lockstep")
+    return None
+
+
+def _shard_acl(run_secrets: RunSecrets, run_id: str, vids: list[str], shards: dict[str, tuple[str, ...]]) -> None:
+    """The run's ACL again, each channel shard (an extra user) allowed its own receivers' keys
+    (testbed/bus/access.py ``shard_keys``): ``write_run_secrets`` writes it without them."""
+    from testbed.bus.access import acl
+
+    text = json.dumps(acl(run_id, vids, extra_users=(LAUNCHER, *shards), shards=shards), indent=2) + "\n"
+    fd = os.open(run_secrets.acl_file, os.O_WRONLY | os.O_TRUNC)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(text)
 
 
 def _add_signing(processes: dict, procs_dir: Path, s: Scenario) -> None:
@@ -477,15 +510,16 @@ class _Faults:
                 timer.function(*timer.args)
 
 
-def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fatal_only: bool = False) -> bool:
+def _check_early_exit(children: dict[str, subprocess.Popen], procs_dir: Path, fatal_only: bool = False,
+                      channels: tuple[str, ...] = (CHANNEL,)) -> bool:
     """Raise if the coordinator or the channel failed, or the recorder refused its arguments;
     True once the coordinator exited."""
-    for name in (COORDINATOR, CHANNEL, RECORDER):
+    for name in (COORDINATOR, *channels, RECORDER):
         p = children.get(name)
         rc = None if p is None else p.poll()
         if rc is None or (rc == 0):
             continue
-        if name == CHANNEL and fatal_only:
+        if name in channels and fatal_only and len(channels) == 1:
             continue  # a lost channel is the coordinator's to handle
         if name == RECORDER and rc != 2:
             continue  # a killed recorder leaves a truncated run.mcap; the run goes on

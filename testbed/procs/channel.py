@@ -85,9 +85,9 @@ from testbed.bus import keys
 from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, decode_beacon_auth, decode_start,
                                   decode_state, decode_truth, encode_beacon, encode_delivery, encode_rx,
                                   encode_sensor, encode_state, encode_stats)
-from testbed.config.scenario import Scenario, time_at, vehicle_specs
+from testbed.config.scenario import Scenario, channel_names, channel_partition, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
-from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
+from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import (Bus, Item, ZenohBus, check_coordinator, expect_of, feeder, gone_feeder, on_ctl,
                                  wait_stop)
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
@@ -110,7 +110,14 @@ class ChannelSteps:
     """What both modes share: the links (built as the in-process engine builds them), the sensor
     RNGs, the drop counters by reason, the lost vehicles and their ghosts."""
 
-    def __init__(self, s: Scenario, verifier=None) -> None:
+    def __init__(self, s: Scenario, verifier=None, shard: int | None = None) -> None:
+        # a sharded channel (``channel.shards`` > 1, lockstep): this shard decides only the links and
+        # sensor readings of the receivers it owns (channel/shards.py), every sender taken in (the halo
+        # of this first version is every sender); the links it keeps are make_links' own, seeded by
+        # their names, so their fates do not depend on which shard decides them
+        self.shard = shard
+        self.name = NAME if shard is None else channel_names(s.channel.shards)[shard]
+        self.partition = None if shard is None else channel_partition(s)
         # signed beacons (testbed/bus/pki.py): every beacon's signature is checked before it is kept,
         # so a forged early copy of a (sender, step) cannot take the real one's place
         self.verifier = verifier
@@ -124,10 +131,15 @@ class ChannelSteps:
         self.beacon_names = self.names.union(*self.claims.values())
         self.connected = [v.id for v in self.specs if v.connected]
         self.step_s, self.n_steps, self.integration = s.step_s, s.n_steps, s.integration
+        self.own = frozenset(self.ids if shard is None else self.partition.owned[shard])
         self.links = make_links(s, self.specs)
+        if shard is not None:
+            self.links = {key: link for key, link in self.links.items() if key[1] in self.own}
+        self.crossed: dict[str, int] = {}  # a shard's receivers that left its interval: the first tick seen out
         self.inbound = {v.id: [(key, link) for key, link in self.links.items() if key[1] == v.id] for v in self.specs}
         self.outbound = {v.id: [(key, link) for key, link in self.links.items() if key[0] == v.id] for v in self.specs}
-        self.rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in self.specs if v.sensor is not None}
+        self.rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in self.specs
+                     if v.sensor is not None and v.id in self.own}
         self.dropped: Counter = Counter()
         self.lost: set[str] = set()
         self.ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k", "k"}
@@ -144,6 +156,11 @@ class ChannelSteps:
 
     def stats_extra(self) -> dict:
         extra = {"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}}
+        if self.shard is not None:
+            p = self.partition
+            extra["shard"] = {"index": self.shard, "count": p.n_shards, "name": self.name,
+                              "receivers": list(p.owned[self.shard]), "bounds_m": list(p.bounds_m),
+                              "crossed": dict(self.crossed)}
         if self.verifier is not None:
             extra["signing"] = {"verified": self.signing["verified"],
                                 **{r: self.signing[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired",
@@ -190,8 +207,8 @@ class ChannelSteps:
 class Lockstep(ChannelSteps):
     """The channel in lockstep: tick k runs once every live vehicle's truth (and beacon) of k is in."""
 
-    def __init__(self, s: Scenario, verifier=None) -> None:
-        super().__init__(s, verifier)
+    def __init__(self, s: Scenario, verifier=None, shard: int | None = None) -> None:
+        super().__init__(s, verifier, shard)
         self.truths: dict[int, dict] = {}  # by tick, by vehicle
         self.beacons: dict[int, dict] = {}  # by tick, by sender
         self.k_done = -1
@@ -240,7 +257,11 @@ class Lockstep(ChannelSteps):
             self.dropped[f"{kind}_unexpected"] += 1
 
     def lose(self, bus: Bus, vid: str) -> None:
-        """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state."""
+        """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state.
+        A shard cannot (the other shards would need the ghost's states): it stops the run, saying so."""
+        if self.shard is not None:
+            raise ProcessExit(1, f"vehicle {vid} lost: a sharded channel does not step a lost vehicle as a ghost "
+                                 "yet (docs/multiprocess.md, \"A sharded channel\"): the run cannot go on")
         self.lost.add(vid)
         last = None
         for raw in reversed(self.state_history.get(vid, ())):
@@ -301,17 +322,22 @@ class Lockstep(ChannelSteps):
             else:
                 m = got_truth[vid]
                 states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
-        for spec in self.specs:  # 1. tx (the engine's order)
+        if self.shard is not None:
+            self.check_regions(states, k)
+        for spec in self.specs:  # 1. tx (the engine's order; a shard's links are only its receivers')
             if spec.connected and spec.id in got_tx:
                 own = states[spec.id].position_m  # the radio's true distance, whatever a beacon claims
                 for beacon_auth in got_tx[spec.id]:  # (beacon, its auth): the auth travels with it
                     for (_, rxid), link in self.outbound[spec.id]:
                         distance = abs(states[rxid].position_m - own)
                         link.send(beacon_auth, gen_time_s=t, distance_m=distance)
+        own = self.own
         delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
-                     for spec in self.specs}  # 2. deliver
+                     for spec in self.specs if spec.id in own}  # 2. deliver
         sensing = Sensing(self.specs, states)
         for spec in self.specs:  # 3. sense, then hand over
+            if spec.id not in own:
+                continue  # another shard's receiver
             reading = sensing.reading(spec, self.rngs.get(spec.id))
             self.readings_k[spec.id] = (k, reading)
             if spec.id in self.ghosts and self.ghosts[spec.id]["from_k"] <= k:
@@ -324,13 +350,27 @@ class Lockstep(ChannelSteps):
         if k % self.stats_every == 0 and k < self.n_steps:
             bus.put(STATS, self.stats_payload(k, final=False))
 
+    def check_regions(self, states: dict[str, KinState], k: int) -> None:
+        """A shard: note (once per receiver, counted in its stats' ``shard.crossed``, a warning in its
+        log) each receiver of its own now outside its interval. It keeps deciding that receiver's
+        links: with every sender taken in the numbers stay right; migrating it is not built."""
+        lo, hi = self.partition.interval_m(self.shard)
+        for vid in self.own:
+            if vid not in self.crossed and not lo <= states[vid].position_m < hi:
+                self.crossed[vid] = k
+                log(self.name, f"WARNING: receiver {vid} left this shard's interval [{lo:g}, {hi:g}) m at tick {k} "
+                               f"(position {states[vid].position_m:.2f} m); this shard keeps deciding its links "
+                               "(it takes in every sender, so its numbers stay right; migration is not built)")
+
     def run(self, bus: Bus) -> int:
         """Every tick, the final stats, then the wait for the coordinator's stop."""
         n = self.n_steps
         for k in range(n + 1):
             self.step(bus, k)
         bus.put(STATS, self.stats_payload(n, final=True))
-        log(NAME, f"done: {n + 1} steps, dropped {dict(self.dropped)}, ghosts {sorted(self.ghosts)}")
+        shard = "" if self.shard is None else (
+            f", receivers {sorted(self.own)}, {len(self.links)} links, {len(self.crossed)} left the interval")
+        log(self.name, f"done: {n + 1} steps, dropped {dict(self.dropped)}, ghosts {sorted(self.ghosts)}{shard}")
         wait_stop(bus)
         return 0
 
@@ -886,18 +926,38 @@ def verifier_of(s: Scenario):
     return pki.Verifier.from_document(doc, step_s=s.step_s)
 
 
-def main(opts: ProcOptions, delivery: str = "receiver") -> int:
+def shard_problem(s: Scenario, mode: str, shard: int | None) -> str | None:
+    """Why this channel process cannot run as asked (None: it can): ``--shard`` must name one of
+    the scenario's ``channel.shards`` when there are more than one, and only lockstep is sharded."""
+    n = s.channel.shards
+    if n == 1:
+        return None if shard is None else f"--shard {shard}: the scenario's channel has one shard (channel.shards 1)"
+    if mode == "realtime":
+        return (f"channel.shards {n}: a sharded channel runs in lockstep only (real time with shards is not "
+                "built): run it with channel.shards 1, or in lockstep")
+    if shard is None or not 0 <= shard < n:
+        return f"--shard: the scenario's channel has {n} shards: start one process per shard, --shard 0..{n - 1}"
+    return None
+
+
+def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None) -> int:
     """The channel process; ``delivery`` (real time): ``receiver`` (own-host vehicles hold each
     beacon until its due time) or ``timed`` (published at the due time, for receivers that do not
-    hold, e.g. external ones on other hosts)."""
+    hold, e.g. external ones on other hosts). ``shard``: this process is shard ``shard`` of the
+    scenario's ``channel.shards`` (lockstep; its name ``channel-<shard>``)."""
     s = opts.load_scenario()
     run_id = opts.run_id
+    why = shard_problem(s, opts.mode, shard)
+    if why is not None:
+        log(NAME, why)
+        return 2
+    name = channel_names(s.channel.shards)[shard or 0]
     try:
         verifier = verifier_of(s)
     except ValueError as exc:
-        log(NAME, str(exc))
+        log(name, str(exc))
         return 2
-    steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier)
+    steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier, shard)
     # lockstep: the main thread is woken by each beacon, by the truths once they may all be in, and
     # never by a vehicle's state (kept only to step a lost vehicle as a ghost: sorted at the next
     # wake-up): 5 wake-ups a tick for 5 vehicles instead of 15 (testbed.procs.Fifo)
@@ -914,13 +974,14 @@ def main(opts: ProcOptions, delivery: str = "receiver") -> int:
                 session.declare_subscriber(keys.ctl(run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
                 publisher(session, keys.stats(run_id)) as pub_stats, \
-                session.liveliness().declare_token(keys.alive(run_id, NAME)):
+                session.liveliness().declare_token(keys.alive(run_id, name)):
             # the vehicles' states only matter to step a lost vehicle as a ghost (lockstep)
             state_sub = (session.declare_subscriber(keys.state(run_id), feeder(inbox, "state"))
                          if opts.mode != "realtime" else None)
-            pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in steps.ids}
-            pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in steps.ids})
-            pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in steps.ids})
+            mine = [vid for vid in steps.ids if vid in steps.own]  # a shard: its receivers only
+            pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in mine}
+            pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in mine})
+            pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in mine})
             try:
                 return steps.run(ZenohBus(inbox, {**pubs, STATS: pub_stats}))
             finally:
@@ -929,4 +990,4 @@ def main(opts: ProcOptions, delivery: str = "receiver") -> int:
                 if state_sub is not None:
                     state_sub.undeclare()
 
-    return run_main(NAME, body)
+    return run_main(name, body)

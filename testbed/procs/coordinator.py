@@ -45,7 +45,7 @@ from testbed.common.metrics import run_links
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
-from testbed.config.scenario import dump_yaml, time_at, vehicle_specs
+from testbed.config.scenario import channel_names, dump_yaml, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, sense
 from testbed.procs import Fifo, ProcessExit, ProcOptions, log, publisher, run_main
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
@@ -83,7 +83,14 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     vids = [v.id for v in specs]
     names = frozenset(vids)
     dt, n = s.step_s, s.n_steps
-    wanted = {CHANNEL, *vids, *expect}
+    # the channel's processes: ``channel``, or its shards (``channel.shards`` > 1, lockstep), each
+    # deciding its own receivers' links; their final stats are merged into the one channel's
+    channels = channel_names(s.channel.shards)
+    sharded = len(channels) > 1
+    shard_last: dict[int, dict] = {}  # a shard's newest stats, by index
+    shard_final: dict[int, dict] = {}  # ... its final ones
+    spec_index = {vid: i for i, vid in enumerate(vids)}
+    wanted = {*channels, *vids, *expect}
     # lockstep: woken by a batch of states (``LOOKAHEAD_TICKS`` ticks' worth), not by each one; any
     # other item (a token, the stats, ...) wakes it at once (testbed.procs.Fifo)
     q = Fifo(counted=("state",))
@@ -136,6 +143,22 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             m = decode_stats(payload)
             if m is None or (m["final"] and not _final_links_ok(m["links"])):
                 dropped["stats_malformed"] += 1
+            elif sharded:
+                i = _shard_index(m, channels)
+                if i is None:
+                    dropped["stats_malformed"] += 1
+                    return
+                shard_last[i] = m
+                if m["final"] is True:
+                    shard_final[i] = m
+                parts = shard_final if len(shard_final) == len(channels) else {**shard_final, **shard_last}
+                merged = _merge_shards(parts, channels, spec_index, n if m["final"] else m["k"])
+                if merged is None:
+                    dropped["stats_malformed"] += 1
+                    return
+                last_stats = merged
+                if len(shard_final) == len(channels):
+                    final_stats = merged
             else:
                 last_stats = m
                 if m["final"] is True:  # decode_stats checked it is a bool
@@ -145,8 +168,12 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 alive.add(who)
         elif kind == "gone":
             alive.discard(who)
-            if who == CHANNEL and k_now > n:
+            if who in channels and k_now > n:
                 return  # after the last tick: its final stats may trail its token
+            if sharded and who in channels and who in wanted and not _finished(who):
+                lost[who] = wall
+                raise RunFailed(f"channel shard {who} lost: a sharded channel has no takeover yet (the "
+                                "coordinator takes over one channel only): the run cannot go on")
             if who in wanted and who not in lost and not _finished(who):
                 lost[who] = wall
                 what = "its ghost drives on (sensor only)" if who in names else (
@@ -175,6 +202,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             return st is not None
         if who == CHANNEL:
             return final_stats is not None
+        if sharded and who in channels:
+            return channels.index(who) in shard_final
         return False
 
     def qget(timeout_s: float, want: int = 1):
@@ -386,7 +415,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             "run_id": run_id, "mode": mode, "processes": sorted(wanted),
             "lost": {who: wall for who, wall in lost.items()},
             "dropped": {"coordinator": dict(sorted(dropped.items())),
-                        CHANNEL: (final_stats or last_stats or {}).get("dropped", {})},
+                        **({name: info["dropped"] for name, info in (final_stats or last_stats or {}).get(
+                            "shards", {}).items()} if sharded else
+                           {CHANNEL: (final_stats or last_stats or {}).get("dropped", {})})},
             **extra,
         })
         with (out / "events.jsonl").open("w", encoding="utf-8") as fh:
@@ -469,16 +500,58 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
         signing = {vid: states[vid][n].signing for vid in vids if states[vid][n].signing is not None}
         if (stats_msg or {}).get("signing") is not None:
             signing[CHANNEL] = stats_msg["signing"]
+        for name, info in (stats_msg or {}).get("shards", {}).items():
+            if info.get("signing") is not None:
+                signing[name] = info["signing"]
         write_info({"timing": {**timing, "wall_s": wall_s}, "final_stats": final_stats is not None,
                     "signing": signing,
                     "ghosts": {**coordinator_ghosts, **(stats_msg or {}).get("ghosts", {})},
-                    "ghosts_by_coordinator": coordinator_ghosts})
+                    "ghosts_by_coordinator": coordinator_ghosts,
+                    **({"channel_shards": (stats_msg or {}).get("shards", {})} if sharded else {})})
         log(NAME, f"done: {n + 1} steps in {loop_s:.2f} s ({mode}); lost: {sorted(lost) or 'none'}")
         return metrics
 
     stop.install()
     with opts.open_session() as session:
         return body(session)
+
+
+def _shard_index(m: dict, channels: tuple[str, ...]) -> int | None:
+    """The shard a stats message of a sharded channel comes from (its ``shard``: index and name,
+    its receivers), None if it names none of ``channels`` or its links are not its receivers'."""
+    info = m.get("shard")
+    if not isinstance(info, dict):
+        return None
+    i, receivers = info.get("index"), info.get("receivers")
+    if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < len(channels) or info.get("name") != channels[i]:
+        return None
+    if not isinstance(receivers, list) or not all(isinstance(r, str) for r in receivers):
+        return None
+    own = set(receivers)
+    return i if all(item["receiver"] in own for item in m["links"]) else None
+
+
+def _merge_shards(parts: dict[int, dict], channels: tuple[str, ...], spec_index: dict[str, int],
+                  k: int) -> dict | None:
+    """One channel's stats from its shards' (``parts``, by index): every shard's links in the one
+    channel's order (``make_links``: senders, then receivers, in scenario order), and per shard
+    (``shards``, by name) its receivers, boundaries, receivers that left its interval, link count,
+    drops and signature checks. None if two shards claim one receiver or a link names no vehicle."""
+    links, owner, shards = [], {}, {}
+    for i, m in sorted(parts.items()):
+        info = m["shard"]
+        for r in info["receivers"]:
+            if owner.setdefault(r, i) != i:
+                return None
+        links += m["links"]
+        shards[channels[i]] = {"index": i, "receivers": list(info["receivers"]), "bounds_m": info.get("bounds_m"),
+                               "crossed": info.get("crossed", {}), "links": len(m["links"]), "final": m["final"],
+                               "dropped": m["dropped"], "signing": m.get("signing")}
+    if not all(item["sender"] in spec_index and item["receiver"] in spec_index for item in links):
+        return None
+    links.sort(key=lambda item: (spec_index[item["sender"]], spec_index[item["receiver"]]))
+    return {"k": k, "final": all(m["final"] for m in parts.values()), "links": links, "dropped": {},
+            "ghosts": {}, "shards": shards}
 
 
 def _final_links_ok(items: list[dict]) -> bool:
