@@ -1,0 +1,106 @@
+"""Two channel shards in a real multi-process lockstep run over Zenoh (127.0.0.1, multicast scouting off).
+
+lossy-v2x (5 vehicles, every link lossy with drawn latencies) for 20 s with ``--set
+channel.shards=2``: the lane is split at its middle at the start (30 m: cav3 and cav4 behind it,
+lead, cav1 and cav2 ahead), one ``testbed channel --shard I`` process per shard.
+
+(a) each shard decided only its own receivers' links: its own stats messages (as the recorder
+    kept them in run.mcap, and its summary in coordinator.json) hold the links to its receivers
+    only, 4 senders x its receivers, and no receiver is claimed twice; both shards non-empty;
+(b) the trajectories and the per-link statistics equal the one-channel lockstep run and the
+    in-process engine bit for bit (trajectories.csv byte for byte, metrics.json apart from
+    ``mode``, ``timing`` and the launcher's ``processes``).
+
+Real time with shards is refused with a clear error. No process of a run is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from proctools import procs_with
+
+pytest.importorskip("zenoh")
+
+from testbed.bus.messages import decode_stats  # noqa: E402
+from testbed.common.metrics import compute_metrics  # noqa: E402
+from testbed.common.rundir import write_run  # noqa: E402
+from testbed.config.scenario import load_scenario  # noqa: E402
+from testbed.engines.inprocess import run_inprocess  # noqa: E402
+from testbed.engines.lockstep import run_multiprocess  # noqa: E402
+from testbed.record.mcap_io import read_mcap  # noqa: E402
+
+RUN_TIMEOUT_S = 240
+SCENARIO, DURATION = "lossy-v2x", ["duration_s=20"]
+OWNED = {"channel-0": ["cav3", "cav4"], "channel-1": ["lead", "cav1", "cav2"]}
+
+
+def metrics_of(run: Path) -> dict:
+    m = json.loads((run / "metrics.json").read_text())
+    for key in ("mode", "timing", "processes", "faults"):
+        m.pop(key, None)
+    return m
+
+
+def test_two_channel_shards_decide_their_own_links_and_equal_one_channel_and_inprocess(tmp_path):
+    s = load_scenario(SCENARIO, DURATION)
+    result = run_inprocess(s)
+    ref = write_run(result, compute_metrics(result), tmp_path / "inprocess")
+    one = tmp_path / "one"
+    run_multiprocess(s, one, mode="lockstep", rerun="none")
+    two = tmp_path / "two"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", SCENARIO, "--mode", "lockstep", "--duration-s", "20",
+                        "--set", "channel.shards=2", "--rerun", "none", "--out", str(two)],
+                       capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert p.returncode == 0, p.stderr
+
+    # (a) each shard's own final stats: only its receivers' links, 4 senders each
+    finals = {}
+    for rec in read_mcap(two / "run.mcap").by_topic("/channel/stats"):
+        m = decode_stats(rec.data)
+        if m["final"]:
+            finals[m["shard"]["name"]] = m
+    assert sorted(finals) == ["channel-0", "channel-1"]
+    for name, m in finals.items():
+        assert m["shard"]["receivers"] == OWNED[name]
+        assert sorted({item["receiver"] for item in m["links"]}) == sorted(OWNED[name])
+        assert len(m["links"]) == 4 * len(OWNED[name])
+        assert sum(item["stats"]["sent"] for item in m["links"]) == 201 * len(m["links"])  # every step, every link
+    assert sum(len(m["links"]) for m in finals.values()) == 20  # 5 x 4 directed links, none twice
+    info = json.loads((two / "procs" / "coordinator.json").read_text())
+    shards = info["channel_shards"]
+    assert {name: (x["receivers"], x["links"], x["bounds_m"]) for name, x in shards.items()} == {
+        "channel-0": (OWNED["channel-0"], 8, [30.0]), "channel-1": (OWNED["channel-1"], 12, [30.0])}
+    # the platoon drives forward: the rear shard's receivers leave its interval, counted, kept
+    assert sorted(shards["channel-0"]["crossed"]) == ["cav3", "cav4"] and shards["channel-1"]["crossed"] == {}
+    assert info["dropped"] == {"coordinator": {}, "channel-0": {}, "channel-1": {}}
+    assert info["lost"] == {} and info["final_stats"] is True
+    launcher = json.loads((two / "procs" / "launcher.json").read_text())
+    assert launcher["exit_codes"]["channel-0"] == 0 and launcher["exit_codes"]["channel-1"] == 0
+    assert "channel" not in launcher["exit_codes"]
+    log0 = (two / "procs" / "channel-0.log").read_text()
+    assert "receivers ['cav3', 'cav4'], 8 links, 2 left the interval" in log0
+
+    # (b) bit for bit: the two shards, the one channel, the in-process engine
+    traj = (ref / "trajectories.csv").read_bytes()
+    assert (one / "trajectories.csv").read_bytes() == traj
+    assert (two / "trajectories.csv").read_bytes() == traj
+    m_ref, m_one, m_two = metrics_of(ref), metrics_of(one), metrics_of(two)
+    assert m_two["channel"]["links"] == m_ref["channel"]["links"]  # the per-link statistics
+    assert m_one == m_ref and m_two == m_ref
+    links = m_two["channel"]["links"]
+    assert len(links) == 20 and sum(x["lost"]["loss"] for x in links.values()) > 0  # a lossy run, not a trivial one
+    assert procs_with(info["run_id"]) == []
+
+
+def test_real_time_with_shards_is_refused_clearly(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "realtime",
+                        "--set", "channel.shards=2", "--rerun", "none", "--out", str(tmp_path / "rt")],
+                       capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert p.returncode != 0
+    assert "channel.shards 2: a sharded channel runs in lockstep only (real time with shards is not built)" in p.stderr
+    assert not (tmp_path / "rt" / "procs").exists()  # nothing was started
