@@ -6,7 +6,8 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 * only the channel (and the coordinator, which hands out the sensor readings when the channel is
   lost) publishes what reaches a vehicle: ``rx/**``, ``sensor/**``, ``channel/stats``; a shard of
   a sharded channel (``channel-<i>``, an extra user of the run) only its own receivers' ``rx``,
-  ``sensor`` and ``state`` (``shard_keys``) and ``channel/stats``;
+  ``sensor``, ``state`` and ``truth`` (those of the ghost of a lost one: ``shard_keys``) and
+  ``channel/stats``;
 * only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>``; its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
@@ -51,11 +52,11 @@ def allowed_keys(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
 
 
 def shard_keys(run_id: str, receivers: tuple[str, ...]) -> list[str]:
-    """What channel shard owning ``receivers`` may publish: their ``rx``, ``sensor`` and ``state``
-    (a ghost's, should one be stepped there) and ``channel/stats``."""
+    """What channel shard owning ``receivers`` may publish: their ``rx`` and ``sensor``, the
+    ``state`` and ``truth`` of a ghost it steps for one of them (a lost vehicle) and ``channel/stats``."""
     out = [keys.stats(run_id)]
     for vid in receivers:
-        out += [keys.rx(run_id, vid), keys.sensor(run_id, vid), keys.state(run_id, vid)]
+        out += [keys.rx(run_id, vid), keys.sensor(run_id, vid), keys.state(run_id, vid), keys.truth(run_id, vid)]
     return out
 
 

@@ -520,7 +520,7 @@ def check_semantics(s: Scenario) -> list[str]:
 
 def _shard_problems(s: Scenario, ids: list[str]) -> list[str]:
     """``channel.shards`` / ``channel.shard_boundaries_m``: a partition that can be made, and what a
-    sharded channel does not do yet (a lost process: no ghost, no sensor takeover)."""
+    sharded channel does not do yet (a fault on the channel: no takeover of a lost shard)."""
     c = s.channel
     if c.shards == 1:
         return [] if c.shard_boundaries_m is None else [
@@ -540,9 +540,6 @@ def _shard_problems(s: Scenario, ids: list[str]) -> list[str]:
         if f.process == "channel":
             problems.append(f"faults.{i}.process: with channel.shards > 1 there is no process 'channel' (the shards "
                             f"are {', '.join(channel_names(c.shards))}; a lost shard is not handled yet)")
-        elif f.process != "recorder" and f.action != "pause":
-            problems.append(f"faults.{i}.process: with channel.shards > 1 a lost vehicle is not handled yet (no "
-                            f"ghost): a {f.action} of {f.process!r} needs channel.shards 1")
     return problems
 
 

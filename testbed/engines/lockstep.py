@@ -14,7 +14,9 @@
    tells tools where the bus is (endpoint, run id, secure or not; never a password). With signed
    beacons (``security.signing``, the default; also on an insecure bus) it makes the run's signing
    CA and ``out/secrets/signing-<process>.json`` for every vehicle and the channel (testbed/bus/pki.py);
-3. starts ``testbed coordinator --expect recorder``, ``testbed channel``, ``testbed recorder --rerun
+3. starts ``testbed coordinator --expect recorder``, ``testbed channel`` (or, with ``channel.shards``
+   N > 1, lockstep only, ``testbed channel --shard I`` for I < N, each its own Zenoh user allowed
+   only its receivers' keys), ``testbed recorder --rerun
    MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
    --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
    ``zenoh.open``), logs in ``out/procs/<name>.log``; each gets the path of its own credentials

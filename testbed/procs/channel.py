@@ -48,6 +48,15 @@ before it keeps it, so a forged early copy of a (sender, step) never takes the r
 dropped as ``tx_<reason>``, counted in its stats' ``signing``; the signature travels on with the
 beacon in every bundle, for the receiver to check again.
 
+A sharded channel (lockstep, ``channel.shards`` > 1, ``testbed channel --shard I``): shard I owns
+the receivers whose start position is in its interval (channel/shards.py), keeps only the links to
+them (``make_links``' own, so the same seeded streams), takes in every truth and beacon (the halo is
+every sender), reads only its receivers' sensors and publishes only their ``rx``; its stats name
+it (``shard``: index, name, receivers, boundaries, ``crossed``: its receivers seen out of its
+interval, with the first tick, kept and counted since migration is not built). A lost vehicle is
+stepped as a ghost by the shard that owns it, which also publishes the ghost's ``truth/<id>`` for
+the other shards (they take it as the vehicle's and stop waiting for its beacons).
+
 Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle is still on the road
 but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
 controller on its sensor alone (no V2X in or out), starting at the tick after its last ``state``,
@@ -82,12 +91,12 @@ from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, Chann
 from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, decode_beacon_auth, decode_start,
-                                  decode_state, decode_truth, encode_beacon, encode_delivery, encode_rx,
-                                  encode_sensor, encode_state, encode_stats)
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, Truth, decode_beacon_auth,
+                                  decode_start, decode_state, decode_truth, encode_beacon, encode_delivery,
+                                  encode_rx, encode_sensor, encode_state, encode_stats, encode_truth)
 from testbed.config.scenario import Scenario, channel_names, channel_partition, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
-from testbed.procs import Inbox, ProcessExit, ProcOptions, log, publisher, run_main
+from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import (Bus, Item, ZenohBus, check_coordinator, expect_of, feeder, gone_feeder, on_ctl,
                                  wait_stop)
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
@@ -200,7 +209,14 @@ class ChannelSteps:
             bus.put(f"state/{vid}", encode_state(m))
             if kk < self.n_steps:
                 g["state"] = integrate(st, m.speed_next_mps, self.step_s, self.integration)
+                if self.shard is not None:  # the other shards take the ghost's truth as the vehicle's
+                    self.put_ghost_truth(bus, vid, kk + 1, g["state"])
             g["k"] = kk + 1
+
+    def put_ghost_truth(self, bus: Bus, vid: str, k: int, st: KinState) -> None:
+        """A shard's ghost: its true state of tick k on ``truth/<vid>``, for the other shards, which
+        need every vehicle's position (links to their receivers, sensing) and have no ghost of it."""
+        bus.put(f"truth/{vid}", encode_truth(Truth(vid, k, st.position_m, st.speed_mps, st.accel_mps2)))
 
 
 # --- lockstep -------------------------------------------------------------------------------------
@@ -216,6 +232,7 @@ class Lockstep(ChannelSteps):
         self.state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
         self.readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
         self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil, flood) before its own beacon
+        self.remote_lost: set[str] = set()  # a shard: other shards' lost vehicles (their ghosts' truths come in)
 
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
@@ -258,10 +275,13 @@ class Lockstep(ChannelSteps):
 
     def lose(self, bus: Bus, vid: str) -> None:
         """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state.
-        A shard cannot (the other shards would need the ghost's states): it stops the run, saying so."""
-        if self.shard is not None:
-            raise ProcessExit(1, f"vehicle {vid} lost: a sharded channel does not step a lost vehicle as a ghost "
-                                 "yet (docs/multiprocess.md, \"A sharded channel\"): the run cannot go on")
+        A shard steps only the ghosts of its own receivers, and publishes each one's truth; another
+        shard's lost vehicle it goes on taking the truths of (its ghost's, from the owning shard),
+        no longer waiting for its beacons."""
+        if vid not in self.own:
+            self.remote_lost.add(vid)
+            log(self.name, f"vehicle {vid} lost; its shard steps it as a ghost (its truths come from there)")
+            return
         self.lost.add(vid)
         last = None
         for raw in reversed(self.state_history.get(vid, ())):
@@ -276,7 +296,9 @@ class Lockstep(ChannelSteps):
             prev = KinState(last.position_m, last.speed_mps, 0.0)
             st = integrate(prev, last.speed_next_mps, self.step_s, self.integration)
         self.ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k, "k": from_k}
-        log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+        log(self.name, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+        if self.shard is not None and from_k > self.k_done:  # (a catch-up below publishes the later ones)
+            self.put_ghost_truth(bus, vid, from_k, st)
         k_done = self.k_done
         if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
             self.step_ghost(bus, vid, k_done, self.readings_k.get(vid, (k_done, None))[1])
@@ -293,7 +315,7 @@ class Lockstep(ChannelSteps):
             have_t = self.truths.get(k, {})
             have_b = self.beacons.get(k, {})
             if all(vid in have_t for vid in live) and all(
-                    vid in have_b for vid in self.connected if vid not in self.lost):
+                    vid in have_b for vid in self.connected if vid not in self.lost and vid not in self.remote_lost):
                 return
             if self.gone:  # a vehicle's token went: wait out the grace for its last messages in flight
                 item = bus.get_until(min(self.gone.values()) + GONE_GRACE_S, f"truth and tx of tick {k}")
@@ -982,6 +1004,9 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
             pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in mine}
             pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in mine})
             pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in mine})
+            if steps.shard is not None:  # its ghosts' truths, for the other shards
+                pubs.update({f"truth/{vid}": publisher(session, keys.truth(run_id, vid), remote_only=True)
+                             for vid in mine})
             try:
                 return steps.run(ZenohBus(inbox, {**pubs, STATS: pub_stats}))
             finally:

@@ -14,7 +14,11 @@
    emulation (``rng_for(seed, Purpose.SENSOR_TAKEOVER, id)``; in real time at each step's slot) so every
    CAV drives on its sensor. A double fault (the channel and a vehicle both lost, in either order):
    the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
-4. After the last step it takes the channel's final ``channel/stats``, assembles the same
+   A sharded channel (``channel.shards`` > 1, lockstep): it waits for every shard ``channel-<i>``;
+   a lost shard fails the run (no takeover with shards yet).
+4. After the last step it takes the channel's final ``channel/stats`` (sharded: every shard's,
+   merged into the one channel's links in ``make_links`` order; ``coordinator.json`` gains
+   ``channel_shards``, per shard its receivers, link count, crossings, drops and checks), assembles the same
    ``RunResult`` the in-process engine gives (true leaders and gaps from the vehicles' true states
    with ``true_leaders``), writes ``metrics.json`` (realtime: with its timing fidelity figures and
    the verdict ``timing_degraded`` / ``timing_violations`` against the scenario's ``timing``
@@ -536,10 +540,12 @@ def _merge_shards(parts: dict[int, dict], channels: tuple[str, ...], spec_index:
     """One channel's stats from its shards' (``parts``, by index): every shard's links in the one
     channel's order (``make_links``: senders, then receivers, in scenario order), and per shard
     (``shards``, by name) its receivers, boundaries, receivers that left its interval, link count,
-    drops and signature checks. None if two shards claim one receiver or a link names no vehicle."""
-    links, owner, shards = [], {}, {}
+    drops and signature checks; ``ghosts``: every shard's. None if two shards claim one receiver or
+    a link names no vehicle."""
+    links, owner, shards, ghosts = [], {}, {}, {}
     for i, m in sorted(parts.items()):
         info = m["shard"]
+        ghosts.update(m.get("ghosts") or {})
         for r in info["receivers"]:
             if owner.setdefault(r, i) != i:
                 return None
@@ -551,7 +557,7 @@ def _merge_shards(parts: dict[int, dict], channels: tuple[str, ...], spec_index:
         return None
     links.sort(key=lambda item: (spec_index[item["sender"]], spec_index[item["receiver"]]))
     return {"k": k, "final": all(m["final"] for m in parts.values()), "links": links, "dropped": {},
-            "ghosts": {}, "shards": shards}
+            "ghosts": ghosts, "shards": shards}
 
 
 def _final_links_ok(items: list[dict]) -> bool:

@@ -11,12 +11,16 @@ lead, cav1 and cav2 ahead), one ``testbed channel --shard I`` process per shard.
     in-process engine bit for bit (trajectories.csv byte for byte, metrics.json apart from
     ``mode``, ``timing`` and the launcher's ``processes``).
 
-Real time with shards is refused with a clear error. No process of a run is left behind.
+Real time with shards is refused with a clear error. A vehicle killed in a sharded run (a declared
+fault; ``pytest -m faults``) goes on as the ghost of the shard that owns it, whose truths the other
+shard takes, and its follower falls back to its sensor. No process of a run is left behind.
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -104,3 +108,27 @@ def test_real_time_with_shards_is_refused_clearly(tmp_path):
     assert p.returncode != 0
     assert "channel.shards 2: a sharded channel runs in lockstep only (real time with shards is not built)" in p.stderr
     assert not (tmp_path / "rt" / "procs").exists()  # nothing was started
+
+
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
+def test_a_vehicle_killed_in_a_sharded_run_is_its_shards_ghost(tmp_path):
+    out = tmp_path / "killed"
+    s = load_scenario("paper-platoon", ["duration_s=20", "channel.shards=2",
+                                        "faults=[{process: cav2, action: kill, at_s: 5.0}]"])
+    m = run_multiprocess(s, out, mode="lockstep", rerun="none")
+    assert m["processes"]["cav2"]["exit_code"] == -signal.SIGKILL and m["processes"]["cav2"]["ok"]
+    assert all(o["ok"] and o["exit_code"] == 0 for name, o in m["processes"].items() if name != "cav2")
+    assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    info = json.loads((out / "procs" / "coordinator.json").read_text())
+    k_ghost = info["ghosts"]["cav2"]  # the front shard (lead, cav1, cav2) stepped it
+    # killed once a truth of t >= 5 s came in: a ghost from the tick after its last state (48 or later)
+    assert 48 <= k_ghost <= 60 and info["channel_shards"]["channel-1"]["receivers"] == ["lead", "cav1", "cav2"]
+    assert f"vehicle cav2 lost; stepping it as a ghost from tick {k_ghost}" in (out / "procs" / "channel-1.log").read_text()
+    assert "vehicle cav2 lost; its shard steps it as a ghost" in (out / "procs" / "channel-0.log").read_text()
+    with (out / "trajectories.csv").open() as fh:
+        got = list(csv.DictReader(fh))
+    assert len(got) == 201 * 5  # the run went on to the end, cav2 as a ghost
+    cav3 = [r["source"] for r in got if r["vehicle"] == "cav3" and float(r["t_s"]) > k_ghost * 0.1 + 1.0]
+    assert cav3 and set(cav3) == {"sensor"}  # cav2's beacons stopped: its follower (the rear shard's) on its sensor
+    assert [float(r["speed_mps"]) for r in got if r["vehicle"] == "cav2"][-1] > 10.0  # the ghost kept driving
+    assert procs_with(info["run_id"]) == []

@@ -9,7 +9,9 @@
   receivers the engine's ``rx`` bit for bit and nothing to the other's, its stats hold only its
   receivers' links, the coordinator's merge of both is the one channel's link stats, and each shard
   notes the tick each of its receivers drove out of its interval (the in-process positions say when);
-* what a shard does not do yet is said: a lost vehicle stops it (exit 1), real time is refused.
+* a lost vehicle is the ghost of the shard that owns it, which hands the other shard its truths:
+  every vehicle's rx and the ghost's states are the one channel's, byte for byte;
+* what a shard does not do yet is said: real time is refused, and so is a fault on the channel.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from channel.link import link_stats_to_wire
 from channel.shards import MAX_SHARDS, Partition, even_boundaries_m, partition, shard_of
 from testbed.bus import keys
 from testbed.bus.access import acl, shard_keys
-from testbed.bus.messages import decode_rx, decode_stats, encode_beacon, encode_ctl, encode_truth, Truth
+from testbed.bus.messages import (State, Truth, decode_rx, decode_stats, encode_beacon, encode_ctl, encode_state,
+                                  encode_truth)
 from testbed.config.scenario import ScenarioError, channel_names, channel_partition, dump_yaml, load_scenario
 from testbed.procs import run_main
 from testbed.procs.channel import STATS, Lockstep, shard_problem
@@ -97,8 +100,6 @@ def test_one_shard_dumps_as_before_and_two_are_kept():
      "channel.shard_boundaries_m: 2 shards need 1 boundaries, got 2"),
     (["channel.shards=2", "channel.shard_boundaries_m=[500]"], "channel.shard_boundaries_m: shard(s) [1] would own"),
     (["channel.shard_boundaries_m=[10]"], "channel.shard_boundaries_m: only with channel.shards > 1"),
-    (["channel.shards=2", "faults=[{process: cav2, action: kill, at_s: 5}]"],
-     "faults.0.process: with channel.shards > 1 a lost vehicle is not handled yet"),
     (["channel.shards=2", "faults=[{process: channel, action: pause, at_s: 5, pause_s: 1}]"],
      "faults.0.process: with channel.shards > 1 there is no process 'channel'"),
 ])
@@ -119,8 +120,8 @@ def test_a_shard_process_is_started_as_one_and_only_in_lockstep():
 
 def test_a_shard_may_publish_only_its_own_receivers_keys():
     mine = shard_keys("r1", ("cav3", "cav4"))
-    assert mine == [keys.stats("r1"), keys.rx("r1", "cav3"), keys.sensor("r1", "cav3"), keys.state("r1", "cav3"),
-                    keys.rx("r1", "cav4"), keys.sensor("r1", "cav4"), keys.state("r1", "cav4")]
+    assert mine == [keys.stats("r1")] + [key for vid in ("cav3", "cav4") for key in (
+        keys.rx("r1", vid), keys.sensor("r1", vid), keys.state("r1", vid), keys.truth("r1", vid))]
     doc = acl("r1", ["lead", "cav3", "cav4"], extra_users=("channel-0",), shards={"channel-0": ("cav3", "cav4")})
     rule = next(r for r in doc["rules"] if r["id"] == "publish-channel-0")
     assert rule["key_exprs"] == mine
@@ -196,12 +197,61 @@ def test_two_shards_decide_their_own_receivers_links_and_merge_into_the_one_chan
     assert _shard_index(foreign, channel_names(2)) is None  # links of receivers it does not own
 
 
-def test_a_shard_stops_the_run_when_a_vehicle_is_lost(lossy2, capsys):
-    s, _, views = lossy2
-    bus = FakeBus()
-    feed_run(bus, views[:3])
-    bus.items.pop()  # the stop
-    bus.feed("gone", b"", "cav1")
-    ch = Lockstep(s, shard=1)
-    assert run_main(ch.name, partial(ch.run, bus)) == 1
-    assert "vehicle cav1 lost: a sharded channel does not step a lost vehicle as a ghost yet" in capsys.readouterr().err
+def feed_with_victim(bus: FakeBus, result, views, victim: str, j: int, ghost_truths: dict | None = None) -> None:
+    """The run's messages with ``victim``'s process dead after its state of tick j-1 (its token
+    goes); ``ghost_truths`` (a non-owning shard): the owning shard's truths of the ghost, by tick."""
+    tr = result.traces[victim]
+    for view in views:
+        k = view.k
+        if k == j:
+            bus.feed("gone", b"", victim)
+        for vid, st in view.states.items():
+            if vid != victim or k < j:
+                bus.feed("truth", encode_truth(Truth(vid, k, st.position_m, st.speed_mps, st.accel_mps2)), vid)
+            elif ghost_truths is not None:
+                bus.feed("truth", ghost_truths[k], vid)
+        for b in view.sent:
+            if b.sender != victim or k < j:
+                bus.feed("tx", encode_beacon(b), b.sender)
+        if k < j:
+            bus.feed("state", encode_state(State(victim, k, view.t_s, tr.position_m[k], tr.speed_mps[k],
+                                                 tr.accel_mps2[k], tr.source[k], tr.bound[k], {},
+                                                 speed_next_mps=tr.speed_mps[k + 1])), victim)
+    bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=bus.clock + 1.0)
+
+
+@pytest.mark.parametrize("victim", ["cav2", "cav3"])  # owned by the front shard, by the rear one
+def test_a_lost_vehicle_is_the_ghost_of_its_shard_and_every_shard_gives_the_one_channels_numbers(lossy2, victim,
+                                                                                                  capsys):
+    s, result, views = lossy2
+    j = 20  # its process dies after its state of tick 19
+    p = channel_partition(s)
+    owner = p.owner(victim)
+    single_bus = FakeBus()
+    feed_with_victim(single_bus, result, views, victim, j)
+    single = Lockstep(s)  # shard None: the one channel
+    assert run_main(single.name, partial(single.run, single_bus)) == 0
+    buses, chans = {}, {}
+    for i in (owner, 1 - owner):  # the owner first: the other shard takes its ghost's truths
+        bus = FakeBus()
+        ghost_truths = None
+        if i != owner:
+            ghost_truths = {orjson.loads(x)["k"]: x for x in buses[owner].published(f"truth/{victim}")}
+        feed_with_victim(bus, result, views, victim, j, ghost_truths)
+        ch = Lockstep(s, shard=i)
+        assert run_main(ch.name, partial(ch.run, bus)) == 0
+        buses[i], chans[i] = bus, ch
+    # the owner steps the ghost exactly as the one channel does, and hands its truths to the other shard
+    assert buses[owner].published(f"state/{victim}") == single_bus.published(f"state/{victim}")
+    assert len(single_bus.published(f"state/{victim}")) == s.n_steps + 1 - j
+    assert sorted(orjson.loads(x)["k"] for x in buses[owner].published(f"truth/{victim}")) == list(
+        range(j, s.n_steps + 1))
+    assert buses[1 - owner].published(f"state/{victim}") == [] and chans[1 - owner].remote_lost == {victim}
+    for vid in single.ids:  # every vehicle's rx, from its shard, byte for byte the one channel's
+        assert buses[p.owner(vid)].published(f"rx/{vid}") == single_bus.published(f"rx/{vid}"), vid
+    finals = {i: decode_stats(buses[i].published(STATS)[-1]) for i in (0, 1)}
+    index = {vid: n for n, vid in enumerate(single.ids)}
+    merged = _merge_shards(finals, channel_names(2), index, s.n_steps)
+    assert merged["links"] == decode_stats(single_bus.published(STATS)[-1])["links"]
+    assert merged["ghosts"] == {victim: j} and chans[0].dropped == chans[1].dropped == {}
+    assert f"vehicle {victim} lost; its shard steps it as a ghost" in capsys.readouterr().err
