@@ -84,7 +84,7 @@ class LinkOverride(_Strict):
 
 
 class ChannelConfig(_Strict):
-    """The link models and, multi-process lockstep only, how many channel processes share the
+    """The link models and, multi-process runs only, how many channel processes share the
     receivers (``shards``, docs/multiprocess.md "A sharded channel": shard i decides the links and
     sensor readings of the receivers whose start position is in its interval; ``shard_boundaries_m``
     the ``shards - 1`` boundaries, default: the vehicles split as evenly as possible). The in-process

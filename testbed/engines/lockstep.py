@@ -15,7 +15,7 @@
    beacons (``security.signing``, the default; also on an insecure bus) it makes the run's signing
    CA and ``out/secrets/signing-<process>.json`` for every vehicle and the channel (testbed/bus/pki.py);
 3. starts ``testbed coordinator --expect recorder``, ``testbed channel`` (or, with ``channel.shards``
-   N > 1, lockstep only, ``testbed channel --shard I`` for I < N, each its own Zenoh user allowed
+   N > 1, ``testbed channel --shard I`` for I < N, each its own Zenoh user allowed
    only its receivers' keys), ``testbed recorder --rerun
    MODE`` (run.mcap always, Rerun per MODE: docs/recording.md) and one ``testbed vehicle --id <id>
    --plan out/procs/plan.json`` per vehicle with ``subprocess.Popen`` (never ``fork`` after
@@ -132,7 +132,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
 
     ``insecure``: host the router without authentication and access control (docs/security.md).
     """
-    why = unrunnable_attack(s) or unrunnable_shards(s, mode)
+    why = unrunnable_attack(s)
     if why is not None:
         raise LockstepError(why)
     out = Path(out)
@@ -400,15 +400,6 @@ def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: f
     from testbed.bus.pki import run_pki, write_signing_files
 
     return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, *channels])
-
-
-def unrunnable_shards(s: Scenario, mode: str) -> str | None:
-    """Why the multi-process runners cannot run ``s``'s sharded channel (None: they can): only in
-    lockstep (real time with shards is not built)."""
-    if s.channel.shards > 1 and mode != "lockstep":
-        return (f"channel.shards {s.channel.shards}: a sharded channel runs in lockstep only (real time with "
-                "shards is not built): --set channel.shards=1, or --mode lockstep")
-    return None
 
 
 def _shard_acl(run_secrets: RunSecrets, run_id: str, vids: list[str], shards: dict[str, tuple[str, ...]]) -> None:

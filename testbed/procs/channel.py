@@ -48,7 +48,7 @@ before it keeps it, so a forged early copy of a (sender, step) never takes the r
 dropped as ``tx_<reason>``, counted in its stats' ``signing``; the signature travels on with the
 beacon in every bundle, for the receiver to check again.
 
-A sharded channel (lockstep, ``channel.shards`` > 1, ``testbed channel --shard I``): shard I owns
+A sharded channel (``channel.shards`` > 1, ``testbed channel --shard I``): shard I owns
 the receivers whose start position is in its interval (channel/shards.py), keeps only the links to
 them (``make_links``' own, so the same seeded streams), takes in every truth and beacon (the halo is
 every sender), reads only its receivers' sensors and publishes only their ``rx``; its stats name
@@ -151,6 +151,7 @@ class ChannelSteps:
                      if v.sensor is not None and v.id in self.own}
         self.dropped: Counter = Counter()
         self.lost: set[str] = set()
+        self.remote_lost: set[str] = set()  # a shard: other shards' lost vehicles (their ghosts' truths come in)
         self.ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k", "k"}
         self.stats_every = max(1, round(STATS_EVERY_S / s.step_s))
         self.link_order = {key: i for i, key in enumerate(self.links)}
@@ -232,7 +233,6 @@ class Lockstep(ChannelSteps):
         self.state_history: dict[str, deque] = {}  # the newest state payloads of each vehicle, undecoded
         self.readings_k: dict[str, tuple[int, object]] = {}  # the sensor reading last handed to each vehicle
         self.extras: dict[str, list] = {}  # per transmitter: its extras (replay, sybil, flood) before its own beacon
-        self.remote_lost: set[str] = set()  # a shard: other shards' lost vehicles (their ghosts' truths come in)
 
     def take(self, bus: Bus, item: Item, k_now: int) -> None:
         """Sort one inbox item while waiting for tick ``k_now``."""
@@ -564,8 +564,9 @@ class Realtime(ChannelSteps):
     timing), or published at their due wall time (``timed``); the sensor readings of each step
     once its truths are in (or at a deadline)."""
 
-    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None) -> None:
-        super().__init__(s, verifier)
+    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None,
+                 shard: int | None = None) -> None:
+        super().__init__(s, verifier, shard)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
         self.delivery = delivery
@@ -615,7 +616,10 @@ class Realtime(ChannelSteps):
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":
-            if key_last in names and key_last not in lost:
+            if key_last in names and key_last not in self.own and key_last not in self.remote_lost:
+                self.remote_lost.add(key_last)  # another shard's: its ghost's truths come from there
+                log(self.name, f"vehicle {key_last} lost; its shard steps it as a ghost (its truths come from there)")
+            elif key_last in names and key_last not in lost:
                 lost.add(key_last)
                 if self.vectorised:
                     self.live[self.index[key_last]] = False
@@ -623,9 +627,9 @@ class Realtime(ChannelSteps):
                     k_last, st = latest[key_last]
                     self.ghosts[key_last] = {"spec": ghost_spec(self.by_id[key_last]), "state": st,
                                              "from_k": k_last, "k": k_last}
-                    log(NAME, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
+                    log(self.name, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
                 else:
-                    log(NAME, f"vehicle {key_last} lost before its first step: taken off the road")
+                    log(self.name, f"vehicle {key_last} lost before its first step: taken off the road")
         elif kind == "start":
             m = decode_start(payload)
             if m is None:
@@ -785,8 +789,9 @@ class Realtime(ChannelSteps):
         for k in sorted(self.bundles):
             have = self.tx_in.get(k, ())
             complete = False
-            if len(have) >= len(self.connected) - len(self.lost):  # cheap: else surely not all in yet
-                live = [vid for vid in self.connected if vid not in self.lost] if live is None else live
+            silent = self.lost if not self.remote_lost else self.lost | self.remote_lost  # (their beacons stopped)
+            if len(have) >= len(self.connected) - len(silent):  # cheap: else surely not all in yet
+                live = [vid for vid in self.connected if vid not in silent] if live is None else live
                 complete = all(vid in have for vid in live)
             if not complete:
                 if k in self.flushed:
@@ -856,7 +861,10 @@ class Realtime(ChannelSteps):
         states = {vid: st for vid, (_, st) in self.latest.items()}
         present = [spec for spec in self.specs if spec.id in states]
         sensing = Sensing(present, states)
+        own = self.own
         for spec in present:
+            if spec.id not in own:
+                continue  # another shard's receiver
             reading = sensing.reading(spec, self.rngs.get(spec.id))
             if spec.id in self.ghosts:
                 self.step_ghost(bus, spec.id, sensor_k, reading)
@@ -926,7 +934,7 @@ class Realtime(ChannelSteps):
             self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
         lag = f", bundles at most {self.bundle_lag_max_s * 1e3:.1f} ms after their slot (step {self.bundle_lag_max_k})" if self.delivery == "receiver" else ""
-        log(NAME, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
+        log(self.name, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
                   f"hop latency {self.hop_s * 1e6:.0f} us{lag}, CPU {time.process_time():.2f} s")
         wait_stop(bus)
         return 0
@@ -950,13 +958,10 @@ def verifier_of(s: Scenario):
 
 def shard_problem(s: Scenario, mode: str, shard: int | None) -> str | None:
     """Why this channel process cannot run as asked (None: it can): ``--shard`` must name one of
-    the scenario's ``channel.shards`` when there are more than one, and only lockstep is sharded."""
+    the scenario's ``channel.shards`` when there are more than one."""
     n = s.channel.shards
     if n == 1:
         return None if shard is None else f"--shard {shard}: the scenario's channel has one shard (channel.shards 1)"
-    if mode == "realtime":
-        return (f"channel.shards {n}: a sharded channel runs in lockstep only (real time with shards is not "
-                "built): run it with channel.shards 1, or in lockstep")
     if shard is None or not 0 <= shard < n:
         return f"--shard: the scenario's channel has {n} shards: start one process per shard, --shard 0..{n - 1}"
     return None
@@ -979,7 +984,8 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
     except ValueError as exc:
         log(name, str(exc))
         return 2
-    steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier, shard)
+    steps = Realtime(s, delivery, verifier=verifier, shard=shard) if opts.mode == "realtime" else \
+        Lockstep(s, verifier, shard)
     # lockstep: the main thread is woken by each beacon, by the truths once they may all be in, and
     # never by a vehicle's state (kept only to step a lost vehicle as a ghost: sorted at the next
     # wake-up): 5 wake-ups a tick for 5 vehicles instead of 15 (testbed.procs.Fifo)

@@ -14,7 +14,7 @@
    emulation (``rng_for(seed, Purpose.SENSOR_TAKEOVER, id)``; in real time at each step's slot) so every
    CAV drives on its sensor. A double fault (the channel and a vehicle both lost, in either order):
    the coordinator also steps the lost vehicle's ghost, as the channel would, from its newest state.
-   A sharded channel (``channel.shards`` > 1, lockstep): it waits for every shard ``channel-<i>``;
+   A sharded channel (``channel.shards`` > 1): it waits for every shard ``channel-<i>``;
    a lost shard fails the run (no takeover with shards yet).
 4. After the last step it takes the channel's final ``channel/stats`` (sharded: every shard's,
    merged into the one channel's links in ``make_links`` order; ``coordinator.json`` gains
@@ -87,7 +87,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
     vids = [v.id for v in specs]
     names = frozenset(vids)
     dt, n = s.step_s, s.n_steps
-    # the channel's processes: ``channel``, or its shards (``channel.shards`` > 1, lockstep), each
+    # the channel's processes: ``channel``, or its shards (``channel.shards`` > 1), each
     # deciding its own receivers' links; their final stats are merged into the one channel's
     channels = channel_names(s.channel.shards)
     sharded = len(channels) > 1

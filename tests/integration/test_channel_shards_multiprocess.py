@@ -11,7 +11,8 @@ lead, cav1 and cav2 ahead), one ``testbed channel --shard I`` process per shard.
     in-process engine bit for bit (trajectories.csv byte for byte, metrics.json apart from
     ``mode``, ``timing`` and the launcher's ``processes``).
 
-Real time with shards is refused with a clear error. A vehicle killed in a sharded run (a declared
+In real time (paper-platoon, 10 s) each shard gives its receivers their beacons and the links merge
+into the one channel's set. A vehicle killed in a sharded run (a declared
 fault; ``pytest -m faults``) goes on as the ghost of the shard that owns it, whose truths the other
 shard takes, and its follower falls back to its sensor. No process of a run is left behind.
 """
@@ -101,13 +102,29 @@ def test_two_channel_shards_decide_their_own_links_and_equal_one_channel_and_inp
     assert procs_with(info["run_id"]) == []
 
 
-def test_real_time_with_shards_is_refused_clearly(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "realtime",
-                        "--set", "channel.shards=2", "--rerun", "none", "--out", str(tmp_path / "rt")],
+def test_a_real_time_run_with_two_shards_gives_every_receiver_its_beacons_from_its_shard(tmp_path):
+    out = tmp_path / "rt"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "realtime", "--duration-s",
+                        "10", "--set", "channel.shards=2", "--rerun", "none", "--out", str(out)],
                        capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
-    assert p.returncode != 0
-    assert "channel.shards 2: a sharded channel runs in lockstep only (real time with shards is not built)" in p.stderr
-    assert not (tmp_path / "rt" / "procs").exists()  # nothing was started
+    assert p.returncode == 0, p.stderr  # (timing may be degraded on a busy machine: a warning, not a failure)
+    m = json.loads((out / "metrics.json").read_text())
+    assert all(o["ok"] and o["exit_code"] == 0 for o in m["processes"].values()), m["processes"]
+    assert m["platoon"]["collisions"] == 0
+    info = json.loads((out / "procs" / "coordinator.json").read_text())
+    shards = info["channel_shards"]
+    assert {name: (x["receivers"], x["links"]) for name, x in shards.items()} == {
+        "channel-0": (OWNED["channel-0"], 8), "channel-1": (OWNED["channel-1"], 12)}
+    links = m["channel"]["links"]
+    assert len(links) == 20
+    # paper-platoon's ideal link: every beacon taken in is delivered (a late one may miss the end)
+    assert all(x["sent"] >= 95 and x["delivered"] == x["sent"] for x in links.values()), links
+    with (out / "trajectories.csv").open() as fh:
+        got = list(csv.DictReader(fh))
+    cav4 = [r["source"] for r in got if r["vehicle"] == "cav4" and float(r["t_s"]) > 1.0]
+    # its leader's beacons came (from the rear shard, which owns cav4): V2X nearly all the time
+    assert cav4 and sum(x in ("v2x", "fused") for x in cav4) >= 0.9 * len(cav4), cav4
+    assert procs_with(info["run_id"]) == []
 
 
 @pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)

@@ -27,11 +27,11 @@ from channel.link import link_stats_to_wire
 from channel.shards import MAX_SHARDS, Partition, even_boundaries_m, partition, shard_of
 from testbed.bus import keys
 from testbed.bus.access import acl, shard_keys
-from testbed.bus.messages import (State, Truth, decode_rx, decode_stats, encode_beacon, encode_ctl, encode_state,
-                                  encode_truth)
+from testbed.bus.messages import (State, Truth, decode_rx, decode_stats, encode_beacon, encode_ctl, encode_start,
+                                  encode_state, encode_truth)
 from testbed.config.scenario import ScenarioError, channel_names, channel_partition, dump_yaml, load_scenario
 from testbed.procs import run_main
-from testbed.procs.channel import STATS, Lockstep, shard_problem
+from testbed.procs.channel import SENSOR_DEADLINE_STEPS, STATS, Lockstep, Realtime, shard_problem
 from testbed.procs.coordinator import _merge_shards, _shard_index
 
 
@@ -109,10 +109,9 @@ def test_the_scenario_field_is_validated_naming_the_field(sets, problem):
     assert any(problem in p for p in exc.value.problems), exc.value.problems
 
 
-def test_a_shard_process_is_started_as_one_and_only_in_lockstep():
+def test_a_shard_process_is_started_as_one_of_the_scenarios_shards():
     s2 = load_scenario("paper-platoon", ["channel.shards=2"])
-    assert shard_problem(s2, "lockstep", 1) is None
-    assert "real time with shards is not built" in shard_problem(s2, "realtime", 0)
+    assert shard_problem(s2, "lockstep", 1) is None and shard_problem(s2, "realtime", 0) is None
     assert "--shard 0..1" in shard_problem(s2, "lockstep", None) and "--shard 0..1" in shard_problem(s2, "lockstep", 2)
     assert "one shard" in shard_problem(load_scenario("paper-platoon"), "lockstep", 0)
     assert shard_problem(load_scenario("paper-platoon"), "realtime", None) is None
@@ -255,3 +254,60 @@ def test_a_lost_vehicle_is_the_ghost_of_its_shard_and_every_shard_gives_the_one_
     assert merged["links"] == decode_stats(single_bus.published(STATS)[-1])["links"]
     assert merged["ghosts"] == {victim: j} and chans[0].dropped == chans[1].dropped == {}
     assert f"vehicle {victim} lost; its shard steps it as a ghost" in capsys.readouterr().err
+
+
+# --- real time: the same arrivals, the same bundles --------------------------------------------------
+T0 = 2000.0
+
+
+def realtime_inputs(s, views) -> FakeBus:
+    """The vehicles' messages as they arrive in real time (truths 1 ms after each slot, beacons 2 ms
+    after, spread over 1 ms), then the coordinator's stop."""
+    items = [(T0 - 0.5, "start", encode_start(T0, "realtime"), "")]
+    for view in views:
+        for vid, st in view.states.items():
+            items.append((T0 + view.t_s + 0.001, "truth",
+                          encode_truth(Truth(vid, view.k, st.position_m, st.speed_mps, st.accel_mps2)), vid))
+        for i, b in enumerate(view.sent):
+            items.append((T0 + view.t_s + 0.002 + 0.001 * i / len(view.sent), "tx", encode_beacon(b), b.sender))
+    items.append((T0 + s.duration_s + 1.0, "ctl", encode_ctl("stop", "done"), ""))
+    bus = FakeBus(now_unix_s=T0 - 1.0)
+    for at, kind, payload, key in sorted(items, key=lambda x: x[0]):
+        bus.feed(kind, payload, key, at)
+    return bus
+
+
+@pytest.mark.parametrize("delivery", ["receiver", "timed"])
+def test_in_real_time_each_shard_sends_its_receivers_what_the_one_channel_sends(lossy2, delivery):
+    s, _, views = lossy2
+    p = channel_partition(s)
+    single_bus = realtime_inputs(s, views)
+    single = Realtime(s, delivery)
+    assert run_main(single.name, partial(single.run, single_bus)) == 0
+    finals = {}
+    for i in range(2):
+        bus = realtime_inputs(s, views)
+        ch = Realtime(s, delivery, shard=i)
+        assert run_main(ch.name, partial(ch.run, bus)) == 0
+        for vid in single.ids:  # the same bundles (fates, drawn latencies, due times) and readings, or none
+            for topic in (f"rx/{vid}", f"sensor/{vid}"):
+                mine = [(at, x) for at, tp, x in bus.sent if tp == topic]
+                want = [(at, x) for at, tp, x in single_bus.sent if tp == topic] if vid in p.owned[i] else []
+                assert [x for _, x in mine] == [x for _, x in want], (i, topic)
+                # sent when the one channel sends them; timed: a delivery to within the fake clock's
+                # polling (1 ms), a reading of step k by its deadline (the one channel sleeps until the
+                # due times of every receiver's deliveries, a shard only of its own: it senses at
+                # other moments, the same readings)
+                if delivery == "receiver":
+                    assert [at for at, _ in mine] == [at for at, _ in want], (i, topic)
+                elif topic.startswith("rx"):
+                    assert all(abs(a - b) <= 1e-3 for (a, _), (b, _) in zip(mine, want)), (i, topic)
+                else:
+                    assert all(at <= T0 + (k + SENSOR_DEADLINE_STEPS) * s.step_s + 1e-3
+                               for k, (at, _) in enumerate(mine)), (i, topic)
+        finals[i] = decode_stats(bus.published(STATS)[-1])
+        assert {item["receiver"] for item in finals[i]["links"]} == set(p.owned[i])
+    assert sum(len(single_bus.published(f"rx/{vid}")) for vid in single.ids) > 0
+    index = {vid: n for n, vid in enumerate(single.ids)}
+    merged = _merge_shards(finals, channel_names(2), index, s.n_steps)
+    assert merged["links"] == decode_stats(single_bus.published(STATS)[-1])["links"]
