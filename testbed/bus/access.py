@@ -8,7 +8,8 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
   a sharded channel (``channel-<i>``, an extra user of the run) only its own receivers' ``rx``,
   ``sensor``, ``state`` and ``truth`` (those of the ghost of a lost one: ``shard_keys``) and
   ``channel/stats``;
-* only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>``; its
+* only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>`` (and,
+  with a sharded channel, the shard that steps its ghost once it is lost); its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
 * each process declares only its own liveliness token ``alive/<name>``; the recorder (and the

@@ -7,7 +7,8 @@
   sensor reading (only the channel publishes here);
 * ``sensor/<vehicle>``: reserved for a separate sensor stream (only the channel may publish here;
   lockstep bundles the reading into the ``rx`` message so a vehicle gets one message per tick);
-* ``truth/<vehicle>``: a vehicle's true state (only the channel subscribes);
+* ``truth/<vehicle>``: a vehicle's true state (only the channel subscribes); with a sharded channel
+  the shard stepping a lost vehicle's ghost publishes the ghost's, for the other shards;
 * ``alive/<process>``: liveliness tokens;
 * ``state/<vehicle>``: what a vehicle did at tick k (true state + decision + internals); in
   lockstep it is also the acknowledgement of tick k; the channel publishes it for a ghost (a
