@@ -62,6 +62,9 @@ def test_two_channel_shards_decide_their_own_links_and_equal_one_channel_and_inp
                         "--set", "channel.shards=2", "--rerun", "none", "--out", str(two)],
                        capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     assert p.returncode == 0, p.stderr
+    # each shard's own Zenoh user published only what its ACL allows it (its receivers' keys)
+    router = json.loads((two / "metrics.json").read_text())["processes"]["router"]["security"]
+    assert (router["access_control"], router["denied_messages"], router["refused_sessions"]) == ("acl", 0, 0)
 
     # (a) each shard's own final stats: only its receivers' links, 4 senders each
     finals = {}
@@ -136,6 +139,7 @@ def test_a_vehicle_killed_in_a_sharded_run_is_its_shards_ghost(tmp_path):
     assert m["processes"]["cav2"]["exit_code"] == -signal.SIGKILL and m["processes"]["cav2"]["ok"]
     assert all(o["ok"] and o["exit_code"] == 0 for name, o in m["processes"].items() if name != "cav2")
     assert m["platoon"]["collisions"] == 0 and m["platoon"]["min_gap_m"] > 0
+    assert m["processes"]["router"]["security"]["denied_messages"] == 0  # the ghost's truths: channel-1's to publish
     info = json.loads((out / "procs" / "coordinator.json").read_text())
     k_ghost = info["ghosts"]["cav2"]  # the front shard (lead, cav1, cav2) stepped it
     # killed once a truth of t >= 5 s came in: a ghost from the tick after its last state (48 or later)
