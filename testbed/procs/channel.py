@@ -48,6 +48,15 @@ before it keeps it, so a forged early copy of a (sender, step) never takes the r
 dropped as ``tx_<reason>``, counted in its stats' ``signing``; the signature travels on with the
 beacon in every bundle, for the receiver to check again.
 
+A sharded channel (``channel.shards`` > 1, ``testbed channel --shard I``): shard I owns
+the receivers whose start position is in its interval (channel/shards.py), keeps only the links to
+them (``make_links``' own, so the same seeded streams), takes in every truth and beacon (the halo is
+every sender), reads only its receivers' sensors and publishes only their ``rx``; its stats name
+it (``shard``: index, name, receivers, boundaries, ``crossed``: its receivers seen out of its
+interval, with the first tick, kept and counted since migration is not built). A lost vehicle is
+stepped as a ghost by the shard that owns it, which also publishes the ghost's ``truth/<id>`` for
+the other shards (they take it as the vehicle's and stop waiting for its beacons).
+
 Lost vehicles (a vehicle's liveliness token disappears), lockstep: the vehicle is still on the road
 but its process (controller, V2X unit) is gone; the channel steps it as a *ghost*: the vehicle's own
 controller on its sensor alone (no V2X in or out), starting at the tick after its last ``state``,
@@ -82,10 +91,10 @@ from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, Chann
 from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, decode_beacon_auth, decode_start,
-                                  decode_state, decode_truth, encode_beacon, encode_delivery, encode_rx,
-                                  encode_sensor, encode_state, encode_stats)
-from testbed.config.scenario import Scenario, time_at, vehicle_specs
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, Truth, decode_beacon_auth,
+                                  decode_start, decode_state, decode_truth, encode_beacon, encode_delivery,
+                                  encode_rx, encode_sensor, encode_state, encode_stats, encode_truth)
+from testbed.config.scenario import Scenario, channel_names, channel_partition, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import (Bus, Item, ZenohBus, check_coordinator, expect_of, feeder, gone_feeder, on_ctl,
@@ -110,7 +119,14 @@ class ChannelSteps:
     """What both modes share: the links (built as the in-process engine builds them), the sensor
     RNGs, the drop counters by reason, the lost vehicles and their ghosts."""
 
-    def __init__(self, s: Scenario, verifier=None) -> None:
+    def __init__(self, s: Scenario, verifier=None, shard: int | None = None) -> None:
+        # a sharded channel (``channel.shards`` > 1, lockstep): this shard decides only the links and
+        # sensor readings of the receivers it owns (channel/shards.py), every sender taken in (the halo
+        # of this first version is every sender); the links it keeps are make_links' own, seeded by
+        # their names, so their fates do not depend on which shard decides them
+        self.shard = shard
+        self.name = NAME if shard is None else channel_names(s.channel.shards)[shard]
+        self.partition = None if shard is None else channel_partition(s)
         # signed beacons (testbed/bus/pki.py): every beacon's signature is checked before it is kept,
         # so a forged early copy of a (sender, step) cannot take the real one's place
         self.verifier = verifier
@@ -124,12 +140,18 @@ class ChannelSteps:
         self.beacon_names = self.names.union(*self.claims.values())
         self.connected = [v.id for v in self.specs if v.connected]
         self.step_s, self.n_steps, self.integration = s.step_s, s.n_steps, s.integration
+        self.own = frozenset(self.ids if shard is None else self.partition.owned[shard])
         self.links = make_links(s, self.specs)
+        if shard is not None:
+            self.links = {key: link for key, link in self.links.items() if key[1] in self.own}
+        self.crossed: dict[str, int] = {}  # a shard's receivers that left its interval: the first tick seen out
         self.inbound = {v.id: [(key, link) for key, link in self.links.items() if key[1] == v.id] for v in self.specs}
         self.outbound = {v.id: [(key, link) for key, link in self.links.items() if key[0] == v.id] for v in self.specs}
-        self.rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in self.specs if v.sensor is not None}
+        self.rngs = {v.id: rng_for(s.seed, Purpose.SENSOR, v.id) for v in self.specs
+                     if v.sensor is not None and v.id in self.own}
         self.dropped: Counter = Counter()
         self.lost: set[str] = set()
+        self.remote_lost: set[str] = set()  # a shard: other shards' lost vehicles (their ghosts' truths come in)
         self.ghosts: dict[str, dict] = {}  # id -> {"spec", "state", "from_k", "k"}
         self.stats_every = max(1, round(STATS_EVERY_S / s.step_s))
         self.link_order = {key: i for i, key in enumerate(self.links)}
@@ -144,6 +166,11 @@ class ChannelSteps:
 
     def stats_extra(self) -> dict:
         extra = {"ghosts": {vid: g["from_k"] for vid, g in self.ghosts.items()}}
+        if self.shard is not None:
+            p = self.partition
+            extra["shard"] = {"index": self.shard, "count": p.n_shards, "name": self.name,
+                              "receivers": list(p.owned[self.shard]), "bounds_m": list(p.bounds_m),
+                              "crossed": dict(self.crossed)}
         if self.verifier is not None:
             extra["signing"] = {"verified": self.signing["verified"],
                                 **{r: self.signing[r] for r in ("unsigned", "bad_signature", "unknown_signer", "expired",
@@ -183,15 +210,22 @@ class ChannelSteps:
             bus.put(f"state/{vid}", encode_state(m))
             if kk < self.n_steps:
                 g["state"] = integrate(st, m.speed_next_mps, self.step_s, self.integration)
+                if self.shard is not None:  # the other shards take the ghost's truth as the vehicle's
+                    self.put_ghost_truth(bus, vid, kk + 1, g["state"])
             g["k"] = kk + 1
+
+    def put_ghost_truth(self, bus: Bus, vid: str, k: int, st: KinState) -> None:
+        """A shard's ghost: its true state of tick k on ``truth/<vid>``, for the other shards, which
+        need every vehicle's position (links to their receivers, sensing) and have no ghost of it."""
+        bus.put(f"truth/{vid}", encode_truth(Truth(vid, k, st.position_m, st.speed_mps, st.accel_mps2)))
 
 
 # --- lockstep -------------------------------------------------------------------------------------
 class Lockstep(ChannelSteps):
     """The channel in lockstep: tick k runs once every live vehicle's truth (and beacon) of k is in."""
 
-    def __init__(self, s: Scenario, verifier=None) -> None:
-        super().__init__(s, verifier)
+    def __init__(self, s: Scenario, verifier=None, shard: int | None = None) -> None:
+        super().__init__(s, verifier, shard)
         self.truths: dict[int, dict] = {}  # by tick, by vehicle
         self.beacons: dict[int, dict] = {}  # by tick, by sender
         self.k_done = -1
@@ -240,7 +274,14 @@ class Lockstep(ChannelSteps):
             self.dropped[f"{kind}_unexpected"] += 1
 
     def lose(self, bus: Bus, vid: str) -> None:
-        """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state."""
+        """Vehicle ``vid``'s process is gone: step it as a ghost from the tick after its last state.
+        A shard steps only the ghosts of its own receivers, and publishes each one's truth; another
+        shard's lost vehicle it goes on taking the truths of (its ghost's, from the owning shard),
+        no longer waiting for its beacons."""
+        if vid not in self.own:
+            self.remote_lost.add(vid)
+            log(self.name, f"vehicle {vid} lost; its shard steps it as a ghost (its truths come from there)")
+            return
         self.lost.add(vid)
         last = None
         for raw in reversed(self.state_history.get(vid, ())):
@@ -255,7 +296,9 @@ class Lockstep(ChannelSteps):
             prev = KinState(last.position_m, last.speed_mps, 0.0)
             st = integrate(prev, last.speed_next_mps, self.step_s, self.integration)
         self.ghosts[vid] = {"spec": ghost_spec(spec), "state": st, "from_k": from_k, "k": from_k}
-        log(NAME, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+        log(self.name, f"vehicle {vid} lost; stepping it as a ghost from tick {from_k}")
+        if self.shard is not None and from_k > self.k_done:  # (a catch-up below publishes the later ones)
+            self.put_ghost_truth(bus, vid, from_k, st)
         k_done = self.k_done
         if from_k <= k_done:  # it died after its truth of k_done but before its state: catch up
             self.step_ghost(bus, vid, k_done, self.readings_k.get(vid, (k_done, None))[1])
@@ -272,7 +315,7 @@ class Lockstep(ChannelSteps):
             have_t = self.truths.get(k, {})
             have_b = self.beacons.get(k, {})
             if all(vid in have_t for vid in live) and all(
-                    vid in have_b for vid in self.connected if vid not in self.lost):
+                    vid in have_b for vid in self.connected if vid not in self.lost and vid not in self.remote_lost):
                 return
             if self.gone:  # a vehicle's token went: wait out the grace for its last messages in flight
                 item = bus.get_until(min(self.gone.values()) + GONE_GRACE_S, f"truth and tx of tick {k}")
@@ -301,17 +344,22 @@ class Lockstep(ChannelSteps):
             else:
                 m = got_truth[vid]
                 states[vid] = KinState(m.position_m, m.speed_mps, m.accel_mps2)
-        for spec in self.specs:  # 1. tx (the engine's order)
+        if self.shard is not None:
+            self.check_regions(states, k)
+        for spec in self.specs:  # 1. tx (the engine's order; a shard's links are only its receivers')
             if spec.connected and spec.id in got_tx:
                 own = states[spec.id].position_m  # the radio's true distance, whatever a beacon claims
                 for beacon_auth in got_tx[spec.id]:  # (beacon, its auth): the auth travels with it
                     for (_, rxid), link in self.outbound[spec.id]:
                         distance = abs(states[rxid].position_m - own)
                         link.send(beacon_auth, gen_time_s=t, distance_m=distance)
+        own = self.own
         delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
-                     for spec in self.specs}  # 2. deliver
+                     for spec in self.specs if spec.id in own}  # 2. deliver
         sensing = Sensing(self.specs, states)
         for spec in self.specs:  # 3. sense, then hand over
+            if spec.id not in own:
+                continue  # another shard's receiver
             reading = sensing.reading(spec, self.rngs.get(spec.id))
             self.readings_k[spec.id] = (k, reading)
             if spec.id in self.ghosts and self.ghosts[spec.id]["from_k"] <= k:
@@ -324,13 +372,27 @@ class Lockstep(ChannelSteps):
         if k % self.stats_every == 0 and k < self.n_steps:
             bus.put(STATS, self.stats_payload(k, final=False))
 
+    def check_regions(self, states: dict[str, KinState], k: int) -> None:
+        """A shard: note (once per receiver, counted in its stats' ``shard.crossed``, a warning in its
+        log) each receiver of its own now outside its interval. It keeps deciding that receiver's
+        links: with every sender taken in the numbers stay right; migrating it is not built."""
+        lo, hi = self.partition.interval_m(self.shard)
+        for vid in self.own:
+            if vid not in self.crossed and not lo <= states[vid].position_m < hi:
+                self.crossed[vid] = k
+                log(self.name, f"WARNING: receiver {vid} left this shard's interval [{lo:g}, {hi:g}) m at tick {k} "
+                               f"(position {states[vid].position_m:.2f} m); this shard keeps deciding its links "
+                               "(it takes in every sender, so its numbers stay right; migration is not built)")
+
     def run(self, bus: Bus) -> int:
         """Every tick, the final stats, then the wait for the coordinator's stop."""
         n = self.n_steps
         for k in range(n + 1):
             self.step(bus, k)
         bus.put(STATS, self.stats_payload(n, final=True))
-        log(NAME, f"done: {n + 1} steps, dropped {dict(self.dropped)}, ghosts {sorted(self.ghosts)}")
+        shard = "" if self.shard is None else (
+            f", receivers {sorted(self.own)}, {len(self.links)} links, {len(self.crossed)} left the interval")
+        log(self.name, f"done: {n + 1} steps, dropped {dict(self.dropped)}, ghosts {sorted(self.ghosts)}{shard}")
         wait_stop(bus)
         return 0
 
@@ -502,8 +564,9 @@ class Realtime(ChannelSteps):
     timing), or published at their due wall time (``timed``); the sensor readings of each step
     once its truths are in (or at a deadline)."""
 
-    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None) -> None:
-        super().__init__(s, verifier)
+    def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None,
+                 shard: int | None = None) -> None:
+        super().__init__(s, verifier, shard)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
         self.delivery = delivery
@@ -553,7 +616,10 @@ class Realtime(ChannelSteps):
         if kind == "ctl":
             self.take_ctl(payload)
         elif kind == "gone":
-            if key_last in names and key_last not in lost:
+            if key_last in names and key_last not in self.own and key_last not in self.remote_lost:
+                self.remote_lost.add(key_last)  # another shard's: its ghost's truths come from there
+                log(self.name, f"vehicle {key_last} lost; its shard steps it as a ghost (its truths come from there)")
+            elif key_last in names and key_last not in lost:
                 lost.add(key_last)
                 if self.vectorised:
                     self.live[self.index[key_last]] = False
@@ -561,9 +627,9 @@ class Realtime(ChannelSteps):
                     k_last, st = latest[key_last]
                     self.ghosts[key_last] = {"spec": ghost_spec(self.by_id[key_last]), "state": st,
                                              "from_k": k_last, "k": k_last}
-                    log(NAME, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
+                    log(self.name, f"vehicle {key_last} lost; stepping it as a ghost from step {k_last} (real time)")
                 else:
-                    log(NAME, f"vehicle {key_last} lost before its first step: taken off the road")
+                    log(self.name, f"vehicle {key_last} lost before its first step: taken off the road")
         elif kind == "start":
             m = decode_start(payload)
             if m is None:
@@ -723,8 +789,9 @@ class Realtime(ChannelSteps):
         for k in sorted(self.bundles):
             have = self.tx_in.get(k, ())
             complete = False
-            if len(have) >= len(self.connected) - len(self.lost):  # cheap: else surely not all in yet
-                live = [vid for vid in self.connected if vid not in self.lost] if live is None else live
+            silent = self.lost if not self.remote_lost else self.lost | self.remote_lost  # (their beacons stopped)
+            if len(have) >= len(self.connected) - len(silent):  # cheap: else surely not all in yet
+                live = [vid for vid in self.connected if vid not in silent] if live is None else live
                 complete = all(vid in have for vid in live)
             if not complete:
                 if k in self.flushed:
@@ -794,7 +861,10 @@ class Realtime(ChannelSteps):
         states = {vid: st for vid, (_, st) in self.latest.items()}
         present = [spec for spec in self.specs if spec.id in states]
         sensing = Sensing(present, states)
+        own = self.own
         for spec in present:
+            if spec.id not in own:
+                continue  # another shard's receiver
             reading = sensing.reading(spec, self.rngs.get(spec.id))
             if spec.id in self.ghosts:
                 self.step_ghost(bus, spec.id, sensor_k, reading)
@@ -864,7 +934,7 @@ class Realtime(ChannelSteps):
             self.retire(self.end_unix_s())  # as far as the timed delivery would have got
         bus.put(STATS, self.stats_payload(self.n_steps, final=True))
         lag = f", bundles at most {self.bundle_lag_max_s * 1e3:.1f} ms after their slot (step {self.bundle_lag_max_k})" if self.delivery == "receiver" else ""
-        log(NAME, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
+        log(self.name, f"done: real time ({self.delivery} timing), dropped {dict(self.dropped)}, "
                   f"hop latency {self.hop_s * 1e6:.0f} us{lag}, CPU {time.process_time():.2f} s")
         wait_stop(bus)
         return 0
@@ -886,18 +956,36 @@ def verifier_of(s: Scenario):
     return pki.Verifier.from_document(doc, step_s=s.step_s)
 
 
-def main(opts: ProcOptions, delivery: str = "receiver") -> int:
+def shard_problem(s: Scenario, mode: str, shard: int | None) -> str | None:
+    """Why this channel process cannot run as asked (None: it can): ``--shard`` must name one of
+    the scenario's ``channel.shards`` when there are more than one."""
+    n = s.channel.shards
+    if n == 1:
+        return None if shard is None else f"--shard {shard}: the scenario's channel has one shard (channel.shards 1)"
+    if shard is None or not 0 <= shard < n:
+        return f"--shard: the scenario's channel has {n} shards: start one process per shard, --shard 0..{n - 1}"
+    return None
+
+
+def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None) -> int:
     """The channel process; ``delivery`` (real time): ``receiver`` (own-host vehicles hold each
     beacon until its due time) or ``timed`` (published at the due time, for receivers that do not
-    hold, e.g. external ones on other hosts)."""
+    hold, e.g. external ones on other hosts). ``shard``: this process is shard ``shard`` of the
+    scenario's ``channel.shards`` (lockstep; its name ``channel-<shard>``)."""
     s = opts.load_scenario()
     run_id = opts.run_id
+    why = shard_problem(s, opts.mode, shard)
+    if why is not None:
+        log(NAME, why)
+        return 2
+    name = channel_names(s.channel.shards)[shard or 0]
     try:
         verifier = verifier_of(s)
     except ValueError as exc:
-        log(NAME, str(exc))
+        log(name, str(exc))
         return 2
-    steps = Realtime(s, delivery, verifier=verifier) if opts.mode == "realtime" else Lockstep(s, verifier)
+    steps = Realtime(s, delivery, verifier=verifier, shard=shard) if opts.mode == "realtime" else \
+        Lockstep(s, verifier, shard)
     # lockstep: the main thread is woken by each beacon, by the truths once they may all be in, and
     # never by a vehicle's state (kept only to step a lost vehicle as a ghost: sorted at the next
     # wake-up): 5 wake-ups a tick for 5 vehicles instead of 15 (testbed.procs.Fifo)
@@ -914,13 +1002,17 @@ def main(opts: ProcOptions, delivery: str = "receiver") -> int:
                 session.declare_subscriber(keys.ctl(run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
                 publisher(session, keys.stats(run_id)) as pub_stats, \
-                session.liveliness().declare_token(keys.alive(run_id, NAME)):
+                session.liveliness().declare_token(keys.alive(run_id, name)):
             # the vehicles' states only matter to step a lost vehicle as a ghost (lockstep)
             state_sub = (session.declare_subscriber(keys.state(run_id), feeder(inbox, "state"))
                          if opts.mode != "realtime" else None)
-            pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in steps.ids}
-            pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in steps.ids})
-            pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in steps.ids})
+            mine = [vid for vid in steps.ids if vid in steps.own]  # a shard: its receivers only
+            pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in mine}
+            pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in mine})
+            pubs.update({f"sensor/{vid}": publisher(session, keys.sensor(run_id, vid)) for vid in mine})
+            if steps.shard is not None:  # its ghosts' truths, for the other shards
+                pubs.update({f"truth/{vid}": publisher(session, keys.truth(run_id, vid), remote_only=True)
+                             for vid in mine})
             try:
                 return steps.run(ZenohBus(inbox, {**pubs, STATS: pub_stats}))
             finally:
@@ -929,4 +1021,4 @@ def main(opts: ProcOptions, delivery: str = "receiver") -> int:
                 if state_sub is not None:
                     state_sub.undeclare()
 
-    return run_main(NAME, body)
+    return run_main(name, body)
