@@ -66,12 +66,15 @@ write_private = _write_private  # for the other per-run secrets (testbed/bus/pki
 
 
 def write_secrets(folder: Path, run_id: str, vehicle_ids: list[str], *, extra_users: tuple[str, ...] = (),
-                  tls_hosts: tuple[str, ...] = (), file_mode: int = 0o600, header: str = "") -> RunSecrets:
+                  tls_hosts: tuple[str, ...] = (), file_mode: int = 0o600, header: str = "",
+                  shards: dict[str, tuple[str, ...]] | None = None) -> RunSecrets:
     """Fresh passwords for every process of the run (and ``extra_users``), the router's dictionary
     and ACL, into ``folder`` (made 0700; files ``file_mode``, created exclusively: an existing file is
     an error). With ``tls_hosts`` (the router's addresses or names): a run CA, the router's
     certificate for them (``zenoh-tls-router.json``) and a client certificate per process, inline in
-    that process's credentials file under ``tls`` (testbed/bus/tls.py)."""
+    that process's credentials file under ``tls`` (testbed/bus/tls.py). ``shards``: a sharded
+    channel's processes (users among ``extra_users``) and each one's receivers, for the ACL
+    (testbed/bus/access.py)."""
     from testbed.bus.access import acl, users
 
     names = [*users(vehicle_ids), *extra_users]
@@ -86,8 +89,8 @@ def write_secrets(folder: Path, run_id: str, vehicle_ids: list[str], *, extra_us
 
         tls = run_tls(run_id, list(tls_hosts), names)
     _write_private(rs.users_file, "".join(f"{u}:{pw}\n" for u, pw in passwords.items()), file_mode)
-    _write_private(rs.acl_file, header + json.dumps(acl(run_id, vehicle_ids, extra_users=extra_users), indent=2)
-                   + "\n", file_mode)
+    _write_private(rs.acl_file, header + json.dumps(acl(run_id, vehicle_ids, extra_users=extra_users,
+                                                        shards=shards), indent=2) + "\n", file_mode)
     for u, pw in passwords.items():
         obj = {"v": 1, "user": u, "password": pw}
         if tls is not None:
@@ -100,10 +103,13 @@ def write_secrets(folder: Path, run_id: str, vehicle_ids: list[str], *, extra_us
 
 
 def write_run_secrets(run_dir: Path, run_id: str, vehicle_ids: list[str], *,
-                      extra_users: tuple[str, ...] = ()) -> RunSecrets:
-    """Fresh passwords for every process of the run (and ``extra_users``, e.g. the launcher), the
-    router's dictionary and ACL, in ``run_dir/secrets`` (0700; files 0600)."""
-    return write_secrets(Path(run_dir) / SECRETS_DIR, run_id, vehicle_ids, extra_users=extra_users)
+                      extra_users: tuple[str, ...] = (),
+                      shards: dict[str, tuple[str, ...]] | None = None) -> RunSecrets:
+    """Fresh passwords for every process of the run (and ``extra_users``, e.g. the launcher, and a
+    sharded channel's processes: ``shards``, each one's receivers), the router's dictionary and
+    ACL, in ``run_dir/secrets`` (0700; files 0600)."""
+    return write_secrets(Path(run_dir) / SECRETS_DIR, run_id, vehicle_ids, extra_users=(*extra_users, *(shards or {})),
+                         shards=shards or None)
 
 
 def read_credentials(path: str | os.PathLike) -> tuple[str, str]:

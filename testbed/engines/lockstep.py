@@ -161,9 +161,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     info: dict = {"run_id": run_id, "mode": mode}
     router: subprocess.Popen | None = None
     run_secrets = None if connect is not None or insecure else \
-        write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER, *shard_receivers))
-    if run_secrets is not None and shard_receivers:
-        _shard_acl(run_secrets, run_id, vids, shard_receivers)
+        write_run_secrets(out, run_id, vids, extra_users=(LAUNCHER,), shards=shard_receivers)
     signing_files = write_signing_secrets(out, run_id, vids, valid_s=max_wall_s + 3600.0, channels=channels) \
         if s.security.signing else {}
     old_term = None
@@ -400,17 +398,6 @@ def write_signing_secrets(out: Path, run_id: str, vids: list[str], *, valid_s: f
     from testbed.bus.pki import run_pki, write_signing_files
 
     return write_signing_files(Path(out) / SECRETS_DIR, run_pki(run_id, vids, valid_s=valid_s), [*vids, *channels])
-
-
-def _shard_acl(run_secrets: RunSecrets, run_id: str, vids: list[str], shards: dict[str, tuple[str, ...]]) -> None:
-    """The run's ACL again, each channel shard (an extra user) allowed its own receivers' keys
-    (testbed/bus/access.py ``shard_keys``): ``write_run_secrets`` writes it without them."""
-    from testbed.bus.access import acl
-
-    text = json.dumps(acl(run_id, vids, extra_users=(LAUNCHER, *shards), shards=shards), indent=2) + "\n"
-    fd = os.open(run_secrets.acl_file, os.O_WRONLY | os.O_TRUNC)
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        fh.write(text)
 
 
 def _add_signing(processes: dict, procs_dir: Path, s: Scenario) -> None:
