@@ -185,6 +185,9 @@ def compose_yaml(scenario: str, *, overrides: Sequence[str] = (), run_id: str | 
         raise ValueError(f"--mode {mode!r}: allowed {', '.join(MODES)}")
     if insecure and tls:
         raise ValueError("--tls needs the secure project (it is the run's certificates): drop --insecure")
+    if s.channel.shards > 1:
+        raise ValueError(f"channel.shards={s.channel.shards}: a compose project has one channel service; "
+                         "run a sharded channel with `testbed run` (docs/multiprocess.md, \"A sharded channel\")")
     names = None if insecure else _users(s)
     signers = set() if insecure or not s.security.signing else {CHANNEL, *(v.id for v in s.vehicles)}
     embedded = Path(scenario).is_file()  # what load_scenario read: a file before a built-in name

@@ -192,6 +192,7 @@ def test_a_scenario_file_is_embedded_resolved(tmp_path):
     (["paper-platoon", "--set", "vehicles.cav9.length_m=4"], "no item with id 'cav9'"),
     (["paper-platoon", "--set", "step_s=-1"], "step_s"),
     (["paper-platoon", "--run-id", "a/b"], "--run-id"),
+    (["paper-platoon", "--set", "channel.shards=2"], "channel.shards=2: a compose project has one channel service"),
 ])
 def test_bad_input_exits_2_with_a_clear_message(capsys, argv, message):
     assert main(argv) == 2
