@@ -88,13 +88,26 @@ def test_an_undeclared_kill_fails_the_run_and_names_the_process(tmp_path):
     sessions: list = []
     done: dict = {}
 
-    def on_ready(run_id: str, endpoint: str) -> None:  # every process is up: kill cav2 from outside
+    def on_ready(run_id: str, endpoint: str) -> None:
+        # kill cav2 from outside once the run is stepping (cav1's state of step 5 seen), not at the
+        # launcher's readiness: the coordinator may not have seen cav2's token yet, and would then
+        # wait for a vehicle that never came up instead of losing one
+        z = zenoh.open(client_config(endpoint))
+        sessions.append(z)
         done["run"] = run_id
         pid = next(p for p in procs_with(run_id) if b"--id\0cav2" in Path(f"/proc/{p}/cmdline").read_bytes())
-        os.kill(pid, signal.SIGKILL)
+
+        def on_state(sample) -> None:
+            m = decode_state(sample.payload.to_bytes(), set(IDS))
+            if m is None or m.vehicle != "cav1" or m.k < 5 or "killed" in done:
+                return
+            done["killed"] = m.k
+            os.kill(pid, signal.SIGKILL)
+        done["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
 
     with pytest.raises(LockstepError) as err:
         _run_with_hook(s, out, on_ready, sessions, done)
+    assert done["killed"] >= 5
     assert "cav2: killed by signal 9 (SIGKILL)" in str(err.value)
     assert "faults the scenario declares are part of the experiment" in str(err.value)
     m = json.loads((out / "metrics.json").read_text())  # the run went on (cav2 as a ghost) and scored
