@@ -21,9 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fakebus import FakeBus, inprocess_steps  # noqa: E402
+from fakebus import inprocess_steps, realtime_arrivals  # noqa: E402
 
-from testbed.bus.messages import Truth, encode_beacon, encode_ctl, encode_start, encode_truth  # noqa: E402
 from testbed.config.scenario import scenario_from_raw  # noqa: E402
 from testbed.procs import run_main  # noqa: E402
 from testbed.procs import channel as channel_proc  # noqa: E402
@@ -42,26 +41,10 @@ def lane(n: int, duration_s: float = 3.0, channel: dict | None = None):
     return scenario_from_raw(raw)
 
 
-def inputs(s, views) -> FakeBus:
-    """The vehicles' messages as they arrive in real time, then the coordinator's stop."""
-    items = [(T0 - 0.5, "start", encode_start(T0, "realtime"), "")]
-    for view in views:
-        for vid, st in view.states.items():
-            items.append((T0 + view.t_s + 0.001, "truth",
-                          encode_truth(Truth(vid, view.k, st.position_m, st.speed_mps, st.accel_mps2)), vid))
-        for i, b in enumerate(view.sent):
-            items.append((T0 + view.t_s + 0.002 + 0.001 * i / len(view.sent), "tx", encode_beacon(b), b.sender))
-    items.append((T0 + s.duration_s + 1.0, "ctl", encode_ctl("stop", "done"), ""))
-    bus = FakeBus(now_unix_s=T0 - 1.0)
-    for at, kind, payload, key in sorted(items, key=lambda x: x[0]):
-        bus.feed(kind, payload, key, at)
-    return bus
-
-
 def cpu_per_step(n: int, **kw) -> dict:
     s = lane(n)
     _, views = inprocess_steps(s)
-    bus = inputs(s, views)
+    bus = realtime_arrivals(s, views, T0)
     ch = channel_proc.Realtime(s, **kw)
     spent = {}
     stats_payload = ch.stats_payload

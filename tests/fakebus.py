@@ -74,3 +74,26 @@ def inprocess_steps(s):
                               dict(v.readings), dict(v.decisions), {}, {}))
 
     return run_inprocess(s, observer=keep), views
+
+
+REALTIME_T0 = 2000.0  # the run's start on the fake wall clock
+
+
+def realtime_arrivals(s, views, t0: float = REALTIME_T0) -> FakeBus:
+    """A fake bus holding the vehicles' messages of ``views`` (``inprocess_steps``) as they arrive
+    at a real-time channel: the start 0.5 s before ``t0``, each step's truths 1 ms after its slot,
+    its beacons 2 ms after, spread over 1 ms, then the coordinator's stop 1 s after the end."""
+    from testbed.bus.messages import Truth, encode_beacon, encode_ctl, encode_start, encode_truth
+
+    items = [(t0 - 0.5, "start", encode_start(t0, "realtime"), "")]
+    for view in views:
+        for vid, st in view.states.items():
+            items.append((t0 + view.t_s + 0.001, "truth",
+                          encode_truth(Truth(vid, view.k, st.position_m, st.speed_mps, st.accel_mps2)), vid))
+        for i, b in enumerate(view.sent):
+            items.append((t0 + view.t_s + 0.002 + 0.001 * i / len(view.sent), "tx", encode_beacon(b), b.sender))
+    items.append((t0 + s.duration_s + 1.0, "ctl", encode_ctl("stop", "done"), ""))
+    bus = FakeBus(now_unix_s=t0 - 1.0)
+    for at, kind, payload, key in sorted(items, key=lambda x: x[0]):
+        bus.feed(kind, payload, key, at)
+    return bus

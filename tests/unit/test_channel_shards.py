@@ -21,13 +21,13 @@ from functools import partial
 
 import orjson
 import pytest
-from fakebus import FakeBus, inprocess_steps
+from fakebus import REALTIME_T0, FakeBus, inprocess_steps, realtime_arrivals
 
 from channel.link import link_stats_to_wire
 from channel.shards import MAX_SHARDS, Partition, even_boundaries_m, partition, shard_of
 from testbed.bus import keys
 from testbed.bus.access import acl, shard_keys
-from testbed.bus.messages import (State, Truth, decode_rx, decode_stats, encode_beacon, encode_ctl, encode_start,
+from testbed.bus.messages import (State, Truth, decode_rx, decode_stats, encode_beacon, encode_ctl,
                                   encode_state, encode_truth)
 from testbed.config.scenario import ScenarioError, channel_names, channel_partition, dump_yaml, load_scenario
 from testbed.procs import run_main
@@ -257,36 +257,18 @@ def test_a_lost_vehicle_is_the_ghost_of_its_shard_and_every_shard_gives_the_one_
 
 
 # --- real time: the same arrivals, the same bundles --------------------------------------------------
-T0 = 2000.0
-
-
-def realtime_inputs(s, views) -> FakeBus:
-    """The vehicles' messages as they arrive in real time (truths 1 ms after each slot, beacons 2 ms
-    after, spread over 1 ms), then the coordinator's stop."""
-    items = [(T0 - 0.5, "start", encode_start(T0, "realtime"), "")]
-    for view in views:
-        for vid, st in view.states.items():
-            items.append((T0 + view.t_s + 0.001, "truth",
-                          encode_truth(Truth(vid, view.k, st.position_m, st.speed_mps, st.accel_mps2)), vid))
-        for i, b in enumerate(view.sent):
-            items.append((T0 + view.t_s + 0.002 + 0.001 * i / len(view.sent), "tx", encode_beacon(b), b.sender))
-    items.append((T0 + s.duration_s + 1.0, "ctl", encode_ctl("stop", "done"), ""))
-    bus = FakeBus(now_unix_s=T0 - 1.0)
-    for at, kind, payload, key in sorted(items, key=lambda x: x[0]):
-        bus.feed(kind, payload, key, at)
-    return bus
 
 
 @pytest.mark.parametrize("delivery", ["receiver", "timed"])
 def test_in_real_time_each_shard_sends_its_receivers_what_the_one_channel_sends(lossy2, delivery):
     s, _, views = lossy2
     p = channel_partition(s)
-    single_bus = realtime_inputs(s, views)
+    single_bus = realtime_arrivals(s, views)
     single = Realtime(s, delivery)
     assert run_main(single.name, partial(single.run, single_bus)) == 0
     finals = {}
     for i in range(2):
-        bus = realtime_inputs(s, views)
+        bus = realtime_arrivals(s, views)
         ch = Realtime(s, delivery, shard=i)
         assert run_main(ch.name, partial(ch.run, bus)) == 0
         for vid in single.ids:  # the same bundles (fates, drawn latencies, due times) and readings, or none
@@ -303,7 +285,7 @@ def test_in_real_time_each_shard_sends_its_receivers_what_the_one_channel_sends(
                 elif topic.startswith("rx"):
                     assert all(abs(a - b) <= 1e-3 for (a, _), (b, _) in zip(mine, want)), (i, topic)
                 else:
-                    assert all(at <= T0 + (k + SENSOR_DEADLINE_STEPS) * s.step_s + 1e-3
+                    assert all(at <= REALTIME_T0 + (k + SENSOR_DEADLINE_STEPS) * s.step_s + 1e-3
                                for k, (at, _) in enumerate(mine)), (i, topic)
         finals[i] = decode_stats(bus.published(STATS)[-1])
         assert {item["receiver"] for item in finals[i]["links"]} == set(p.owned[i])
