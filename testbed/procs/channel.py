@@ -270,7 +270,10 @@ class Lockstep(ChannelSteps):
             else:
                 # the transmitter's beacons of the step, in its sending order (vehicles/attacks.py)
                 self.beacons.setdefault(b.seq, {})[b.sender] = self.extras.pop(key_last, []) + [got]
-        elif kind != "start":  # lockstep needs no start: the truths of tick 0 are the start
+        elif kind == "start":  # lockstep needs no start (the truths of tick 0 are the start): checked, counted
+            if decode_start(payload) is None:
+                self.dropped["start_malformed"] += 1
+        else:
             self.dropped[f"{kind}_unexpected"] += 1
 
     def lose(self, bus: Bus, vid: str) -> None:

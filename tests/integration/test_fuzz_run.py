@@ -259,7 +259,7 @@ def test_malformed_payloads_on_every_key_are_dropped_counted_and_change_nothing(
     coord, channel = info["dropped"]["coordinator"], info["dropped"]["channel"]
     for got, kinds in [(coord.get("state_malformed", 0), ("state",)), (coord.get("stats_malformed", 0), ("stats",)),
                        (channel.get("tx_malformed", 0), ("tx",)), (channel.get("truth_malformed", 0), ("truth",)),
-                       (channel.get("ctl_malformed", 0), ("ctl",))]:
+                       (channel.get("ctl_malformed", 0), ("ctl",)), (channel.get("start_malformed", 0), ("start",))]:
         assert count(before, kinds) <= got <= count(sent, kinds), (kinds, got, coord, channel)
     for vid in vids:  # a vehicle takes start, ctl and its own rx and sensor keys
         got = vehicle_dropped(out, vid)

@@ -98,6 +98,8 @@ def test_lockstep_drops_what_is_malformed_stale_or_a_duplicate_by_reason(lossy):
     bus.feed("tx", orjson.dumps({**orjson.loads(encode_beacon(v0.sent[0])), "speed_mps": "fast"}), v0.sent[0].sender)
     bus.feed("sensor", b"{}", "cav1")  # nothing the channel takes in
     bus.feed("ctl", b"[1]")
+    bus.feed("start", b'{"v": 1, "type": "start", "t0_unix_s": "soon"}')  # lockstep needs none, but counts a bad one
+    bus.feed("start", encode_start(1.0, "lockstep"))  # a good one: nothing to count
     for vid in v0.states:
         bus.feed("truth", truth(v0, vid), vid)
     bus.feed("truth", truth(v0, "cav3"), "cav3")  # a duplicate: tick 0 is still open (its beacons to come)
@@ -113,7 +115,7 @@ def test_lockstep_drops_what_is_malformed_stale_or_a_duplicate_by_reason(lossy):
     ch = Lockstep(s)
     assert run_main(NAME, partial(ch.run, bus)) == 0
     expected = {"truth_malformed": 3, "tx_malformed": 2, "sensor_unexpected": 1, "ctl_malformed": 1,
-                "truth_stale_or_duplicate": 2, "tx_stale_or_duplicate": 2}
+                "start_malformed": 1, "truth_stale_or_duplicate": 2, "tx_stale_or_duplicate": 2}
     assert ch.dropped == expected and final_stats(bus)["dropped"] == dict(sorted(expected.items()))
     for vid in ch.ids:  # and nothing of it reached a vehicle
         assert [m.beacons for m in rx_got(bus, vid, ch.names)] == [tuple(view.delivered[vid]) for view in views]
