@@ -19,7 +19,7 @@ from pathlib import Path
 from channel.link import link_stats_to_wire
 from testbed.bus.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
                                   encode_stats, encode_summary, encode_truth)
-from testbed.config.scenario import time_at
+from testbed.config.scenario import time_at, vehicle_specs
 from testbed.record.derive import EventDeriver
 from testbed.record.foxglove import FoxgloveChannels
 from testbed.record.mcap_io import McapWriter
@@ -55,6 +55,8 @@ class Recording:
         # the senders a beacon may name: the vehicles and the sybil identities of its attackers
         self.ids = frozenset(v.id for v in scenario.vehicles).union(
             *(attack_models.sybil_ids(a) for a in scenario.attackers if a.kind == "sybil"))
+        # per attacker, the other ids its radio claims: its extras (a replay, sybil beacons) on its tx key
+        self.claims = attack_models.identities(vehicle_specs(scenario))
         self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)
@@ -102,7 +104,7 @@ class Recording:
 
     def bus(self, kind: str, who: str, payload: bytes) -> None:
         try:
-            records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids)
+            records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids, self.claims)
         except (ValueError, KeyError, TypeError, AttributeError):
             self.dropped[f"{kind}_malformed"] += 1
             return

@@ -214,8 +214,12 @@ _STRICT = {
 
 
 def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0,
-             senders=_Anyone()) -> list[Record]:
+             senders=_Anyone(), claims: dict | None = None) -> list[Record]:
     """The records of one bus message (``kind`` the key's kind, ``who`` its last chunk).
+
+    ``claims``: per attacking vehicle, the other ids its radio claims (``vehicles.attacks.identities``:
+    a replay's victim, its sybil identities); such a beacon on the attacker's ``tx`` key is recorded
+    on the ``/tx/`` of the id it claims, as the in-process engine records it.
 
     Raises ``ValueError`` (or ``KeyError``/``TypeError``) for a payload that is not what its key says;
     the caller counts and drops it.
@@ -231,8 +235,8 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
         raise ValueError(f"a malformed {typ!r} on {kind}/{who}")
     if kind == "truth" and typ == "truth" and obj["vehicle"] == who:
         return [Record(f"/truth/{who}", "v2x.Truth", ns(obj["k"] * dt), payload, _seq(obj["k"]), obj)]
-    if kind == "tx" and typ == "beacon" and obj["sender"] == who:
-        return [Record(f"/tx/{who}", "v2x.Beacon", ns(obj["gen_time_s"]), payload, _seq(obj["seq"]), obj)]
+    if kind == "tx" and typ == "beacon" and (obj["sender"] == who or obj["sender"] in (claims or {}).get(who, ())):
+        return [Record(f"/tx/{obj['sender']}", "v2x.Beacon", ns(obj["gen_time_s"]), payload, _seq(obj["seq"]), obj)]
     if kind == "rx" and typ == "rx" and obj["receiver"] == who:
         return _rx_records(obj, dt)
     if kind == "rx" and typ == "delivery" and obj["receiver"] == who:

@@ -4,6 +4,7 @@ run without attack, and signing drops what an insider cannot sign (replay, sybil
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -80,8 +81,15 @@ def test_signing_drops_replayed_and_sybil_beacons(tmp_path):
     assert metrics["processes"]["cav3"]["signing"]["expired"] == 0
     want = of_result(run_inprocess(load_scenario("paper-platoon", ["duration_s=6"])))
     assert of_run_dir(tmp_path / "run")["trajectories"] == want["trajectories"]  # nothing got through
-    got = [r.obj()["kind"] for r in read_mcap(tmp_path / "run" / "run.mcap").records if r.topic == "/attacks"]
+    records = read_mcap(tmp_path / "run" / "run.mcap").records
+    got = [r.obj()["kind"] for r in records if r.topic == "/attacks"]
     assert got == ["replay", "sybil"]
+    # the attackers' extras are recorded on the /tx of the id they claim, as the in-process engine
+    # records them: cav1's own 61 and cav3's 41 replays of them; each sybil id's beacons of 3..6 s
+    assert sum(r.topic == "/tx/cav1" for r in records) == 61 + replayed
+    sybil_ids = [f"{s.attackers[1].prefix}{i}" for i in (1, 2)]
+    assert [sum(r.topic == f"/tx/{sid}" for r in records) for sid in sybil_ids] == [31, 31]
+    assert json.loads((tmp_path / "run" / "procs" / "recorder.json").read_text())["dropped"].get("tx_malformed", 0) == 0
 
 
 def test_realtime_channel_gives_the_inprocess_link_numbers_for_replay_and_a_delaying_jam(tmp_path):
