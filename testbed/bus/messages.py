@@ -288,7 +288,9 @@ class State:
     of every beacon the vehicle received, per sender (applied: the wall time it released the beacon
     to its controller - (t0 + generation time); due: the channel's delivery time - generation time,
     the drawn latency plus any in-order hold-back); ``late_deliveries`` (final state only) per
-    sender the number of those beacons that came in after their due time (released at once).
+    sender the number of those beacons that came in after their due time (released at once);
+    ``sensor_missed`` (final state only, a vehicle that awaits sensor readings) the steps whose
+    reading did not come within the vehicle's wait (it decided without one).
     """
 
     vehicle: str
@@ -309,6 +311,7 @@ class State:
     late_deliveries: dict | None = None
     signing: dict | None = None  # final state only, signing on: the beacon checks' counts (pki.Verifier)
     detection: Detection | None = None  # misbehaviour detection on: what the detector did this step
+    sensor_missed: int | None = None  # final state only, real time: steps decided without a sensor reading
 
 
 STATE_SOURCES = ("v2x", "sensor", "fused", "free", "script")
@@ -332,6 +335,8 @@ def encode_state(m: State) -> bytes:
         obj["late_deliveries"] = {s: int(n) for s, n in m.late_deliveries.items()}
     if m.signing is not None:
         obj["signing"] = {str(key): int(n) for key, n in m.signing.items()}
+    if m.sensor_missed is not None:
+        obj["sensor_missed"] = int(m.sensor_missed)
     if m.detection is not None:
         obj["detection"] = {"verdicts": [[v.sender, _f(v.gen_time_s), list(v.flags), bool(v.distrusted)]
                                          for v in m.detection.verdicts],
@@ -406,6 +411,7 @@ def decode_state(payload, vehicles: Container[str]) -> State | None:
             final, errors,
             None if obj.get("speed_next_mps") is None else _float(obj, "speed_next_mps"),
             late, signing, _detection(obj, vehicles),
+            None if obj.get("sensor_missed") is None else _int(obj, "sensor_missed"),
         )
 
     return _decode(payload, "state", build)

@@ -353,6 +353,7 @@ TIMING_LIMITS = {
     "latency_error_p99_s": "max_latency_error_p99_s",
     "step_overrun_fraction": "max_step_overrun_fraction",
     "late_delivery_fraction": "max_late_delivery_fraction",
+    "sensor_missed_fraction": "max_sensor_missed_fraction",
 }
 
 
@@ -387,6 +388,17 @@ def link_fidelity(links: dict[str, dict]) -> dict:
         "late_deliveries": late,
         "late_delivery_fraction": None if late is None else (late / delivered if delivered else 0.0),
     }
+
+
+def sensor_fidelity(missed: dict[str, int | None], steps: int) -> dict:
+    """From each vehicle's final ``sensor_missed`` (None: it awaits no reading, or its process was
+    lost and its final state is a ghost's), over ``steps`` steps per vehicle: the steps decided
+    without the sensor reading the vehicle waited for, summed, and as a fraction of the steps of
+    the vehicles that counted them (None when none did)."""
+    counted = [int(x) for x in missed.values() if x is not None]
+    if not counted:
+        return {"sensor_missed": None, "sensor_missed_fraction": None}
+    return {"sensor_missed": sum(counted), "sensor_missed_fraction": sum(counted) / (len(counted) * steps)}
 
 
 def timing_violations(figures: dict, limits: dict) -> list[dict]:

@@ -38,6 +38,7 @@ UNIT_SUFFIXES = (("_mps3", "m/s^3"), ("_mps2", "m/s^2"), ("_mps", "m/s"), ("_m",
 UNITS = {  # metrics whose name carries no unit suffix
     "collided": "bool", "platoon.string_stability.stable": "bool", "timing_degraded": "bool",
     "platoon.collisions": "count", "timing.step_overrun_count": "count", "timing.late_deliveries": "count",
+    "timing.sensor_missed": "count",
     "platoon.speed_error_l1": "m/s", "platoon.speed_error_l2": "m/s",
     "platoon.gap_error_l1": "m", "platoon.gap_error_l2": "m",
 }

@@ -132,13 +132,16 @@ class TimingConfig(_Strict):
     Defaults: 1 ms of step jitter and of applied-latency error is 1 % of the paper's 100 ms delay
     (the goal figures of issue 13); at most 0.1 % of vehicle steps overrun their step (the goal at
     100 vehicles); at most 1 % of deliveries late (the share the p99 limits already allow above
-    their limit).
+    their limit); at most 1 % of a sensing vehicle's steps decided without its sensor reading
+    (the channel sends it once every truth of the step is in; a vehicle waits half a step).
     """
 
     max_step_jitter_p99_s: Annotated[float, Field(gt=0, le=60)] | None = 1e-3  # p99 |step start - slot|
     max_latency_error_p99_s: Annotated[float, Field(gt=0, le=60)] | None = 1e-3  # worst link, p99 |applied - drawn|
     max_step_overrun_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-3  # of vehicle steps
     max_late_delivery_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2  # of delivered beacons
+    # of the steps of vehicles that await a sensor reading: decided without it (it came too late)
+    max_sensor_missed_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2
 
 
 class SecurityConfig(_Strict):

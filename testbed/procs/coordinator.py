@@ -430,7 +430,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                                      "subject": e.subject, "detail": e.detail}) + "\n")
 
     def finish(startup_s: float, loop_s: float) -> int:
-        from testbed.common.metrics import compute_metrics, link_fidelity, timing_violations, violation_text
+        from testbed.common.metrics import (compute_metrics, link_fidelity, sensor_fidelity, timing_violations,
+                                            violation_text)
         from testbed.common.rundir import write_run
 
         missing = {vid: [k for k in range(n + 1) if k not in states[vid]] for vid in vids}
@@ -475,6 +476,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 "step_jitter_p99_s": float(np.percentile(lateness, 99)) if lateness.size else 0.0,
                 "step_jitter_max_s": float(lateness.max()) if lateness.size else 0.0,
                 **link_fidelity({f"{a}->{b}": link.stats().to_json() for (a, b), link in links.items()}),
+                **sensor_fidelity({vid: states[vid][n].sensor_missed for vid in vids}, n + 1),
                 "limits": s.timing.model_dump(),
             })
             offsets = clock_offsets(t0_holder["t0"])

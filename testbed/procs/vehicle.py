@@ -285,7 +285,8 @@ class Realtime(VehicleSteps):
         self.seen: set[tuple[str, int]] = set()  # (sender, seq) of every beacon taken in
         self.n_taken = 0
         self.readings: dict[int, object] = {}  # sensor readings by step, not yet used
-        self.missed_sensor = 0
+        self.missed_sensor = 0  # steps whose sensor reading did not come within SENSOR_WAIT_STEPS
+        self.awaits_sensor = self.spec.sensor is not None and self.spec.role != "scripted"
         self.lates: list[float] = []  # per step: how late it began against its slot
 
     def release(self, beacon: Beacon, due_s: float, now_unix_s: float, order: int = -1) -> None:
@@ -416,7 +417,7 @@ class Realtime(VehicleSteps):
         self.release_due(began, t_k + DUE_EPS_S)
         self.lates.append(began - slot)
         t = self.send(bus, k)
-        if self.spec.sensor is not None and self.spec.role != "scripted":
+        if self.awaits_sensor:
             if not self.pass_until(bus, slot + SENSOR_WAIT_STEPS * dt, f"sensor reading {k}",
                                    lambda: k in self.readings):
                 self.missed_sensor += 1
@@ -429,7 +430,8 @@ class Realtime(VehicleSteps):
         bus.put("state", encode_state(state_of(
             self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
             latency_errors=self.errors if final else None, late_deliveries=self.late if final else None,
-            speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None)))
+            speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None,
+            sensor_missed=self.missed_sensor if final and self.awaits_sensor else None)))
         self.advance(k, decision)
 
     def run(self, bus: Bus) -> int:

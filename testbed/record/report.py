@@ -240,6 +240,10 @@ def fidelity_line(m: dict) -> str | None:
              part("late deliveries", "late_delivery_fraction",
                   "not counted" if t.get("late_deliveries") is None
                   else f"{t['late_deliveries']} = {pct(t.get('late_delivery_fraction'))}")]
+    if "sensor_missed" in t:  # (a run from before it was counted has no such figure)
+        parts.append(part("sensor readings missed", "sensor_missed_fraction",
+                          "not counted" if t["sensor_missed"] is None
+                          else f"{t['sensor_missed']} = {pct(t.get('sensor_missed_fraction'))}"))
     verdict = "DEGRADED" if m["timing_degraded"] else "ok"
     return f"timing fidelity {verdict}: " + "; ".join(parts)
 

@@ -148,6 +148,8 @@ def test_realtime_reports_timing_and_latency_error(tmp_path):
     assert 19.5 < t["loop_s"] < 30
     assert isinstance(t["step_overrun_count"], int) and 0 <= t["step_overrun_count"] <= 201 * 5
     assert 0.0 <= t["step_jitter_p99_s"] < 0.1
+    # the four CAVs await their sensor readings (the scripted lead does not): each counted its misses
+    assert isinstance(t["sensor_missed"], int) and t["sensor_missed_fraction"] == t["sensor_missed"] / (201 * 4)
     links = m["channel"]["links"]
     assert len(links) == 20
     for name, link in links.items():

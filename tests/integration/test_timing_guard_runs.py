@@ -24,7 +24,8 @@ pytest.importorskip("zenoh")
 from testbed.cli import EXIT_TIMING_DEGRADED  # noqa: E402
 
 RUN_TIMEOUT_S = 180
-FIGURES = {"step_jitter_p99_s", "latency_error_p99_s", "step_overrun_fraction", "late_delivery_fraction"}
+FIGURES = {"step_jitter_p99_s", "latency_error_p99_s", "step_overrun_fraction", "late_delivery_fraction",
+           "sensor_missed_fraction"}
 
 
 def run(out: Path, *args: str, mode: str = "realtime") -> subprocess.CompletedProcess:
@@ -47,7 +48,7 @@ def assert_complete_run(out: Path) -> None:
 
 UNMEETABLE = ["--duration-s", "2", "--set", "timing.max_step_jitter_p99_s=1e-9",
               "--set", "timing.max_latency_error_p99_s=1e-9", "--set", "timing.max_step_overrun_fraction=1",
-              "--set", "timing.max_late_delivery_fraction=1"]
+              "--set", "timing.max_late_delivery_fraction=1", "--set", "timing.max_sensor_missed_fraction=1"]
 
 
 @pytest.mark.parametrize("strict", [False, True], ids=["warn", "strict"])
@@ -58,7 +59,10 @@ def test_unmeetable_limits_mark_the_run_degraded(tmp_path, strict):
     m = metrics_of(out)
     assert m["timing_degraded"] is True
     got = {v["figure"]: v for v in m["timing_violations"]}
-    assert set(got) == {"step_jitter_p99_s", "latency_error_p99_s"}  # overruns, late deliveries <= 100 % always hold
+    # overruns, late deliveries and missed sensor readings <= 100 % always hold
+    assert set(got) == {"step_jitter_p99_s", "latency_error_p99_s"}
+    # every CAV of paper-platoon awaits its sensor reading (the lead, scripted, does not): counted
+    assert isinstance(m["timing"]["sensor_missed"], int) and 0 <= m["timing"]["sensor_missed_fraction"] <= 1
     assert got["step_jitter_p99_s"]["limit"] == 1e-9
     assert got["step_jitter_p99_s"]["value"] == m["timing"]["step_jitter_p99_s"] > 1e-9
     worst = m["timing"]["latency_error_worst_link"]
@@ -81,7 +85,7 @@ def test_an_overloaded_run_is_degraded_by_the_default_limits(tmp_path):
     m = metrics_of(out)
     assert m["timing_degraded"] is True and m["timing"]["limits"] == {
         "max_step_jitter_p99_s": 1e-3, "max_latency_error_p99_s": 1e-3, "max_step_overrun_fraction": 1e-3,
-        "max_late_delivery_fraction": 1e-2}
+        "max_late_delivery_fraction": 1e-2, "max_sensor_missed_fraction": 1e-2}
     assert m["timing_violations"] and {v["figure"] for v in m["timing_violations"]} <= FIGURES
     for v in m["timing_violations"]:
         assert v["value"] > v["limit"] and f"WARNING: timing degraded: {v['figure']}" in p.stderr

@@ -280,7 +280,7 @@ _SEEDS = {
     "state": M.encode_state(M.State("cav1", 3, 0.3, -12.5, 19.75, -0.25, "fused", "acc",
                                     {"a_iadm": 0.5, "s_star": math.nan}, lateness_s=0.001, busy_s=0.002,
                                     final=True, latency_errors={"lead": [0.0001, -0.0002]}, speed_next_mps=19.7,
-                                    late_deliveries={"lead": 1})),
+                                    late_deliveries={"lead": 1}, sensor_missed=2)),
     "stats": M.encode_stats([{"sender": "lead", "receiver": "cav1", "stats": {"sent": 30, "delivered": 29}}],
                             {"tx_malformed": 2}, k=30, final=False),
     "start": M.encode_start(1.7e9, "lockstep"),

@@ -9,18 +9,19 @@ import argparse
 import pytest
 
 from testbed.cli import EXIT_OK, EXIT_TIMING_DEGRADED, _timing_verdict
-from testbed.common.metrics import link_fidelity, timing_violations, violation_text
+from testbed.common.metrics import link_fidelity, sensor_fidelity, timing_violations, violation_text
 from testbed.config.scenario import TimingConfig, load_scenario
 from testbed.record.report import fidelity_line, summary_lines, timing_warnings
 
 DEFAULTS = TimingConfig().model_dump()
 WITHIN = {"step_jitter_p99_s": 0.0004, "latency_error_p99_s": 0.0009, "step_overrun_fraction": 0.0,
-          "late_delivery_fraction": 0.005}
+          "late_delivery_fraction": 0.005, "sensor_missed_fraction": 0.004}
 
 
 def test_defaults_are_the_goal_figures_of_a_100_ms_study():
     assert DEFAULTS == {"max_step_jitter_p99_s": 1e-3, "max_latency_error_p99_s": 1e-3,
-                        "max_step_overrun_fraction": 1e-3, "max_late_delivery_fraction": 1e-2}
+                        "max_step_overrun_fraction": 1e-3, "max_late_delivery_fraction": 1e-2,
+                        "max_sensor_missed_fraction": 1e-2}
     assert load_scenario("paper-platoon").timing == TimingConfig()
 
 
@@ -30,14 +31,14 @@ def test_within_every_limit_no_violation():
 
 def test_equal_to_the_limit_is_within_it():
     at = {"step_jitter_p99_s": 1e-3, "latency_error_p99_s": 1e-3, "step_overrun_fraction": 1e-3,
-          "late_delivery_fraction": 1e-2}
+          "late_delivery_fraction": 1e-2, "sensor_missed_fraction": 1e-2}
     assert timing_violations(at, DEFAULTS) == []
 
 
 def test_each_figure_over_its_limit_is_named_with_value_and_limit():
     # issue 13's N = 20 figures: 3.7 ms jitter, 12.4 ms latency error; 0.5 % overruns, 2 % late
     figures = {"step_jitter_p99_s": 0.0037, "latency_error_p99_s": 0.0124, "step_overrun_fraction": 0.005,
-               "late_delivery_fraction": 0.02}
+               "late_delivery_fraction": 0.02, "sensor_missed_fraction": 0.955}
     got = timing_violations(figures, DEFAULTS)
     assert got == [
         {"figure": "step_jitter_p99_s", "value": 0.0037, "limit_name": "max_step_jitter_p99_s", "limit": 1e-3},
@@ -46,9 +47,22 @@ def test_each_figure_over_its_limit_is_named_with_value_and_limit():
          "limit": 1e-3},
         {"figure": "late_delivery_fraction", "value": 0.02, "limit_name": "max_late_delivery_fraction",
          "limit": 1e-2},
+        {"figure": "sensor_missed_fraction", "value": 0.955, "limit_name": "max_sensor_missed_fraction",
+         "limit": 1e-2},
     ]
     assert violation_text(got[0]) == "step_jitter_p99_s 3.7 ms exceeds timing.max_step_jitter_p99_s 1 ms"
     assert violation_text(got[3]) == "late_delivery_fraction 2 % exceeds timing.max_late_delivery_fraction 1 %"
+    assert violation_text(got[4]) == "sensor_missed_fraction 95.5 % exceeds timing.max_sensor_missed_fraction 1 %"
+
+
+def test_sensor_fidelity_counts_the_vehicles_that_await_readings():
+    # an N = 25 run on two cores whose channel fell behind: 192 of 201 steps without a reading
+    # (cav1), a vehicle without a sensor (lead: None) and a ghost's final state (cav3: None)
+    got = sensor_fidelity({"lead": None, "cav1": 192, "cav2": 4, "cav3": None}, 201)
+    assert got == {"sensor_missed": 196, "sensor_missed_fraction": 196 / 402}
+    assert [v["figure"] for v in timing_violations({**WITHIN, **got}, DEFAULTS)] == ["sensor_missed_fraction"]
+    assert sensor_fidelity({"lead": None}, 201) == {"sensor_missed": None, "sensor_missed_fraction": None}
+    assert sensor_fidelity({"cav1": 0}, 201) == {"sensor_missed": 0, "sensor_missed_fraction": 0.0}
 
 
 def test_a_22_s_latency_error_alone_degrades_the_run():
@@ -108,6 +122,9 @@ def test_fidelity_line_and_warnings():
     assert line.startswith("timing fidelity DEGRADED: step jitter p99 3.7 ms (OVER limit 1.0 ms);")
     assert "latency error p99 0.9 ms on cav1->cav2 (limit 1.0 ms)" in line
     assert "late deliveries not counted (limit 1 %)" in line
+    assert "sensor readings missed" not in line  # a run from before they were counted
+    late_sensor = _metrics("realtime", {**WITHIN, "sensor_missed": 192, "sensor_missed_fraction": 0.955})
+    assert fidelity_line(late_sensor).endswith("; sensor readings missed 192 = 95.5 % (OVER limit 1 %)")
     assert timing_warnings(m) == ["WARNING: timing degraded: step_jitter_p99_s 3.7 ms exceeds "
                                   "timing.max_step_jitter_p99_s 1 ms"]
     ok = _metrics("realtime", WITHIN)

@@ -178,6 +178,7 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     assert all(m.latency_errors is None for m in got[:-1])
     assert {sender: pytest.approx(xs, abs=1e-12) for sender, xs in errors.items()} == got[-1].latency_errors
     assert got[-1].late_deliveries == {sender: 0 for sender in errors}  # all early: the timed path takes them as they come
+    assert got[-1].sensor_missed == 0 and all(m.sensor_missed is None for m in got[:-1])  # every reading in time
     assert errors["lead"][0] == pytest.approx(-0.01, abs=1e-9)  # due 100 ms after, here 90 ms after
     # truth and beacon of step k go out on its slot, its state once its sensor reading is in
     at = {(topic, decode_truth(p, {VID}).k if topic == "truth" else decode_state(p, {VID}).k): clock
@@ -185,6 +186,21 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     for k, view in enumerate(views):
         assert at[("truth", k)] == T0 + view.t_s and at[("state", k)] == T0 + view.t_s + 0.001
     assert (v.dropped, v.missed_sensor) == (0, 0)
+
+
+def test_realtime_final_state_counts_the_steps_decided_without_a_sensor_reading(paper):
+    """The fidelity guard's sensor figure (timing.sensor_missed): a reading that does not come
+    within the vehicle's wait is counted, and the count reaches the final state on the wire."""
+    s, _, views = paper
+    bus = FakeBus(now_unix_s=T0 - 1.0)
+    bus.feed("start", encode_start(T0, "realtime"))
+    realtime_inputs(bus, s, views, drawn_s=0.1, skip_sensor=7)
+    bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
+    v = Realtime.for_scenario(s, VID)
+    assert run_main(VID, partial(v.run, bus)) == 0
+    got = states(bus)
+    assert got[-1].final and got[-1].sensor_missed == 1 == v.missed_sensor
+    assert all(m.sensor_missed is None for m in got[:-1])
 
 
 def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not_its_own(paper):
