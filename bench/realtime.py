@@ -65,6 +65,7 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: boo
         "latency_error_p99_s_median_link": statistics.median(errs) if errs else None,
         "links_with_deliveries": len(errs), "delivered": delivered,
         "late_deliveries": timing.get("late_deliveries"), "late_delivery_fraction": timing.get("late_delivery_fraction"),
+        "sensor_missed": timing.get("sensor_missed"), "sensor_missed_fraction": timing.get("sensor_missed_fraction"),
         "timing_degraded": metrics.get("timing_degraded", False),
         "startup_s": timing.get("startup_s"), "rss": rss.summary(),
     }
