@@ -789,10 +789,10 @@ class Realtime(ChannelSteps):
             return
         now, t0 = bus.now(), self.t0
         live = None
+        silent = self.lost if not self.remote_lost else self.lost | self.remote_lost  # (their beacons stopped)
         for k in sorted(self.bundles):
             have = self.tx_in.get(k, ())
             complete = False
-            silent = self.lost if not self.remote_lost else self.lost | self.remote_lost  # (their beacons stopped)
             if len(have) >= len(self.connected) - len(silent):  # cheap: else surely not all in yet
                 live = [vid for vid in self.connected if vid not in silent] if live is None else live
                 complete = all(vid in have for vid in live)
@@ -959,7 +959,7 @@ def verifier_of(s: Scenario):
     return pki.Verifier.from_document(doc, step_s=s.step_s)
 
 
-def shard_problem(s: Scenario, mode: str, shard: int | None) -> str | None:
+def shard_problem(s: Scenario, shard: int | None) -> str | None:
     """Why this channel process cannot run as asked (None: it can): ``--shard`` must name one of
     the scenario's ``channel.shards`` when there are more than one."""
     n = s.channel.shards
@@ -977,7 +977,7 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
     scenario's ``channel.shards`` (lockstep; its name ``channel-<shard>``)."""
     s = opts.load_scenario()
     run_id = opts.run_id
-    why = shard_problem(s, opts.mode, shard)
+    why = shard_problem(s, shard)
     if why is not None:
         log(NAME, why)
         return 2

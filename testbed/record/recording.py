@@ -52,11 +52,10 @@ class Recording:
             raise RecordingExists(f"{', '.join(map(str, there))} already exists: a recording is never overwritten "
                                   "(record into a new run directory, or remove the old one)")
         self.dt = scenario.step_s
-        # the senders a beacon may name: the vehicles and the sybil identities of its attackers
-        self.ids = frozenset(v.id for v in scenario.vehicles).union(
-            *(attack_models.sybil_ids(a) for a in scenario.attackers if a.kind == "sybil"))
-        # per attacker, the other ids its radio claims: its extras (a replay, sybil beacons) on its tx key
+        # per attacker, the other ids its radio claims: its extras (a replay, sybil beacons) on its tx key;
+        # the senders a beacon may name: the vehicles and those ids (the channel's ``beacon_names``)
         self.claims = attack_models.identities(vehicle_specs(scenario))
+        self.ids = frozenset(v.id for v in scenario.vehicles).union(*self.claims.values())
         self.go_on_when_full = go_on_when_full
         self.mcap = McapWriter(mcap_path)
         self.deriver = EventDeriver(scenario)

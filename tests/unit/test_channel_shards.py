@@ -111,10 +111,10 @@ def test_the_scenario_field_is_validated_naming_the_field(sets, problem):
 
 def test_a_shard_process_is_started_as_one_of_the_scenarios_shards():
     s2 = load_scenario("paper-platoon", ["channel.shards=2"])
-    assert shard_problem(s2, "lockstep", 1) is None and shard_problem(s2, "realtime", 0) is None
-    assert "--shard 0..1" in shard_problem(s2, "lockstep", None) and "--shard 0..1" in shard_problem(s2, "lockstep", 2)
-    assert "one shard" in shard_problem(load_scenario("paper-platoon"), "lockstep", 0)
-    assert shard_problem(load_scenario("paper-platoon"), "realtime", None) is None
+    assert shard_problem(s2, 1) is None and shard_problem(s2, 0) is None
+    assert "--shard 0..1" in shard_problem(s2, None) and "--shard 0..1" in shard_problem(s2, 2)
+    assert "one shard" in shard_problem(load_scenario("paper-platoon"), 0)
+    assert shard_problem(load_scenario("paper-platoon"), None) is None
 
 
 def test_a_shard_may_publish_only_its_own_receivers_keys():
