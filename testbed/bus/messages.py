@@ -4,7 +4,9 @@ Every payload is a JSON object ``{"v": 1, "type": ..., ...}``. Floats are writte
 orjson (the shortest round-trip repr, as ``json.dumps``), so a float decodes to the very same double;
 a decoded float must be finite (NaN, inf and the JSON extensions ``NaN``/``Infinity`` are refused).
 
-``decode_*`` never raises: anything malformed (bad bytes or JSON, wrong version or type, missing or
+``decode_*`` takes the payload's bytes, or the dict ``orjson.loads`` made of them (a caller that
+parsed the payload already, as the recorder does, is not made to parse it twice: orjson refused
+NaN, Infinity and bad UTF-8 either way). It never raises: anything malformed (bad bytes or JSON, wrong version or type, missing or
 ill-typed field, NaN/inf, unknown sender, key/payload mismatch) gives None, and the caller counts
 the message as dropped.
 """
@@ -39,10 +41,13 @@ def _f(x) -> float:
 
 
 def _load(payload, type_: str) -> dict | None:
-    try:  # orjson refuses NaN, Infinity and invalid UTF-8, as the decoders must
-        obj = orjson.loads(bytes(payload))
-    except Exception:
-        return None
+    if isinstance(payload, dict):  # parsed by the caller with orjson.loads (never changed here)
+        obj = payload
+    else:
+        try:  # orjson refuses NaN, Infinity and invalid UTF-8, as the decoders must
+            obj = orjson.loads(bytes(payload))
+        except Exception:
+            return None
     if not isinstance(obj, dict) or obj.get("v") != VERSION or obj.get("type") != type_:
         return None
     if isinstance(obj.get("v"), bool):

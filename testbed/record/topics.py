@@ -231,7 +231,7 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
     # the processes' own strict decoders first (testbed/bus/messages.py): what they refuse is
     # dropped here too, so a record's fields have the types the code below and the deriver expect
     check = _STRICT.get((kind, typ))
-    if check is not None and check(payload, senders) is None:
+    if check is not None and check(obj, senders) is None:  # (the parsed object: parsed once)
         raise ValueError(f"a malformed {typ!r} on {kind}/{who}")
     if kind == "truth" and typ == "truth" and obj["vehicle"] == who:
         return [Record(f"/truth/{who}", "v2x.Truth", ns(obj["k"] * dt), payload, _seq(obj["k"]), obj)]

@@ -234,6 +234,7 @@ def test_a_valid_message_round_trips_exactly(kind):
     def prop(m):
         got = decode_checked(kind, encode(m))
         assert got is not None and same(got, expected(m)), (m, got)
+        assert same(decode_checked(kind, orjson.loads(encode(m))), got)  # parsed by the caller: the same
 
     prop()
 
@@ -389,9 +390,15 @@ def text_mutation(draw, data: bytes):
 @given(mutated())
 def test_mutated_valid_payloads_decode_to_none_or_a_valid_message(case):
     kind, payload = case
-    decode_checked(kind, payload)
+    got = decode_checked(kind, payload)
     for other in KINDS:  # on the wrong key too: whatever arrives on a key is decoded as that key's type
         decode_checked(other, payload)
+    try:  # the object orjson parsed (the recorder's, parsed once) decodes as its bytes do
+        parsed = orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return
+    if isinstance(parsed, dict):
+        assert same(decode_checked(kind, parsed), got), (kind, payload)
 
 
 @fuzz(400)
