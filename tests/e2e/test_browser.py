@@ -53,6 +53,7 @@ def artifact_path() -> Path:
     return root / "viewer.png"
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")
 def test_the_web_viewer_renders_a_finished_run(tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api")

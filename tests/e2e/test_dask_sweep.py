@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 
 import distributed  # noqa: F401 - the test extra has it; a missing dask is a failure, not a skip
+import pytest
 import yaml
 from reduced_sweep import BASE_SET, GRID  # 15 feasible cells x 2 seeds
 
@@ -85,6 +86,7 @@ def _helper(tmp_path: Path, sweep_file: Path, out: Path, allowed_failures: int) 
     return p.returncode, json.loads(lines[-1])
 
 
+@pytest.mark.faults  # a killed worker (pytest -m faults; .ci/run runs them)
 def test_killed_worker_loses_no_run_and_a_failed_chunk_resumes(tmp_path, reduced_sweep):
     path = _sweep_file(tmp_path)
     _, local, p = reduced_sweep  # the same grid and seeds on the local executor (tests/conftest.py)

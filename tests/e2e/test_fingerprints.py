@@ -27,7 +27,15 @@ def test_inprocess_and_batch_give_the_recorded_numbers(name):
     assert compute(name) == RECORDED[name]
 
 
-@pytest.mark.parametrize("name", sorted(RECORDED))
+# In the default suite, lockstep runs the three built-ins that take least time and between them
+# reach the attackers, a stop and the free road (lossy links and paper-platoon run in lockstep in
+# tests/integration/test_multiprocess.py, every model in test_models_multiprocess.py); every
+# built-in runs in lockstep in the `long` stage of .ci/run (pytest -m long).
+QUICK_LOCKSTEP = ("attack-demo", "free-road", "stop")
+
+
+@pytest.mark.parametrize("name", [n if n in QUICK_LOCKSTEP else pytest.param(n, marks=pytest.mark.long)
+                                  for n in sorted(RECORDED)])
 def test_lockstep_gives_the_recorded_numbers(name, tmp_path):
     run_multiprocess(load_scenario(name), tmp_path / "run", mode="lockstep", rerun="none")
     want = RECORDED[name]["inprocess"]

@@ -201,6 +201,7 @@ def test_credentials_are_private_files_and_an_undisturbed_run_counts_nothing(tmp
     assert bus["secure"] is True and "password" not in json.dumps(bus)
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_insecure_run_works_says_the_bus_is_open_and_the_forgeries_then_win(tmp_path, capsys):
     ref = inprocess_run(tmp_path / "inprocess")
     s = scenario()

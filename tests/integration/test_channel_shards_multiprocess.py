@@ -105,6 +105,7 @@ def test_two_channel_shards_decide_their_own_links_and_equal_one_channel_and_inp
     assert procs_with(info["run_id"]) == []
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_a_real_time_run_with_two_shards_gives_every_receiver_its_beacons_from_its_shard(tmp_path):
     out = tmp_path / "rt"
     p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "realtime", "--duration-s",

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from testbed.common.metrics import compute_metrics
 from testbed.common.rundir import write_run
 from testbed.config.scenario import load_scenario
@@ -44,6 +46,7 @@ def test_lockstep_with_detection_equals_inprocess(tmp_path):
     assert rebuilt["misbehaviour"] == m["misbehaviour"] and rebuilt["attacks"] == m["attacks"]
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_realtime_records_and_detects_the_attack(tmp_path):
     # in real time the channel's radar reads each vehicle's newest truth, which may be a step old
     # (about 1.6 m here): the sensor check's tolerance allows for one step (docs/misbehaviour.md)

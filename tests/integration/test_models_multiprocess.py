@@ -36,6 +36,7 @@ def test_a_mixed_platoon_of_every_model_in_lockstep_equals_inprocess(tmp_path):
     assert m == want
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 @pytest.mark.parametrize("name", ["cacc-platoon", "ploeg-platoon"])
 def test_the_new_platoons_run_on_the_wall_clock_without_collision(tmp_path, name):
     s = load_scenario(name, ["duration_s=15"])

@@ -115,7 +115,7 @@ def events_of(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("scenario", ["paper-platoon", "lossy-v2x"])
+@pytest.mark.parametrize("scenario", ["paper-platoon", pytest.param("lossy-v2x", marks=pytest.mark.long)])  # (long: -m long)
 def test_lockstep_equals_inprocess(tmp_path, scenario):
     # the first 60 s through the CLI (the whole runs in lockstep: tests/e2e/test_fingerprints.py)
     ref = inprocess_run(load_scenario(scenario, ["duration_s=60"]), tmp_path / "inprocess")

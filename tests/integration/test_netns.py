@@ -312,6 +312,7 @@ def _run_across(tmp_path: Path, hosts: Hosts, *, tls: bool) -> None:
     assert m_ref == m_out
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
     _run_across(tmp_path, hosts, tls=False)
 

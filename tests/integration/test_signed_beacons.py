@@ -112,6 +112,7 @@ def test_forged_and_replayed_beacons_are_dropped_by_reason_and_change_nothing(tm
     assert "key_pem" not in pki.read_signing(folder / "signing-channel.json")
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_signing_off_runs_and_the_early_copies_then_win(tmp_path):
     ref = inprocess_run(tmp_path / "inprocess")
     s = load_scenario("paper-platoon", ["duration_s=20", "security.signing=off"])
@@ -129,7 +130,7 @@ def test_signing_off_runs_and_the_early_copies_then_win(tmp_path):
     assert (ref / "trajectories.csv").read_bytes() != (forged / "trajectories.csv").read_bytes()
 
 
-@pytest.mark.parametrize("verify", ["on_demand", "all"])
+@pytest.mark.parametrize("verify", [pytest.param("on_demand", marks=pytest.mark.long), "all"])  # (long: pytest -m long)
 def test_realtime_vehicle_drops_forged_deliveries_by_reason(tmp_path, verify):
     """Real time, router ``insecure``: after the coordinator's start an outside session hands cav2
     forged deliveries on ``rx/cav2`` for the first half of the run (the channel's own message
