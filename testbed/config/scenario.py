@@ -269,6 +269,18 @@ def _children(node: Any, key: str, path: str) -> list[Any]:
     return hits
 
 
+def _receives(vehicle: Any) -> bool:
+    """Whether a raw vehicle entry drives on the beacons it receives (connected, not scripted): the
+    vehicles ``vehicles.*.misbehaviour...`` means (``validate`` refuses a detector on the others)."""
+    if not isinstance(vehicle, dict):
+        return True  # (left for the model's own error)
+    controller = vehicle.get("controller")
+    if vehicle.get("role") == "scripted" or (isinstance(controller, dict) and controller.get("model") == "scripted"):
+        return False
+    connected = vehicle.get("connected")
+    return vehicle.get("role") != "human" if connected is None else connected is not False
+
+
 def apply_override(raw: dict, assignment: str, notes: list[str] | None = None) -> dict:
     """Apply one ``--set PATH=VALUE``; list items are addressed by id, index or '*'."""
     notes = [] if notes is None else notes
@@ -286,7 +298,10 @@ def apply_override(raw: dict, assignment: str, notes: list[str] | None = None) -
         nxt: list[Any] = []
         for node in nodes:
             if isinstance(node, list):
-                nxt.extend(_children(node, key, here))
+                items = _children(node, key, here)
+                if key == "*" and keys[0] == "vehicles" and depth == 1 and keys[2:3] == ["misbehaviour"]:
+                    items = [v for v in items if _receives(v)]  # the detector of every V2X receiver
+                nxt.extend(items)
             elif isinstance(node, dict):
                 if node.get(key) is None:
                     node[key] = {}
@@ -473,6 +488,11 @@ def check_semantics(s: Scenario) -> list[str]:
             check = registry.get(v.controller.model).problems
             for problem in (check(v.controller, s.step_s) if check is not None else ()):
                 problems.append(f"vehicles.{v.id}.controller.{problem}")
+        if v.misbehaviour.enabled and (scripted or not v.is_connected):
+            why = ("is scripted: it drives its profile and uses no beacon" if scripted else
+                   "is not connected: it receives no beacon")
+            problems.append(f"vehicles.{v.id}.misbehaviour.enabled: {v.id} {why}, so a detector would check "
+                            "nothing (vehicles.*.misbehaviour... sets only the connected, driven vehicles)")
         if v.role == "human" and v.sensor is None:
             problems.append(f"vehicles.{v.id}.sensor: a human-driven vehicle needs a sensor (its eyes)")
     by_pos = sorted(s.vehicles, key=lambda v: v.initial_position_m)

@@ -496,3 +496,17 @@ def test_channel_shorthand_merges_over_the_default():
 def test_exponent_notation_is_a_number(assignment, key, value):
     # PyYAML (YAML 1.1) reads 1e-2 as a string; it is still the number it reads as
     assert getattr(load_scenario("paper-platoon", [assignment]), key) == value
+
+
+def test_wildcard_misbehaviour_is_set_on_the_receivers_only_and_a_detector_that_checks_nothing_is_refused():
+    s = load_scenario("mixed-traffic", ["vehicles.*.misbehaviour.enabled=true", "vehicles.*.misbehaviour.noise_sigmas=3"])
+    on = {v.id: (v.misbehaviour.enabled, v.misbehaviour.noise_sigmas) for v in s.vehicles}
+    assert on == {"lead": (False, 4.0), "cav1": (True, 3.0), "cav2": (True, 3.0), "human1": (False, 4.0),
+                  "cav4": (True, 3.0)}
+    connected_human = load_scenario("mixed-traffic", ["vehicles.human1.connected=true",
+                                                      "vehicles.*.misbehaviour.enabled=true"])
+    assert connected_human.vehicle("human1").misbehaviour.enabled  # it receives: its detector checks
+    for vid, why in (("lead", "is scripted"), ("human1", "is not connected")):
+        with pytest.raises(ScenarioError) as e:
+            load_scenario("mixed-traffic", [f"vehicles.{vid}.misbehaviour.enabled=true"])
+        assert f"vehicles.{vid}.misbehaviour.enabled: {vid} {why}" in str(e.value)
