@@ -461,7 +461,14 @@ def test_realtime_killed_vehicle_goes_on_as_a_ghost(tmp_path):
     assert len(got) == 151 * 5
     t_kill = killed["k"] * s.step_s
     cav3_after = sources_after(got, "cav3", t_kill + 1.0)
-    assert cav3_after and set(cav3_after) == {"sensor"}
+    # on its sensor, but for a step whose reading came too late (timing.sensor_missed, all vehicles):
+    # eq. 1 then has no sensed gap and takes cav1's beacon (v2x) or nothing (free). Under load that
+    # happened (a test run once saw cav3 on V2X after the kill); cav2's stale beacons (0.5 s timeout)
+    # would put every step on V2X
+    not_sensor = len(cav3_after) - cav3_after.count("sensor")
+    assert cav3_after and set(cav3_after) <= {"sensor", "v2x", "free"}
+    assert not_sensor <= m["timing"]["sensor_missed"] and cav3_after.count("sensor") >= 0.5 * len(cav3_after), \
+        (not_sensor, m["timing"]["sensor_missed"])
     assert float([r for r in got if r["vehicle"] == "cav2"][-1]["speed_mps"]) > 10.0  # the ghost drove on
     assert procs_with(killed["run"]) == []
 
