@@ -223,6 +223,7 @@ def _recorder_pid(run_id: str) -> int:
     raise AssertionError("no recorder process")
 
 
+@pytest.mark.faults  # a killed process (pytest -m faults; .ci/run runs them)
 def test_a_killed_recorder_leaves_files_that_report_and_replay_read(tmp_path):
     from testbed.engines.lockstep import run_lockstep
 

@@ -253,6 +253,7 @@ if __name__ == "__main__":  # the nannies spawn: they re-import this file
 """
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_dask_cluster_on_loopback_gives_the_same_results(reduced, tmp_path):
     import distributed  # noqa: F401 - in the test extra: a missing dask fails this test, never skips it
     src, out = reduced

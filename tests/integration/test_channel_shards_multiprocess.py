@@ -51,6 +51,7 @@ def metrics_of(run: Path) -> dict:
     return m
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_two_channel_shards_decide_their_own_links_and_equal_one_channel_and_inprocess(tmp_path):
     s = load_scenario(SCENARIO, DURATION)
     result = run_inprocess(s)

@@ -26,6 +26,7 @@ def attacked(duration_s: float, from_s: float, until_s: str = ".inf", *more: str
         f"until_s: {until_s}}}]"])
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_lockstep_with_detection_equals_inprocess(tmp_path):
     s = attacked(25, 10, "20")
     ref = tmp_path / "inprocess"

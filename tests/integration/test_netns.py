@@ -312,11 +312,11 @@ def _run_across(tmp_path: Path, hosts: Hosts, *, tls: bool) -> None:
     assert m_ref == m_out
 
 
-@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_lockstep_across_namespaces_equals_inprocess(tmp_path, hosts):
     _run_across(tmp_path, hosts, tls=False)
 
 
+@pytest.mark.long  # minutes of real runs (pytest -m long; .ci/run runs them)
 def test_lockstep_across_namespaces_over_mutual_tls_equals_inprocess(tmp_path, hosts):
     """The multi-host run of docs/deploy.md ("TLS between hosts"): per-run certificates, passwords and
     ACL from ``testbed compose --tls``, every process a client of ``tls/<router address>:7447``."""
