@@ -6,9 +6,9 @@ a decoded float must be finite (NaN, inf and the JSON extensions ``NaN``/``Infin
 
 ``decode_*`` takes the payload's bytes, or the dict ``orjson.loads`` made of them (a caller that
 parsed the payload already, as the recorder does, is not made to parse it twice: orjson refused
-NaN, Infinity and bad UTF-8 either way). It never raises: anything malformed (bad bytes or JSON, wrong version or type, missing or
-ill-typed field, NaN/inf, unknown sender, key/payload mismatch) gives None, and the caller counts
-the message as dropped.
+NaN, Infinity and bad UTF-8 either way). It never raises: anything malformed (bad bytes or JSON,
+wrong version or type, missing or ill-typed field, NaN/inf, unknown sender, key/payload mismatch)
+gives None, and the caller counts the message as dropped.
 """
 
 from __future__ import annotations
