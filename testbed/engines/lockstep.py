@@ -70,7 +70,10 @@ EXIT_TIMEOUT_S = 10.0
 RECORDER_EXIT_TIMEOUT_S = 60.0
 POLL_S = 0.1
 ROUTER_READY_TIMEOUT_S = 30.0
-ROUTER_GRACE_S = 2.0  # a router that left by itself (exit 0): the coordinator's time to exit too
+# a router that left by itself (exit 0, every session of the run closed): the coordinator's time to
+# exit too. Its session closes last thing, but closing Zenoh and the interpreter on two loaded cores
+# can take seconds; a hung coordinator is bounded by its own --max-wall-s anyway
+ROUTER_GRACE_S = 10.0
 INSECURE_NOTE = ("testbed run: --insecure: the run's Zenoh bus is OPEN: no authentication, no access control; "
                  "any process that reaches {ep} can publish as any vehicle, the channel or the coordinator "
                  "(docs/security.md)")
