@@ -1,5 +1,8 @@
 """Every built-in scenario gives the numbers recorded in tests/fingerprints.json, in all three engines.
 
+Before and after moving code, all of them: ``pytest -m "" tests/e2e/test_fingerprints.py`` (the
+default suite runs three of the lockstep ones, ``-m long`` the other seven).
+
 The guard of every refactor (tests/fingerprint.py): in-process and batch compare trajectories,
 metrics and controller internals; a lockstep run (one process per vehicle over Zenoh) its run
 directory's trajectories.csv and metrics.json, against the in-process fingerprint.
