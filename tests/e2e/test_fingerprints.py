@@ -31,9 +31,11 @@ def test_inprocess_and_batch_give_the_recorded_numbers(name):
 
 
 # In the default suite, lockstep runs the three built-ins that take least time and between them
-# reach the attackers, a stop and the free road (lossy links and paper-platoon run in lockstep in
-# tests/integration/test_multiprocess.py, every model in test_models_multiprocess.py); every
-# built-in runs in lockstep in the `long` stage of .ci/run (pytest -m long).
+# reach the attackers, a stop and the free road; parts of two more equal in-process in lockstep
+# there too (tests/integration/test_multiprocess.py: paper-platoon's first 60 s through the CLI,
+# lossy-v2x's first 20 s under malformed payloads), and a platoon of every model
+# (test_models_multiprocess.py). Every built-in runs in lockstep in the `long` stage of .ci/run
+# (pytest -m long).
 QUICK_LOCKSTEP = ("attack-demo", "free-road", "stop")
 
 
