@@ -46,6 +46,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def connected_of(role: Any, connected: Any) -> bool:
+    """Whether a vehicle has a radio: ``connected`` if given, else every role but ``human``."""
+    return role != "human" if connected is None else bool(connected)
+
+
 class VehicleConfig(_Strict):
     id: Annotated[str, Field(pattern=ID_PATTERN)]
     role: Literal["scripted", "cav", "human"]
@@ -61,7 +66,7 @@ class VehicleConfig(_Strict):
 
     @property
     def is_connected(self) -> bool:
-        return self.role != "human" if self.connected is None else self.connected
+        return connected_of(self.role, self.connected)
 
 
 class MetricsConfig(_Strict):
@@ -277,8 +282,7 @@ def _receives(vehicle: Any) -> bool:
     controller = vehicle.get("controller")
     if vehicle.get("role") == "scripted" or (isinstance(controller, dict) and controller.get("model") == "scripted"):
         return False
-    connected = vehicle.get("connected")
-    return vehicle.get("role") != "human" if connected is None else connected is not False
+    return connected_of(vehicle.get("role"), vehicle.get("connected"))
 
 
 def apply_override(raw: dict, assignment: str, notes: list[str] | None = None) -> dict:
