@@ -30,7 +30,21 @@ class FakeBus:
         self.items.append(Item(kind, key, payload, at))
 
     def published(self, topic: str) -> list[bytes]:
-        return [payload for _, t, payload in self.sent if t == topic]
+        """What was put on ``topic`` in order; for ``state``, ``truth`` and ``tx`` also the parts of
+        each lockstep ``step`` put (``messages.split_step``) of that kind, as their own payloads."""
+        import orjson
+
+        from testbed.bus.messages import STEP_PARTS, split_step
+
+        out = []
+        for _, t, payload in self.sent:
+            if t == topic:
+                out.append(payload)
+            elif t == "step" and topic in STEP_PARTS.values():
+                parts = split_step(payload, orjson.loads(payload)["vehicle"])
+                assert parts is not None, payload
+                out += [orjson.dumps(obj) for kind, obj in parts if kind == topic]
+        return out
 
     # --- the Bus --------------------------------------------------------------------------------
     def put(self, topic: str, payload: bytes) -> None:

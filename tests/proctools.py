@@ -59,3 +59,33 @@ def wait_for_bus_json(out: Path, proc: subprocess.Popen | None, timeout_s: float
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise AssertionError(f"{bus} is not JSON ({exc}): {text[:200]!r}") from None
+
+
+class StateSubscription:
+    """``on_state(State)`` for every vehicle state of a run however it travels: on ``state/<id>``
+    (real time, a ghost's) or as the state part of a lockstep vehicle's ``step/<id>``; states that
+    do not decode are left out. ``undeclare()`` ends it (both subscribers)."""
+
+    def __init__(self, z, run_id: str, on_state, vehicles, vehicle: str = "*") -> None:
+        from testbed.bus import keys
+        from testbed.bus.messages import decode_state, split_step
+
+        names = set(vehicles)
+
+        def callback(sample) -> None:
+            who, raw = keys.last(sample.key_expr), sample.payload.to_bytes()
+            if str(sample.key_expr).split("/")[2] == "step":
+                parts = [obj for kind, obj in split_step(raw, who) or () if kind == "state"]
+            else:
+                parts = [raw]
+            for part in parts:
+                m = decode_state(part, names)
+                if m is not None:
+                    on_state(m)
+
+        self.subs = [z.declare_subscriber(key(run_id, vehicle), callback) for key in (keys.state, keys.step)]
+
+    def undeclare(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.subs = []

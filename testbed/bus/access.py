@@ -11,6 +11,8 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 * only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>`` (and,
   with a sharded channel, the shard that steps its ghost once it is lost); its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
+  in lockstep the three come in one ``step/<id>``, which only vehicle ``<id>`` publishes (its
+  receivers take each part as if it came on its own key: a part naming another vehicle is dropped);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
 * each process declares only its own liveliness token ``alive/<name>``; the recorder (and the
   launcher of ``testbed run``) publishes nothing.
@@ -43,7 +45,7 @@ def users(vehicle_ids: list[str]) -> list[str]:
 def allowed_keys(user: str, run_id: str, vehicle_ids: list[str]) -> list[str]:
     """The key expressions ``user`` may publish (put/delete) in run ``run_id``."""
     if user in vehicle_ids:
-        return [keys.tx(run_id, user), keys.truth(run_id, user), keys.state(run_id, user)]
+        return [keys.tx(run_id, user), keys.truth(run_id, user), keys.state(run_id, user), keys.step(run_id, user)]
     if user == CHANNEL:
         return [keys.rx(run_id), keys.sensor(run_id), keys.stats(run_id), keys.state(run_id)]
     if user == COORDINATOR:

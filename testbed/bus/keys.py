@@ -13,6 +13,9 @@
 * ``state/<vehicle>``: what a vehicle did at tick k (true state + decision + internals); in
   lockstep it is also the acknowledgement of tick k; the channel publishes it for a ghost (a
   vehicle whose process was lost);
+* ``step/<vehicle>``: lockstep: a vehicle's ``state`` of tick k, ``truth`` and beacons of k + 1 in
+  one publication (``messages.encode_step``); its subscribers split it into those messages, so
+  what is said above of each holds for its part;
 * ``channel/stats``: the channel's per-link statistics (periodically and a final one); with a
   sharded channel (``channel.shards`` > 1) every shard ``channel-<i>`` publishes its own links'
   stats here, the message naming the shard (``shard``: index, count, receivers), and a vehicle's
@@ -78,6 +81,10 @@ def ctl(run: str) -> str:
 
 def state(run: str, vehicle: str = "*") -> str:
     return f"{run_prefix(run)}/state/{_chunk(vehicle)}"
+
+
+def step(run: str, vehicle: str = "*") -> str:
+    return f"{run_prefix(run)}/step/{_chunk(vehicle)}"
 
 
 def stats(run: str) -> str:

@@ -209,6 +209,51 @@ def decode_truth(payload, vehicles: Container[str]) -> Truth | None:
     return _decode(payload, "truth", build)
 
 
+# --- step: a lockstep vehicle's messages of one tick, in one publication --------------------------
+# In lockstep a vehicle sends, one right after the other, its ``state`` of tick k (none before tick
+# 0), its ``truth`` of k + 1 and its beacons of k + 1 (none after the last tick, or when not
+# connected). ``step/<id>`` carries them as one publication: ``parts``, each part the message it
+# would have been on its own key (the same object, version and type included), so its receivers
+# (channel, coordinator, recorder) split it and handle each part as they handle that key's
+# messages, with the same checks. One publication instead of three takes a tick of N vehicles from
+# 4N publications and 9N deliveries to 2N and 5N (docs/performance.md, lockstep).
+
+STEP_PARTS = {"state": "state", "truth": "truth", "beacon": "tx"}  # a part's type -> the kind of its key
+STEP_MAX_PARTS = 64  # at most one state and one truth; the rest beacons (an attacker's extras included)
+
+
+def encode_step(vehicle: str, parts: list[bytes]) -> bytes:
+    """``step/<vehicle>``: the encoded messages ``parts`` (each from ``encode_state``,
+    ``encode_truth`` or ``encode_beacon``) as one payload, without encoding them again."""
+    return b"".join((_dump({"v": VERSION, "type": "step", "vehicle": vehicle})[:-1], b',"parts":[',
+                     b",".join(parts), b"]}"))
+
+
+def split_step(payload, vehicle: str) -> list[tuple[str, dict]] | None:
+    """The parts of a ``step/<vehicle>`` payload as ``(kind, object)`` in their order, the kind that
+    of the key each would have come on (``state``, ``truth``, ``tx``); None when it is not such a
+    message of ``vehicle``: bad JSON or version, another vehicle's, a part that is no object of
+    those types, more than one state or truth, more than ``STEP_MAX_PARTS``. Each part is checked
+    later, by the decoder of its kind."""
+    obj = _load(payload, "step")
+    if obj is None or obj.get("vehicle") != vehicle:
+        return None
+    parts = obj.get("parts")
+    if not isinstance(parts, list) or len(parts) > STEP_MAX_PARTS:
+        return None
+    out = []
+    for p in parts:
+        typ = p.get("type") if isinstance(p, dict) else None
+        kind = STEP_PARTS.get(typ) if isinstance(typ, str) else None
+        if kind is None:
+            return None
+        out.append((kind, p))
+    kinds = [k for k, _ in out]
+    if kinds.count("state") > 1 or kinds.count("truth") > 1:
+        return None
+    return out
+
+
 # --- rx: what the channel hands a vehicle for tick k --------------------------------------------
 
 @dataclass(frozen=True, slots=True)

@@ -299,6 +299,18 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
     return json.loads((out / "metrics.json").read_text(encoding="utf-8"))
 
 
+def truth_of(sample: zenoh.Sample):
+    """The ``Truth`` a sample carries (None: none, or malformed): a ``truth/<id>`` message, or the
+    truth part of a lockstep ``step/<id>`` (``messages.split_step``)."""
+    from testbed.bus.messages import decode_truth, split_step
+
+    who, raw = keys.last(sample.key_expr), sample.payload.to_bytes()
+    if str(sample.key_expr).split("/")[2] != "step":  # v2x/<run>/<kind>/<id>
+        return decode_truth(raw, (who,))
+    truth = next((obj for kind, obj in split_step(raw, who) or () if kind == "truth"), None)
+    return None if truth is None else decode_truth(truth, (who,))
+
+
 class _Progress:
     """The launcher's progress line: the latest step of one vehicle's truth and the channel's periodic
     counters, kept by Zenoh callbacks (plain assignments), shown from the launcher's wait loop."""
@@ -312,12 +324,11 @@ class _Progress:
         self.subs = []
         if self.bar.enabled:
             self.subs = [z.declare_subscriber(keys.truth(run_id, vids[0]), self._on_truth),
+                         z.declare_subscriber(keys.step(run_id, vids[0]), self._on_truth),
                          z.declare_subscriber(keys.stats(run_id), self._on_stats)]
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        from testbed.bus.messages import decode_truth
-
-        m = decode_truth(sample.payload.to_bytes(), (keys.last(sample.key_expr),))
+        m = truth_of(sample)
         if m is not None:
             self.k = max(self.k, m.k)
 
@@ -446,12 +457,11 @@ class _Faults:
         self.fired: list[dict] = []
         self.timers: list[threading.Timer] = []
         self.lock = threading.Lock()
-        self.sub = z.declare_subscriber(keys.truth(run_id), self._on_truth) if self.pending else None
+        self.subs = [z.declare_subscriber(key(run_id), self._on_truth) for key in (keys.truth, keys.step)] \
+            if self.pending else []
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
-        from testbed.bus.messages import decode_truth
-
-        m = decode_truth(sample.payload.to_bytes(), (keys.last(sample.key_expr),))
+        m = truth_of(sample)
         if m is None:
             return
         t = m.k * self.dt
@@ -484,9 +494,9 @@ class _Faults:
             os.kill(p.pid, signal.SIGCONT)
 
     def close(self) -> None:
-        if self.sub is not None:
-            self.sub.undeclare()
-            self.sub = None
+        for sub in self.subs:
+            sub.undeclare()
+        self.subs = []
         for timer in self.timers:  # a process still paused at the end is resumed, so it can stop
             if timer.is_alive():
                 timer.cancel()

@@ -74,6 +74,27 @@ class Fifo(queue.Queue):
             self._woke = True
             self.not_empty.notify()
 
+    def put_many(self, items) -> None:
+        """``put`` each of ``items`` in order under one lock, with at most one wake-up (the parts of
+        one ``step`` message: ``busio.step_feeder``)."""
+        wake = False
+        with self.mutex:
+            for item in items:
+                kind = item[0] if type(item) is tuple else getattr(item, "kind", None)
+                self.queue.append(item)
+                self.unfinished_tasks += 1
+                if self._every or kind not in self.quiet and (
+                        kind not in self.counted or self._count_one()):
+                    wake = True
+            if wake:
+                self._woke = True
+                self.not_empty.notify()
+
+    def _count_one(self) -> bool:
+        """One more counted item came (the mutex held): True if the wait it ends wants no more."""
+        self._counted_in += 1
+        return self._counted_in >= self._want
+
     def take(self, timeout: float, want: int = 1, every: bool = False):
         """The next item: at once if one is queued, else after waiting (at most ``timeout``) for a
         waking item (``want``: counted items to wait for; ``every``: any item wakes it).

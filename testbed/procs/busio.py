@@ -19,7 +19,7 @@ import zenoh
 
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
-from testbed.bus.messages import decode_ctl
+from testbed.bus.messages import decode_ctl, split_step
 from testbed.procs import Inbox, ProcessExit, sleep_until
 
 STOP_WAIT_S = 10.0  # after its last step a process waits this long for the coordinator's stop
@@ -32,7 +32,7 @@ class Item:
 
     kind: str
     key: str
-    payload: bytes
+    payload: bytes | dict  # dict: a part of a lockstep ``step`` message, parsed (``step_feeder``)
     arrived_unix_s: float
 
 
@@ -102,6 +102,28 @@ def feeder(inbox: Inbox, kind: str):
 
     def callback(sample: zenoh.Sample) -> None:
         q.put(Item(kind, keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    return callback
+
+
+STEP_KINDS = ("state", "truth", "tx")
+
+
+def step_feeder(inbox: Inbox, kinds: tuple[str, ...] = STEP_KINDS):
+    """A subscriber callback for lockstep's ``step/<id>`` (``messages.split_step``): each of its
+    parts of one of ``kinds`` goes on ``inbox`` as the ``Item`` it would have been on its own key
+    (kind ``state``, ``truth`` or ``tx``; its payload the part's parsed object, which the decoders
+    take as they take bytes), all at once (``Fifo.put_many``); a payload that does not split is
+    one item of kind ``step`` with its bytes, for the consumer to count as dropped."""
+    q = inbox.q
+
+    def callback(sample: zenoh.Sample) -> None:
+        who, raw, now = keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()
+        parts = split_step(raw, who)
+        if parts is None:
+            q.put(Item("step", who, raw, now))
+        else:
+            q.put_many([Item(kind, who, obj, now) for kind, obj in parts if kind in kinds])
 
     return callback
 

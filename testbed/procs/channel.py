@@ -1,6 +1,8 @@
 """``testbed channel``: the radio and sensor emulation of a multi-process run, the only path between vehicles.
 
-It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>`` and applies the channel library per
+It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>`` (in lockstep also ``step/<id>``, a
+vehicle's state, truth and beacons of a tick in one message, split by ``busio.step_feeder`` into
+the same items) and applies the channel library per
 directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`` objects
 ``make_links`` builds for the in-process engine) and the sensor emulation (``sense`` with
 ``rng_for(seed, Purpose.SENSOR, id)``).
@@ -73,8 +75,9 @@ the coordinator's ``ctl``: a stop ends it with 0, an abort with 1.
 
 The step logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the
 topics ``rx/<id>``, ``sensor/<id>``, ``state/<id>`` and ``channel/stats``; its inbox items are the
-``truth``, ``tx``, ``start``, ``ctl``, ``state`` (lockstep) messages and ``gone`` (a vehicle's
-liveliness token went); ``main`` is the thin Zenoh adapter around it.
+``truth``, ``tx``, ``start``, ``ctl``, ``state`` (lockstep) messages, ``step`` (lockstep: one that
+did not split, counted as ``step_malformed``) and ``gone`` (a vehicle's liveliness token went);
+``main`` is the thin Zenoh adapter around it.
 """
 
 from __future__ import annotations
@@ -98,7 +101,7 @@ from testbed.config.scenario import Scenario, channel_names, channel_partition, 
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import (Bus, Item, ZenohBus, check_coordinator, expect_of, feeder, gone_feeder, on_ctl,
-                                 wait_stop)
+                                 step_feeder, wait_stop)
 from testbed.procs.ghost import GONE_GRACE_S, ghost_spec, ghost_state
 from vehicles import attacks
 from vehicles.kinematics import KinState, integrate
@@ -273,6 +276,8 @@ class Lockstep(ChannelSteps):
         elif kind == "start":  # lockstep needs no start (the truths of tick 0 are the start): checked, counted
             if decode_start(payload) is None:
                 self.dropped["start_malformed"] += 1
+        elif kind == "step":  # a step message that does not split into its parts (busio.step_feeder)
+            self.dropped["step_malformed"] += 1
         else:
             self.dropped[f"{kind}_unexpected"] += 1
 
@@ -1006,9 +1011,10 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
                 session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
                 publisher(session, keys.stats(run_id)) as pub_stats, \
                 session.liveliness().declare_token(keys.alive(run_id, name)):
-            # the vehicles' states only matter to step a lost vehicle as a ghost (lockstep)
-            state_sub = (session.declare_subscriber(keys.state(run_id), feeder(inbox, "state"))
-                         if opts.mode != "realtime" else None)
+            # lockstep: the vehicles' step messages, split into their states, truths and beacons
+            # (busio.step_feeder); the states only matter to step a lost vehicle as a ghost
+            lockstep_subs = [session.declare_subscriber(keys.state(run_id), feeder(inbox, "state")),
+                             session.declare_subscriber(keys.step(run_id), step_feeder(inbox))] if lockstep else []
             mine = [vid for vid in steps.ids if vid in steps.own]  # a shard: its receivers only
             pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in mine}
             pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in mine})
@@ -1021,7 +1027,7 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
             finally:
                 for p in pubs.values():
                     p.undeclare()
-                if state_sub is not None:
-                    state_sub.undeclare()
+                for sub in lockstep_subs:
+                    sub.undeclare()
 
     return run_main(name, body)

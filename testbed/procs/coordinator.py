@@ -5,7 +5,8 @@
 2. lockstep: publishes ``start``; the tick barrier is then the channel's (it hands out tick k only
    once it holds every vehicle's truth of k, and a vehicle steps to k+1 only on its ``rx`` of k),
    so a tick costs two hops, not three; the coordinator follows the ``state`` of k of every
-   vehicle (its own, or its ghost's from the channel once its process is lost), with a timeout.
+   vehicle (its own, the state part of its ``step`` message, or its ghost's from the channel once
+   its process is lost), with a timeout.
    realtime: publishes ``start`` with the wall-clock origin t0 (a short lead ahead), then collects
    the states as the vehicles step on their own clocks.
 3. Watches every process's liveliness token: a lost process is reported at once (an event on
@@ -44,7 +45,8 @@ from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
 from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
-                                  encode_rx, encode_sensor, encode_start, encode_state, encode_summary)
+                                  encode_rx, encode_sensor, encode_start, encode_state, encode_summary,
+                                  split_step)
 from testbed.common.metrics import run_links
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.common.rundir import write_json_atomic, write_text_atomic
@@ -117,6 +119,17 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
             q.put((kind, keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()))
         return callback
 
+    def on_step(sample: zenoh.Sample) -> None:
+        """Of a vehicle's ``step`` message (lockstep) only its state (``messages.split_step``), as
+        if it came on ``state/<id>``."""
+        who, raw, wall = keys.last(sample.key_expr), sample.payload.to_bytes(), time.time()
+        parts = split_step(raw, who)
+        if parts is None:
+            q.put(("step", who, raw, wall))
+        for kind, obj in parts or ():
+            if kind == "state":
+                q.put(("state", who, obj, wall))
+
     def on_alive(sample: zenoh.Sample) -> None:
         kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
         q.put((kind, keys.last(sample.key_expr), b"", time.time()))
@@ -167,6 +180,8 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 last_stats = m
                 if m["final"] is True:  # decode_stats checked it is a bool
                     final_stats = m
+        elif kind == "step":  # a vehicle's step message that does not split (on_step)
+            dropped["step_malformed"] += 1
         elif kind == "alive":
             if who not in alive:
                 alive.add(who)
@@ -232,6 +247,7 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
 
     def body(session) -> int:
         with session.declare_subscriber(keys.state(run_id), cb("state")), \
+                session.declare_subscriber(keys.step(run_id), on_step), \
                 session.declare_subscriber(keys.stats(run_id), cb("stats")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True), \
                 publisher(session, keys.start(run_id)) as pub_start, \

@@ -7,7 +7,9 @@ with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``sta
 
 * lockstep: after the coordinator's ``start``, step k's truth and beacon go out as soon as step
   k-1 is done; the channel's ``rx/<id>`` message of k (delivered beacons + sensor reading, sent
-  once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier.
+  once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier. The
+  state of k and the truth and beacons of k + 1 go out together, as one ``step/<id>`` message
+  (``messages.encode_step``: one publication a tick instead of three; its receivers split it).
 * realtime: step k starts at the wall-clock slot ``t0 + k * step_s`` of the coordinator's ``start``
   message. Beacons come on ``rx/<id>`` in ``Delivery`` bundles, each with its due time (the
   channel's delivery time on the run's clock). With the channel's ``receiver`` timing (the
@@ -37,7 +39,7 @@ comes in); the counts add ``skipped``, the beacons never read.
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
 logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topics
-``truth``, ``tx`` and ``state``; ``main`` is the thin Zenoh adapter around it.
+``truth``, ``tx`` and ``state`` (real time) or ``step`` (lockstep); ``main`` is the thin Zenoh adapter around it.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from channel.due import DUE_EPS_S
 from testbed.bus import keys
 from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
-                                  encode_beacon, encode_state, encode_truth)
+                                  encode_beacon, encode_state, encode_step, encode_truth)
 from testbed.common.trace import INTERNAL_KEYS, VehicleTrace, record
 from testbed.config.plan import Plan, time_at
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
@@ -123,23 +125,31 @@ class VehicleSteps:
 
     def send(self, bus: Bus, k: int) -> float:
         """Publish the truth at t_k and, if connected, the beacon of step k; returns t_k."""
+        t, out = self.outgoing(k)
+        for topic, payload in out:
+            bus.put(topic, payload)
+        return t
+
+    def outgoing(self, k: int) -> tuple[float, list[tuple[str, bytes]]]:
+        """t_k and what goes out at step k, encoded, in order: ``(topic, payload)`` of the truth at
+        t_k and, if connected, of each beacon (an attacker's extras included, vehicles/attacks.py)."""
         t = time_at(k, self.step_s)
         st = self.state
-        bus.put("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))
+        out = [("truth", encode_truth(Truth(self.spec.id, k, st.position_m, st.speed_mps, st.accel_mps2)))]
         if self.spec.connected:
-            out, self.attack_memory = attacks.transmit(self.spec, st, k, t, self.attack_memory, self.store)
-            for beacon in out:
+            sent, self.attack_memory = attacks.transmit(self.spec, st, k, t, self.attack_memory, self.store)
+            for beacon in sent:
                 if self.signer is None:
-                    bus.put("tx", encode_beacon(beacon))
+                    out.append(("tx", encode_beacon(beacon)))
                 elif beacon.sender != self.spec.id and (beacon.sender, beacon.seq) in self.victim_auth:
                     # a replay: the victim's beacon with the victim's own signature, as it came in
-                    bus.put("tx", encode_beacon(beacon, self.victim_auth[(beacon.sender, beacon.seq)][1]))
+                    out.append(("tx", encode_beacon(beacon, self.victim_auth[(beacon.sender, beacon.seq)][1])))
                 else:
-                    bus.put("tx", encode_beacon(beacon, self.signer.sign(beacon)))
+                    out.append(("tx", encode_beacon(beacon, self.signer.sign(beacon))))
                     self.signed += 1
             if self.victim_auth:
                 self.victim_auth = {key: v for key, v in self.victim_auth.items() if v[0] >= t - self.replay_keep_s}
-        return t
+        return t, out
 
     def keep_victim_auth(self, beacon, auth) -> None:
         """A replaying attacker's record of a victim's signature (its beacons are sent again later)."""
@@ -241,8 +251,9 @@ class Lockstep(VehicleSteps):
                 self.dropped += 1  # a duplicate or a stale message
 
     def step(self, bus: Bus, k: int) -> None:
-        """Step k: truth and beacon out, the channel's ``rx`` of k in, decide, ``state`` out, integrate."""
-        t = self.send(bus, k)
+        """Step k (its truth and beacon already out): the channel's ``rx`` of k in, decide, integrate,
+        then one ``step`` message out: the ``state`` of k with the truth and beacons of k + 1."""
+        t = time_at(k, self.step_s)
         rx = self.wait_for(bus, "rx", k)
         if rx.beacons:
             if self.ondemand is not None:
@@ -253,15 +264,19 @@ class Lockstep(VehicleSteps):
                     self.store = newest_beacons(self.store, got)
         decision = self.decide(t, rx.reading)
         final = k == self.n_steps
-        bus.put("state", encode_state(state_of(self.spec.id, k, t, self.trace, final=final,
-                                               speed_next_mps=decision.speed_next_mps,
-                                               signing=self.signing_counts() if final else None)))
+        parts = [encode_state(state_of(self.spec.id, k, t, self.trace, final=final,
+                                       speed_next_mps=decision.speed_next_mps,
+                                       signing=self.signing_counts() if final else None))]
         self.advance(k, decision)
+        if not final:
+            parts += [payload for _, payload in self.outgoing(k + 1)[1]]
+        bus.put("step", encode_step(self.spec.id, parts))
 
     def run(self, bus: Bus) -> int:
         """The whole run: the coordinator's start, every step, then the wait for its stop."""
         self.wait_for(bus, "start", 0)
         cpu0 = time.process_time()
+        bus.put("step", encode_step(self.spec.id, [payload for _, payload in self.outgoing(0)[1]]))
         for k in range(self.n_steps + 1):  # the channel's rx of k is the barrier: no tick message per step
             self.step(bus, k)
         log(self.spec.id, f"done: {self.n_steps + 1} steps, {self.dropped} messages dropped, "
@@ -491,10 +506,15 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 session.declare_subscriber(keys.sensor(opts.run_id, vehicle_id), feeder(inbox, "sensor")), \
                 session.declare_subscriber(keys.ctl(opts.run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(opts.run_id, COORDINATOR), gone_feeder(inbox)), \
-                publisher(session, keys.truth(opts.run_id, vehicle_id)) as pub_truth, \
-                publisher(session, keys.tx(opts.run_id, vehicle_id)) as pub_tx, \
-                publisher(session, keys.state(opts.run_id, vehicle_id)) as pub_state, \
                 session.liveliness().declare_token(keys.alive(opts.run_id, vehicle_id)):
-            return steps.run(ZenohBus(inbox, {"truth": pub_truth, "tx": pub_tx, "state": pub_state}))
+            # lockstep: one ``step`` publication a tick; real time: truth and beacon at the slot, state after
+            topics = {"step": keys.step} if opts.mode != "realtime" else \
+                {"truth": keys.truth, "tx": keys.tx, "state": keys.state}
+            pubs = {topic: publisher(session, key(opts.run_id, vehicle_id)) for topic, key in topics.items()}
+            try:
+                return steps.run(ZenohBus(inbox, pubs))
+            finally:
+                for p in pubs.values():
+                    p.undeclare()
 
     return run_main(vehicle_id, body)

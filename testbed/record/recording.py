@@ -16,9 +16,11 @@ import errno
 from collections import Counter
 from pathlib import Path
 
+import orjson
+
 from channel.link import link_stats_to_wire
 from testbed.bus.messages import (Event, Rx, State, Truth, encode_beacon, encode_event, encode_rx, encode_state,
-                                  encode_stats, encode_summary, encode_truth)
+                                  encode_stats, encode_summary, encode_truth, split_step)
 from testbed.config.scenario import time_at, vehicle_specs
 from testbed.record.derive import EventDeriver
 from testbed.record.foxglove import FoxgloveChannels
@@ -101,9 +103,21 @@ class Recording:
             for f in self.foxglove.consume(x):
                 self.mcap.write(f)
 
-    def bus(self, kind: str, who: str, payload: bytes) -> None:
+    def bus(self, kind: str, who: str, payload: bytes, obj: dict | None = None) -> None:
+        """One bus message (``obj``: its payload parsed, if the caller has it). A lockstep ``step``
+        message is recorded as its parts (``messages.split_step``), each as if it came on its own
+        key, with the bytes it would have had there: the recording does not depend on how the
+        vehicles bundled their messages."""
+        if kind == "step":
+            parts = split_step(payload, who)
+            if parts is None:
+                self.dropped["step_malformed"] += 1
+                return
+            for part_kind, part in parts:
+                self.bus(part_kind, who, orjson.dumps(part), part)
+            return
         try:
-            records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids, self.claims)
+            records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids, self.claims, obj=obj)
         except (ValueError, KeyError, TypeError, AttributeError):
             self.dropped[f"{kind}_malformed"] += 1
             return

@@ -214,17 +214,20 @@ _STRICT = {
 
 
 def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0.0,
-             senders=_Anyone(), claims: dict | None = None) -> list[Record]:
+             senders=_Anyone(), claims: dict | None = None, obj: dict | None = None) -> list[Record]:
     """The records of one bus message (``kind`` the key's kind, ``who`` its last chunk).
 
     ``claims``: per attacking vehicle, the other ids its radio claims (``vehicles.attacks.identities``:
     a replay's victim, its sybil identities); such a beacon on the attacker's ``tx`` key is recorded
     on the ``/tx/`` of the id it claims, as the in-process engine records it.
 
+    ``obj``: ``payload`` already parsed (a part of a ``step`` message), not parsed again.
+
     Raises ``ValueError`` (or ``KeyError``/``TypeError``) for a payload that is not what its key says;
     the caller counts and drops it.
     """
-    obj = orjson.loads(payload)
+    if obj is None:
+        obj = orjson.loads(payload)
     if not isinstance(obj, dict) or obj.get("v") != VERSION:
         raise ValueError("not a versioned payload")
     typ = obj.get("type")

@@ -375,7 +375,7 @@ def _session(endpoint: str, user: str, password: str):
 def _expected(user: str, rel: str) -> bool:
     """The trust model, written out here on its own (not read from testbed/bus/access.py)."""
     family, _, who = rel.partition("/")
-    if family in ("tx", "truth"):
+    if family in ("tx", "truth", "step"):  # step: a lockstep vehicle's state, truth and beacons in one
         return user == who
     if family == "state":
         return user in (who, "channel", "coordinator")  # the channel and the coordinator step ghosts
@@ -450,7 +450,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
             raise AssertionError(f"the sentinel of {key} never came back")
 
         seen: set[bytes] = set()
-        rels = [f"{family}/{v}" for family in ("tx", "truth", "state") for v in ("lead", "cav1")]
+        rels = [f"{family}/{v}" for family in ("tx", "truth", "state", "step") for v in ("lead", "cav1")]
         rels += ["rx/cav1", "sensor/cav1", "channel/stats", "start", "ctl", "summary", "events"]
         rels += ["*/cav1", "tx/*", "**", "c$*"]  # wildcards: a deny-list ACL let these through
         counts = {True: 0, False: 0}
@@ -463,7 +463,7 @@ def test_generated_acl_lets_each_user_publish_exactly_its_keys(tmp_path):
                 tag = f"{user}:{rel}".encode()
                 assert delivered(z, f"v2x/{run}/{rel}", tag) == allowed, \
                     f"{user} publishing {rel}: expected {'allowed' if allowed else 'denied'}"
-        assert counts == {True: 19, False: 117}  # both kinds were really tried
+        assert counts == {True: 21, False: 131}  # both kinds were really tried
         for user, other in (("cav1", "channel"), ("channel", "cav2")):  # liveliness: only its own token
             z = sessions[1 + users.index(user)]
             denied = z.liveliness().declare_token(f"v2x/{run}/alive/{other}")

@@ -24,7 +24,7 @@ from proctools import live_processes, procs_with, wait_for_bus_json
 
 from testbed.bus import keys
 from testbed.bus.credentials import ENV_VAR, SECRETS_DIR, read_credentials
-from testbed.bus.messages import Rx, Truth, encode_beacon, encode_rx, encode_truth
+from testbed.bus.messages import Rx, Truth, encode_beacon, encode_rx, encode_step, encode_truth
 from testbed.bus.zenoh_conf import client_config
 from testbed.common.metrics import compute_metrics
 from testbed.common.rundir import write_run
@@ -57,14 +57,16 @@ def same_run(ref: Path, out: Path) -> None:
 
 
 def forgeries(run_id: str, n_steps: int) -> list[tuple[str, bytes]]:
-    """Per step: a forged cav1 beacon and truth (cav1 stopped 3 m ahead of where cav2 starts) and a
-    forged rx bundle handing cav2 that beacon."""
+    """Per step: a forged cav1 beacon and truth (cav1 stopped 3 m ahead of where cav2 starts), the
+    two again as a lockstep step message of cav1, and a forged rx bundle handing cav2 that beacon."""
     out = []
     for k in range(n_steps + 1):
         fake = Beacon(sender="cav1", seq=k, gen_time_s=0.1 * k, position_m=-20.0, speed_mps=0.0,
                       accel_mps2=-6.0, length_m=5.0)
         out += [(keys.tx(run_id, "cav1"), encode_beacon(fake)),
                 (keys.truth(run_id, "cav1"), encode_truth(Truth("cav1", k, -20.0, 0.0, -6.0))),
+                (keys.step(run_id, "cav1"), encode_step("cav1", [encode_truth(Truth("cav1", k, -20.0, 0.0, -6.0)),
+                                                                 encode_beacon(fake)])),
                 (keys.rx(run_id, "cav2"), encode_rx(Rx("cav2", k, (fake,), NO_READING)))]
     return out
 

@@ -34,10 +34,9 @@ import orjson
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from proctools import procs_with
+from proctools import StateSubscription, procs_with
 
 from testbed.bus import keys
-from testbed.bus.messages import decode_state
 from testbed.bus.zenoh_conf import client_config
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import run_multiprocess
@@ -116,11 +115,9 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = (), befo
         sessions.append(z)
         t["run"] = run_id
 
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is not None:
-                t["last"] = (m.k, time.time())
-            if m is None or not steps or m.k < steps[0][0]:
+        def on_state(m) -> None:
+            t["last"] = (m.k, time.time())
+            if not steps or m.k < steps[0][0]:
                 return
             k, do = steps.pop(0)
             if "fired" not in t:
@@ -128,7 +125,7 @@ def _at_state(k_at: int, act, sessions: list, t: dict, *, then: tuple = (), befo
             t.setdefault("done", []).append(m.k)
             do(run_id, z)
 
-        t["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
+        t["sub"] = StateSubscription(z, run_id, on_state, IDS, "cav4")
 
     return on_ready
 
@@ -217,12 +214,28 @@ BAD_STATS = {
 }
 
 
-@pytest.mark.parametrize("what", ["state", *BAD_STATS])
+def _step(vehicle: str, parts, **kw) -> bytes:
+    return json.dumps({"v": 1, "type": "step", "vehicle": vehicle, "parts": parts, **kw}).encode()
+
+
+# a lockstep vehicle's step message (state, truth, beacons in one): each one counted once by the
+# coordinator, which takes only its state part (``step_malformed`` when it does not split)
+BAD_STEPS = [("cav2", b"\x00\x01"), ("cav2", _step("cav3", [])), ("cav2", _step("cav2", "parts")),
+             ("cav2", _step("cav2", [{"v": 1, "type": "rx"}])), ("cav2", _step("cav2", [7])),
+             ("cav2", _step("cav2", [{"v": 1, "type": "state"}] * 2)),
+             ("cav2", _step("cav2", [{"v": 1, "type": "state", "vehicle": "cav3", "k": 1}])),
+             ("cav2", _step("cav2", [{"v": 1, "type": "state", "vehicle": "cav2", "k": "1"}])),
+             ("cav2", json.dumps({"v": 2, "type": "step", "vehicle": "cav2", "parts": []}).encode())]
+
+
+@pytest.mark.parametrize("what", ["state", "step", *BAD_STATS])
 def test_malformed_input_to_the_coordinator_is_counted_and_dropped(tmp_path, what):
     s = load_scenario("paper-platoon", [f"duration_s={DURATION_S}"])
     out, sessions, t = tmp_path / "run", [], {}
     if what == "state":
         batch = [(keys.state, who, payload) for who, payload in BAD_STATES]
+    elif what == "step":
+        batch = [(keys.step, who, payload) for who, payload in BAD_STEPS]
     else:
         batch = [(lambda run, _who: keys.stats(run), "", BAD_STATS[what])]
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from proctools import procs_with
+from proctools import StateSubscription, procs_with
 
 from testbed.bus import keys
-from testbed.bus.messages import decode_state, encode_ctl
+from testbed.bus.messages import encode_ctl
 from testbed.bus.zenoh_conf import client_config
 from testbed.common.metrics import compute_metrics
 from testbed.common.rundir import write_run
@@ -46,14 +46,13 @@ def _publish_at_tick(k_at: int, key_of, payload: bytes, sessions: list, done: di
         sessions.append(z)
         done["run"] = run_id
 
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is None or m.vehicle != "cav1" or m.k < k_at or "put" in done:
+        def on_state(m) -> None:
+            if m.vehicle != "cav1" or m.k < k_at or "put" in done:
                 return
             done["put"] = m.k
             z.put(key_of(run_id), payload, congestion_control=BLOCK)
 
-        done["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
+        done["sub"] = StateSubscription(z, run_id, on_state, IDS)
 
     return on_ready
 
@@ -97,13 +96,12 @@ def test_an_undeclared_kill_fails_the_run_and_names_the_process(tmp_path):
         done["run"] = run_id
         pid = next(p for p in procs_with(run_id) if b"--id\0cav2" in Path(f"/proc/{p}/cmdline").read_bytes())
 
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is None or m.vehicle != "cav1" or m.k < 5 or "killed" in done:
+        def on_state(m) -> None:
+            if m.vehicle != "cav1" or m.k < 5 or "killed" in done:
                 return
             done["killed"] = m.k
             os.kill(pid, signal.SIGKILL)
-        done["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
+        done["sub"] = StateSubscription(z, run_id, on_state, IDS)
 
     with pytest.raises(LockstepError) as err:
         _run_with_hook(s, out, on_ready, sessions, done)

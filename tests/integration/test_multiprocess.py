@@ -28,12 +28,11 @@ import time
 from pathlib import Path
 
 import pytest
-from proctools import procs_with
+from proctools import StateSubscription, procs_with
 
 zenoh = pytest.importorskip("zenoh")
 
 from testbed.bus import keys  # noqa: E402
-from testbed.bus.messages import decode_state  # noqa: E402
 from testbed.bus.zenoh_conf import client_config  # noqa: E402
 from testbed.common.metrics import compute_metrics  # noqa: E402
 from testbed.common.rundir import write_run  # noqa: E402
@@ -263,17 +262,16 @@ def _kill_at_tick(victim: str, k_kill: int, flag: str, killed: dict, then: tuple
         killed["run"] = run_id
         killed["kills"] = []
 
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
+        def on_state(m) -> None:
             i = len(killed["kills"])
-            if m is None or i == len(plans) or m.vehicle != plans[i][0] or m.k < plans[i][1]:
+            if i == len(plans) or m.vehicle != plans[i][0] or m.k < plans[i][1]:
                 return
             os.kill(pids[i], signal.SIGKILL)
             killed["kills"].append({"flag": plans[i][2], "wall": time.time(), "k": m.k})
             if i == 0:
                 killed["wall"], killed["k"] = killed["kills"][0]["wall"], m.k
 
-        killed["sub"] = z.declare_subscriber(keys.state(run_id), on_state)
+        killed["sub"] = StateSubscription(z, run_id, on_state, IDS)
 
     return on_ready, sessions
 
@@ -421,7 +419,7 @@ def test_a_signal_stops_the_whole_run_cleanly(tmp_path, sig):
     out = tmp_path / "stopped"
     ticking = threading.Event()
     z = zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
-    sub = z.declare_subscriber("v2x/*/state/cav4", lambda sample: ticking.set())  # readiness: states flow
+    sub = z.declare_subscriber("v2x/*/step/cav4", lambda sample: ticking.set())  # readiness: lockstep steps flow
     run = subprocess.Popen([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "lockstep",
                             "--connect", f"tcp/127.0.0.1:{port}", "--rerun", "none", "--out", str(out)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

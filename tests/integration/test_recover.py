@@ -20,10 +20,8 @@ from pathlib import Path
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from proctools import procs_with
+from proctools import StateSubscription, procs_with
 
-from testbed.bus import keys
-from testbed.bus.messages import decode_state
 from testbed.bus.zenoh_conf import client_config
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import LockstepError, run_multiprocess
@@ -72,13 +70,12 @@ def test_a_killed_coordinator_fails_fast_and_recover_keeps_what_was_recorded(tmp
         z = zenoh.open(client_config(endpoint))
         sessions.append(z)
 
-        def on_state(sample) -> None:
-            m = decode_state(sample.payload.to_bytes(), set(IDS))
-            if m is not None and m.k >= 200 and "kill" not in t:
+        def on_state(m) -> None:
+            if m.k >= 200 and "kill" not in t:
                 t["kill"], t["kill_unix_s"] = time.monotonic(), time.time()
                 os.kill(pid, signal.SIGKILL)
 
-        t["sub"] = z.declare_subscriber(keys.state(run_id, "cav4"), on_state)
+        t["sub"] = StateSubscription(z, run_id, on_state, IDS, "cav4")
 
     try:
         with pytest.raises(LockstepError, match="killed by signal 9"):

@@ -17,13 +17,14 @@ import json
 import threading
 import time
 
+import orjson
 import pytest
 import zenoh
 from test_bus_security import RUN_TIMEOUT_S, inprocess_run, same_run, scenario
 
 from testbed.bus import keys, pki
 from testbed.bus.credentials import SECRETS_DIR
-from testbed.bus.messages import encode_beacon
+from testbed.bus.messages import encode_beacon, split_step
 from testbed.bus.zenoh_conf import client_config
 from testbed.config.scenario import load_scenario
 from testbed.engines.lockstep import run_multiprocess
@@ -61,15 +62,18 @@ class Forger:
         seen: set[bytes] = set()
 
         def replay(sample: zenoh.Sample) -> None:
-            raw = sample.payload.to_bytes()
-            with self.lock:  # a real one, once (the session sees its own replay too)
-                if b'"sig"' not in raw or b'"position_m":-20.0' in raw or raw in seen:
-                    return
-                seen.add(raw)
-                self.sent["replayed"] += 1
-            z.put(tx, raw, congestion_control=BLOCK)
+            # a lockstep vehicle's beacons travel in its step message (messages.split_step): each
+            # signed one is sent again, unchanged, on its tx key
+            parts = split_step(sample.payload.to_bytes(), "cav1") or ()
+            for raw in [orjson.dumps(obj) for kind, obj in parts if kind == "tx"]:
+                with self.lock:  # a real one, once
+                    if b'"sig"' not in raw or raw in seen:
+                        continue
+                    seen.add(raw)
+                    self.sent["replayed"] += 1
+                z.put(tx, raw, congestion_control=BLOCK)
 
-        self.sub = z.declare_subscriber(tx, replay)
+        self.sub = z.declare_subscriber(keys.step(run_id, "cav1"), replay)
 
     def close(self) -> None:
         if self.z is not None:

@@ -81,3 +81,19 @@ def test_tuples_are_sorted_by_their_first_field():
     q.put(("bus", 1))
     q.put(("ctl", 2))
     assert q.take(0.0) == ("bus", 1) and q.take(0.0) == ("ctl", 2)
+
+
+def test_put_many_keeps_the_order_and_wakes_as_its_items_would():
+    # the parts of a lockstep step message (busio.step_feeder): state (quiet), truth (counted), tx
+    q = Fifo(quiet=("state",), counted=("truth",))
+    _later(0.05, q.put_many, [_item("state", "a"), _item("truth", "a")])  # one of two truths: no wake-up
+    _later(0.4, q.put_many, [_item("state", "b"), _item("truth", "b")])  # the second: wakes it
+    t = time.monotonic()
+    first = q.take(5.0, want=2)
+    assert (first.kind, first.key) == ("state", "a") and 0.3 < time.monotonic() - t < 3.0
+    assert [(i.kind, i.key) for i in (q.take(0.0) for _ in range(3))] == [("truth", "a"), ("state", "b"),
+                                                                         ("truth", "b")]
+    _later(0.05, q.put_many, [_item("state", "c"), _item("tx", "c")])  # a beacon wakes it at once
+    t = time.monotonic()
+    assert q.take(5.0, want=5).key == "c" and time.monotonic() - t < 2.0
+    assert q.take(0.0).kind == "tx" and q.qsize() == 0

@@ -606,3 +606,48 @@ def test_a_start_with_a_non_finite_clock_is_refused_at_encoding(t0):
     # source instead of the vehicles dropping its start
     with pytest.raises(ValueError, match="non-finite"):
         M.encode_start(t0, "realtime")
+
+
+# ------------------------------------------------------------------ lockstep's step message
+# ``messages.split_step`` is no decoder (its parts are decoded later, each by its kind's): fuzzed
+# here on its own: it never raises, and what it returns is only ever parts its receivers decode
+# with the decoder of the key each would have come on (the checks of ``decode_checked``).
+_SEEDS["step"] = M.encode_step("cav1", [_SEEDS["state"], _SEEDS["truth"], _SEEDS["beacon_auth"], _SEEDS["beacon"]])
+_STEP_DECODER = {"state": "state", "truth": "truth", "tx": "beacon_auth"}
+
+
+def split_checked(payload, vehicle: str = "cav1"):
+    parts = M.split_step(payload, vehicle)  # an exception here fails the property
+    if parts is not None:
+        assert len(parts) <= M.STEP_MAX_PARTS
+        assert [k for k, _ in parts].count("state") <= 1 and [k for k, _ in parts].count("truth") <= 1
+        for kind, obj in parts:
+            assert isinstance(obj, dict) and kind in _STEP_DECODER, (kind, obj)
+            decode_checked(_STEP_DECODER[kind], obj)
+    return parts
+
+
+def test_the_step_seed_splits_into_its_parts_exactly():
+    parts = split_checked(_SEEDS["step"])
+    assert [k for k, _ in parts] == ["state", "truth", "tx", "tx"]
+    assert [orjson.dumps(obj) for _, obj in parts] == [
+        _SEEDS["state"], _SEEDS["truth"], _SEEDS["beacon_auth"], _SEEDS["beacon"]]
+    assert M.split_step(_SEEDS["step"], "cav2") is None  # on another vehicle's key
+
+
+@fuzz(1000)
+@given(st.one_of(mutated(st.just("step")), mutated().map(lambda case: ("wrapped", M.encode_step("cav1", [case[1]])))))
+def test_mutated_step_messages_split_to_none_or_parts_that_decode_safely(case):
+    split_checked(case[1])
+
+
+@fuzz(300)
+@given(st.binary(max_size=200) | json_values.map(lambda v: json.dumps(v, allow_nan=True).encode()))
+def test_random_bytes_and_json_never_split(payload):
+    assert split_checked(payload) is None
+
+
+@fuzz(300)
+@given(mutated(st.just("step")))
+def test_recorder_survives_mutated_step_messages(recording_factory, case):
+    recorder_takes(recording_factory, "step/cav1", case[1])

@@ -16,7 +16,7 @@ import pytest
 from fakebus import FakeBus, inprocess_steps
 
 from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_state, decode_truth, encode_ctl,
-                                  encode_delivery, encode_rx, encode_sensor, encode_start)
+                                  encode_delivery, encode_rx, encode_sensor, encode_start, split_step)
 from testbed.config.scenario import load_scenario
 from testbed.procs import ProcessExit, run_main
 from testbed.procs.vehicle import SENSOR_WAIT_STEPS, Lockstep, Realtime
@@ -78,8 +78,11 @@ def test_lockstep_publishes_the_engines_trajectory_and_stops_with_0(paper):
     sent = [b for v in views for b in v.sent if b.sender == VID]
     assert [decode_beacon(p, {VID}) for p in bus.published("tx")] == sent
     assert v.dropped == 0
-    # in the engine's order: truth and beacon of k, then the state of k
-    assert [t for _, t, _ in bus.sent[:6]] == ["truth", "tx", "state", "truth", "tx", "state"]
+    # one step message a tick, in the engine's order: truth and beacon of k, then the state of k
+    # with the truth and beacon of k + 1 (none after the last tick)
+    assert [t for _, t, _ in bus.sent] == ["step"] * (s.n_steps + 2)
+    kinds = [[kind for kind, _ in split_step(p, VID)] for _, _, p in bus.sent]
+    assert kinds == [["truth", "tx"]] + [["state", "truth", "tx"]] * s.n_steps + [["state"]]
 
 
 def test_lockstep_drops_what_is_malformed_stale_duplicate_or_not_its_own(paper):
