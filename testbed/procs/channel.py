@@ -1009,8 +1009,7 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
                 session.declare_subscriber(keys.start(run_id), feeder(inbox, "start")), \
                 session.declare_subscriber(keys.ctl(run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
-                publisher(session, keys.stats(run_id)) as pub_stats, \
-                session.liveliness().declare_token(keys.alive(run_id, name)):
+                publisher(session, keys.stats(run_id)) as pub_stats:
             # lockstep: the vehicles' step messages, split into their states, truths and beacons
             # (busio.step_feeder); the states only matter to step a lost vehicle as a ghost
             lockstep_subs = [session.declare_subscriber(keys.state(run_id), feeder(inbox, "state")),
@@ -1022,11 +1021,15 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
             if steps.shard is not None:  # its ghosts' truths, for the other shards
                 pubs.update({f"truth/{vid}": publisher(session, keys.truth(run_id, vid), remote_only=True)
                              for vid in mine})
+            # the token last: the coordinator starts the run once it sees it, and a vehicle's first
+            # step message must find every subscription of this process in place
+            token = session.liveliness().declare_token(keys.alive(run_id, name))
             try:
                 return steps.run(ZenohBus(inbox, {**pubs, STATS: pub_stats}))
             finally:
                 for p in pubs.values():
                     p.undeclare()
+                token.undeclare()
                 for sub in lockstep_subs:
                     sub.undeclare()
 
