@@ -219,7 +219,6 @@ def decode_truth(payload, vehicles: Container[str]) -> Truth | None:
 # 4N publications and 9N deliveries to 2N and 5N (docs/performance.md, lockstep).
 
 STEP_PARTS = {"state": "state", "truth": "truth", "beacon": "tx"}  # a part's type -> the kind of its key
-STEP_MAX_PARTS = 64  # at most one state and one truth; the rest beacons (an attacker's extras included)
 
 
 def encode_step(vehicle: str, parts: list[bytes]) -> bytes:
@@ -233,13 +232,15 @@ def split_step(payload, vehicle: str) -> list[tuple[str, dict]] | None:
     """The parts of a ``step/<vehicle>`` payload as ``(kind, object)`` in their order, the kind that
     of the key each would have come on (``state``, ``truth``, ``tx``); None when it is not such a
     message of ``vehicle``: bad JSON or version, another vehicle's, a part that is no object of
-    those types, more than one state or truth, more than ``STEP_MAX_PARTS``. Each part is checked
-    later, by the decoder of its kind."""
+    those types, more than one state or truth. The beacons are not capped in number (an
+    attacker's flood or sybil extras of a tick, up to the scenario's counts, come in the one
+    message; the work is linear in the payload). Each part is checked later, by the decoder of
+    its kind."""
     obj = _load(payload, "step")
     if obj is None or obj.get("vehicle") != vehicle:
         return None
     parts = obj.get("parts")
-    if not isinstance(parts, list) or len(parts) > STEP_MAX_PARTS:
+    if not isinstance(parts, list):
         return None
     out = []
     for p in parts:

@@ -3,7 +3,8 @@
 It never sees another vehicle's truth: its inputs are the beacons and sensor readings the channel
 hands it. Per step k (the phases of testbed/engines/inprocess.py) it publishes its true state at t_k on
 ``truth/<id>`` and, if connected, its beacon on ``tx/<id>``, then decides on what it got for k
-with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>``.
+with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>`` (in
+lockstep the three in one ``step/<id>`` message, below).
 
 * lockstep: after the coordinator's ``start``, step k's truth and beacon go out as soon as step
   k-1 is done; the channel's ``rx/<id>`` message of k (delivered beacons + sensor reading, sent

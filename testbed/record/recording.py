@@ -106,15 +106,20 @@ class Recording:
     def bus(self, kind: str, who: str, payload: bytes, obj: dict | None = None) -> None:
         """One bus message (``obj``: its payload parsed, if the caller has it). A lockstep ``step``
         message is recorded as its parts (``messages.split_step``), each as if it came on its own
-        key, with the bytes it would have had there: the recording does not depend on how the
-        vehicles bundled their messages."""
+        key, its JSON written again (for what a vehicle's encoder writes, the bytes it would have
+        had there): the recording does not depend on how the vehicles bundled their messages."""
         if kind == "step":
             parts = split_step(payload, who)
             if parts is None:
                 self.dropped["step_malformed"] += 1
                 return
             for part_kind, part in parts:
-                self.bus(part_kind, who, orjson.dumps(part), part)
+                try:  # (orjson reads deeper nesting than it writes: such a part is malformed anyway)
+                    raw = orjson.dumps(part)
+                except (TypeError, ValueError):
+                    self.dropped[f"{part_kind}_malformed"] += 1
+                    continue
+                self.bus(part_kind, who, raw, part)
             return
         try:
             records = from_bus(kind, who, payload, self.dt, self.last_t_s, self.ids, self.claims, obj=obj)

@@ -110,13 +110,14 @@ def test_realtime_channel_gives_the_inprocess_link_numbers_for_replay_and_a_dela
 
 def test_lockstep_flood_equals_inprocess_and_every_copy_is_verified(tmp_path):
     """A flood (vehicles/attacks.py): lockstep equals in process bit for bit; each copy is signed by
-    the attacker, verified by the channel and by each receiver it reaches, and recorded."""
-    s = load_scenario("paper-platoon", ["duration_s=6", "attackers=[{kind: flood, vehicle: cav1, count: 3, "
+    the attacker, verified by the channel and by each receiver it reaches, and recorded. 100 copies a
+    tick: they travel with the attacker's own beacon, truth and state in its one lockstep step message."""
+    s = load_scenario("paper-platoon", ["duration_s=6", "attackers=[{kind: flood, vehicle: cav1, count: 100, "
                                         "from_s: 2, until_s: 4}]"])
     metrics = run_multiprocess(s, tmp_path / "run", mode="lockstep", rerun="none")
     want = of_result(run_inprocess(s))
     assert of_run_dir(tmp_path / "run") == {"trajectories": want["trajectories"], "metrics": want["metrics"]}
-    copies = 3 * 20  # three per step of 2..4 s
+    copies = 100 * 20  # a hundred per step of 2..4 s
     procs = metrics["processes"]
     assert procs["channel"]["signing"]["verified"] == 5 * 61 + copies  # every own beacon and every copy
     assert procs["cav1"]["signing"]["signed"] == 61 + copies
@@ -128,7 +129,7 @@ def test_lockstep_flood_equals_inprocess_and_every_copy_is_verified(tmp_path):
     assert procs["cav1"]["signing"]["verified"] + procs["cav1"]["signing"]["skipped"] == 4 * 60
     records = read_mcap(tmp_path / "run" / "run.mcap").records
     got = [r.obj() for r in records if r.topic == "/attacks"]
-    assert [(a["kind"], a["attacker"], a["params"]) for a in got] == [("flood", "cav1", {"count": 3})]
+    assert [(a["kind"], a["attacker"], a["params"]) for a in got] == [("flood", "cav1", {"count": 100})]
     assert sum(r.topic == "/tx/cav1" for r in records) == 61 + copies  # the copies claim cav1: on its /tx
     assert sum(r.topic == "/rx/cav2/cav1" for r in records) == 60 + copies
     assert not [r.obj() for r in records if r.topic == "/events" and r.obj()["kind"].startswith("burst")]

@@ -6,8 +6,9 @@ test_bus_security.py). Once every process is up (``on_ready``, before tick 0) an
 session on 127.0.0.1 puts a few hundred seeded-random malformed payloads (the project's own
 encoders' payloads, then mutated: truncated, invalid UTF-8, NaN/Infinity, fields removed or
 retyped, huge integers, deep nesting, big lists, ids that are no key chunk, another message's type,
-duplicate keys) on every key: each vehicle's ``tx``, ``rx``, ``truth``, ``sensor`` and ``state``,
-and ``start``, ``ctl``, ``channel/stats``, ``events`` and ``summary``; a thread goes on putting more
+duplicate keys) on every key: each vehicle's ``tx``, ``rx``, ``truth``, ``sensor``, ``state`` and
+``step`` (lockstep's state, truth and beacons in one: there only payloads that do not split, each
+counted as ``step_malformed`` by the channel, the coordinator and the recorder), and ``start``, ``ctl``, ``channel/stats``, ``events`` and ``summary``; a thread goes on putting more
 during the run. Only payloads that the key's decoder refuses are sent (a decodable one would be a
 forgery, not bad input). The recorder used to raise on some payloads the decoders refuse (and the
 run failed: "the run did not go as declared: recorder: exited with status 1");
@@ -34,8 +35,8 @@ from testbed.bus import keys
 from testbed.bus.messages import (Beacon, Event, Rx, State, Truth, decode_beacon, decode_ctl, decode_delivery,
                                   decode_event, decode_rx, decode_sensor, decode_start, decode_state, decode_stats,
                                   decode_summary, decode_truth, encode_beacon, encode_ctl, encode_event, encode_rx,
-                                  encode_sensor, encode_start, encode_state, encode_stats, encode_summary,
-                                  encode_truth)
+                                  encode_sensor, encode_start, encode_state, encode_stats, encode_step,
+                                  encode_summary, encode_truth, split_step)
 from testbed.bus.zenoh_conf import client_config
 from testbed.common.metrics import compute_metrics
 from testbed.common.rundir import write_run
@@ -46,10 +47,10 @@ from testbed.record.recording import Recording
 from vehicles.perception import SensorReading
 
 SCENARIO, DURATION_S, SEED = "paper-platoon", 3.0, 17
-PER_KEY = 8  # payloads per key before tick 0 (30 keys: 240), and as many again during the run
+PER_KEY = 8  # payloads per key before tick 0 (35 keys: 280), and as many again during the run
 RUN_TIMEOUT_S = 180.0
 BAD_CHUNKS = ["a/b", "*", "**", "$x", "cav 1", "", "cav1/", "?"]
-PER_VEHICLE = ("tx", "rx", "truth", "sensor", "state")
+PER_VEHICLE = ("tx", "rx", "truth", "sensor", "state", "step")
 GLOBAL = ("start", "ctl", "stats", "events", "summary")
 
 
@@ -60,6 +61,8 @@ def scenario():
 # ------------------------------------------------------------------ the payloads
 def seeds(kind: str, vid: str) -> bytes:
     """A valid payload of the message a key of ``kind`` carries (for vehicle ``vid``)."""
+    if kind == "step":  # a lockstep vehicle's state, truth and beacon in one
+        return encode_step(vid, [seeds("state", vid), seeds("truth", vid), seeds("tx", vid)])
     b = Beacon(vid, 3, 0.3, 10.0, 15.0, 0.0, 5.0)
     return {
         "tx": encode_beacon(b),
@@ -84,6 +87,8 @@ def decoders(vids) -> dict:
         "truth": [lambda p: decode_truth(p, ids)], "sensor": [decode_sensor], "state": [lambda p: decode_state(p, ids)],
         "start": [decode_start], "ctl": [decode_ctl], "stats": [decode_stats], "events": [decode_event],
         "summary": [decode_summary],
+        # a step that splits on some vehicle's key carries parts its receivers would take: not sent
+        "step": [lambda p: next((parts for v in ids if (parts := split_step(p, v)) is not None), None)],
     }
 
 
@@ -259,7 +264,8 @@ def test_malformed_payloads_on_every_key_are_dropped_counted_and_change_nothing(
     coord, channel = info["dropped"]["coordinator"], info["dropped"]["channel"]
     for got, kinds in [(coord.get("state_malformed", 0), ("state",)), (coord.get("stats_malformed", 0), ("stats",)),
                        (channel.get("tx_malformed", 0), ("tx",)), (channel.get("truth_malformed", 0), ("truth",)),
-                       (channel.get("ctl_malformed", 0), ("ctl",)), (channel.get("start_malformed", 0), ("start",))]:
+                       (channel.get("ctl_malformed", 0), ("ctl",)), (channel.get("start_malformed", 0), ("start",)),
+                       (channel.get("step_malformed", 0), ("step",)), (coord.get("step_malformed", 0), ("step",))]:
         assert count(before, kinds) <= got <= count(sent, kinds), (kinds, got, coord, channel)
     for vid in vids:  # a vehicle takes start, ctl and its own rx and sensor keys
         got = vehicle_dropped(out, vid)

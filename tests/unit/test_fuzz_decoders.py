@@ -619,7 +619,6 @@ _STEP_DECODER = {"state": "state", "truth": "truth", "tx": "beacon_auth"}
 def split_checked(payload, vehicle: str = "cav1"):
     parts = M.split_step(payload, vehicle)  # an exception here fails the property
     if parts is not None:
-        assert len(parts) <= M.STEP_MAX_PARTS
         assert [k for k, _ in parts].count("state") <= 1 and [k for k, _ in parts].count("truth") <= 1
         for kind, obj in parts:
             assert isinstance(obj, dict) and kind in _STEP_DECODER, (kind, obj)

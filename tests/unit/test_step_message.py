@@ -12,7 +12,6 @@ from types import SimpleNamespace
 import orjson
 
 from fakebus import FakeBus
-from testbed.bus import keys
 from testbed.bus.messages import (State, Truth, encode_beacon, encode_state, encode_step, encode_truth,
                                   split_step)
 from testbed.config.scenario import load_scenario
@@ -49,9 +48,8 @@ def test_what_is_not_a_step_message_of_its_key_does_not_split():
            orjson.dumps({**ok, "vehicle": "cav2"}), orjson.dumps({**ok, "parts": {"a": 1}}),
            orjson.dumps({**ok, "parts": [1]}), orjson.dumps({**ok, "parts": [{"type": ["state"]}]}),
            orjson.dumps({**ok, "parts": [{"type": "rx"}]}), encode_step("cav1", [STATE, STATE]),
-           encode_step("cav1", [TRUTH, TRUTH]), encode_step("cav1", [BEACON] * 65)]
+           encode_step("cav1", [TRUTH, TRUTH])]
     assert [split_step(p, "cav1") for p in bad] == [None] * len(bad)
-    assert len(split_step(encode_step("cav1", [STATE, TRUTH] + [BEACON] * 62), "cav1")) == 64
 
 
 def test_the_feeder_puts_each_part_as_its_own_item_and_a_bad_message_as_one_step_item():
@@ -100,3 +98,15 @@ def test_the_recorder_records_a_step_as_its_parts_on_their_own_keys(tmp_path):
                                                   ("step", b"\x00"), ("step", encode_step("cav2", [TRUTH]))])
     assert stepped == apart and any(t == "/truth/cav1" for t, *_ in apart)
     assert dropped_apart == {} and dropped == {"step_malformed": 2}
+
+
+def test_a_part_nested_deeper_than_orjson_writes_is_counted_not_raised(tmp_path):
+    # orjson reads 1024 levels and writes ~254: the recorder writes each part again
+    s = load_scenario("paper-platoon", ["duration_s=1"])
+    deep = b'{"v":1,"type":"truth","vehicle":"cav1","k":' + b"[" * 300 + b"]" * 300 + b"}"
+    payload = b'{"v":1,"type":"step","vehicle":"cav1","parts":[' + deep + b"," + BEACON + b"]}"
+    rec = Recording(s, tmp_path, "r", "lockstep")
+    rec.bus("step", "cav1", payload)
+    rec.close()
+    assert dict(rec.dropped) == {"truth_malformed": 1}
+    assert [r.topic for r in read_mcap(tmp_path / "run.mcap").records if r.topic.startswith("/tx/")] == ["/tx/cav1"]
