@@ -267,8 +267,19 @@ class Rx:
 
 
 def encode_rx(m: Rx) -> bytes:
-    return _dump({"v": VERSION, "type": "rx", "receiver": m.receiver, "k": int(m.k),
-                  "beacons": _beacon_dicts(m.beacons, m.auth), "sensor": _reading_dict(m.reading)})
+    return encode_rx_wire(m.receiver, m.k, _beacon_dicts(m.beacons, m.auth), m.reading)
+
+
+def beacon_wire(b: Beacon, auth: Auth | None = None) -> dict:
+    """A beacon (and its auth) as the JSON object an ``rx`` bundle carries it as: the channel
+    builds it once per beacon and hands it to every receiver's bundle (``encode_rx_wire``)."""
+    return _beacon_dict(b, auth)
+
+
+def encode_rx_wire(receiver: str, k: int, beacons: list[dict], reading: SensorReading) -> bytes:
+    """``encode_rx`` of beacons already turned into their objects (``beacon_wire``): the same bytes."""
+    return _dump({"v": VERSION, "type": "rx", "receiver": receiver, "k": int(k), "beacons": beacons,
+                  "sensor": _reading_dict(reading)})
 
 
 def decode_rx(payload, senders: Container[str]) -> Rx | None:

@@ -94,9 +94,9 @@ from channel.arrays import OUT_DELIVERED, OUT_LOSS, OUT_OUTAGE, OUT_RANGE, Chann
 from channel.link import AOI_KEYS, DUE_EPS_S, LATENCY_KEYS, LinkStats, link_stats_to_wire
 from channel.seeding import Purpose, rng_for
 from testbed.bus import keys
-from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Rx, Truth, decode_beacon_auth,
+from testbed.bus.messages import (DELIVERY_TIMINGS, VERSION, Delivery, Truth, beacon_wire, decode_beacon_auth,
                                   decode_start, decode_state, decode_truth, encode_beacon, encode_delivery,
-                                  encode_rx, encode_sensor, encode_state, encode_stats, encode_truth)
+                                  encode_rx_wire, encode_sensor, encode_state, encode_stats, encode_truth)
 from testbed.config.scenario import Scenario, channel_names, channel_partition, time_at, vehicle_specs
 from testbed.engines.inprocess import Sensing, make_links
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
@@ -365,6 +365,8 @@ class Lockstep(ChannelSteps):
         delivered = {spec.id: [b for _, link in self.inbound[spec.id] for b in link.pop_due(t)]
                      for spec in self.specs if spec.id in own}  # 2. deliver
         sensing = Sensing(self.specs, states)
+        signed = self.verifier is not None
+        wire: dict[int, dict] = {}  # each delivered (beacon, auth) as its JSON object, built once for all receivers
         for spec in self.specs:  # 3. sense, then hand over
             if spec.id not in own:
                 continue  # another shard's receiver
@@ -373,9 +375,13 @@ class Lockstep(ChannelSteps):
             if spec.id in self.ghosts and self.ghosts[spec.id]["from_k"] <= k:
                 self.step_ghost(bus, spec.id, k, reading)
             elif spec.id not in self.lost:
-                got = delivered[spec.id]
-                auth = tuple(p[1] for p in got) if self.verifier is not None else ()
-                bus.put(f"rx/{spec.id}", encode_rx(Rx(spec.id, k, tuple(p[0] for p in got), reading, auth)))
+                beacons = []
+                for p in delivered[spec.id]:
+                    obj = wire.get(id(p))  # (every p is alive in ``delivered`` until the tick's end)
+                    if obj is None:
+                        obj = wire[id(p)] = beacon_wire(p[0], p[1] if signed else None)
+                    beacons.append(obj)
+                bus.put(f"rx/{spec.id}", encode_rx_wire(spec.id, k, beacons, reading))
         self.k_done = k
         if k % self.stats_every == 0 and k < self.n_steps:
             bus.put(STATS, self.stats_payload(k, final=False))

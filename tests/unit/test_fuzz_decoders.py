@@ -650,3 +650,11 @@ def test_random_bytes_and_json_never_split(payload):
 @given(mutated(st.just("step")))
 def test_recorder_survives_mutated_step_messages(recording_factory, case):
     recorder_takes(recording_factory, "step/cav1", case[1])
+
+
+@fuzz(200)
+@given(rxs())
+def test_an_rx_of_beacon_objects_built_once_is_the_same_bytes(m):
+    # the lockstep channel builds each delivered beacon's object once for all its receivers
+    wire = [M.beacon_wire(b, m.auth[i] if m.auth else None) for i, b in enumerate(m.beacons)]
+    assert M.encode_rx_wire(m.receiver, m.k, wire, m.reading) == M.encode_rx(m)
