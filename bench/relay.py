@@ -33,7 +33,7 @@ from pathlib import Path
 from bench.common import goal
 
 NAME = "relay"
-FULL = {"raw_seconds": 5.0, "stage_seconds": 4.0, "rates": (250, 500, 1000, 2000, 4000, 8000, 16000)}
+FULL = {"raw_seconds": 5.0, "stage_seconds": 4.0, "rates": (500, 1000, 2000, 3000, 4000, 5000, 6000, 8000)}
 QUICK = {"raw_seconds": 2.0, "stage_seconds": 2.0, "rates": (500, 2000, 8000)}
 ON_TIME_S = 1e-3
 ON_TIME_FRACTION = 0.99
@@ -221,7 +221,12 @@ def _channel_scenario(duration_s: float):
     })
 
 
-def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
+def _channel(z, ep: str, cfg: dict, tmp: Path, window_s: float | None = None) -> dict:
+    """The channel stages; ``window_s``: the channel's ``--timed-window-s`` (None: its default)."""
+    from testbed.procs.channel import TIMED_WINDOW_S
+
+    tmp = tmp / ("channel" if window_s is None else f"channel-window-{window_s:g}")
+    tmp.mkdir()
     from testbed.bus import keys
     from testbed.bus.messages import encode_ctl, encode_start
     from testbed.config.scenario import dump_yaml
@@ -239,7 +244,8 @@ def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
         ch_log = (tmp / "channel.log").open("w")
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "testbed", "channel", "--run-dir", str(run_dir), "--run-id", run_id,
-             "--connect", ep, "--mode", "realtime", "--delivery", "timed", "--max-wall-s", f"{total_s + 90:.0f}", "--step-timeout-s", "60"],
+             "--connect", ep, "--mode", "realtime", "--delivery", "timed", "--max-wall-s", f"{total_s + 90:.0f}", "--step-timeout-s", "60",
+             *([] if window_s is None else ["--timed-window-s", repr(window_s)])],
             stdout=ch_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=dict(os.environ, PYTHONUNBUFFERED="1")))
         ch_log.close()
@@ -270,7 +276,8 @@ def _channel(z, ep: str, cfg: dict, tmp: Path) -> dict:
                        "on_time_per_s": on_time / stage_s, "latency_error_p99_s": p99})
     good = [st for st in stages if (st["on_time_fraction"] or 0) >= ON_TIME_FRACTION]
     best = max((st["on_time_per_s"] for st in good), default=0.0)
-    return {"stages": stages, "max_on_time_per_s": best, "stage_seconds": stage_s}
+    return {"stages": stages, "max_on_time_per_s": best, "stage_seconds": stage_s,
+            "timed_window_s": TIMED_WINDOW_S if window_s is None else window_s}
 
 
 def run(*, quick: bool, log=print) -> dict:
@@ -290,10 +297,15 @@ def run(*, quick: bool, log=print) -> dict:
         for st in chan["stages"]:
             log(f"  relay channel offered {st['offered_per_s']}/s: {st['on_time_fraction']:.1%} on time, "
                 f"error p99 {1e3 * (st['latency_error_p99_s'] or 0):.2f} ms")
+        # the same with one message per due time (--timed-window-s 0): what the window buys
+        chan0 = _channel(z, ep, cfg, tmp, window_s=0.0)
+        for st in chan0["stages"]:
+            log(f"  relay channel, no window, offered {st['offered_per_s']}/s: {st['on_time_fraction']:.1%} on time, "
+                f"error p99 {1e3 * (st['latency_error_p99_s'] or 0):.2f} ms")
     ratio = chan["max_on_time_per_s"] / raw["msgs_per_s"] if raw.get("msgs_per_s") else None
     goals = {"relay_ratio": goal("channel relays >= 0.5x raw Zenoh pub/sub with correct timing (<= 1 ms)",
                                  "ratio channel / raw", 0.5, higher_is_better=True, value=ratio)}
-    return {"figures": {"config": cfg, "raw": raw, "raw_default_publisher": raw_default, "channel": chan, "ratio": ratio,
+    return {"figures": {"config": cfg, "raw": raw, "raw_default_publisher": raw_default, "channel": chan, "channel_no_window": chan0, "ratio": ratio,
                         "on_time_s": ON_TIME_S, "on_time_fraction_needed": ON_TIME_FRACTION},
             "goals": goals, "notes": []}
 
@@ -305,6 +317,8 @@ def table(result: dict) -> list[tuple[str, str]]:
     return [("raw Zenoh pub/sub, 2 processes via the router (testbed publisher / Zenoh default)",
              " / ".join("n/a" if x is None else f"{x:,.0f} msgs/s" for x in (raw, rawd))),
             ("channel relay, on time (<= 1 ms) at >= 99 %", f"{f['channel']['max_on_time_per_s']:,.0f} msgs/s"),
+            *([("channel relay with one message per due time (--timed-window-s 0)",
+                f"{f['channel_no_window']['max_on_time_per_s']:,.0f} msgs/s")] if "channel_no_window" in f else []),
             ("ratio channel / raw", "n/a" if f["ratio"] is None else f"{f['ratio']:.3f}")]
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -100,6 +101,19 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _timed_window(text: str) -> float:
+    """``--timed-window-s``: a number of seconds in [0, MAX_TIMED_WINDOW_S]."""
+    from testbed.procs.channel import MAX_TIMED_WINDOW_S
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (math.isfinite(value) and 0.0 <= value <= MAX_TIMED_WINDOW_S):
+        raise argparse.ArgumentTypeError(f"must be in [0, {MAX_TIMED_WINDOW_S}] s, got {text}")
+    return value
+
+
 def _process_parsers(sub) -> None:
     """The single processes of a multi-process run, all with the same entry shape (docs/multiprocess.md)."""
     helps = {
@@ -120,6 +134,10 @@ def _process_parsers(sub) -> None:
                             help="real time: receiver (default: each vehicle holds a beacon until its due time "
                                  "on its own clock) or timed (the channel publishes at the due time, for "
                                  "receivers that do not hold, e.g. on other hosts)")
+            sp.add_argument("--timed-window-s", type=_timed_window, default=None, metavar="S",
+                            help="timed delivery: packets due within S of the earliest go out in one message "
+                                 "per receiver, midway between their due times (each at most S/2 early or "
+                                 "late; default 0.0005, 0 for one message per due time; at most 0.002)")
             sp.add_argument("--shard", type=int, metavar="I",
                             help="lockstep, a scenario with channel.shards N > 1: this process is shard I "
                                  "(0..N-1), deciding only its receivers' links (docs/multiprocess.md)")
@@ -206,7 +224,8 @@ def cmd_process(args) -> int:
     if args.command == "channel":
         from testbed.procs.channel import main as channel_main
 
-        return channel_main(opts, delivery=args.delivery, shard=args.shard)
+        kw = {} if args.timed_window_s is None else {"timed_window_s": args.timed_window_s}
+        return channel_main(opts, delivery=args.delivery, shard=args.shard, **kw)
     if args.command == "recorder":
         from testbed.procs.recorder import main as recorder_main
 

@@ -116,6 +116,8 @@ BUNDLE_LEAD_S = 0.002  # ... or this long before the step's earliest beacon is d
 STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: sent once the inbox is idle this long
 STATS = "channel/stats"  # the topic of the link stats
 DECIDE_IDLE_S = 0.0005  # vectorised: the beacons taken are decided at once when nothing else came for this long
+TIMED_WINDOW_S = 0.0005  # timed delivery: packets due within this of the earliest go out in one message per receiver
+MAX_TIMED_WINDOW_S = 0.002  # ... at most (half of it is the most a packet goes out early or late)
 
 
 class ChannelSteps:
@@ -579,11 +581,14 @@ class Realtime(ChannelSteps):
     once its truths are in (or at a deadline)."""
 
     def __init__(self, s: Scenario, delivery: str = "receiver", vectorised: bool = True, verifier=None,
-                 shard: int | None = None) -> None:
+                 shard: int | None = None, timed_window_s: float = TIMED_WINDOW_S) -> None:
         super().__init__(s, verifier, shard)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
+        if not (math.isfinite(timed_window_s) and 0.0 <= timed_window_s <= MAX_TIMED_WINDOW_S):
+            raise ValueError(f"the timed delivery's window must be in [0, {MAX_TIMED_WINDOW_S}] s, got {timed_window_s!r}")
         self.delivery = delivery
+        self.timed_window_s = timed_window_s
         # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link. With
         # attackers, per link too: the arrays hold one packet per link per step, and no jam delay
         self.vectorised = vectorised and delivery == "receiver" and not s.attackers
@@ -841,22 +846,33 @@ class Realtime(ChannelSteps):
 
     # --- timed delivery: the channel publishes at the due time ---------------------------------------
     def deliver_next(self, bus: Bus) -> None:
-        """The packets of the earliest due time: taken off their links and encoded now (up to
-        PREPARE_S ahead), published at the due time less the transport's hop. Doing the work
-        ahead keeps this thread free at the due time, when every vehicle's new messages come in
-        (their arrival times, and so the hop estimate, are taken by the callbacks under the GIL)."""
-        due_heap = self.due_heap
-        target = due_heap[0][0]
-        ready = set()
-        while due_heap and due_heap[0][0] <= target + DUE_EPS_S:
-            ready.add(heapq.heappop(due_heap)[1])
+        """The packets of the earliest due time and of every due time up to ``timed_window_s``
+        after it: taken off their links and encoded now (up to PREPARE_S ahead), one message per
+        receiver, published midway between the first and the last of those due times, less the
+        transport's hop (so each goes out at most half the window early or late; a lone due time
+        at its own). Each due time's packets are taken off their links at that due time, as
+        without the window, so the links' stats (age of information included) do not depend on
+        it. Doing the work ahead keeps this thread free at the due time, when every vehicle's new
+        messages come in (their arrival times, and so the hop estimate, are taken by the
+        callbacks under the GIL); the window spares it a put per due time when the due times are
+        dense (a put costs more than the rest of a packet's relay: docs/performance.md, relay)."""
+        due_heap, link_order = self.due_heap, self.link_order
+        first = due_heap[0][0]
+        targets: list[tuple[float, set]] = []  # the window's due times, each with its links
+        while due_heap and due_heap[0][0] <= first + self.timed_window_s + DUE_EPS_S:
+            d, key = heapq.heappop(due_heap)
+            if targets and d <= targets[-1][0] + DUE_EPS_S:
+                targets[-1][1].add(key)
+            else:
+                targets.append((d, {key}))
         due: dict[str, list] = {}
-        for key in sorted(ready, key=self.link_order.__getitem__):  # the links' own order
-            due.setdefault(key[1], []).extend(self.links[key].pop_due(target + DUE_EPS_S))
+        for target, ready in targets:
+            for key in sorted(ready, key=link_order.__getitem__):  # the links' own order
+                due.setdefault(key[1], []).extend(self.links[key].pop_due(target + DUE_EPS_S))
         out = [(f"rx/{b}", encode_delivery(Delivery(b, tuple(box[0] for box in got), tuple(box[1] for box in got),
                                                     tuple(box[2] for box in got), "timed", self.auth_of(got))))
                for b, got in due.items() if got and b not in self.lost]  # one message per receiver
-        publish_at = self.t0 + target - self.hop_s
+        publish_at = self.t0 + (first + targets[-1][0]) / 2 - self.hop_s
         while (item := bus.get_until(publish_at - 0.0005, "channel input")) is not None:
             self.take(bus, item)  # a packet due by then is delivered right after these
         bus.sleep_until(publish_at)
@@ -981,7 +997,8 @@ def shard_problem(s: Scenario, shard: int | None) -> str | None:
     return None
 
 
-def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None) -> int:
+def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None,
+         timed_window_s: float = TIMED_WINDOW_S) -> int:
     """The channel process; ``delivery`` (real time): ``receiver`` (own-host vehicles hold each
     beacon until its due time) or ``timed`` (published at the due time, for receivers that do not
     hold, e.g. external ones on other hosts). ``shard``: this process is shard ``shard`` of the
@@ -998,7 +1015,8 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
     except ValueError as exc:
         log(name, str(exc))
         return 2
-    steps = Realtime(s, delivery, verifier=verifier, shard=shard) if opts.mode == "realtime" else \
+    steps = Realtime(s, delivery, verifier=verifier, shard=shard, timed_window_s=timed_window_s) \
+        if opts.mode == "realtime" else \
         Lockstep(s, verifier, shard)
     # lockstep: the main thread is woken by each beacon, by the truths once they may all be in, and
     # never by a vehicle's state (kept only to step a lost vehicle as a ghost: sorted at the next

@@ -359,6 +359,19 @@ def test_unknown_mode_is_a_usage_error(capsys):
     assert "invalid choice: 'warp'" in capsys.readouterr().err
 
 
+
+@pytest.mark.parametrize("value, words", [("0.01", "must be in [0, 0.002] s, got 0.01"),
+                                          ("-0.0001", "must be in [0, 0.002] s"),
+                                          ("nan", "must be in [0, 0.002] s"),
+                                          ("soon", "not a number of seconds: 'soon'")])
+def test_channel_timed_window_out_of_range_is_a_usage_error(capsys, tmp_path, value, words):
+    with pytest.raises(SystemExit) as exc:
+        main(["channel", "--run-dir", str(tmp_path), "--run-id", "r", "--mode", "realtime",
+              "--delivery", "timed", "--timed-window-s", value])
+    assert exc.value.code == 2
+    assert f"argument --timed-window-s: {words}" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------- paper
 @pytest.fixture(scope="module")
 def paper(paper_on_a_terminal) -> tuple[Path, subprocess.CompletedProcess]:

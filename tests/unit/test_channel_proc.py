@@ -169,6 +169,74 @@ def test_a_lost_vehicle_goes_on_as_a_ghost_from_the_tick_after_its_last_state(lo
     assert first == 1000.0 + GONE_GRACE_S
 
 
+def _timed_run(s, views, window_s: float, spread_s: float, hop_s: float = 0.002):
+    """The timed channel over ``views``' truths and beacons, vehicle i's beacons generated
+    ``i * spread_s`` after the slot; the bus and the channel."""
+    import dataclasses
+
+    offset = {vid: i * spread_s for i, vid in enumerate(views[0].states)}
+    bus = FakeBus(now_unix_s=T0 - 1.0, poll_s=1e-7)  # (a poll of a passed deadline: 0.1 us, not 100)
+    bus.feed("start", encode_start(T0, "realtime"))
+    for view in views:
+        for vid in view.states:
+            bus.feed("truth", truth(view, vid), vid, T0 + view.t_s + 0.001)
+        for b in sorted(view.sent, key=lambda b: offset[b.sender]):
+            b = dataclasses.replace(b, gen_time_s=b.gen_time_s + offset[b.sender])
+            bus.feed("tx", encode_beacon(b), b.sender, T0 + b.gen_time_s + hop_s)
+    bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
+    ch = Realtime(s, "timed", timed_window_s=window_s)
+    assert run_main(NAME, partial(ch.run, bus)) == 0
+    return bus, ch
+
+
+def test_realtime_timed_window_sends_close_due_times_together_midway_and_keeps_the_stats():
+    # paper-platoon's ideal link (every beacon, 100 ms); the five senders' beacons of a step
+    # 0.1 ms apart: a 0.5 ms window puts a receiver's beacons of a step in one message, sent
+    # midway between the step's first and last due times (0.2 ms from each); no window: one
+    # message per sender, each at its own due time. Either way the same beacons in the same
+    # order, and the same link stats (each due time's packets taken off at that due time)
+    s = load_scenario("paper-platoon", ["duration_s=2"])
+    _, views = inprocess_steps(s)
+    hop_s = 0.002
+    runs = {w: _timed_run(s, views, w, spread_s=1e-4, hop_s=hop_s) for w in (0.0005, 0.0)}
+    got = {}
+    for w, (bus, ch) in runs.items():
+        assert ch.dropped == {}
+        assert ch.hop_s == pytest.approx(hop_s, abs=1e-9)
+        for vid in ch.ids:
+            msgs = [(clock, decode_delivery(p, ch.names)) for clock, topic, p in bus.sent if topic == f"rx/{vid}"]
+            got[w, vid] = msgs
+    errors = []  # the windowed messages' release - due time, over every receiver
+    for vid in runs[0.0][1].ids:
+        windowed, single = got[0.0005, vid], got[0.0, vid]
+        assert [b for _, m in windowed for b in m.beacons] == [b for _, m in single for b in m.beacons]
+        n_senders = len({b.sender for _, m in single for b in m.beacons})
+        assert n_senders >= 1
+        assert len(windowed) * n_senders == len(single)  # one message a step instead of one per sender
+        for clock, m in windowed:  # the step's five due times: the first + 0.2 ms
+            assert len(set(m.due_s)) == n_senders and max(m.due_s) - min(m.due_s) <= 0.0005 + 1e-9
+            first = T0 + view_slot(m.due_s[0] - 0.1, s.step_s) + 0.1
+            assert clock == pytest.approx(first + 2e-4 - hop_s, abs=1e-9)
+            errors += [clock + hop_s - (T0 + d) for d in m.due_s]
+        for clock, m in single:  # each at its own due time
+            assert len(set(m.due_s)) == 1
+            assert clock == pytest.approx(T0 + m.due_s[0] - hop_s, abs=1e-6)
+    assert max(abs(e) for e in errors) == pytest.approx(2e-4, abs=1e-7)  # half the spread of five
+    assert final_stats(runs[0.0005][0])["links"] == final_stats(runs[0.0][0])["links"]
+
+
+def view_slot(t_s: float, step_s: float) -> float:
+    """The slot (a multiple of ``step_s``) within half a step of ``t_s``."""
+    return round(t_s / step_s) * step_s
+
+
+def test_realtime_timed_window_out_of_range_is_refused():
+    s = load_scenario("paper-platoon", ["duration_s=2"])
+    for bad in (-1e-4, 0.0021, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="window"):
+            Realtime(s, "timed", timed_window_s=bad)
+
+
 def test_realtime_timed_delivers_at_the_due_time_and_senses_once_the_truths_are_in():
     s = load_scenario("paper-platoon", ["duration_s=2"])  # the ideal link: every beacon, 100 ms
     _, views = inprocess_steps(s)
