@@ -297,15 +297,16 @@ def run(*, quick: bool, log=print) -> dict:
         for st in chan["stages"]:
             log(f"  relay channel offered {st['offered_per_s']}/s: {st['on_time_fraction']:.1%} on time, "
                 f"error p99 {1e3 * (st['latency_error_p99_s'] or 0):.2f} ms")
-        # the same with one message per due time (--timed-window-s 0): what the window buys
-        chan0 = _channel(z, ep, cfg, tmp, window_s=0.0)
-        for st in chan0["stages"]:
+        # the same with one message per due time (--timed-window-s 0): what the window buys (not
+        # in --quick)
+        chan0 = None if quick else _channel(z, ep, cfg, tmp, window_s=0.0)
+        for st in (chan0 or {}).get("stages", []):
             log(f"  relay channel, no window, offered {st['offered_per_s']}/s: {st['on_time_fraction']:.1%} on time, "
                 f"error p99 {1e3 * (st['latency_error_p99_s'] or 0):.2f} ms")
     ratio = chan["max_on_time_per_s"] / raw["msgs_per_s"] if raw.get("msgs_per_s") else None
     goals = {"relay_ratio": goal("channel relays >= 0.5x raw Zenoh pub/sub with correct timing (<= 1 ms)",
                                  "ratio channel / raw", 0.5, higher_is_better=True, value=ratio)}
-    return {"figures": {"config": cfg, "raw": raw, "raw_default_publisher": raw_default, "channel": chan, "channel_no_window": chan0, "ratio": ratio,
+    return {"figures": {"config": cfg, "raw": raw, "raw_default_publisher": raw_default, "channel": chan, **({"channel_no_window": chan0} if chan0 else {}), "ratio": ratio,
                         "on_time_s": ON_TIME_S, "on_time_fraction_needed": ON_TIME_FRACTION},
             "goals": goals, "notes": []}
 

@@ -137,7 +137,8 @@ def _process_parsers(sub) -> None:
             sp.add_argument("--timed-window-s", type=_timed_window, default=None, metavar="S",
                             help="timed delivery: packets due within S of the earliest go out in one message "
                                  "per receiver, midway between their due times (each at most S/2 early or "
-                                 "late; default 0.0005, 0 for one message per due time; at most 0.002)")
+                                 "late; default 0.0005, 0 for one message per due time; at most 0.001; "
+                                 "only with --mode realtime --delivery timed)")
             sp.add_argument("--shard", type=int, metavar="I",
                             help="lockstep, a scenario with channel.shards N > 1: this process is shard I "
                                  "(0..N-1), deciding only its receivers' links (docs/multiprocess.md)")
@@ -224,6 +225,15 @@ def cmd_process(args) -> int:
     if args.command == "channel":
         from testbed.procs.channel import main as channel_main
 
+        timed = opts.mode == "realtime" and args.delivery == "timed"
+        if args.timed_window_s is not None and not timed:
+            print("testbed channel: --timed-window-s is a setting of the timed delivery: it needs "
+                  "--mode realtime --delivery timed", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if args.delivery == "timed" and opts.mode != "realtime":
+            print("testbed channel: --delivery timed is a real-time setting: it needs --mode realtime "
+                  "(lockstep hands each vehicle its beacons with its tick)", file=sys.stderr)
+            return EXIT_BAD_INPUT
         kw = {} if args.timed_window_s is None else {"timed_window_s": args.timed_window_s}
         return channel_main(opts, delivery=args.delivery, shard=args.shard, **kw)
     if args.command == "recorder":

@@ -117,7 +117,7 @@ STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: 
 STATS = "channel/stats"  # the topic of the link stats
 DECIDE_IDLE_S = 0.0005  # vectorised: the beacons taken are decided at once when nothing else came for this long
 TIMED_WINDOW_S = 0.0005  # timed delivery: packets due within this of the earliest go out in one message per receiver
-MAX_TIMED_WINDOW_S = 0.002  # ... at most (half of it is the most a packet goes out early or late)
+MAX_TIMED_WINDOW_S = 0.001  # ... at most (half of it is the most a packet goes out early or late)
 
 
 class ChannelSteps:
@@ -855,10 +855,16 @@ class Realtime(ChannelSteps):
         it. Doing the work ahead keeps this thread free at the due time, when every vehicle's new
         messages come in (their arrival times, and so the hop estimate, are taken by the
         callbacks under the GIL); the window spares it a put per due time when the due times are
-        dense (a put costs more than the rest of a packet's relay: docs/performance.md, relay)."""
+        dense (a put costs more than the rest of a packet's relay: docs/performance.md, relay).
+        A packet taken in while waiting for the publication (a latency shorter than PREPARE_S plus
+        the hop) whose due time falls before the last of the window goes out right after these,
+        as one due before the first always did: with such latencies the timed delivery is late
+        anyway, and ``--timed-window-s 0`` narrows it to the old case."""
         due_heap, link_order = self.due_heap, self.link_order
         first = due_heap[0][0]
         targets: list[tuple[float, set]] = []  # the window's due times, each with its links
+        # (past the run's end too: without the window those are prepared PREPARE_S ahead and sent
+        # as well, and the window is shorter than that)
         while due_heap and due_heap[0][0] <= first + self.timed_window_s + DUE_EPS_S:
             d, key = heapq.heappop(due_heap)
             if targets and d <= targets[-1][0] + DUE_EPS_S:

@@ -360,9 +360,9 @@ def test_unknown_mode_is_a_usage_error(capsys):
 
 
 
-@pytest.mark.parametrize("value, words", [("0.01", "must be in [0, 0.002] s, got 0.01"),
-                                          ("-0.0001", "must be in [0, 0.002] s"),
-                                          ("nan", "must be in [0, 0.002] s"),
+@pytest.mark.parametrize("value, words", [("0.0011", "must be in [0, 0.001] s, got 0.0011"),
+                                          ("-0.0001", "must be in [0, 0.001] s"),
+                                          ("nan", "must be in [0, 0.001] s"),
                                           ("soon", "not a number of seconds: 'soon'")])
 def test_channel_timed_window_out_of_range_is_a_usage_error(capsys, tmp_path, value, words):
     with pytest.raises(SystemExit) as exc:
@@ -370,6 +370,17 @@ def test_channel_timed_window_out_of_range_is_a_usage_error(capsys, tmp_path, va
               "--delivery", "timed", "--timed-window-s", value])
     assert exc.value.code == 2
     assert f"argument --timed-window-s: {words}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--mode", "realtime", "--timed-window-s", "0.0005"], "--timed-window-s is a setting of the timed delivery"),
+    (["--mode", "lockstep", "--delivery", "timed", "--timed-window-s", "0"], "--timed-window-s is a setting"),
+    (["--mode", "lockstep", "--delivery", "timed"], "--delivery timed is a real-time setting"),
+])
+def test_channel_timed_settings_outside_timed_delivery_exit_2(capsys, tmp_path, argv, words):
+    # (a setting that would do nothing is refused before the process starts: no session opened)
+    assert main(["channel", "--run-dir", str(tmp_path), "--run-id", "r", "--connect", "tcp/127.0.0.1:7447", *argv]) == 2
+    assert words in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- paper

@@ -170,11 +170,14 @@ def test_a_lost_vehicle_goes_on_as_a_ghost_from_the_tick_after_its_last_state(lo
 
 
 def _timed_run(s, views, window_s: float, spread_s: float, hop_s: float = 0.002):
-    """The timed channel over ``views``' truths and beacons, vehicle i's beacons generated
-    ``i * spread_s`` after the slot; the bus and the channel."""
+    """The timed channel over ``views``' truths and beacons, the beacons of the last of the n
+    vehicles generated at the slot, of the one before ``spread_s`` after it, ..., of the first
+    ``(n - 1) * spread_s`` after it: due order is the reverse of the links' order, so a message
+    in due order differs from one in link order; the bus and the channel."""
     import dataclasses
 
-    offset = {vid: i * spread_s for i, vid in enumerate(views[0].states)}
+    n = len(views[0].states)
+    offset = {vid: (n - 1 - i) * spread_s for i, vid in enumerate(views[0].states)}
     bus = FakeBus(now_unix_s=T0 - 1.0, poll_s=1e-7)  # (a poll of a passed deadline: 0.1 us, not 100)
     bus.feed("start", encode_start(T0, "realtime"))
     for view in views:
@@ -232,7 +235,7 @@ def view_slot(t_s: float, step_s: float) -> float:
 
 def test_realtime_timed_window_out_of_range_is_refused():
     s = load_scenario("paper-platoon", ["duration_s=2"])
-    for bad in (-1e-4, 0.0021, float("nan"), float("inf")):
+    for bad in (-1e-4, 0.0011, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="window"):
             Realtime(s, "timed", timed_window_s=bad)
 
