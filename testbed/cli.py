@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from pathlib import Path
@@ -102,15 +101,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _timed_window(text: str) -> float:
-    """``--timed-window-s``: a number of seconds in [0, MAX_TIMED_WINDOW_S]."""
-    from testbed.procs.channel import MAX_TIMED_WINDOW_S
+    """``--timed-window-s``: a number of seconds the channel takes (``timed_window_problem``)."""
+    from testbed.procs.channel import timed_window_problem
 
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
-    if not (math.isfinite(value) and 0.0 <= value <= MAX_TIMED_WINDOW_S):
-        raise argparse.ArgumentTypeError(f"must be in [0, {MAX_TIMED_WINDOW_S}] s, got {text}")
+    if (why := timed_window_problem(value)) is not None:
+        raise argparse.ArgumentTypeError(why)
     return value
 
 

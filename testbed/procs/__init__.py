@@ -60,40 +60,36 @@ class Fifo(queue.Queue):
         self._every = False  # the consumer waits for any item (``take(..., every=True)``)
 
     def put(self, item, block: bool = True, timeout: float | None = None) -> None:
-        kind = item[0] if type(item) is tuple else getattr(item, "kind", None)
         with self.mutex:
-            self.queue.append(item)
-            self.unfinished_tasks += 1
-            if not self._every:
-                if kind in self.quiet:
-                    return
-                if kind in self.counted:
-                    self._counted_in += 1
-                    if self._counted_in < self._want:
-                        return
-            self._woke = True
-            self.not_empty.notify()
+            if self._append(item):
+                self._woke = True
+                self.not_empty.notify()
 
     def put_many(self, items) -> None:
         """``put`` each of ``items`` in order under one lock, with at most one wake-up (the parts of
         one ``step`` message: ``busio.step_feeder``)."""
-        wake = False
         with self.mutex:
+            wake = False
             for item in items:
-                kind = item[0] if type(item) is tuple else getattr(item, "kind", None)
-                self.queue.append(item)
-                self.unfinished_tasks += 1
-                if self._every or kind not in self.quiet and (
-                        kind not in self.counted or self._count_one()):
-                    wake = True
+                wake = self._append(item) or wake  # (every item appended and counted)
             if wake:
                 self._woke = True
                 self.not_empty.notify()
 
-    def _count_one(self) -> bool:
-        """One more counted item came (the mutex held): True if the wait it ends wants no more."""
-        self._counted_in += 1
-        return self._counted_in >= self._want
+    def _append(self, item) -> bool:
+        """Queue ``item`` (the mutex held): True if it should wake the consumer (any item when it
+        waits for every one; else not a quiet one, nor a counted one before ``want`` of them came)."""
+        self.queue.append(item)
+        self.unfinished_tasks += 1
+        if self._every:
+            return True
+        kind = item[0] if type(item) is tuple else getattr(item, "kind", None)
+        if kind in self.quiet:
+            return False
+        if kind in self.counted:
+            self._counted_in += 1
+            return self._counted_in >= self._want
+        return True
 
     def take(self, timeout: float, want: int = 1, every: bool = False):
         """The next item: at once if one is queued, else after waiting (at most ``timeout``) for a

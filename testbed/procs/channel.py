@@ -574,6 +574,13 @@ def delivery_bytes(receiver: str, beacons: list[bytes], drawn_s: list[float], du
 
 
 # --- real time ------------------------------------------------------------------------------------
+def timed_window_problem(window_s: float) -> str | None:
+    """Why ``window_s`` is no timed delivery's window (``--timed-window-s``), or None."""
+    if math.isfinite(window_s) and 0.0 <= window_s <= MAX_TIMED_WINDOW_S:
+        return None
+    return f"must be in [0, {MAX_TIMED_WINDOW_S}] s, got {window_s!r}"
+
+
 class Realtime(ChannelSteps):
     """The channel in real time: beacons into their links as they come; the delivered ones sent to
     their receivers in one bundle per receiver per step with their due times (``receiver``
@@ -585,8 +592,8 @@ class Realtime(ChannelSteps):
         super().__init__(s, verifier, shard)
         if delivery not in DELIVERY_TIMINGS:
             raise ValueError(f"delivery must be one of {', '.join(DELIVERY_TIMINGS)}, got {delivery!r}")
-        if not (math.isfinite(timed_window_s) and 0.0 <= timed_window_s <= MAX_TIMED_WINDOW_S):
-            raise ValueError(f"the timed delivery's window must be in [0, {MAX_TIMED_WINDOW_S}] s, got {timed_window_s!r}")
+        if (why := timed_window_problem(timed_window_s)) is not None:
+            raise ValueError(f"the timed delivery's window {why}")
         self.delivery = delivery
         self.timed_window_s = timed_window_s
         # receiver timing: every link's fate of a step in one pass (VecLinks); timed: per link. With
