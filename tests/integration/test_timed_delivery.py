@@ -6,7 +6,7 @@ router and a plain Zenoh subscriber on ``rx/cav1`` in this process, the start an
 Ten groups of four beacons, each group's generation times 0.1 ms apart, over the ideal link (every
 beacon, 100 ms): with the default window (0.5 ms) each group comes as one message, with
 ``--timed-window-s 0`` as four, every beacon exactly once and in order, its drawn latency 0.1 s and
-its due time its generation time + 0.1 s. The beacons are put before they are generated (at t0),
+its due time its generation time + 0.1 s. The beacons are put before they are generated (before t0),
 so the channel's hop estimate is 0 and no message may arrive before the midpoint of its due times (load
 can make one late, never early); lateness is not asserted (a benchmark's figure:
 ``python -m bench relay``).
@@ -25,13 +25,14 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from testbed.bus import keys  # noqa: E402
-from testbed.bus.messages import decode_delivery, decode_stats, encode_beacon, encode_ctl, encode_start  # noqa: E402
+from testbed.bus.messages import (Truth, decode_delivery, decode_stats, encode_beacon, encode_ctl,  # noqa: E402
+                                  encode_start, encode_truth)
 from testbed.bus.zenoh_conf import client_config, endpoint, free_port, router_config  # noqa: E402
 from testbed.config.scenario import dump_yaml, scenario_from_raw  # noqa: E402
 from vehicles.perception import Beacon  # noqa: E402
 
 GROUPS, PER_GROUP, SPREAD_S = 10, 4, 1e-4
-LEAD_S = 1.0  # t0 this long after the start is put; the beacons are put at t0, 0.3 s before the first is due
+LEAD_S = 1.0  # t0 this long after the start is put; the beacons are put before it, so before they are generated
 
 
 def _scenario():
@@ -64,12 +65,16 @@ def _relay(tmp_path: Path, window: list[str]) -> tuple[list[tuple[float, object]
     lock = threading.Lock()
     up = threading.Event()
     final = threading.Event()
+    sensed = threading.Event()
 
     def on_rx(sample) -> None:
         now = time.time()
         m = decode_delivery(sample.payload.to_bytes(), {"lead", "cav1"})
         with lock:
             got.append((now, m))
+
+    def on_sensor(sample) -> None:
+        sensed.set()
 
     def on_stats(sample) -> None:
         m = decode_stats(sample.payload.to_bytes())
@@ -80,6 +85,7 @@ def _relay(tmp_path: Path, window: list[str]) -> tuple[list[tuple[float, object]
     with zenoh.open(router_config(ep)) as router, zenoh.open(client_config(ep)) as z, \
             z.declare_subscriber(keys.rx(run_id, "cav1"), on_rx), \
             z.declare_subscriber(keys.stats(run_id), on_stats), \
+            z.declare_subscriber(keys.sensor(run_id, "cav1"), on_sensor), \
             z.liveliness().declare_subscriber(keys.alive(run_id, "channel"),
                                               lambda s: up.set() if s.kind == zenoh.SampleKind.PUT else None,
                                               history=True):
@@ -92,17 +98,21 @@ def _relay(tmp_path: Path, window: list[str]) -> tuple[list[tuple[float, object]
             assert up.wait(30), "the channel's liveliness token never came"
             with z.declare_publisher(keys.start(run_id)) as p_start, \
                     z.declare_publisher(keys.tx(run_id, "lead")) as p_tx, \
-                    z.declare_publisher(keys.ctl(run_id)) as p_ctl:
-                for pub in (p_start, p_tx):  # readiness: the router routes them to the channel
+                    z.declare_publisher(keys.ctl(run_id)) as p_ctl, \
+                    z.declare_publisher(keys.truth(run_id, "lead")) as p_truth_lead, \
+                    z.declare_publisher(keys.truth(run_id, "cav1")) as p_truth_cav1:
+                for pub in (p_start, p_tx, p_truth_lead, p_truth_cav1):  # readiness: routed to the channel
                     matched = threading.Event()
                     with pub.declare_matching_listener(lambda st, ev=matched: ev.set() if st.matching else None):
                         assert pub.matching_status.matching or matched.wait(30), f"nobody takes {pub.key_expr}"
                 t0 = time.time() + LEAD_S
                 p_start.put(encode_start(t0, "realtime"))
-                # the beacons once the run's clock starts, as a vehicle's (the start may
-                # otherwise come after them: another subscriber of the channel's, another thread)
-                while time.time() < t0:
-                    time.sleep(0.01)
+                # readiness: the channel has its t0 once it senses step 0, which it does as soon
+                # as both truths of step 0 are in (the start may otherwise come after the beacons:
+                # another subscriber of the channel's, another thread)
+                p_truth_lead.put(encode_truth(Truth("lead", 0, 100.0, 15.0, 0.0)))
+                p_truth_cav1.put(encode_truth(Truth("cav1", 0, 90.0, 15.0, 0.0)))
+                assert sensed.wait(30), "the channel never sensed step 0: it has no start"
                 for g in range(GROUPS):
                     for i in range(PER_GROUP):
                         gen = _gen_s(g, i)
