@@ -108,6 +108,13 @@ def everything(run: str) -> str:
     return f"{run_prefix(run)}/**"
 
 
+def kind_and_name(key: str) -> tuple[str, str]:
+    """``v2x/<run>/<kind>[/<who>]`` -> (kind, who) (``""`` for what is missing)."""
+    rest = str(key).split("/", 2)[2] if str(key).count("/") >= 2 else ""
+    kind, _, who = rest.partition("/")
+    return kind, who
+
+
 def last(key: str) -> str:
     """The last chunk of a key expression (the sender / process name)."""
     return str(key).rsplit("/", 1)[-1]

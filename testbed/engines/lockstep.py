@@ -305,7 +305,7 @@ def truth_of(sample: zenoh.Sample):
     from testbed.bus.messages import decode_truth, split_step
 
     who, raw = keys.last(sample.key_expr), sample.payload.to_bytes()
-    if str(sample.key_expr).split("/")[2] != "step":  # v2x/<run>/<kind>/<id>
+    if keys.kind_and_name(sample.key_expr)[0] != "step":
         return decode_truth(raw, (who,))
     truth = next((obj for kind, obj in split_step(raw, who) or () if kind == "truth"), None)
     return None if truth is None else decode_truth(truth, (who,))

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import orjson
 
-from testbed.bus import messages
+from testbed.bus import keys, messages
 from testbed.bus.messages import VERSION
 from vehicles import registry
 
@@ -262,7 +262,5 @@ def from_bus(kind: str, who: str, payload: bytes, dt: float, last_t_s: float = 0
 
 
 def bus_kind(key: str, run_id: str) -> tuple[str, str]:
-    """``v2x/<run>/<kind>[/<who>]`` -> (kind, who)."""
-    rest = str(key).split("/", 2)[2] if str(key).count("/") >= 2 else ""
-    kind, _, who = rest.partition("/")
-    return kind, who
+    """``v2x/<run>/<kind>[/<who>]`` -> (kind, who) (``keys.kind_and_name``)."""
+    return keys.kind_and_name(key)

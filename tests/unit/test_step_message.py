@@ -110,3 +110,14 @@ def test_a_part_nested_deeper_than_orjson_writes_is_counted_not_raised(tmp_path)
     rec.close()
     assert dict(rec.dropped) == {"truth_malformed": 1}
     assert [r.topic for r in read_mcap(tmp_path / "run.mcap").records if r.topic.startswith("/tx/")] == ["/tx/cav1"]
+
+
+def test_a_key_names_its_kind_and_sender():
+    # (the launcher tells a step message from a truth by it; the recorder sorts what it records by it)
+    from testbed.bus import keys
+
+    assert keys.kind_and_name(keys.step("run-1", "cav2")) == ("step", "cav2")
+    assert keys.kind_and_name(keys.truth("run-1", "lead")) == ("truth", "lead")
+    assert keys.kind_and_name(keys.stats("run-1")) == ("channel", "stats")
+    assert keys.kind_and_name(keys.ctl("run-1")) == ("ctl", "")
+    assert keys.kind_and_name("v2x") == ("", "")
