@@ -109,6 +109,14 @@ class Fifo(queue.Queue):
                     raise queue.Empty
             return self.queue.popleft()
 
+    def take_arrived_by(self, wall_unix_s: float):
+        """The next item if it arrived by ``wall_unix_s`` (its ``arrived_unix_s``: a ``busio.Item``),
+        else None; never waits."""
+        with self.mutex:
+            if self.queue and self.queue[0].arrived_unix_s <= wall_unix_s:
+                return self.queue.popleft()
+        return None
+
 
 class Inbox:
     """Items from Zenoh callbacks, with deadlines, signals and a parent watch.
@@ -148,13 +156,18 @@ class Inbox:
             raise ProcessExit(1, "the launcher is gone")
 
     def get_until(self, wall_unix_s: float, what: str):
-        """The next item, or None once the wall clock reaches ``wall_unix_s`` (real-time loops; any
-        item wakes this wait, quiet ones too: a deadline's caller sorts everything that came before it)."""
+        """The next item that arrived by ``wall_unix_s``, or None once the wall clock reaches it with
+        none such queued (real-time loops; any item wakes this wait, quiet ones too: a deadline's
+        caller sorts everything that came before it). A deadline that has passed still returns
+        what arrived by it, at once: a loop running behind (a busy channel) takes its input in
+        arrival order and judges it by its arrival, as ``tests/fakebus.py`` does; returning None
+        instead made the channel send one bundle per beacon while it was behind, which kept it
+        behind (docs/performance.md, "scale")."""
         while True:
             self.check(f"waiting for {what}")
             left = wall_unix_s - time.time()
             if left <= 0:
-                return None
+                return self.q.take_arrived_by(wall_unix_s)
             try:
                 return self.q.take(min(left, POLL_S), every=True)
             except queue.Empty:

@@ -114,6 +114,7 @@ HOP_WINDOW = 64  # beacons over which the inbound hop's lower envelope is taken
 BUNDLE_DEADLINE_STEPS = 0.25  # receiver timing: a step's bundles go out at the latest this long after its slot
 BUNDLE_LEAD_S = 0.002  # ... or this long before the step's earliest beacon is due, if that is sooner
 STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: sent once the inbox is idle this long
+STRAGGLER_MEMORY_STEPS = 2  # a step whose bundles went is remembered until the input is this many steps past it
 STATS = "channel/stats"  # the topic of the link stats
 DECIDE_IDLE_S = 0.0005  # vectorised: the beacons taken are decided at once when nothing else came for this long
 TIMED_WINDOW_S = 0.0005  # timed delivery: packets due within this of the earliest go out in one message per receiver
@@ -807,7 +808,9 @@ class Realtime(ChannelSteps):
         step whose bundles went already (stragglers) go out together once the inbox is empty
         (``idle``: nothing came for ``STRAGGLER_IDLE_S``), the step is complete, or the input
         reaches a step past the deadline: never one message per beacon, even when the channel
-        runs more than the latency behind."""
+        runs more than the latency behind (each bundle is a put per receiver: sent per
+        straggler, at N = 100 they kept the channel behind for the rest of the run,
+        docs/performance.md "scale")."""
         if not self.bundles:
             return
         now, t0 = bus.now(), self.t0
@@ -831,8 +834,11 @@ class Realtime(ChannelSteps):
             lag = now - (t0 + time_at(k, self.step_s))
             if lag > self.bundle_lag_max_s:
                 self.bundle_lag_max_s, self.bundle_lag_max_k = lag, k
-        k_now = (now - t0) / self.step_s
-        for k in [k for k in self.tx_in if k < k_now - 2 and k not in self.bundles]:
+        # forget the steps the input is well past, on the input's time: a channel running behind
+        # takes a step's stragglers long after its slot, and forgetting the step by the clock made
+        # each of them look like a new step past its deadline, sent on its own
+        k_in = (seen_unix_s - t0) / self.step_s
+        for k in [k for k in self.tx_in if k < k_in - STRAGGLER_MEMORY_STEPS and k not in self.bundles]:
             del self.tx_in[k]  # a straggler of a step this old goes out as one anyway
             self.flushed.discard(k)
 
@@ -944,20 +950,25 @@ class Realtime(ChannelSteps):
         if now >= end:
             return False
         sensor_deadline = t0 + time_at(self.sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt
-        item = bus.get_until(min(self.next_wake(now), sensor_deadline, end), "channel input")
+        wait_to = min(self.next_wake(now), sensor_deadline, end)
+        item = bus.get_until(wait_to, "channel input")
         if item is not None:
             self.take(bus, item)
+        # the time the input taken in has reached (a channel running behind judges its deadlines
+        # on it, so it first takes what arrived in time): the last item's arrival, else the time
+        # waited for (nothing arrived by it; later items may be queued if the channel is behind)
+        seen = wait_to if item is None else item.arrived_unix_s
         if self.delivery == "receiver":
             if self.vectorised and self.pending and item is None:  # idle: decide what was taken
                 self.decide()
-            self.flush_bundles(bus, bus.now() if item is None else item.arrived_unix_s, item is None)
+            self.flush_bundles(bus, seen, item is None)
             self.retire(bus.now())
         elif self.due_heap and bus.now() >= t0 + self.due_heap[0][0] - self.hop_s - PREPARE_S:
             self.deliver_next(bus)
         sensor_k = self.sensor_k
         all_in = all(self.latest.get(vid, (-1,))[0] >= sensor_k for vid in self.ids if vid not in self.lost)
         if sensor_k <= self.n_steps and (
-                all_in or bus.now() >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
+                all_in or seen >= t0 + time_at(sensor_k, dt) + SENSOR_DEADLINE_STEPS * dt):
             self.sense(bus, all_in)
         if bus.now() - t0 >= self.next_stats:
             bus.put(STATS, self.stats_payload(self.sensor_k, final=False))

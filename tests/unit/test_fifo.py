@@ -97,3 +97,38 @@ def test_put_many_keeps_the_order_and_wakes_as_its_items_would():
     t = time.monotonic()
     assert q.take(5.0, want=5).key == "c" and time.monotonic() - t < 2.0
     assert q.take(0.0).kind == "tx" and q.qsize() == 0
+
+
+# --- Inbox.get_until: a deadline that has passed still hands over what arrived by it -------------
+def _arrived(kind: str, at_unix_s: float) -> Item:
+    return Item(kind, "cav1", b"", at_unix_s)
+
+
+def test_get_until_a_passed_deadline_returns_what_arrived_by_it_in_order_then_none():
+    """A loop running behind (its deadline already past) takes its input in arrival order and
+    judges it by its arrival, as the fake bus does: the items that arrived by the deadline, then
+    None at once (the one that came after it stays queued), with no wait."""
+    from testbed.procs import Inbox
+
+    inbox = Inbox(max_wall_s=60)
+    now = time.time()
+    deadline = now - 1.0  # passed a second ago
+    for kind, at in (("truth", deadline - 0.2), ("tx", deadline), ("state", deadline + 0.5)):
+        inbox.q.put(_arrived(kind, at))
+    t = time.monotonic()
+    got = [inbox.get_until(deadline, "input"), inbox.get_until(deadline, "input"), inbox.get_until(deadline, "input")]
+    assert time.monotonic() - t < 0.5  # nothing waited for the (passed) deadline
+    assert [g.kind if g is not None else None for g in got] == ["truth", "tx", None]
+    assert inbox.get_until(now + 5.0, "input").kind == "state"  # kept, in its place
+    assert inbox.get_until(deadline, "input") is None  # empty
+
+
+def test_get_until_a_future_deadline_waits_for_an_item_and_returns_none_at_the_deadline():
+    from testbed.procs import Inbox
+
+    inbox = Inbox(max_wall_s=60)
+    _later(0.05, inbox.q.put, _arrived("rx", time.time() + 0.05))
+    assert inbox.get_until(time.time() + 5.0, "input").kind == "rx"
+    t = time.time()
+    assert inbox.get_until(t + 0.1, "input") is None
+    assert time.time() >= t + 0.1

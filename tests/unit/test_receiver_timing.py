@@ -211,6 +211,49 @@ def test_stragglers_of_a_step_go_out_together(paper):
     assert [sorted(b.sender for b in m.beacons) for m in of_k] == [["cav4", "lead"], ["cav1", "cav3"]]
 
 
+class SlowerBus(SlowBus):
+    """Taking an item costs 6 ms: a step's ten items take 60 ms, so the last truths are taken after
+    the sensor deadline (a quarter step after the slot) though they arrived 1 ms after the slot."""
+
+    cost_s = 0.006
+
+
+def test_a_channel_running_behind_senses_each_step_with_the_truths_that_arrived_in_time(paper):
+    """The sensor deadline is judged on the input's arrival, not on the clock of a channel that
+    is behind: every step's readings are made from all five truths, as in the engine."""
+    s, _, views = paper
+    bus = SlowerBus(now_unix_s=T0 - 1.0)
+    bus.items = vehicle_inputs(s, views).items
+    ch = run_channel(s, bus)
+    assert "sensor_step_with_late_truths" not in ch.dropped
+    for vid in ch.ids:
+        got = [p for p in bus.published(f"sensor/{vid}")]
+        assert got == [encode_sensor(vid, view.k, view.readings[vid]) for view in views], vid
+    assert ch.bundle_lag_max_s > channel_proc.BUNDLE_DEADLINE_STEPS * s.step_s  # it did run behind
+
+
+class BehindBus(SlowBus):
+    """Taking an item costs 12 ms: the channel falls steps behind the clock as the run goes on."""
+
+    cost_s = 0.012
+
+
+def test_stragglers_of_a_channel_steps_behind_go_out_together(paper):
+    """Three senders' beacons of step 15 come 50 ms after its slot, after its deadline, while the
+    channel runs several steps behind the clock: the step is remembered until its input is past,
+    so they go out together once the step is complete, not each as a step of its own."""
+    s, _, views = paper
+    k = 15
+    late_at = T0 + k * s.step_s + 0.05
+    bus = BehindBus(now_unix_s=T0 - 1.0)
+    late = {("cav1", k): late_at, ("cav3", k): late_at + 0.001, ("cav4", k): late_at + 0.002}
+    bus.items = vehicle_inputs(s, views, late=late).items
+    ch = run_channel(s, bus)
+    assert ch.bundle_lag_max_s > 3 * s.step_s  # it did run steps behind
+    of_k = [m for _, m in deliveries(bus, ch, VID) if m.beacons[0].seq == k]
+    assert [sorted(b.sender for b in m.beacons) for m in of_k] == [["lead"], ["cav1", "cav3", "cav4"]]
+
+
 def test_a_short_latency_sends_the_bundle_ahead_of_its_due_time(paper):
     s = load_scenario("paper-platoon", ["duration_s=2", "channel.default.latency={kind: constant, value_s: 0.01}"])
     _, views = inprocess_steps(s)
