@@ -304,6 +304,10 @@ class Realtime(VehicleSteps):
         self.missed_sensor = 0  # steps whose sensor reading did not come within SENSOR_WAIT_STEPS
         self.awaits_sensor = self.spec.sensor is not None and self.spec.role != "scripted"
         self.lates: list[float] = []  # per step: how late it began against its slot
+        # the next step's truth and beacon, encoded and signed as soon as its state is known (at the
+        # end of the step before), so only their puts are left for its slot, when every vehicle
+        # wakes at once (docs/performance.md, "realtime"): (k, t_k, [(topic, payload)])
+        self.prepared: tuple[int, float, list] | None = None
 
     def release(self, beacon: Beacon, due_s: float, now_unix_s: float, order: int = -1) -> None:
         """Beacon (due at ``due_s`` on the run's clock) released at wall time ``now_unix_s``: its
@@ -432,7 +436,13 @@ class Realtime(VehicleSteps):
         began = bus.now()
         self.release_due(began, t_k + DUE_EPS_S)
         self.lates.append(began - slot)
-        t = self.send(bus, k)
+        prepared, self.prepared = self.prepared, None
+        if prepared is not None and prepared[0] == k:
+            t, out = prepared[1], prepared[2]
+            for topic, payload in out:
+                bus.put(topic, payload)
+        else:
+            t = self.send(bus, k)
         if self.awaits_sensor:
             if not self.pass_until(bus, slot + SENSOR_WAIT_STEPS * dt, f"sensor reading {k}",
                                    lambda: k in self.readings):
@@ -449,6 +459,8 @@ class Realtime(VehicleSteps):
             speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None,
             sensor_missed=self.missed_sensor if final and self.awaits_sensor else None)))
         self.advance(k, decision)
+        if not final:  # what goes out at k + 1 depends only on the state and store it has now
+            self.prepared = (k + 1, *self.outgoing(k + 1))
 
     def run(self, bus: Bus) -> int:
         """The whole run: wait for the coordinator's start, every step on its slot, then the wait for its stop."""
