@@ -125,6 +125,16 @@ def beacon_signed_bytes(b: Beacon, signer: str) -> bytes:
 
 
 def _beacon_from(obj: dict, senders: Container[str]) -> Beacon:
+    # the common case first, in one pass: what orjson makes of a well-formed beacon (exact types;
+    # ``x - x`` is 0.0 for every finite float, NaN for inf and NaN); anything else, the checks below
+    if type(obj) is dict:
+        get = obj.get
+        sender, seq = get("sender"), get("seq")
+        g, p, v, a, ln = get("gen_time_s"), get("position_m"), get("speed_mps"), get("accel_mps2"), get("length_m")
+        if (type(sender) is str and type(seq) is int and seq >= 0 and type(g) is float and type(p) is float
+                and type(v) is float and type(a) is float and type(ln) is float
+                and (g - g) + (p - p) + (v - v) + (a - a) + (ln - ln) == 0.0 and sender in senders):
+            return Beacon(sender, seq, g, p, v, a, ln)
     if not isinstance(obj, dict):
         raise _Bad("beacon")
     sender = _str(obj, "sender")
@@ -590,6 +600,8 @@ def _floats(obj: dict, key: str, n: int) -> tuple[float, ...]:
     xs = obj.get(key)
     if not isinstance(xs, list) or len(xs) != n:
         raise _Bad(key)
+    if all(type(x) is float for x in xs) and sum(x - x for x in xs) == 0.0:  # orjson's finite floats
+        return tuple(xs)
     out = []
     for x in xs:
         if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):

@@ -658,3 +658,69 @@ def test_an_rx_of_beacon_objects_built_once_is_the_same_bytes(m):
     # the lockstep channel builds each delivered beacon's object once for all its receivers
     wire = [M.beacon_wire(b, m.auth[i] if m.auth else None) for i, b in enumerate(m.beacons)]
     assert M.encode_rx_wire(m.receiver, m.k, wire, m.reading) == M.encode_rx(m)
+
+
+# ------------------------------------------------------------------ the decoders' fast paths
+# ``_beacon_from`` and ``_floats`` take what orjson makes of a well-formed payload (exact types,
+# finite floats) in one pass and leave everything else to their general checks: the fast path must
+# decide every input as the general checks do. A dict subclass is not ``dict``, so it takes the
+# general path of ``_beacon_from``; ``_floats`` is checked against the general loop written out.
+class _NotPlain(dict):
+    """Not exactly ``dict``: ``_beacon_from`` takes its general checks."""
+
+
+BEACON_FIELDS = ("sender", "seq", "gen_time_s", "position_m", "speed_mps", "accel_mps2", "length_m")
+any_field = st.one_of(st.floats(), st.integers(-2**70, 2**70), st.booleans(), st.none(), text,
+                      st.sampled_from(IDS + ("ghost",)), st.lists(finite, max_size=2))
+
+
+def _outcome(f, *args):
+    try:
+        return f(*args)
+    except M._Bad as exc:
+        return ("bad", type(exc))
+
+
+@fuzz(600)
+@given(beacons(st.sampled_from(IDS + ("ghost",))),
+       st.dictionaries(st.sampled_from(BEACON_FIELDS), st.one_of(st.just(None), any_field), max_size=3))
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"seq": True})
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"seq": -1})
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"speed_mps": math.inf})
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"accel_mps2": math.nan})
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"length_m": 4})
+@example(Beacon("lead", 1, 0.5, 1.0, 2.0, 0.0, 4.5), {"seq": 2.0})
+def test_the_beacon_fast_path_decides_as_the_general_checks(b, changes):
+    obj = json.loads(M.encode_beacon(b))  # (a float written as 4.0 reads back a float)
+    for key, value in changes.items():
+        if value is None:
+            obj.pop(key, None)
+        else:
+            obj[key] = value
+    fast, general = _outcome(M._beacon_from, obj, SENDERS), _outcome(M._beacon_from, _NotPlain(obj), SENDERS)
+    assert fast == general
+    if isinstance(fast, Beacon):
+        assert all(type(getattr(fast, f)) is float for f in BEACON_FIELDS[2:]) and type(fast.seq) is int
+
+
+def _floats_general(xs):
+    out = []
+    for x in xs:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise M._Bad("xs")
+        out.append(float(x))
+    return tuple(out)
+
+
+@fuzz(400)
+@given(st.lists(st.one_of(st.floats(), st.integers(-2**70, 2**70), st.booleans(), st.none(), text), max_size=5))
+@example([1.0, math.inf])
+@example([0.5, -0.0, math.nan])
+@example([1.0, 2])
+@example([1.0, True])
+def test_the_floats_fast_path_decides_as_the_general_checks(xs):
+    got = _outcome(M._floats, {"xs": xs}, "xs", len(xs))
+    want = _outcome(_floats_general, xs)
+    assert got == want
+    if isinstance(got, tuple) and got and got[0] != "bad":
+        assert all(type(x) is float for x in got)
