@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import errno
 import os
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
-
 import struct
+import sys
+import time
+from array import array
+from dataclasses import dataclass, field
+from itertools import chain
+from pathlib import Path
 
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -128,6 +130,25 @@ class _ReservedFile:
 
 
 _MESSAGE = struct.Struct("<BQHIQQ")  # a Message record's head: opcode, length, channel, sequence, log, publish time
+_U64 = array("Q")
+_INDEX_HEAD = struct.Struct("<BQHI")  # a MessageIndex record's head: opcode, length, channel, entries' length
+
+
+class _MessageIndex(MessageIndex):
+    """A chunk's index of one channel's messages, written whole (the library's ``write`` makes a
+    call per integer, two per message: with a channel per link, ~460 channels at N = 20, that was
+    ~15 % of the recorder's CPU). The same bytes: the record head (opcode, length), the channel id,
+    the entries' byte length, then (log time, offset) per message as little-endian uint64."""
+
+    def write(self, stream) -> None:
+        if _U64.itemsize != 8:  # (no such platform is known; then the library's own)
+            return super().write(stream)
+        entries = array("Q", chain.from_iterable(self.records))
+        if sys.byteorder != "little":
+            entries.byteswap()
+        n = len(entries) * 8
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + n, self.channel_id, n))
+        stream.write(entries.tobytes())
 
 
 class _Writer(Writer):
@@ -142,7 +163,8 @@ class _Writer(Writer):
         stats = getattr(self, "_Writer__statistics", None)
         buf = getattr(getattr(chunk, "record_writer", None), "_buffer", None)
         finalize = getattr(self, "_Writer__maybe_finalize_chunk", None)
-        if buf is None or stats is None or finalize is None:
+        size = getattr(self, "_Writer__chunk_size", None)
+        if buf is None or stats is None or finalize is None or size is None:
             return super().add_message(channel_id, log_time, data, publish_time, sequence)
         if stats.message_count == 0:
             stats.message_start_time = log_time
@@ -158,12 +180,13 @@ class _Writer(Writer):
         chunk.message_end_time = max(chunk.message_end_time, log_time)
         index = chunk.message_indices.get(channel_id)
         if not index:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = chunk.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, buf.tell()))
         chunk.num_messages += 1
         buf.write(_MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
         buf.write(data)
-        finalize()
+        if buf.tell() > size:  # (the library's test, without its calls for every message)
+            finalize()
 
 
 class McapWriter:
