@@ -116,12 +116,7 @@ def record(opts: ProcOptions, target) -> int:
             ctl_at = None
             last_item = time.monotonic()
             while True:
-                now = time.monotonic()
-                # after the end (ctl) or the coordinator's loss: what is queued here is always written
-                # (a busy recorder is seconds behind); then wait for stragglers until quiet, at most
-                # DRAIN_S, and never more than DRAIN_MAX_S in all
-                if ctl_at is not None and ((q.empty() and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S))
-                                           or now - ctl_at > DRAIN_MAX_S):
+                if ctl_at is not None and drained(q, time.monotonic(), ctl_at, last_item):
                     break
                 inbox.check("waiting for the run's messages")
                 try:
@@ -154,8 +149,9 @@ def record(opts: ProcOptions, target) -> int:
             raise
     finally:
         rec.close()
+        left = unrecorded(q)  # the bus messages still queued: cut by DRAIN_MAX_S or a signal, not in run.mcap
         info.update({"messages": dict(sorted(rec.mcap.counts.items())), "dropped": dict(rec.dropped),
-                     "backlog_max": backlog_max, "wall_s": time.perf_counter() - started})
+                     "backlog_max": backlog_max, "unrecorded": left, "wall_s": time.perf_counter() - started})
         if "disk_full" in info:
             recorded, seen = rec.steps()
             info["disk_full"].update({"steps_recorded": recorded, "steps_seen": seen, "n_steps": s.n_steps + 1,
@@ -167,7 +163,8 @@ def record(opts: ProcOptions, target) -> int:
                 raise
             log(NAME, f"procs/recorder.json not written: {exc.strerror}")
         log(NAME, f"done: {sum(rec.mcap.counts.values())} messages on {len(rec.mcap.counts)} topics, "
-                  f"dropped {dict(rec.dropped) or 'none'}, backlog max {backlog_max}")
+                  f"dropped {dict(rec.dropped) or 'none'}, backlog max {backlog_max}"
+                  f"{f', {left} not recorded (still queued when it stopped)' if left else ''}")
         if viewer is not None:
             try:
                 if info.get("finished") in ("ctl", "coordinator gone"):
@@ -181,7 +178,27 @@ def record(opts: ProcOptions, target) -> int:
                              f"{d['steps_seen']} steps seen ({d['n_steps']} in the scenario): "
                              f"{d['steps_seen'] - d['steps_recorded']} step(s) and {d['messages_lost']} "
                              "message(s) not recorded")
+    if info["unrecorded"] and info.get("finished") in ("ctl", "coordinator gone"):
+        raise ProcessExit(1, f"{info['unrecorded']} message(s) of the run were still queued after {DRAIN_MAX_S:.0f} s "
+                             f"of writing what was queued at the end (the recorder was behind by up to "
+                             f"{backlog_max} messages): run.mcap lacks them (docs/performance.md, \"scale\")")
     return 0
+
+
+def drained(q, now: float, ctl_at: float, last_item: float) -> bool:
+    """After the end (ctl) or the coordinator's loss at ``ctl_at``: done once what is queued is
+    written (a busy recorder is seconds behind) and no straggler came for ``QUIET_S`` (or
+    ``DRAIN_S`` passed), and in any case ``DRAIN_MAX_S`` after it: what is queued then is not
+    recorded (``unrecorded``; the recorder exits 1)."""
+    if now - ctl_at > DRAIN_MAX_S:
+        return True
+    return q.empty() and (now - last_item > QUIET_S or now - ctl_at > DRAIN_S)
+
+
+def unrecorded(q) -> int:
+    """The run's bus messages still in the queue (not the liveliness notices)."""
+    with q.mutex:
+        return sum(1 for item in q.queue if item[0] in ("bus", "ctl"))
 
 
 def close_on_full_disk(rec, run_dir: Path) -> dict:
