@@ -81,6 +81,7 @@ def _record(tmp_path, messages, monkeypatch, drain_max_s: float):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     monkeypatch.setattr(recorder_proc, "DRAIN_MAX_S", drain_max_s)
+    monkeypatch.setattr(recorder_proc.os, "nice", lambda inc: 0)  # (its writing thread is this test's)
     opts = _Options(run_dir=run_dir, run_id=RUN, connect=(), scenario="paper-platoon", mode="realtime",
                     max_wall_s=60.0, messages=tuple(messages))
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
