@@ -90,6 +90,7 @@ def record(opts: ProcOptions, target) -> int:
         target = RerunTarget("connect", viewer.grpc_url)
     info: dict = {"run_id": run_id, "mode": opts.mode, "rerun": target.mode}
     backlog_max = 0
+    cut = 0  # the run's messages still queued when the writing was cut short (``unrecorded``)
     try:
         rec = Recording(s, run_dir, run_id, opts.mode, target, go_on_when_full=True)
     except RecordingExists as exc:
@@ -116,7 +117,10 @@ def record(opts: ProcOptions, target) -> int:
             ctl_at = None
             last_item = time.monotonic()
             while True:
-                if ctl_at is not None and drained(q, time.monotonic(), ctl_at, last_item):
+                now = time.monotonic()
+                if ctl_at is not None and drained(q, now, ctl_at, last_item):
+                    if now - ctl_at > DRAIN_MAX_S:  # cut: what is still queued is not recorded
+                        cut = unrecorded(q)  # (not what comes after a clean drain: after the run)
                     break
                 inbox.check("waiting for the run's messages")
                 try:
@@ -145,11 +149,12 @@ def record(opts: ProcOptions, target) -> int:
                         info["finished"] = "ctl"
     except ProcessExit as exc:
         info["finished"] = exc.reason
+        cut = unrecorded(q)  # a signal or a limit while it was still writing
         if exc.code != 0:
             raise
     finally:
         rec.close()
-        left = unrecorded(q)  # the bus messages still queued: cut by DRAIN_MAX_S or a signal, not in run.mcap
+        left = cut  # the run's messages still queued when DRAIN_MAX_S or a signal cut it: not in run.mcap
         info.update({"messages": dict(sorted(rec.mcap.counts.items())), "dropped": dict(rec.dropped),
                      "backlog_max": backlog_max, "unrecorded": left, "wall_s": time.perf_counter() - started})
         if "disk_full" in info:

@@ -52,7 +52,9 @@ def test_readme_setup_commands_are_the_ci_command():
     assert commands[1:] == ["bash .ci/run"], commands  # the second set-up command is what CI runs
     assert commands[0].endswith(".venv/bin/testbed run paper-platoon --mode lockstep --rerun none")
     assert "pip install -q -e '.[test,bench]'" in ci  # bench: SUMO for tests/e2e/test_sumo_reference.py
-    assert ".venv/bin/python -m pytest -q  " in ci and ".venv/bin/python -m pytest -q -m container" in ci
+    # the default suite as it is (its slowest tests listed), then the marked ones
+    assert re.search(r"^\.venv/bin/python -m pytest -q( --durations=\d+)? +#", ci, flags=re.M), ci
+    assert ".venv/bin/python -m pytest -q -m container" in ci
 
 
 def readme_python_api() -> str:
