@@ -124,13 +124,6 @@ class VehicleSteps:
         if not on_ctl(payload):
             self.dropped += 1
 
-    def send(self, bus: Bus, k: int) -> float:
-        """Publish the truth at t_k and, if connected, the beacon of step k; returns t_k."""
-        t, out = self.outgoing(k)
-        for topic, payload in out:
-            bus.put(topic, payload)
-        return t
-
     def outgoing(self, k: int) -> tuple[float, list[tuple[str, bytes]]]:
         """t_k and what goes out at step k, encoded, in order: ``(topic, payload)`` of the truth at
         t_k and, if connected, of each beacon (an attacker's extras included, vehicles/attacks.py)."""
@@ -437,12 +430,9 @@ class Realtime(VehicleSteps):
         self.release_due(began, t_k + DUE_EPS_S)
         self.lates.append(began - slot)
         prepared, self.prepared = self.prepared, None
-        if prepared is not None and prepared[0] == k:
-            t, out = prepared[1], prepared[2]
-            for topic, payload in out:
-                bus.put(topic, payload)
-        else:
-            t = self.send(bus, k)
+        t, out = prepared[1:] if prepared is not None and prepared[0] == k else self.outgoing(k)
+        for topic, payload in out:  # the truth at t_k and, if connected, the beacon(s) of step k
+            bus.put(topic, payload)
         if self.awaits_sensor:
             if not self.pass_until(bus, slot + SENSOR_WAIT_STEPS * dt, f"sensor reading {k}",
                                    lambda: k in self.readings):
