@@ -154,9 +154,8 @@ def record(opts: ProcOptions, target) -> int:
             raise
     finally:
         rec.close()
-        left = cut  # the run's messages still queued when DRAIN_MAX_S or a signal cut it: not in run.mcap
         info.update({"messages": dict(sorted(rec.mcap.counts.items())), "dropped": dict(rec.dropped),
-                     "backlog_max": backlog_max, "unrecorded": left, "wall_s": time.perf_counter() - started})
+                     "backlog_max": backlog_max, "unrecorded": cut, "wall_s": time.perf_counter() - started})
         if "disk_full" in info:
             recorded, seen = rec.steps()
             info["disk_full"].update({"steps_recorded": recorded, "steps_seen": seen, "n_steps": s.n_steps + 1,
@@ -169,7 +168,7 @@ def record(opts: ProcOptions, target) -> int:
             log(NAME, f"procs/recorder.json not written: {exc.strerror}")
         log(NAME, f"done: {sum(rec.mcap.counts.values())} messages on {len(rec.mcap.counts)} topics, "
                   f"dropped {dict(rec.dropped) or 'none'}, backlog max {backlog_max}"
-                  f"{f', {left} not recorded (still queued when it stopped)' if left else ''}")
+                  f"{f', {cut} not recorded (still queued when it stopped)' if cut else ''}")
         if viewer is not None:
             try:
                 if info.get("finished") in ("ctl", "coordinator gone"):
