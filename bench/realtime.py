@@ -13,8 +13,9 @@ a fixed 100 ms latency) runs in ``--mode realtime`` for N = 5, 20, 50 vehicles. 
 * step overruns (``step_overrun_count``) and the real-time factor, for context.
 
 N = 20 runs once more with ``security: {signing: off}`` (the full bench), so what signing costs the
-timing is measured beside the default (signed) run, and once with ``security: {verify: on_demand}``
-(signed, each vehicle checking only what its decisions read).
+timing is measured beside the default (signed) run, and once with ``security: {verify: all}``
+(signed, each vehicle checking every beacon it is handed, not only what its decisions read: the
+default ``on_demand``).
 
 Each run also records the peak RSS of its processes (``bench.common.RssSampler``).
 """
@@ -29,19 +30,19 @@ from pathlib import Path
 from bench.common import RssSampler, goal, lane_scenario
 
 NAME = "realtime"
-FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,), "on_demand_ns": (20,)}
-QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": (), "on_demand_ns": ()}
+FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,), "verify_all_ns": (20,)}
+QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": (), "verify_all_ns": ()}
+DEFAULT_VERIFY = "on_demand"  # the scenario's default (testbed.config.scenario.SecurityConfig)
 
 
 def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: bool = True,
-                 verify: str = "all") -> dict:
+                 verify: str = DEFAULT_VERIFY) -> dict:
     """One real-time run of the single lane; the timing figures of its metrics.json."""
     from testbed.config.scenario import SecurityConfig
     from testbed.engines.lockstep import run_multiprocess
 
     s = lane_scenario(n, model=model, connected=True, duration_s=duration_s, name=f"bench-rt-{n}")
-    if not signing or verify != "all":
-        s = s.model_copy(update={"security": SecurityConfig(signing=signing, verify=verify)})
+    s = s.model_copy(update={"security": SecurityConfig(signing=signing, verify=verify)})
     run_id = f"bench-rt-{n}-{uuid.uuid4().hex[:8]}"
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp, RssSampler(run_id) as rss:
         try:
@@ -74,8 +75,8 @@ def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: boo
 def run(*, quick: bool, log=print) -> dict:
     cfg = QUICK if quick else FULL
     rows = []
-    runs = ([(n, True, "all") for n in cfg["ns"]] + [(n, False, "all") for n in cfg["unsigned_ns"]]
-            + [(n, True, "on_demand") for n in cfg.get("on_demand_ns", ())])
+    runs = ([(n, True, DEFAULT_VERIFY) for n in cfg["ns"]] + [(n, False, DEFAULT_VERIFY) for n in cfg["unsigned_ns"]]
+            + [(n, True, "all") for n in cfg.get("verify_all_ns", ())])
     for n, signing, verify in runs:
         r = run_realtime(n, cfg["duration_s"], signing=signing, verify=verify)
         n = _label(n, signing, verify)
@@ -86,7 +87,7 @@ def run(*, quick: bool, log=print) -> dict:
         else:
             log(f"  realtime N={n}: failed: {r['error'][:200]}")
         rows.append(r)
-    at20 = next((r for r in rows if r["n"] == 20 and r["ok"] and r["signing"] and r.get("verify", "all") == "all"),
+    at20 = next((r for r in rows if r["n"] == 20 and r["ok"] and r["signing"] and r["verify"] == DEFAULT_VERIFY),
                 None)
     goals = {
         "jitter_n20": goal("step jitter p99 < 1 ms at N = 20", "step_jitter_p99_s", 1e-3, higher_is_better=False,
@@ -99,7 +100,7 @@ def run(*, quick: bool, log=print) -> dict:
 
 
 def _label(n, signing: bool, verify: str) -> str:
-    return f"{n} unsigned" if not signing else (f"{n} verify on_demand" if verify != "all" else str(n))
+    return f"{n} unsigned" if not signing else (f"{n} verify {verify}" if verify != DEFAULT_VERIFY else str(n))
 
 
 def _ms(x) -> str:
@@ -109,7 +110,7 @@ def _ms(x) -> str:
 def table(result: dict) -> list[tuple[str, str]]:
     out = []
     for r in result["figures"]["runs"]:
-        n = _label(r["n"], r.get("signing", True), r.get("verify", "all"))
+        n = _label(r["n"], r.get("signing", True), r["verify"])
         if not r["ok"]:
             out.append((f"realtime N={n}", "failed: " + r["error"][:80]))
             continue

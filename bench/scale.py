@@ -4,9 +4,10 @@ The real-time single lane of ``bench.realtime`` (scripted lead + N - 1 IADM CAVs
 for N up a ladder; a run passes when it completes with step overruns (a step that ends more than
 one step after its slot: ``timing.step_overrun_count``) under 0.1 % of all vehicle-steps. The
 ladder stops at the first N that fails; the figure is the largest N that passed. Peak VmRSS of every
-process of each run is sampled from /proc while it runs. A second ladder (N = 50 up) runs the same
-lane with ``security: {verify: on_demand}``, where a vehicle checks the signature of only the
-beacons its decision reads; the goal is judged on the default configuration (``verify: all``).
+process of each run is sampled from /proc while it runs. The goal is judged on the default
+configuration (``security: {verify: on_demand}``: a vehicle checks the signature of only the
+beacons its decision reads); a second ladder (N = 50 up) runs the same lane with ``verify: all``,
+every beacon a vehicle is handed checked.
 
 Jitter and latency error are reported per N for context; they are not the pass criterion here
 (``bench.realtime`` judges them).
@@ -15,13 +16,13 @@ Jitter and latency error are reported per N for context; they are not the pass c
 from __future__ import annotations
 
 from bench.common import goal
-from bench.realtime import run_realtime
+from bench.realtime import DEFAULT_VERIFY, run_realtime
 
 NAME = "scale"
-# on_demand_ns: a second ladder with ``security: {verify: on_demand}`` (a vehicle checks the signatures
-# of only the beacons its decision reads: docs/security.md), from where the default one gets hard
-FULL = {"ns": (10, 25, 50, 75, 100, 150), "duration_s": 20.0, "on_demand_ns": (50, 75, 100, 150)}
-QUICK = {"ns": (10, 25), "duration_s": 5.0, "on_demand_ns": ()}
+# verify_all_ns: a second ladder with ``security: {verify: all}`` (a vehicle checks the signature of
+# every beacon it is handed, not only of those its decision reads: docs/security.md), from where it gets hard
+FULL = {"ns": (10, 25, 50, 75, 100, 150), "duration_s": 20.0, "verify_all_ns": (50, 75, 100, 150)}
+QUICK = {"ns": (10, 25), "duration_s": 5.0, "verify_all_ns": ()}
 MAX_OVERRUN_FRACTION = 1e-3
 CHANNEL_ON_TIME_S = 1e-3  # a second figure: the largest N whose channel also kept its latency within 1 ms
 
@@ -39,7 +40,7 @@ def _ladder(ns, duration_s: float, verify: str, log) -> tuple[list[dict], int | 
         if r["channel_on_time"] and largest_on_time == (rows[-1]["n"] if rows else None):
             largest_on_time = n
         rss = r["rss"]["vehicle_rss_mib_median"]
-        log(f"  scale N={n}{'' if verify == 'all' else ' verify ' + verify}: {'pass' if r['passed'] else 'FAIL'}"
+        log(f"  scale N={n}{'' if verify == DEFAULT_VERIFY else ' verify ' + verify}: {'pass' if r['passed'] else 'FAIL'}"
             + (f", overruns {r['step_overrun_count']} of {r['steps']}" if r["ok"] else f" ({r['error'][:120]})")
             + f", vehicle RSS {rss} MiB")
         rows.append(r)
@@ -51,16 +52,16 @@ def _ladder(ns, duration_s: float, verify: str, log) -> tuple[list[dict], int | 
 
 def run(*, quick: bool, log=print) -> dict:
     cfg = QUICK if quick else FULL
-    rows, largest, largest_on_time = _ladder(cfg["ns"], cfg["duration_s"], "all", log)
-    od_rows, od_largest, _ = _ladder(cfg.get("on_demand_ns", ()), cfg["duration_s"], "on_demand", log)
+    rows, largest, largest_on_time = _ladder(cfg["ns"], cfg["duration_s"], DEFAULT_VERIFY, log)
+    all_rows, all_largest, _ = _ladder(cfg.get("verify_all_ns", ()), cfg["duration_s"], "all", log)
     rss_values = [r["rss"]["vehicle_rss_mib_median"] for r in rows if r["rss"]["vehicle_rss_mib_median"]]
-    # the goal is judged on the default configuration (verify: all); on demand is reported beside it
+    # the goal is judged on the default configuration (verify: on_demand); verify: all is reported beside it
     goals = {"scale_n": goal("100 vehicles in real time at 10 Hz with < 0.1 % step overruns",
                              "largest N passed", 100, higher_is_better=True, value=largest)}
-    return {"figures": {"config": cfg, "runs": rows + od_rows, "largest_n": largest,
+    return {"figures": {"config": cfg, "runs": rows + all_rows, "largest_n": largest,
                         "largest_n_channel_on_time": largest_on_time,
                         "ladder_top_passed": largest == cfg["ns"][-1],
-                        "largest_n_verify_on_demand": od_largest,
+                        "largest_n_verify_all": all_largest,
                         "vehicle_rss_mib": max(rss_values) if rss_values else None},
             "goals": goals, "notes": [] if largest != cfg["ns"][-1] else
             [f"every N of the ladder passed: the limit is above {largest}"]}
@@ -73,13 +74,13 @@ def table(result: dict) -> list[tuple[str, str]]:
             "none" if top is None else (f">= {top}" if f["ladder_top_passed"] else str(top))),
            ("largest N also with the channel's latency error p99 < 1 ms",
             "none" if f.get("largest_n_channel_on_time") is None else str(f["largest_n_channel_on_time"])),
-           ("largest N with verify on_demand (< 0.1 % overruns; its ladder from N = 50)",
-            "not run" if not f["config"].get("on_demand_ns") else
-            "none" if f.get("largest_n_verify_on_demand") is None else str(f["largest_n_verify_on_demand"])),
+           ("largest N with verify all (< 0.1 % overruns; its ladder from N = 50)",
+            "not run" if not f["config"].get("verify_all_ns") else
+            "none" if f.get("largest_n_verify_all") is None else str(f["largest_n_verify_all"])),
            ("RSS per vehicle process (median of peaks)",
             "n/a" if f["vehicle_rss_mib"] is None else f"{f['vehicle_rss_mib']:.0f} MiB")]
     for r in f["runs"]:
-        label = f"scale N={r['n']}" + ("" if r.get("verify", "all") == "all" else f" verify {r['verify']}")
+        label = f"scale N={r['n']}" + ("" if r["verify"] == DEFAULT_VERIFY else f" verify {r['verify']}")
         if r["ok"]:
             out.append((f"{label}: overruns / jitter p99 / latency error p99 (worst link)",
                         f"{r['step_overrun_count']} of {r['steps']} / {1e3 * r['step_jitter_p99_s']:.2f} ms / "

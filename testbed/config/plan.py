@@ -54,7 +54,7 @@ class Plan:
     vehicles: tuple[VehicleSpec, ...]
     seed: int = 0  # the scenario's seed (the attackers' random streams: vehicles/attacks.py)
     signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
-    verify: str = "all"  # signing on: a vehicle verifies "all" it is handed, or what it reads ("on_demand")
+    verify: str = "on_demand"  # signing on: a vehicle verifies what it reads ("on_demand") or "all" it is handed
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -117,7 +117,7 @@ def loads(text: str) -> Plan:
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
                 integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True,
-                verify=_verify(data.get("verify", "all")), seed=int(data.get("seed", 0)))
+                verify=_verify(data.get("verify", "on_demand")), seed=int(data.get("seed", 0)))
 
 
 def _verify(value) -> str:

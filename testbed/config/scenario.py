@@ -153,14 +153,14 @@ class SecurityConfig(_Strict):
     """The security of a multi-process run's messages (docs/security.md). ``signing``: every vehicle
     signs its beacons (ECDSA P-256 with a run CA's short-lived certificate) and every receiver
     verifies them; ``false`` (YAML ``off`` is false too) takes the cost out of a study. ``verify``
-    (signing on): ``all`` (the default) a vehicle checks every beacon it is handed as it comes in;
-    ``on_demand`` only when its step reads it (the same trajectories, bit for bit:
-    testbed/procs/ondemand.py; less CPU, but in real time the checks move to the step's slot:
-    docs/performance.md, "### realtime"). The in-process and batch engines have no bus
+    (signing on): ``on_demand`` (the default) a vehicle checks the signature of a beacon only when
+    its step reads it, ``all`` every beacon it is handed, as it comes in (the same trajectories, bit
+    for bit: testbed/procs/ondemand.py; ``all`` costs a check per sender in range per step, which
+    100 vehicles on two cores cannot pay: docs/performance.md, "### signing", "### scale"). The in-process and batch engines have no bus
     and ignore it."""
 
     signing: bool = True
-    verify: Literal["on_demand", "all"] = "all"
+    verify: Literal["on_demand", "all"] = "on_demand"
 
 
 Attacker = Annotated[Union[attack_models.ATTACK_TYPES], Field(discriminator="kind")]  # noqa: UP007

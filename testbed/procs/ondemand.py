@@ -1,4 +1,4 @@
-"""Verification on demand (``security.verify: on_demand``, opt-in; docs/security.md): a vehicle
+"""Verification on demand (``security.verify: on_demand``, the default; docs/security.md): a vehicle
 checks the signature of a beacon only when its content could change what the vehicle computes,
 as ETSI TS 103 097 / IEEE 1609.2 practice allows ("verify on demand"), with the trajectories of
 verifying every beacon as it comes in, bit for bit.

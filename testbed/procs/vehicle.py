@@ -29,10 +29,10 @@ lockstep the three in one ``step/<id>`` message, below).
   wall time - (t0 + generation time)) and the number of late ones.
 
 Signed beacons (``security.signing``, docs/security.md): with its signing file
-(``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks every beacon it is
+(``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks the beacons it is
 handed (``pki.Verifier``: signature of the run CA's certificate, freshness window on the run's
-clock, replays) before the controller's store sees it; its final state carries the counts. With
-``security.verify: on_demand`` (opt-in; ``all`` is the default) a beacon is prechecked (signed, certified, fresh) as
+clock, replays) before its controller reads them; its final state carries the counts. With
+``security.verify: on_demand`` (the default) a beacon is prechecked (signed, certified, fresh) as
 it comes in and its signature (and replay) checked only when the step reads it, before the
 decision (testbed/procs/ondemand.py: the same trajectories as ``all``, which checks each as it
 comes in); the counts add ``skipped``, the beacons never read.

@@ -1,5 +1,5 @@
 """Verify on demand across processes (``security.verify``, testbed/procs/ondemand.py): a lockstep
-run of paper-platoon with ``on_demand`` and with ``all`` (the default) gives the in-process
+run of paper-platoon with ``on_demand`` (the default) and with ``all`` gives the in-process
 trajectories and metrics bit for bit, and forged beacons of cav2's predecessor are dropped and
 counted in both.
 

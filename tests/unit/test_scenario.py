@@ -166,7 +166,7 @@ def test_security_signing_defaults_on_and_yaml_off_is_false(tmp_path):
     f.write_text(text, encoding="utf-8")
     s = load_scenario(str(f))
     assert s.security.signing is False
-    assert yaml.safe_load(dump_yaml(s))["security"] == {"signing": False, "verify": "all"}
+    assert yaml.safe_load(dump_yaml(s))["security"] == {"signing": False, "verify": "on_demand"}
     f.write_text(yaml.safe_dump(_raw(), sort_keys=False) + "security: {signing: maybe, keys: 3}\n", encoding="utf-8")
     with pytest.raises(ScenarioError) as exc:
         load_scenario(str(f))

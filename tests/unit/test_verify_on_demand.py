@@ -6,6 +6,7 @@ tests/integration/test_verify_on_demand_multiprocess.py)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import random
 from functools import partial
 
@@ -213,14 +214,17 @@ def test_detection_and_replay_victims_read_more(run_keys):
 
 
 def test_the_switch_is_parsed_and_travels_in_the_plan():
-    assert load_scenario("paper-platoon").security.verify == "all"  # the default (docs/security.md)
-    s = load_scenario("paper-platoon", ["security.verify=on_demand"])
-    assert s.security.verify == "on_demand" and loads(dumps(plan_of(s))).verify == "on_demand"
-    assert loads(dumps(plan_of(load_scenario("paper-platoon")))).verify == "all"
+    assert load_scenario("paper-platoon").security.verify == "on_demand"  # the default (docs/security.md)
+    assert loads(dumps(plan_of(load_scenario("paper-platoon")))).verify == "on_demand"
+    s = load_scenario("paper-platoon", ["security.verify=all"])
+    assert s.security.verify == "all" and loads(dumps(plan_of(s))).verify == "all"
+    doc = json.loads(dumps(plan_of(s)))
+    del doc["verify"]  # a plan file without the field
+    assert loads(json.dumps(doc)).verify == "on_demand"
     with pytest.raises(ScenarioError):
         load_scenario("paper-platoon", ["security.verify=some"])
     with pytest.raises(PlanError):
-        loads(dumps(plan_of(s)).replace('"verify": "on_demand"', '"verify": "some"'))
+        loads(dumps(plan_of(s)).replace('"verify": "all"', '"verify": "some"'))
 
 
 # --- the vehicle process over the fake bus ---------------------------------------------------------
