@@ -456,6 +456,9 @@ class Realtime(VehicleSteps):
         """The whole run: wait for the coordinator's start, every step on its slot, then the wait for its stop."""
         while self.t0 is None:
             self.take(bus, bus.get("the coordinator's start"))
+        # step 0's truth and beacon built before its slot too (the start comes START_LEAD_S ahead),
+        # as every later step's are at the end of the step before
+        self.prepared = (0, *self.outgoing(0))
         for k in range(self.n_steps + 1):
             self.step(bus, k)
         lates = self.lates

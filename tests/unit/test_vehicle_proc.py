@@ -191,6 +191,35 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
     assert (v.dropped, v.missed_sensor) == (0, 0)
 
 
+def test_realtime_builds_each_steps_truth_and_beacon_before_its_slot(paper):
+    """Only the puts are left for a slot, when every vehicle wakes at once: the truth and beacon of
+    step k are built (encoded; signed, with signing on) before T0 + t_k, step 0's once the start is
+    in, every later one's at the end of the step before; once each, and what goes out at the slot
+    is what was built."""
+    s, result, views = paper
+    bus = FakeBus(now_unix_s=T0 - 1.0)
+    bus.feed("start", encode_start(T0, "realtime"))
+    realtime_inputs(bus, s, views, drawn_s=0.1)
+    bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
+    v = Realtime.for_scenario(s, VID)
+    built = []  # (k, the bus clock when it was built, its messages)
+    plain = v.outgoing
+
+    def outgoing(k):
+        t, out = plain(k)
+        built.append((k, bus.now(), out))
+        return t, out
+
+    v.outgoing = outgoing
+    assert run_main(VID, partial(v.run, bus)) == 0
+    assert [k for k, _, _ in built] == list(range(s.n_steps + 1))
+    for k, clock, _ in built:
+        assert clock < T0 + views[k].t_s, (k, clock - T0)
+    sent = [(topic, p) for _, topic, p in bus.sent if topic in ("truth", "tx")]
+    assert sent == [m for _, _, out in built for m in out]
+    assert_trajectory(states(bus), result.traces[VID], range(s.n_steps + 1))
+
+
 def test_realtime_final_state_counts_the_steps_decided_without_a_sensor_reading(paper):
     """The fidelity guard's sensor figure (timing.sensor_missed): a reading that does not come
     within the vehicle's wait is counted, and the count reaches the final state on the wire."""
