@@ -9,8 +9,9 @@ configuration (``security: {verify: on_demand}``: a vehicle checks the signature
 beacons its decision reads); a second ladder (N = 50 up) runs the same lane with ``verify: all``,
 every beacon a vehicle is handed checked.
 
-Jitter and latency error are reported per N for context; they are not the pass criterion here
-(``bench.realtime`` judges them).
+Jitter and latency error are reported per N; the ladder's pass criterion is the overruns alone,
+and a second goal, issue #13's full one, is the largest N (from the bottom) that also kept the
+channel's applied-latency error p99 under 2 ms on its worst link; a third, the vehicles' RSS.
 """
 
 from __future__ import annotations
@@ -24,7 +25,10 @@ NAME = "scale"
 FULL = {"ns": (10, 25, 50, 75, 100, 150), "duration_s": 20.0, "verify_all_ns": (50, 75, 100, 150)}
 QUICK = {"ns": (10, 25), "duration_s": 5.0, "verify_all_ns": ()}
 MAX_OVERRUN_FRACTION = 1e-3
-CHANNEL_ON_TIME_S = 1e-3  # a second figure: the largest N whose channel also kept its latency within 1 ms
+# issue #13's scale goal also asks the channel's applied-latency error p99 (worst link) < 2 ms: the
+# largest N (from the bottom of the ladder) that passed and also kept it is a second goal
+CHANNEL_ON_TIME_S = 2e-3
+MAX_VEHICLE_RSS_MIB = 40.0  # issue #13: RSS per vehicle process (median of peaks)
 
 
 def _ladder(ns, duration_s: float, verify: str, log) -> tuple[list[dict], int | None, int | None]:
@@ -57,7 +61,13 @@ def run(*, quick: bool, log=print) -> dict:
     rss_values = [r["rss"]["vehicle_rss_mib_median"] for r in rows if r["rss"]["vehicle_rss_mib_median"]]
     # the goal is judged on the default configuration (verify: on_demand); verify: all is reported beside it
     goals = {"scale_n": goal("100 vehicles in real time at 10 Hz with < 0.1 % step overruns",
-                             "largest N passed", 100, higher_is_better=True, value=largest)}
+                             "largest N passed", 100, higher_is_better=True, value=largest),
+             "scale_n_on_time": goal("100 vehicles in real time at 10 Hz with < 0.1 % step overruns and "
+                                     "latency error p99 < 2 ms (worst link)", "largest N passed and on time",
+                                     100, higher_is_better=True, value=largest_on_time or 0),  # 0: no N
+             "vehicle_rss": goal(f"RSS per vehicle process <= {MAX_VEHICLE_RSS_MIB:.0f} MiB (median of peaks, "
+                                 "the worst N of the ladder)", "vehicle RSS MiB", MAX_VEHICLE_RSS_MIB,
+                                 higher_is_better=False, value=max(rss_values) if rss_values else None)}
     return {"figures": {"config": cfg, "runs": rows + all_rows, "largest_n": largest,
                         "largest_n_channel_on_time": largest_on_time,
                         "ladder_top_passed": largest == cfg["ns"][-1],
@@ -72,7 +82,7 @@ def table(result: dict) -> list[tuple[str, str]]:
     top = f["largest_n"]
     out = [("largest N in real time (< 0.1 % overruns)",
             "none" if top is None else (f">= {top}" if f["ladder_top_passed"] else str(top))),
-           ("largest N also with the channel's latency error p99 < 1 ms",
+           (f"largest N also with the channel's latency error p99 < {CHANNEL_ON_TIME_S * 1e3:.0f} ms",
             "none" if f.get("largest_n_channel_on_time") is None else str(f["largest_n_channel_on_time"])),
            ("largest N with verify all (< 0.1 % overruns; its ladder from N = 50)",
             "not run" if not f["config"].get("verify_all_ns") else
