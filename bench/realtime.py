@@ -28,11 +28,11 @@ import uuid
 from pathlib import Path
 
 from bench.common import RssSampler, goal, lane_scenario
+from testbed.config.plan import DEFAULT_VERIFY  # the scenario's default (security.verify)
 
 NAME = "realtime"
 FULL = {"ns": (5, 20, 50), "duration_s": 30.0, "unsigned_ns": (20,), "verify_all_ns": (20,)}
 QUICK = {"ns": (5, 20), "duration_s": 6.0, "unsigned_ns": (), "verify_all_ns": ()}
-DEFAULT_VERIFY = "on_demand"  # the scenario's default (testbed.config.scenario.SecurityConfig)
 
 
 def run_realtime(n: int, duration_s: float, *, model: str = "iadm", signing: bool = True,

@@ -59,6 +59,7 @@ def run(*, quick: bool, log=print) -> dict:
     rows, largest, largest_on_time = _ladder(cfg["ns"], cfg["duration_s"], DEFAULT_VERIFY, log)
     all_rows, all_largest, _ = _ladder(cfg.get("verify_all_ns", ()), cfg["duration_s"], "all", log)
     rss_values = [r["rss"]["vehicle_rss_mib_median"] for r in rows if r["rss"]["vehicle_rss_mib_median"]]
+    rss = max(rss_values) if rss_values else None  # the worst N's median of peaks
     # the goal is judged on the default configuration (verify: on_demand); verify: all is reported beside it
     goals = {"scale_n": goal("100 vehicles in real time at 10 Hz with < 0.1 % step overruns",
                              "largest N passed", 100, higher_is_better=True, value=largest),
@@ -67,12 +68,12 @@ def run(*, quick: bool, log=print) -> dict:
                                      100, higher_is_better=True, value=largest_on_time or 0),  # 0: no N
              "vehicle_rss": goal(f"RSS per vehicle process <= {MAX_VEHICLE_RSS_MIB:.0f} MiB (median of peaks, "
                                  "the worst N of the ladder)", "vehicle RSS MiB", MAX_VEHICLE_RSS_MIB,
-                                 higher_is_better=False, value=max(rss_values) if rss_values else None)}
+                                 higher_is_better=False, value=rss)}
     return {"figures": {"config": cfg, "runs": rows + all_rows, "largest_n": largest,
                         "largest_n_channel_on_time": largest_on_time,
                         "ladder_top_passed": largest == cfg["ns"][-1],
                         "largest_n_verify_all": all_largest,
-                        "vehicle_rss_mib": max(rss_values) if rss_values else None},
+                        "vehicle_rss_mib": rss},
             "goals": goals, "notes": [] if largest != cfg["ns"][-1] else
             [f"every N of the ladder passed: the limit is above {largest}"]}
 

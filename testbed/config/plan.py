@@ -26,6 +26,9 @@ from vehicles import registry
 from vehicles.vehicle import VehicleSpec
 
 FORMAT = "v2x-testbed plan 1"
+# security.verify (docs/security.md): a vehicle verifies what it reads, or "all" it is handed
+VERIFY_MODES = ("on_demand", "all")
+DEFAULT_VERIFY = "on_demand"
 
 
 class PlanError(ValueError):
@@ -54,7 +57,7 @@ class Plan:
     vehicles: tuple[VehicleSpec, ...]
     seed: int = 0  # the scenario's seed (the attackers' random streams: vehicles/attacks.py)
     signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
-    verify: str = "on_demand"  # signing on: a vehicle verifies what it reads ("on_demand") or "all" it is handed
+    verify: str = DEFAULT_VERIFY  # signing on: one of VERIFY_MODES
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -117,11 +120,11 @@ def loads(text: str) -> Plan:
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
                 integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True,
-                verify=_verify(data.get("verify", "on_demand")), seed=int(data.get("seed", 0)))
+                verify=_verify(data.get("verify", DEFAULT_VERIFY)), seed=int(data.get("seed", 0)))
 
 
 def _verify(value) -> str:
-    if value not in ("on_demand", "all"):
+    if value not in VERIFY_MODES:
         raise PlanError(f"verify: 'on_demand' or 'all', got {value!r}")
     return value
 

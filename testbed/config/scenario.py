@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serial
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
 from channel.shards import MAX_SHARDS, Partition, partition
 from testbed.config.names import PROCESS_NAMES
-from testbed.config.plan import Plan, channel_names, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
+from testbed.config.plan import DEFAULT_VERIFY, Plan, channel_names, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
 from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError, builtins, load, read_mapping
 from vehicles import registry
 from vehicles import attacks as attack_models
@@ -160,7 +160,7 @@ class SecurityConfig(_Strict):
     and ignore it."""
 
     signing: bool = True
-    verify: Literal["on_demand", "all"] = "on_demand"
+    verify: Literal["on_demand", "all"] = DEFAULT_VERIFY
 
 
 Attacker = Annotated[Union[attack_models.ATTACK_TYPES], Field(discriminator="kind")]  # noqa: UP007

@@ -58,11 +58,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from testbed.config.plan import VERIFY_MODES
 from vehicles.perception import Beacon, extrapolate
 from vehicles.scripted import ScriptedParams
 from vehicles.vehicle import VehicleSpec, watching
 
-MODES = ("on_demand", "all")
+MODES = VERIFY_MODES
 
 
 def gap_of(beacon: Beacon, own_position_m: float, now_s: float, v2x) -> float | None:

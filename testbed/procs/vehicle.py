@@ -55,7 +55,7 @@ from testbed.bus.keys import COORDINATOR
 from testbed.bus.messages import (State, Truth, decode_delivery, decode_rx, decode_sensor, decode_start,
                                   encode_beacon, encode_state, encode_step, encode_truth)
 from testbed.common.trace import INTERNAL_KEYS, VehicleTrace, record
-from testbed.config.plan import Plan, time_at
+from testbed.config.plan import DEFAULT_VERIFY, Plan, time_at
 from testbed.procs import Inbox, ProcOptions, log, publisher, run_main
 from testbed.procs.busio import Bus, Item, ZenohBus, check_coordinator, feeder, gone_feeder, on_ctl, wait_stop
 from testbed.procs.ondemand import MODES, OnDemand, needs_all
@@ -81,7 +81,7 @@ class VehicleSteps:
     dropped inputs, and the publishing of truth, beacon and state."""
 
     def __init__(self, spec: VehicleSpec, senders: frozenset[str], step_s: float, n_steps: int,
-                 integration: str, *, signer=None, verifier=None, seed: int = 0, verify: str = "on_demand") -> None:
+                 integration: str, *, signer=None, verifier=None, seed: int = 0, verify: str = DEFAULT_VERIFY) -> None:
         self.spec = spec
         self.signer = signer  # testbed.bus.pki.Signer: signs this vehicle's beacons (None: signing off)
         self.verifier = verifier  # testbed.bus.pki.Verifier: checks the beacons that come in (None: off)
