@@ -72,7 +72,7 @@ class FakeBus:
     def now(self) -> float:
         return self.clock
 
-    def sleep_until(self, wall_unix_s: float) -> None:
+    def sleep_until(self, wall_unix_s: float, spin: bool = True) -> None:
         self.clock = max(self.clock, wall_unix_s)
 
 

@@ -29,6 +29,10 @@ FORMAT = "v2x-testbed plan 1"
 # security.verify (docs/security.md): a vehicle verifies what it reads, or "all" it is handed
 VERIFY_MODES = ("on_demand", "all")
 DEFAULT_VERIFY = "on_demand"
+# real time (timing.phase_start_steps / phase_spread_steps, docs/multiprocess.md "Real time"): the
+# vehicles take their steps spread evenly over this share of each step, from this far into it
+DEFAULT_PHASE_START_STEPS = 0.1
+DEFAULT_PHASE_SPREAD_STEPS = 0.5
 
 
 class PlanError(ValueError):
@@ -58,10 +62,23 @@ class Plan:
     seed: int = 0  # the scenario's seed (the attackers' random streams: vehicles/attacks.py)
     signing: bool = True  # the vehicles sign their beacons and verify what comes in (docs/security.md)
     verify: str = DEFAULT_VERIFY  # signing on: one of VERIFY_MODES
+    phase_start_steps: float = DEFAULT_PHASE_START_STEPS  # real time: the first vehicle's phase, in steps
+    phase_spread_steps: float = DEFAULT_PHASE_SPREAD_STEPS  # real time: the vehicles' phases span this, in steps
 
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(v.id for v in self.vehicles)
+
+    def phase_s(self, vehicle_id: str) -> float:
+        """Real time: how long after each step's instant t_k vehicle ``vehicle_id`` takes its step
+        (the i-th of N vehicles, in scenario order: ``step_s * (phase_start_steps +
+        phase_spread_steps * i / N)``), so the vehicles do not all wake at one instant. Its inputs
+        are those of t_k whenever it runs (docs/multiprocess.md, "Real time"). KeyError if the plan
+        has no such vehicle."""
+        ids = self.ids
+        if vehicle_id not in ids:
+            raise KeyError(vehicle_id)
+        return self.step_s * (self.phase_start_steps + self.phase_spread_steps * ids.index(vehicle_id) / len(ids))
 
     def spec(self, vehicle_id: str) -> VehicleSpec:
         """The spec of ``vehicle_id`` (KeyError if the plan has no such vehicle)."""
@@ -107,7 +124,8 @@ def _decode(value):
 def dumps(plan: Plan) -> str:
     body = {"format": FORMAT, "name": plan.name, "step_s": plan.step_s, "n_steps": plan.n_steps,
             "integration": plan.integration, "vehicles": [_encode(v) for v in plan.vehicles],
-            "signing": bool(plan.signing), "verify": str(plan.verify), "seed": int(plan.seed)}
+            "signing": bool(plan.signing), "verify": str(plan.verify), "seed": int(plan.seed),
+            "phase_start_steps": float(plan.phase_start_steps), "phase_spread_steps": float(plan.phase_spread_steps)}
     return json.dumps(body, indent=1) + "\n"
 
 
@@ -120,7 +138,9 @@ def loads(text: str) -> Plan:
         raise PlanError("vehicles: every entry must be a VehicleSpec")
     return Plan(name=data["name"], step_s=float(data["step_s"]), n_steps=int(data["n_steps"]),
                 integration=str(data["integration"]), vehicles=vehicles, signing=data.get("signing", True) is True,
-                verify=_verify(data.get("verify", DEFAULT_VERIFY)), seed=int(data.get("seed", 0)))
+                verify=_verify(data.get("verify", DEFAULT_VERIFY)), seed=int(data.get("seed", 0)),
+                phase_start_steps=float(data.get("phase_start_steps", DEFAULT_PHASE_START_STEPS)),
+                phase_spread_steps=float(data.get("phase_spread_steps", DEFAULT_PHASE_SPREAD_STEPS)))
 
 
 def _verify(value) -> str:

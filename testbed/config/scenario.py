@@ -16,12 +16,14 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
 from channel.models import DropsModel, LatencyModel, LinkModel, PdrModel
 from channel.shards import MAX_SHARDS, Partition, partition
 from testbed.config.names import PROCESS_NAMES
-from testbed.config.plan import DEFAULT_VERIFY, Plan, channel_names, time_at  # noqa: F401  (time_at re-exported: the engines' time base)
+# (time_at re-exported: the engines' time base)
+from testbed.config.plan import (DEFAULT_PHASE_SPREAD_STEPS, DEFAULT_PHASE_START_STEPS, DEFAULT_VERIFY,  # noqa: F401
+                                 Plan, channel_names, time_at)
 from testbed.config.yamlsource import LocatedError, Source, YamlSyntaxError, builtins, load, read_mapping
 from vehicles import registry
 from vehicles import attacks as attack_models
@@ -147,6 +149,18 @@ class TimingConfig(_Strict):
     max_late_delivery_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2  # of delivered beacons
     # of the steps of vehicles that await a sensor reading: decided without it (it came too late)
     max_sensor_missed_fraction: Annotated[float, Field(ge=0, le=1)] | None = 1e-2
+    # when the vehicles take their steps: the i-th of N at t_k + step_s * (start + spread * i / N)
+    # (testbed.config.plan.Plan.phase_s); spread 0: all at one instant. The numbers do not depend on it
+    phase_start_steps: Annotated[float, Field(ge=0, le=0.9)] = DEFAULT_PHASE_START_STEPS
+    phase_spread_steps: Annotated[float, Field(ge=0, le=0.9)] = DEFAULT_PHASE_SPREAD_STEPS
+
+    @model_validator(mode="after")
+    def _phases_within_a_step(self):
+        if self.phase_start_steps + self.phase_spread_steps > 0.9:
+            raise ValueError(f"phase_start_steps + phase_spread_steps must be at most 0.9 (got "
+                             f"{self.phase_start_steps} + {self.phase_spread_steps}): the last vehicle's "
+                             "messages of the next step must reach the channel and back before it begins")
+        return self
 
 
 class SecurityConfig(_Strict):
@@ -178,7 +192,7 @@ class Scenario(_Strict):
     channel: ChannelConfig = ChannelConfig()
     faults: tuple[Fault, ...] = ()
     attackers: tuple[Attacker, ...] = ()  # attacks carried out in the run (vehicles/attacks.py, docs/security.md)
-    timing: TimingConfig = TimingConfig()  # realtime only: fidelity limits
+    timing: TimingConfig = TimingConfig()  # realtime only: fidelity limits, the vehicles' phases
     security: SecurityConfig = SecurityConfig()  # multi-process only: signed beacons
     # the largest run accepted (duration_s / step_s): more is a mistake (a 1e-9 s step), not an
     # experiment, unless raised on purpose (``testbed validate|run --force``); it travels with
@@ -656,5 +670,6 @@ def plan_of(s: Scenario) -> Plan:
     """What the vehicle processes of a run of ``s`` need of it, as plain data (testbed/config/plan.py)."""
     return Plan(name=s.name, step_s=s.step_s, n_steps=s.n_steps, integration=s.integration,
                 vehicles=tuple(vehicle_specs(s)), signing=s.security.signing,
-                verify=s.security.verify, seed=s.seed)
+                verify=s.security.verify, seed=s.seed, phase_start_steps=s.timing.phase_start_steps,
+                phase_spread_steps=s.timing.phase_spread_steps)
 

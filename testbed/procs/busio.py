@@ -57,8 +57,9 @@ class Bus(Protocol):
     def now(self) -> float:
         """The wall clock (Unix seconds)."""
 
-    def sleep_until(self, wall_unix_s: float) -> None:
-        """Return once the wall clock reads ``wall_unix_s``."""
+    def sleep_until(self, wall_unix_s: float, spin: bool = True) -> None:
+        """Return once the wall clock reads ``wall_unix_s`` (``spin``: the last stretch spun, sub-ms
+        precise when this process has a core to itself; else one plain sleep)."""
 
 
 class ZenohBus:
@@ -87,8 +88,11 @@ class ZenohBus:
     def now(self) -> float:
         return time.time()
 
-    def sleep_until(self, wall_unix_s: float) -> None:
-        sleep_until(wall_unix_s)
+    def sleep_until(self, wall_unix_s: float, spin: bool = True) -> None:
+        if spin:
+            sleep_until(wall_unix_s)
+        else:
+            sleep_until(wall_unix_s, spin_s=0.0)
 
 
 def expect_of(bus: Bus):

@@ -47,7 +47,7 @@ from testbed.bus.keys import CHANNEL
 from testbed.bus.messages import (Event, Rx, decode_stats, decode_state, encode_ctl, encode_event,
                                   encode_rx, encode_sensor, encode_start, encode_state, encode_summary,
                                   split_step)
-from testbed.common.metrics import run_links
+from testbed.common.metrics import TIMING_LIMITS, run_links
 from testbed.common.result import INTERNAL_KEYS, RunResult, VehicleTrace, true_leaders
 from testbed.common.rundir import write_json_atomic, write_text_atomic
 from testbed.common.signals import StopSignal
@@ -493,7 +493,9 @@ def coordinate(opts: ProcOptions, expect: tuple[str, ...] = ()) -> int:
                 "step_jitter_max_s": float(lateness.max()) if lateness.size else 0.0,
                 **link_fidelity({f"{a}->{b}": link.stats().to_json() for (a, b), link in links.items()}),
                 **sensor_fidelity({vid: states[vid][n].sensor_missed for vid in vids}, n + 1),
-                "limits": s.timing.model_dump(),
+                "limits": {name: getattr(s.timing, name) for name in TIMING_LIMITS.values()},
+                # when the vehicles took their steps (Plan.phase_s), in steps after each step's instant
+                "phases_steps": {"start": s.timing.phase_start_steps, "spread": s.timing.phase_spread_steps},
             })
             offsets = clock_offsets(t0_holder["t0"])
             worst = max((abs(o) for o in offsets.values()), default=0.0)

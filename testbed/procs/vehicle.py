@@ -11,22 +11,29 @@ lockstep the three in one ``step/<id>`` message, below).
   once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier. The
   state of k and the truth and beacons of k + 1 go out together, as one ``step/<id>`` message
   (``messages.encode_step``: one publication a tick instead of three; its receivers split it).
-* realtime: step k starts at the wall-clock slot ``t0 + k * step_s`` of the coordinator's ``start``
-  message. Beacons come on ``rx/<id>`` in ``Delivery`` bundles, each with its due time (the
-  channel's delivery time on the run's clock). With the channel's ``receiver`` timing (the
-  default) a bundle comes as soon as the channel decided its beacons' fates, and each beacon is
-  held in a heap and released at ``t0 + due`` on this process's clock (the inbox wait ends at
-  the next due time or the next slot, whichever is first; the last ``RELEASE_SPIN_S`` are spun
-  for sub-ms precision). With ``timed`` delivery (the channel publishes at the due time) a
-  beacon is released when it comes. A beacon that arrives after its due time is released at
-  once and counted late, per sender. The controller at step k decides on the beacons released
-  with due time <= t_k (+ ``DUE_EPS_S``), as the in-process engine's ``pop_due(t_k)``: one
-  released later, even during step k's wait for its sensor reading, waits for step k + 1. A
-  beacon taken in twice, or carrying this vehicle's own id, is dropped and counted. The sensor
-  reading of k is awaited on ``sensor/<id>`` up to half a step (else: no reading this step,
-  counted). Each state carries the step's lateness against its slot and its busy time; the
-  final one carries, per sender, the applied - due latency of every beacon (applied: release
-  wall time - (t0 + generation time)) and the number of late ones.
+* realtime: the lockstep order on the wall clock. Step k starts at the slot ``t0 + t_k + phase_s``
+  (``t0`` from the coordinator's ``start``; ``phase_s``: ``Plan.phase_s``, the vehicles spread over
+  part of each step so they do not all wake at one instant) and ends by publishing the truth and
+  beacon of step k + 1 (their inputs, the integrated state and the store, are complete then), so
+  the channel has every vehicle's inputs of a step, and the vehicles their sensor readings and
+  bundles, most of a step before it begins; step 0's go out at ``t0 - step_s + phase_s``. Whatever
+  the phase, a step decides on the inputs of t_k (the beacons due by t_k, the sensor reading of
+  t_k), so a run on time has the lockstep numbers. Beacons come on ``rx/<id>`` in ``Delivery``
+  bundles, each with its due time (the channel's delivery time on the run's clock). With the
+  channel's ``receiver`` timing (the default) a bundle comes as soon as the channel decided its
+  beacons' fates, and each beacon is held in a heap and released at ``t0 + due`` on this
+  process's clock (the inbox wait ends ``RELEASE_WAKE_S`` before the next due time or at the next
+  slot, whichever is first; the rest to a due time is one plain sleep). With ``timed`` delivery
+  (the channel publishes at the due time) a beacon is released when it comes. A beacon that
+  arrives after its due time is released at once and counted late, per sender. The controller at
+  step k decides on the beacons released with due time <= t_k (+ ``DUE_EPS_S``), as the
+  in-process engine's ``pop_due(t_k)``: one released later, even during step k's wait for its
+  sensor reading, waits for step k + 1. A beacon taken in twice, or carrying this vehicle's own
+  id, is dropped and counted. The sensor reading of k is awaited on ``sensor/<id>`` up to half a
+  step after the slot (else: no reading this step, counted). Each state carries the step's
+  lateness against its slot and its busy time; the final one carries, per sender, the applied -
+  due latency of every beacon (applied: release wall time - (t0 + generation time)) and the number
+  of late ones.
 
 Signed beacons (``security.signing``, docs/security.md): with its signing file
 (``$TESTBED_SIGNING_KEYS``) the vehicle signs each beacon it sends and checks the beacons it is
@@ -66,7 +73,11 @@ from vehicles.vehicle import Decision, VehicleSpec, decide, initial_memory
 
 NO_LEADER = (None, math.nan, math.nan)
 SENSOR_WAIT_STEPS = 0.5  # real time: how long (in steps) a vehicle waits for its sensor reading
-RELEASE_SPIN_S = 0.0003  # real time: the last stretch before a held beacon's due time is slept by spinning
+# real time: the inbox wait before a held beacon's due time ends this early, the rest is one plain
+# sleep (no spin): with a fixed latency every receiver's beacons fall due at one instant, and a
+# timed wait on the inbox costs more to wake from than a sleep, and a spin holds a core the other
+# receivers need at that instant (docs/performance.md, "realtime")
+RELEASE_WAKE_S = 0.001
 
 
 def state_of(vehicle_id: str, k: int, t: float, trace: VehicleTrace, **kw) -> State:
@@ -283,9 +294,10 @@ class Realtime(VehicleSteps):
     """A vehicle in real time: step k at the wall-clock slot ``t0 + t_k``; each beacon released to
     the controller at its due instant (``receiver`` timing) or when it comes (``timed``)."""
 
-    def __init__(self, *args, **kw) -> None:
+    def __init__(self, *args, phase_s: float = 0.0, **kw) -> None:
         super().__init__(*args, **kw)
         self.t0: float | None = None  # the wall time of step 0 (the coordinator's start)
+        self.phase_s = phase_s  # its step k begins at t0 + t_k + phase_s (Plan.phase_s)
         self.errors: dict[str, list[float]] = {}  # per sender: applied - due latency of each beacon
         self.late: dict[str, int] = {}  # per sender: beacons that came in after their due time
         self.pending: list[tuple[float, int, Beacon]] = []  # held beacons: (due time, arrival order, beacon)
@@ -297,10 +309,15 @@ class Realtime(VehicleSteps):
         self.missed_sensor = 0  # steps whose sensor reading did not come within SENSOR_WAIT_STEPS
         self.awaits_sensor = self.spec.sensor is not None and self.spec.role != "scripted"
         self.lates: list[float] = []  # per step: how late it began against its slot
-        # the next step's truth and beacon, encoded and signed as soon as its state is known (at the
-        # end of the step before), so only their puts are left for its slot, when every vehicle
-        # wakes at once (docs/performance.md, "realtime"): (k, t_k, [(topic, payload)])
-        self.prepared: tuple[int, float, list] | None = None
+        # the step whose truth and beacon went out (at the end of the step before, as soon as its
+        # state is known), with its t_k: (k, t_k)
+        self.sent: tuple[int, float] | None = None
+
+    @classmethod
+    def for_plan(cls, plan: Plan, vehicle_id: str, **kw):
+        """``VehicleSteps.for_plan`` with the vehicle's phase in each step (``Plan.phase_s``)."""
+        kw.setdefault("phase_s", plan.phase_s(vehicle_id))
+        return super().for_plan(plan, vehicle_id, **kw)
 
     def release(self, beacon: Beacon, due_s: float, now_unix_s: float, order: int = -1) -> None:
         """Beacon (due at ``due_s`` on the run's clock) released at wall time ``now_unix_s``: its
@@ -386,14 +403,14 @@ class Realtime(VehicleSteps):
         pending = self.pending
         while not (done is not None and done()):
             next_s = self.t0 + pending[0][0] if pending else math.inf
-            wait_to = min(until_unix_s, next_s - RELEASE_SPIN_S)
+            wait_to = min(until_unix_s, next_s - RELEASE_WAKE_S)
             if wait_to > bus.now():
                 item = bus.get_until(wait_to, what)
                 if item is not None:
                     self.take(bus, item)
                     continue
-            if next_s - RELEASE_SPIN_S <= bus.now():  # the last stretch spinning: sub-ms precise
-                bus.sleep_until(min(next_s, until_unix_s))
+            if next_s - RELEASE_WAKE_S <= bus.now():  # the last stretch: one plain sleep
+                bus.sleep_until(min(next_s, until_unix_s), spin=False)
                 self.release_due(bus.now())
             if bus.now() >= until_unix_s:
                 return False
@@ -414,26 +431,35 @@ class Realtime(VehicleSteps):
                 self.store = store
             self.released = [r for r in self.released if r[0] > limit]
 
+    def send(self, bus: Bus, k: int) -> float:
+        """Step k's truth and, if connected, beacon(s) out now; its t_k."""
+        t, out = self.outgoing(k)
+        for topic, payload in out:
+            bus.put(topic, payload)
+        self.sent = (k, t)
+        return t
+
     def step(self, bus: Bus, k: int) -> None:
-        """Step k: sort what comes in (releasing held beacons on time) until its slot, the beacons
-        due by t_k into the store, truth and beacon out, wait for its sensor reading (up to
-        ``SENSOR_WAIT_STEPS``), decide, ``state`` out, integrate."""
+        """Step k at its slot ``t0 + t_k + phase_s``: sort what comes in (releasing held beacons
+        on time) until then, the beacons due by t_k into the store, its sensor reading (awaited up
+        to ``SENSOR_WAIT_STEPS`` if not in yet), decide, ``state`` out, integrate, and step k + 1's
+        truth and beacon out at once (its inputs are complete: the state and the store it has now),
+        so the channel and the receivers have them most of a step ahead and the slot has nothing to
+        send. Step k's went out at the end of step k - 1 (step 0's: ``run``); if they did not (a
+        test driving ``step`` alone), they go out at the slot."""
         dt = self.step_s
         t_k = time_at(k, dt)
-        slot = self.t0 + t_k
+        slot = self.t0 + t_k + self.phase_s
         self.pass_until(bus, slot - 0.002, f"step {k}")
         while self.pending and self.t0 + self.pending[0][0] < slot:  # due in the last 2 ms
-            bus.sleep_until(self.t0 + self.pending[0][0])
+            bus.sleep_until(self.t0 + self.pending[0][0], spin=False)
             self.release_due(bus.now())
         bus.sleep_until(slot)
         began = bus.now()
         self.release_due(began, t_k + DUE_EPS_S)
         self.lates.append(began - slot)
-        prepared, self.prepared = self.prepared, None
-        t, out = prepared[1:] if prepared is not None and prepared[0] == k else self.outgoing(k)
-        for topic, payload in out:  # the truth at t_k and, if connected, the beacon(s) of step k
-            bus.put(topic, payload)
-        if self.awaits_sensor:
+        t = self.sent[1] if self.sent is not None and self.sent[0] == k else self.send(bus, k)
+        if self.awaits_sensor and k not in self.readings:
             if not self.pass_until(bus, slot + SENSOR_WAIT_STEPS * dt, f"sensor reading {k}",
                                    lambda: k in self.readings):
                 self.missed_sensor += 1
@@ -450,15 +476,17 @@ class Realtime(VehicleSteps):
             sensor_missed=self.missed_sensor if final and self.awaits_sensor else None)))
         self.advance(k, decision)
         if not final:  # what goes out at k + 1 depends only on the state and store it has now
-            self.prepared = (k + 1, *self.outgoing(k + 1))
+            self.send(bus, k + 1)
 
     def run(self, bus: Bus) -> int:
-        """The whole run: wait for the coordinator's start, every step on its slot, then the wait for its stop."""
+        """The whole run: wait for the coordinator's start, step 0's truth and beacon out at its
+        phase of the step before (``t0 - step_s + phase_s``: not earlier, a receiver takes a beacon
+        at most a step ahead of its clock, testbed/bus/pki.py), every step on its slot, then the
+        wait for its stop."""
         while self.t0 is None:
             self.take(bus, bus.get("the coordinator's start"))
-        # step 0's truth and beacon built before its slot too (the start comes START_LEAD_S ahead),
-        # as every later step's are at the end of the step before
-        self.prepared = (0, *self.outgoing(0))
+        self.pass_until(bus, self.t0 - self.step_s + self.phase_s, "step 0's slot of sending")
+        self.send(bus, 0)
         for k in range(self.n_steps + 1):
             self.step(bus, k)
         lates = self.lates

@@ -3,7 +3,8 @@
 * ``--mode lockstep`` gives byte-identical ``trajectories.csv`` and the same ``metrics.json``
   (apart from ``mode`` and ``timing``) as ``--mode inprocess`` for paper-platoon and lossy-v2x;
 * ``--mode realtime`` runs paper-platoon for 20 s on the wall clock and reports its timing
-  (real-time factor, step overruns, step jitter p99) and the per-link latency error;
+  (real-time factor, step overruns, step jitter p99) and the per-link latency error, and on time
+  has the in-process trajectories byte for byte;
 * malformed payloads (random bytes, wrong version, NaN, unknown sender...) injected on the run's
   ``tx`` and ``state`` keys by a foreign session change nothing and are counted;
 * a vehicle killed with SIGKILL is reported within 100 ms, goes on as a ghost, its follower falls
@@ -159,6 +160,17 @@ def test_realtime_reports_timing_and_latency_error(tmp_path):
     assert len(got) == 201 * 5
     assert {r["source"] for r in got if r["vehicle"] != "lead"} <= {"v2x", "sensor", "fused", "free"}
     assert procs_with(info_of(out)["run_id"]) == []
+    # real time runs lockstep's order on the wall clock (each step's inputs sent a step ahead, the
+    # vehicles at their phases in the step): on time, nothing comes late, and the run has the
+    # in-process numbers bit for bit
+    assert (t["late_deliveries"], t["sensor_missed"]) == (0, 0), t
+    assert m["timing"]["phases_steps"] == {"start": 0.1, "spread": 0.5}
+    ref = tmp_path / "inprocess"
+    p = subprocess.run([sys.executable, "-m", "testbed", "run", "paper-platoon", "--mode", "inprocess",
+                        "--duration-s", "20", "--rerun", "none", "--out", str(ref)],
+                       capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    assert p.returncode == 0, p.stderr
+    assert (out / "trajectories.csv").read_bytes() == (ref / "trajectories.csv").read_bytes()
 
 
 def _bad_beacons(sender: str) -> list[tuple[str, str, bytes]]:

@@ -89,3 +89,29 @@ def test_a_plan_keeps_inf_and_nan_and_builds_only_vehicle_types():
         loads(text)
     with pytest.raises(PlanError):
         loads(json.dumps({"format": "something else"}))
+
+
+def test_the_plan_carries_each_vehicles_phase_in_the_step():
+    """Real time: the i-th of N vehicles steps at step_s * (phase_start + phase_spread * i / N)
+    after each step's instant (timing.phase_start_steps / phase_spread_steps), in scenario order;
+    the plan file keeps the two, and a plan written before them reads back with the defaults."""
+    s = load_scenario("paper-platoon")
+    plan = plan_of(s)
+    assert [round(plan.phase_s(vid), 12) for vid in plan.ids] == [0.01, 0.02, 0.03, 0.04, 0.05]
+    tight = plan_of(load_scenario("paper-platoon", ["timing.phase_start_steps=0", "timing.phase_spread_steps=0"]))
+    assert {tight.phase_s(vid) for vid in tight.ids} == {0.0}
+    wide = loads(dumps(plan_of(load_scenario("paper-platoon", ["timing.phase_spread_steps=0.8"]))))
+    assert (wide.phase_start_steps, wide.phase_spread_steps) == (0.1, 0.8)
+    assert wide.phase_s("cav4") == pytest.approx(0.1 * (0.1 + 0.8 * 4 / 5))
+    old = json.loads(dumps(plan))
+    del old["phase_start_steps"], old["phase_spread_steps"]
+    assert loads(json.dumps(old)) == plan
+    with pytest.raises(KeyError):
+        plan.phase_s("nobody")
+
+
+def test_phases_past_the_step_are_refused_naming_the_field():
+    with pytest.raises(Exception, match="phase_start_steps \\+ phase_spread_steps must be at most 0.9"):
+        load_scenario("paper-platoon", ["timing.phase_start_steps=0.5", "timing.phase_spread_steps=0.5"])
+    with pytest.raises(Exception, match="phase_spread_steps"):
+        load_scenario("paper-platoon", ["timing.phase_spread_steps=1.5"])

@@ -13,7 +13,7 @@ from testbed.common.metrics import link_fidelity, sensor_fidelity, timing_violat
 from testbed.config.scenario import TimingConfig, load_scenario
 from testbed.record.report import fidelity_line, summary_lines, timing_warnings
 
-DEFAULTS = TimingConfig().model_dump()
+DEFAULTS = {k: v for k, v in TimingConfig().model_dump().items() if k.startswith("max_")}  # the limits
 WITHIN = {"step_jitter_p99_s": 0.0004, "latency_error_p99_s": 0.0009, "step_overrun_fraction": 0.0,
           "late_delivery_fraction": 0.005, "sensor_missed_fraction": 0.004}
 
@@ -23,6 +23,8 @@ def test_defaults_are_the_goal_figures_of_a_100_ms_study():
                         "max_step_overrun_fraction": 1e-3, "max_late_delivery_fraction": 1e-2,
                         "max_sensor_missed_fraction": 1e-2}
     assert load_scenario("paper-platoon").timing == TimingConfig()
+    # not limits: when the vehicles take their steps (Plan.phase_s), 10 % to 60 % into each step
+    assert (TimingConfig().phase_start_steps, TimingConfig().phase_spread_steps) == (0.1, 0.5)
 
 
 def test_within_every_limit_no_violation():

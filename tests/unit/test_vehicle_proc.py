@@ -17,7 +17,7 @@ from fakebus import FakeBus, inprocess_steps
 
 from testbed.bus.messages import (Delivery, Rx, decode_beacon, decode_state, decode_truth, encode_ctl,
                                   encode_delivery, encode_rx, encode_sensor, encode_start, split_step)
-from testbed.config.scenario import load_scenario
+from testbed.config.scenario import load_scenario, plan_of
 from testbed.procs import ProcessExit, run_main
 from testbed.procs.vehicle import SENSOR_WAIT_STEPS, Lockstep, Realtime
 from vehicles.perception import NO_READING
@@ -147,15 +147,23 @@ def test_lockstep_without_input_times_out_with_1(paper):
     assert len(bus.published("truth")) == 1 and bus.published("state") == []
 
 
-def realtime_inputs(bus: FakeBus, s, views, drawn_s: float, *, skip_sensor: int | None = None):
+def phase_of(s, vid: str = VID) -> float:
+    """The vehicle's phase in each step (``Plan.phase_s``): cav2 is the third of five vehicles."""
+    return plan_of(s).phase_s(vid)
+
+
+def realtime_inputs(bus: FakeBus, s, views, drawn_s: float, *, skip_sensor: int | None = None,
+                    phase_s: float | None = None):
     """What the channel sends in real time with the timed delivery: step k's deliveries 10 ms before
-    its slot, its sensor reading 1 ms after; returns the expected latency errors (applied - due)."""
+    its instant T0 + t_k, its sensor reading 1 ms after the vehicle's slot (``phase_s`` after the
+    instant; the plan's phase unless given); returns the expected latency errors (applied - due)."""
+    phase_s = phase_of(s) if phase_s is None else phase_s
     errors: dict[str, list[float]] = {}
     for k, v in enumerate(views):
-        slot = T0 + v.t_s
+        slot = T0 + v.t_s + phase_s
         got = v.delivered[VID]
         if got:
-            arrived = slot - 0.01
+            arrived = T0 + v.t_s - 0.01
             due = tuple(b.gen_time_s + drawn_s for b in got)
             bus.feed("rx", encode_delivery(Delivery(VID, tuple(got), (drawn_s,) * len(got), due, "timed")),
                      VID, arrived)
@@ -166,36 +174,46 @@ def realtime_inputs(bus: FakeBus, s, views, drawn_s: float, *, skip_sensor: int 
     return errors
 
 
-def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper):
+@pytest.mark.parametrize("phase_s", [None, 0.0, 0.085], ids=["plan", "at-the-instant", "late-in-the-step"])
+def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper, phase_s):
+    """Whatever its phase in the step, the vehicle decides on the inputs of t_k: the engine's
+    trajectory bit for bit; its slots are T0 + t_k + phase_s."""
     s, result, views = paper
     bus = FakeBus(now_unix_s=T0 - 1.0)
     bus.feed("start", encode_start(T0, "realtime"))
-    errors = realtime_inputs(bus, s, views, drawn_s=0.1)
+    phase = phase_of(s) if phase_s is None else phase_s
+    assert phase_of(s) == pytest.approx(0.1 * (0.1 + 0.5 * 2 / 5))  # the default: 30 ms into each step
+    errors = realtime_inputs(bus, s, views, drawn_s=0.1, phase_s=phase)
     bus.feed("ctl", encode_ctl("stop", "done"), at_unix_s=T0 + s.duration_s + 1.0)
-    v = Realtime.for_scenario(s, VID)
+    v = Realtime.for_scenario(s, VID) if phase_s is None else Realtime.for_scenario(s, VID, phase_s=phase_s)
+    assert v.phase_s == phase
     assert run_main(VID, partial(v.run, bus)) == 0
     got = states(bus)
     assert_trajectory(got, result.traces[VID], range(s.n_steps + 1))
     assert all(m.lateness_s == 0.0 for m in got)  # on its slot; busy while it waited for its sensor reading
-    assert [m.busy_s for m in got] == [(T0 + view.t_s + 0.001) - (T0 + view.t_s) for view in views]
+    assert [m.busy_s for m in got] == [(T0 + view.t_s + phase + 0.001) - (T0 + view.t_s + phase) for view in views]
     assert all(m.latency_errors is None for m in got[:-1])
     assert {sender: pytest.approx(xs, abs=1e-12) for sender, xs in errors.items()} == got[-1].latency_errors
     assert got[-1].late_deliveries == {sender: 0 for sender in errors}  # all early: the timed path takes them as they come
     assert got[-1].sensor_missed == 0 and all(m.sensor_missed is None for m in got[:-1])  # every reading in time
     assert errors["lead"][0] == pytest.approx(-0.01, abs=1e-9)  # due 100 ms after, here 90 ms after
-    # truth and beacon of step k go out on its slot, its state once its sensor reading is in
+    # its state of step k once its sensor reading is in, and the truth of k + 1 right after it:
+    # before the step's instant, so before every vehicle's slot; step 0's a step before its slot
     at = {(topic, decode_truth(p, {VID}).k if topic == "truth" else decode_state(p, {VID}).k): clock
           for clock, topic, p in bus.sent if topic in ("truth", "state")}
+    assert at[("truth", 0)] == T0 - s.step_s + phase
     for k, view in enumerate(views):
-        assert at[("truth", k)] == T0 + view.t_s and at[("state", k)] == T0 + view.t_s + 0.001
+        assert at[("state", k)] == T0 + view.t_s + phase + 0.001
+        if k > 0:
+            assert at[("truth", k)] == at[("state", k - 1)] < T0 + view.t_s
     assert (v.dropped, v.missed_sensor) == (0, 0)
 
 
-def test_realtime_builds_each_steps_truth_and_beacon_before_its_slot(paper):
-    """Only the puts are left for a slot, when every vehicle wakes at once: the truth and beacon of
-    step k are built (encoded; signed, with signing on) before T0 + t_k, step 0's once the start is
-    in, every later one's at the end of the step before; once each, and what goes out at the slot
-    is what was built."""
+def test_realtime_sends_each_steps_truth_and_beacon_at_the_end_of_the_step_before(paper):
+    """The lockstep order on the wall clock: step k's truth and beacon are built (encoded; signed,
+    with signing on) once and go out at the end of step k - 1, right after its state (step 0's at
+    the vehicle's phase of the step before the start), so the channel and the receivers have them
+    most of a step ahead and a slot, when other vehicles wake too, has nothing to send."""
     s, result, views = paper
     bus = FakeBus(now_unix_s=T0 - 1.0)
     bus.feed("start", encode_start(T0, "realtime"))
@@ -213,10 +231,14 @@ def test_realtime_builds_each_steps_truth_and_beacon_before_its_slot(paper):
     v.outgoing = outgoing
     assert run_main(VID, partial(v.run, bus)) == 0
     assert [k for k, _, _ in built] == list(range(s.n_steps + 1))
-    for k, clock, _ in built:
-        assert clock < T0 + views[k].t_s, (k, clock - T0)
+    state_at = {decode_state(p, {VID}).k: clock for clock, topic, p in bus.sent if topic == "state"}
+    assert built[0][1] == T0 - s.step_s + phase_of(s)
+    for k, clock, _ in built[1:]:
+        assert clock == state_at[k - 1] < T0 + views[k].t_s, (k, clock - T0)
     sent = [(topic, p) for _, topic, p in bus.sent if topic in ("truth", "tx")]
     assert sent == [m for _, _, out in built for m in out]
+    order = [topic for _, topic, _ in bus.sent]
+    assert order[:2] == ["truth", "tx"] and order[2:5] == ["state", "truth", "tx"]  # state k, then k + 1's
     assert_trajectory(states(bus), result.traces[VID], range(s.n_steps + 1))
 
 
@@ -257,5 +279,5 @@ def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not
     assert [m.k for m in got] == list(range(5))
     # step 3 waited half a step for its reading, then decided on none; the others on theirs
     state_at = [clock for clock, topic, _ in bus.sent if topic == "state"]
-    assert state_at[3] == T0 + views[3].t_s + SENSOR_WAIT_STEPS * s.step_s
-    assert state_at[4] == T0 + views[4].t_s + 0.001
+    assert state_at[3] == T0 + views[3].t_s + phase_of(s) + SENSOR_WAIT_STEPS * s.step_s
+    assert state_at[4] == T0 + views[4].t_s + phase_of(s) + 0.001
