@@ -18,7 +18,10 @@ directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`
   (``Realtime(..., vectorised=True)``, the default) the links are arrays (``VecLinks``) and the
   beacons taken are decided in one pass per step, with the same draws and so the same fates and
   due times, when the step is complete, at its bundle deadline, or when the inbox is idle for
-  ``DECIDE_IDLE_S``; ``vectorised=False`` (and ``timed``) steps one ``Link`` per link:
+  ``DECIDE_IDLE_S`` from ``DECIDE_AHEAD_S`` before the step's instant on (this testbed's vehicles
+  send a step's beacons most of a step ahead, spread over it: deciding whenever the inbox was
+  idle decided them one at a time and at N = 100 put the channel seconds behind); ``vectorised=False``
+  (and ``timed``) steps one ``Link`` per link:
 
   - ``receiver`` (default; vehicles on this host): the delivered beacons of step k go out at
     once on ``rx/<receiver>``, one ``Delivery`` bundle per receiver per step carrying each beacon's
@@ -117,6 +120,7 @@ STRAGGLER_IDLE_S = 0.0005  # beacons that come after their step's bundles went: 
 STRAGGLER_MEMORY_STEPS = 2  # a step whose bundles went is remembered until the input is this many steps past it
 STATS = "channel/stats"  # the topic of the link stats
 DECIDE_IDLE_S = 0.0005  # vectorised: the beacons taken are decided at once when nothing else came for this long
+DECIDE_AHEAD_S = 0.005  # ... but a step's not before this long ahead of its instant (its beacons' generation)
 TIMED_WINDOW_S = 0.0005  # timed delivery: packets due within this of the earliest go out in one message per receiver
 MAX_TIMED_WINDOW_S = 0.001  # ... at most (half of it is the most a packet goes out early or late)
 
@@ -706,7 +710,9 @@ class Realtime(ChannelSteps):
             return
         self.last_seq[b.sender] = b.seq
         # the smallest recent inbound hop is the transport alone (no sender lateness, no
-        # queueing here): the outbound hop to the receiver costs about as much
+        # queueing here): the outbound hop to the receiver costs about as much. A beacon sent
+        # ahead of its generation time (this testbed's real-time vehicles send a step ahead,
+        # testbed/procs/vehicle.py) measures 0: against them a timed delivery is a hop late
         self.hops.append(max(0.0, item.arrived_unix_s - (self.t0 + b.gen_time_s)))
         self.hop_s = min(self.hops)
         if self.vectorised:  # decided with the others of its step (decide), on the receivers as they are now
@@ -935,7 +941,10 @@ class Realtime(ChannelSteps):
             flushed = self.flushed
             wake = min((now_unix_s + STRAGGLER_IDLE_S if k in flushed else self.bundle_deadline(k)
                         for k in self.bundles), default=math.inf)
-            return min(wake, now_unix_s + DECIDE_IDLE_S) if self.vectorised and self.pending else wake
+            if self.vectorised and self.pending:
+                first = self.t0 + time_at(min(self.pending), self.step_s) - DECIDE_AHEAD_S
+                wake = min(wake, max(now_unix_s + DECIDE_IDLE_S, first))
+            return wake
         due_heap = self.due_heap
         return self.t0 + due_heap[0][0] - self.hop_s - PREPARE_S if due_heap else math.inf
 
@@ -959,8 +968,9 @@ class Realtime(ChannelSteps):
         # waited for (nothing arrived by it; later items may be queued if the channel is behind)
         seen = wait_to if item is None else item.arrived_unix_s
         if self.delivery == "receiver":
-            if self.vectorised and self.pending and item is None:  # idle: decide what was taken
-                self.decide()
+            if self.vectorised and self.pending and item is None:  # idle: decide what was taken, of the
+                # steps whose instant is near (a step sent ahead is decided once, when it is complete)
+                self.decide(upto=math.floor((bus.now() + DECIDE_AHEAD_S - t0) / dt + 1e-9))
             self.flush_bundles(bus, seen, item is None)
             self.retire(bus.now())
         elif self.due_heap and bus.now() >= t0 + self.due_heap[0][0] - self.hop_s - PREPARE_S:
