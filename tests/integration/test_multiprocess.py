@@ -173,6 +173,25 @@ def test_realtime_reports_timing_and_latency_error(tmp_path):
     assert (out / "trajectories.csv").read_bytes() == (ref / "trajectories.csv").read_bytes()
 
 
+@pytest.mark.parametrize("name, sets", [("lossy-v2x", []), ("paper-platoon", ["channel.default.latency.value_s=0"])],
+                         ids=["lossy-v2x", "zero-latency"])
+def test_realtime_on_time_equals_inprocess(tmp_path, name, sets):
+    """Lognormal latency, Gilbert-Elliott losses and in-order hold-back (lossy-v2x), and a latency
+    of 0 (which the old order, the beacon sent at its generation time, could never deliver in time):
+    each step's inputs go out a step ahead, so nothing is late and real time has the in-process
+    numbers byte for byte."""
+    flags = [x for kv in sets for x in ("--set", kv)]
+    out, ref = tmp_path / "realtime", tmp_path / "inprocess"
+    for mode, where in (("realtime", out), ("inprocess", ref)):
+        p = subprocess.run([sys.executable, "-m", "testbed", "run", name, "--mode", mode, "--duration-s", "10",
+                            "--rerun", "none", "--out", str(where), *flags],
+                           capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+        assert p.returncode == 0, p.stderr
+    t = json.loads((out / "metrics.json").read_text())["timing"]
+    assert (t["late_deliveries"], t["sensor_missed"]) == (0, 0), t
+    assert (out / "trajectories.csv").read_bytes() == (ref / "trajectories.csv").read_bytes()
+
+
 def _bad_beacons(sender: str) -> list[tuple[str, str, bytes]]:
     good = {"v": 1, "type": "beacon", "sender": sender, "seq": 0, "gen_time_s": 0.0,
             "position_m": 1.0, "speed_mps": 1.0, "accel_mps2": 0.0, "length_m": 5.0}
