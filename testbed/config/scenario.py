@@ -134,7 +134,9 @@ class TimingConfig(_Strict):
     """Real-time fidelity limits (docs/multiprocess.md, "Timing fidelity"): a realtime run whose
     figures exceed any of them is marked ``timing_degraded`` in metrics.json (a warning; exit 3
     under ``testbed run --strict-timing``). ``null`` leaves a figure unchecked. Virtual-time modes
-    (inprocess, lockstep, batch) have no timing verdict and ignore this section.
+    (inprocess, lockstep, batch) have no timing verdict and ignore this section. Besides the limits,
+    ``phase_start_steps`` / ``phase_spread_steps``: when the real-time vehicles take their steps
+    (docs/multiprocess.md, "Realtime"; the numbers do not depend on them).
 
     Defaults: 1 ms of step jitter and of applied-latency error is 1 % of the paper's 100 ms delay
     (the goal figures of issue 13); at most 0.1 % of vehicle steps overrun their step (the goal at
