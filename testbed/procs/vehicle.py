@@ -18,7 +18,8 @@ lockstep the three in one ``step/<id>`` message, below).
   the channel has every vehicle's inputs of a step, and the vehicles their sensor readings and
   bundles, most of a step before it begins; step 0's go out at ``t0 - step_s + phase_s``. Whatever
   the phase, a step decides on the inputs of t_k (the beacons due by t_k, the sensor reading of
-  t_k), so a run on time has the lockstep numbers. Beacons come on ``rx/<id>`` in ``Delivery``
+  t_k), so a run on time has the lockstep numbers (but for the channel's range judgement on the
+  receivers' newest truths: docs/multiprocess.md, "Realtime"). Beacons come on ``rx/<id>`` in ``Delivery``
   bundles, each with its due time (the channel's delivery time on the run's clock). With the
   channel's ``receiver`` timing (the default) a bundle comes as soon as the channel decided its
   beacons' fates, and each beacon is held in a heap and released at ``t0 + due`` on this
