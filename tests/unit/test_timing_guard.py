@@ -9,11 +9,11 @@ import argparse
 import pytest
 
 from testbed.cli import EXIT_OK, EXIT_TIMING_DEGRADED, _timing_verdict
-from testbed.common.metrics import link_fidelity, sensor_fidelity, timing_violations, violation_text
+from testbed.common.metrics import TIMING_LIMITS, link_fidelity, sensor_fidelity, timing_violations, violation_text
 from testbed.config.scenario import TimingConfig, load_scenario
 from testbed.record.report import fidelity_line, summary_lines, timing_warnings
 
-DEFAULTS = {k: v for k, v in TimingConfig().model_dump().items() if k.startswith("max_")}  # the limits
+DEFAULTS = {name: getattr(TimingConfig(), name) for name in TIMING_LIMITS.values()}  # the limits, as metrics.json has them
 WITHIN = {"step_jitter_p99_s": 0.0004, "latency_error_p99_s": 0.0009, "step_overrun_fraction": 0.0,
           "late_delivery_fraction": 0.005, "sensor_missed_fraction": 0.004}
 
