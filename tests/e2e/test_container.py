@@ -194,5 +194,7 @@ def test_a_second_up_on_the_finished_run_fails_and_keeps_it(project):
     # as every other service does on compose's SIGTERM, never by the signal (143; testbed._entry).
     # (Its log line may not reach `up`'s output before the abort, so the code alone is checked.)
     assert codes["recorder"] in (0, 2), codes
-    assert all(c == 0 for name, c in codes.items() if name not in ("coordinator", "recorder")), codes
+    failed = sorted(name for name, c in codes.items() if c != 0 and name not in ("coordinator", "recorder"))
+    assert not failed, (json.dumps(codes), up.stdout[-4000:] + up.stderr[-2000:],
+                        {name: compose("logs", name, check=False).stdout[-3000:] for name in failed})
     assert _hashes(run_dir) == before
