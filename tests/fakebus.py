@@ -31,19 +31,24 @@ class FakeBus:
 
     def published(self, topic: str) -> list[bytes]:
         """What was put on ``topic`` in order; for ``state``, ``truth`` and ``tx`` also the parts of
-        each lockstep ``step`` put (``messages.split_step``) of that kind, as their own payloads."""
+        each ``step`` put (``messages.split_step``) of that kind, as their own payloads."""
+        return [payload for _, t, payload in self.parts() if t == topic]
+
+    def parts(self) -> list[tuple[float, str, bytes]]:
+        """``sent`` with each ``step`` put split into its parts (``messages.split_step``), each
+        ``(clock, its kind, its payload)`` as if put on its own at the step's clock."""
         import orjson
 
-        from testbed.bus.messages import STEP_PARTS, split_step
+        from testbed.bus.messages import split_step
 
         out = []
-        for _, t, payload in self.sent:
-            if t == topic:
-                out.append(payload)
-            elif t == "step" and topic in STEP_PARTS.values():
+        for clock, t, payload in self.sent:
+            if t == "step":
                 parts = split_step(payload, orjson.loads(payload)["vehicle"])
                 assert parts is not None, payload
-                out += [orjson.dumps(obj) for kind, obj in parts if kind == topic]
+                out += [(clock, kind, orjson.dumps(obj)) for kind, obj in parts]
+            else:
+                out.append((clock, t, payload))
         return out
 
     # --- the Bus --------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ Zenoh's router enforces the ACL (``testbed router --acl FILE``) on authenticated
 * only vehicle ``<id>`` publishes its beacons ``tx/<id>`` and its true state ``truth/<id>`` (and,
   with a sharded channel, the shard that steps its ghost once it is lost); its
   ``state/<id>`` too, and the channel and the coordinator (which step a lost vehicle as a ghost);
-  in lockstep the three come in one ``step/<id>``, which only vehicle ``<id>`` publishes (its
+  this testbed's vehicles send the three in one ``step/<id>``, which only vehicle ``<id>`` publishes (its
   receivers take each part as if it came on its own key: a part naming another vehicle is dropped);
 * only the coordinator publishes ``start``, ``ctl``, ``summary`` and ``events``;
 * each process declares only its own liveliness token ``alive/<name>``; the recorder (and the

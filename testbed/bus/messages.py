@@ -219,10 +219,10 @@ def decode_truth(payload, vehicles: Container[str]) -> Truth | None:
     return _decode(payload, "truth", build)
 
 
-# --- step: a lockstep vehicle's messages of one tick, in one publication --------------------------
-# In lockstep a vehicle sends, one right after the other, its ``state`` of tick k (none before tick
-# 0), its ``truth`` of k + 1 and its beacons of k + 1 (none after the last tick, or when not
-# connected). ``step/<id>`` carries them as one publication: ``parts``, each part the message it
+# --- step: a vehicle's messages of one step, in one publication ----------------------------------
+# A vehicle (lockstep and real time) sends, one right after the other, its ``state`` of step k (none
+# before step 0), its ``truth`` of k + 1 and its beacons of k + 1 (none after the last step, or when
+# not connected). ``step/<id>`` carries them as one publication: ``parts``, each part the message it
 # would have been on its own key (the same object, version and type included), so its receivers
 # (channel, coordinator, recorder) split it and handle each part as they handle that key's
 # messages, with the same checks. One publication instead of three takes a tick of N vehicles from

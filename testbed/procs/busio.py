@@ -114,7 +114,7 @@ STEP_KINDS = ("state", "truth", "tx")
 
 
 def step_feeder(inbox: Inbox, kinds: tuple[str, ...] = STEP_KINDS):
-    """A subscriber callback for lockstep's ``step/<id>`` (``messages.split_step``): each of its
+    """A subscriber callback for ``step/<id>`` (``messages.split_step``): each of its
     parts of one of ``kinds`` goes on ``inbox`` as the ``Item`` it would have been on its own key
     (kind ``state``, ``truth`` or ``tx``; its payload the part's parsed object, which the decoders
     take as they take bytes), all at once (``Fifo.put_many``); a payload that does not split is

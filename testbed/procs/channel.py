@@ -1,9 +1,9 @@
 """``testbed channel``: the radio and sensor emulation of a multi-process run, the only path between vehicles.
 
-It subscribes to every vehicle's ``truth/<id>`` and ``tx/<id>`` (in lockstep also ``step/<id>``, a
-vehicle's state, truth and beacons of a tick in one message, split by ``busio.step_feeder`` into
-the same items) and applies the channel library per
-directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`` objects
+It subscribes to every vehicle's ``step/<id>`` (a vehicle's state, truth and beacons of a step in
+one message, split by ``busio.step_feeder`` into the items they would have been on their own
+keys) and ``truth/<id>`` and ``tx/<id>`` (a program that publishes them apart) and applies the
+channel library per directed link (range, outages, PDR, drops, latency, reordering: the same ``Link`` objects
 ``make_links`` builds for the in-process engine) and the sensor emulation (``sense`` with
 ``rng_for(seed, Purpose.SENSOR, id)``).
 
@@ -681,6 +681,8 @@ class Realtime(ChannelSteps):
             self.take_tx(item)
         elif kind == "state":
             pass  # recorded by the coordinator
+        elif kind == "step":  # a step message that does not split into its parts (busio.step_feeder)
+            self.dropped["step_malformed"] += 1
         else:
             self.dropped[f"{kind}_unexpected"] += 1
 
@@ -1068,10 +1070,13 @@ def main(opts: ProcOptions, delivery: str = "receiver", shard: int | None = None
                 session.declare_subscriber(keys.ctl(run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(run_id), gone_feeder(inbox)), \
                 publisher(session, keys.stats(run_id)) as pub_stats:
-            # lockstep: the vehicles' step messages, split into their states, truths and beacons
-            # (busio.step_feeder); the states only matter to step a lost vehicle as a ghost
+            # the vehicles' step messages, split into their truths and beacons (busio.step_feeder) and,
+            # in lockstep, their states, which only matter to step a lost vehicle as a ghost (real
+            # time steps a ghost on its own truths); truth/<id> and tx/<id> are taken too (a program
+            # of its own may publish them apart)
             lockstep_subs = [session.declare_subscriber(keys.state(run_id), feeder(inbox, "state")),
-                             session.declare_subscriber(keys.step(run_id), step_feeder(inbox))] if lockstep else []
+                             session.declare_subscriber(keys.step(run_id), step_feeder(inbox))] if lockstep else \
+                [session.declare_subscriber(keys.step(run_id), step_feeder(inbox, ("truth", "tx")))]
             mine = [vid for vid in steps.ids if vid in steps.own]  # a shard: its receivers only
             pubs = {f"rx/{vid}": publisher(session, keys.rx(run_id, vid)) for vid in mine}
             pubs.update({f"state/{vid}": publisher(session, keys.state(run_id, vid)) for vid in mine})

@@ -1,16 +1,17 @@
 """``testbed vehicle``: one vehicle of a multi-process run, in its own OS process.
 
 It never sees another vehicle's truth: its inputs are the beacons and sensor readings the channel
-hands it. Per step k (the phases of testbed/engines/inprocess.py) it publishes its true state at t_k on
-``truth/<id>`` and, if connected, its beacon on ``tx/<id>``, then decides on what it got for k
-with ``vehicles.vehicle.decide``, integrates, and publishes what it did on ``state/<id>`` (in
-lockstep the three in one ``step/<id>`` message, below).
+hands it. Per step k (the phases of testbed/engines/inprocess.py) it publishes its true state at t_k
+(a truth) and, if connected, its beacon, then decides on what it got for k with
+``vehicles.vehicle.decide``, integrates, and publishes what it did (its state). The state of k and
+the truth and beacons of k + 1 go out together, as one ``step/<id>`` message
+(``messages.encode_step``: one publication a step instead of three; its receivers split it into
+the messages of ``state/<id>``, ``truth/<id>`` and ``tx/<id>``, which other programs may publish
+apart); step 0's truth and beacon go out alone, the last state alone, in a ``step`` message each.
 
 * lockstep: after the coordinator's ``start``, step k's truth and beacon go out as soon as step
   k-1 is done; the channel's ``rx/<id>`` message of k (delivered beacons + sensor reading, sent
-  once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier. The
-  state of k and the truth and beacons of k + 1 go out together, as one ``step/<id>`` message
-  (``messages.encode_step``: one publication a tick instead of three; its receivers split it).
+  once the channel holds every vehicle's truth of k) is awaited: that is the tick barrier.
 * realtime: the lockstep order on the wall clock. Step k starts at the slot ``t0 + t_k + phase_s``
   (``t0`` from the coordinator's ``start``; ``phase_s``: ``Plan.phase_s``, the vehicles spread over
   part of each step so they do not all wake at one instant) and ends by publishing the truth and
@@ -47,8 +48,8 @@ comes in); the counts add ``skipped``, the beacons never read.
 
 A ``ctl`` stop from the coordinator ends the process with 0, an abort with 1; an input that does
 not decode, names another vehicle, or is stale or a duplicate is dropped and counted. The step
-logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topics
-``truth``, ``tx`` and ``state`` (real time) or ``step`` (lockstep); ``main`` is the thin Zenoh adapter around it.
+logic (``Lockstep``, ``Realtime``) runs over a ``Bus`` (testbed/procs/busio.py) with the topic
+``step``; ``main`` is the thin Zenoh adapter around it.
 """
 
 from __future__ import annotations
@@ -432,22 +433,22 @@ class Realtime(VehicleSteps):
                 self.store = store
             self.released = [r for r in self.released if r[0] > limit]
 
-    def send(self, bus: Bus, k: int) -> float:
-        """Step k's truth and, if connected, beacon(s) out now; its t_k."""
+    def send(self, bus: Bus, k: int, state: bytes | None = None) -> float:
+        """Step k's truth and, if connected, beacon(s) out now, after ``state`` (step k - 1's), in one
+        ``step`` message; its t_k."""
         t, out = self.outgoing(k)
-        for topic, payload in out:
-            bus.put(topic, payload)
+        bus.put("step", encode_step(self.spec.id, ([] if state is None else [state]) + [p for _, p in out]))
         self.sent = (k, t)
         return t
 
     def step(self, bus: Bus, k: int) -> None:
         """Step k at its slot ``t0 + t_k + phase_s``: sort what comes in (releasing held beacons
         on time) until then, the beacons due by t_k into the store, its sensor reading (awaited up
-        to ``SENSOR_WAIT_STEPS`` if not in yet), decide, ``state`` out, integrate, and step k + 1's
-        truth and beacon out at once (its inputs are complete: the state and the store it has now),
-        so the channel and the receivers have them most of a step ahead and the slot has nothing to
-        send. Step k's went out at the end of step k - 1 (step 0's: ``run``); if they did not (a
-        test driving ``step`` alone), they go out at the slot."""
+        to ``SENSOR_WAIT_STEPS`` if not in yet), decide, integrate, and the ``state`` of k out with
+        step k + 1's truth and beacon in one ``step`` message (their inputs are complete: the state
+        and the store it has now), so the channel and the receivers have them most of a step
+        ahead and the slot has nothing to send. Step k's went out at the end of step k - 1 (step
+        0's: ``run``); if they did not (a test driving ``step`` alone), they go out at the slot."""
         dt = self.step_s
         t_k = time_at(k, dt)
         slot = self.t0 + t_k + self.phase_s
@@ -470,14 +471,16 @@ class Realtime(VehicleSteps):
         self.absorb(t_k)
         decision = self.decide(t, reading)
         final = k == self.n_steps
-        bus.put("state", encode_state(state_of(
+        state = encode_state(state_of(
             self.spec.id, k, t, self.trace, lateness_s=began - slot, busy_s=bus.now() - began, final=final,
             latency_errors=self.errors if final else None, late_deliveries=self.late if final else None,
             speed_next_mps=decision.speed_next_mps, signing=self.signing_counts() if final else None,
-            sensor_missed=self.missed_sensor if final and self.awaits_sensor else None)))
+            sensor_missed=self.missed_sensor if final and self.awaits_sensor else None))
         self.advance(k, decision)
-        if not final:  # what goes out at k + 1 depends only on the state and store it has now
-            self.send(bus, k + 1)
+        if final:
+            bus.put("step", encode_step(self.spec.id, [state]))
+        else:  # what goes out at k + 1 depends only on the state and store it has now: with the state
+            self.send(bus, k + 1, state)
 
     def run(self, bus: Bus) -> int:
         """The whole run: wait for the coordinator's start, step 0's truth and beacon out at its
@@ -542,10 +545,8 @@ def main(opts: ProcOptions, vehicle_id: str) -> int:
                 session.declare_subscriber(keys.ctl(opts.run_id), feeder(inbox, "ctl")), \
                 session.liveliness().declare_subscriber(keys.alive(opts.run_id, COORDINATOR), gone_feeder(inbox)), \
                 session.liveliness().declare_token(keys.alive(opts.run_id, vehicle_id)):
-            # lockstep: one ``step`` publication a tick; real time: truth and beacon at the slot, state after
-            topics = {"step": keys.step} if opts.mode != "realtime" else \
-                {"truth": keys.truth, "tx": keys.tx, "state": keys.state}
-            pubs = {topic: publisher(session, key(opts.run_id, vehicle_id)) for topic, key in topics.items()}
+            # one ``step`` publication a step: the state of k with the truth and beacons of k + 1
+            pubs = {"step": publisher(session, keys.step(opts.run_id, vehicle_id))}
             try:
                 return steps.run(ZenohBus(inbox, pubs))
             finally:

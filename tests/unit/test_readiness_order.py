@@ -93,7 +93,8 @@ def test_the_channel_declares_its_token_after_every_subscriber(tmp_path, declare
     assert channel.main(_opts(tmp_path, mode)) == 0
     _assert_token_after_every_subscriber(declared, "channel")
     subs = {key for what, key in declared if what == "subscriber"}
-    assert ("v2x/r1/step/*" in subs) == (mode == "lockstep") and {"v2x/r1/truth/*", "v2x/r1/tx/*"} <= subs
+    assert {"v2x/r1/step/*", "v2x/r1/truth/*", "v2x/r1/tx/*"} <= subs  # (the vehicles send step messages)
+    assert ("v2x/r1/state/*" in subs) == (mode == "lockstep")  # a lost vehicle's ghost: from its states
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

@@ -200,7 +200,7 @@ def test_realtime_publishes_the_engines_trajectory_on_its_slots(paper, phase_s):
     # its state of step k once its sensor reading is in, and the truth of k + 1 right after it:
     # before the step's instant, so before every vehicle's slot; step 0's a step before its slot
     at = {(topic, decode_truth(p, {VID}).k if topic == "truth" else decode_state(p, {VID}).k): clock
-          for clock, topic, p in bus.sent if topic in ("truth", "state")}
+          for clock, topic, p in bus.parts() if topic in ("truth", "state")}
     assert at[("truth", 0)] == T0 - s.step_s + phase
     for k, view in enumerate(views):
         assert at[("state", k)] == T0 + view.t_s + phase + 0.001
@@ -231,14 +231,16 @@ def test_realtime_sends_each_steps_truth_and_beacon_at_the_end_of_the_step_befor
     v.outgoing = outgoing
     assert run_main(VID, partial(v.run, bus)) == 0
     assert [k for k, _, _ in built] == list(range(s.n_steps + 1))
-    state_at = {decode_state(p, {VID}).k: clock for clock, topic, p in bus.sent if topic == "state"}
+    state_at = {decode_state(p, {VID}).k: clock for clock, topic, p in bus.parts() if topic == "state"}
     assert built[0][1] == T0 - s.step_s + phase_of(s)
     for k, clock, _ in built[1:]:
         assert clock == state_at[k - 1] < T0 + views[k].t_s, (k, clock - T0)
-    sent = [(topic, p) for _, topic, p in bus.sent if topic in ("truth", "tx")]
+    sent = [(topic, p) for _, topic, p in bus.parts() if topic in ("truth", "tx")]
     assert sent == [m for _, _, out in built for m in out]
-    order = [topic for _, topic, _ in bus.sent]
-    assert order[:2] == ["truth", "tx"] and order[2:5] == ["state", "truth", "tx"]  # state k, then k + 1's
+    # one publication a step: step 0's truth and beacon, then the state of k with k + 1's, the last state alone
+    assert [t for _, t, _ in bus.sent] == ["step"] * (s.n_steps + 2)
+    kinds = [[kind for kind, _ in split_step(p, VID)] for _, _, p in bus.sent]
+    assert kinds == [["truth", "tx"]] + [["state", "truth", "tx"]] * s.n_steps + [["state"]]
     assert_trajectory(states(bus), result.traces[VID], range(s.n_steps + 1))
 
 
@@ -278,6 +280,6 @@ def test_realtime_goes_on_without_a_missing_sensor_reading_and_drops_what_is_not
     got = states(bus)
     assert [m.k for m in got] == list(range(5))
     # step 3 waited half a step for its reading, then decided on none; the others on theirs
-    state_at = [clock for clock, topic, _ in bus.sent if topic == "state"]
+    state_at = [clock for clock, topic, _ in bus.parts() if topic == "state"]
     assert state_at[3] == T0 + views[3].t_s + phase_of(s) + SENSOR_WAIT_STEPS * s.step_s
     assert state_at[4] == T0 + views[4].t_s + phase_of(s) + 0.001
