@@ -25,8 +25,8 @@
 4. waits for the coordinator to finish: it drives the run and writes the run directory. With
    ``on_ready`` (tests), the coordinator also waits for the launcher's own liveliness token, which
    the launcher declares once every process is up and ``on_ready(run_id, endpoint)`` returned;
-5. waits for every other child to exit (the recorder, which may still be draining its backlog, up
-   to ``RECORDER_EXIT_TIMEOUT_S``), writes ``procs/launcher.json`` (run id, exit codes) and, on
+5. waits for every other child to exit (the recorder, which may still be draining its backlog, as
+   long as run.mcap grows: ``wait_recorder``), writes ``procs/launcher.json`` (run id, exit codes) and, on
    every path, terminates, waits for and if need be kills every child it started, the router last.
    ``metrics.json`` gains ``processes.router.security``: what the router refused (messages its ACL
    dropped, sessions without valid credentials; testbed/bus/denials.py ``count_denials``), and
@@ -42,6 +42,7 @@ run exits 0. ``metrics.json`` gains ``processes`` (every exit code and fault) an
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -67,7 +68,9 @@ from testbed.config.scenario import Scenario, channel_names, channel_partition, 
 READY_TIMEOUT_S = 60.0
 STEP_TIMEOUT_S = 20.0
 EXIT_TIMEOUT_S = 10.0
-RECORDER_EXIT_TIMEOUT_S = 60.0
+RECORDER_EXIT_TIMEOUT_S = 60.0  # the recorder is waited for while run.mcap grows, until it stops growing this long
+RECORDER_POLL_S = 0.5
+CHILD_WALL_EXTRA_S = 30.0  # a child's --max-wall-s: the run's limit and this
 POLL_S = 0.1
 ROUTER_READY_TIMEOUT_S = 30.0
 # a router that left by itself (exit 0, every session of the run closed): the coordinator's time to
@@ -185,7 +188,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
         user, password = (None, None) if run_secrets is None else read_credentials(run_secrets.credentials(LAUNCHER))
         z = zenoh.open(client_config(ep, user=user, password=password, connect_timeout_ms=10_000))
         with z, z.liveliness().declare_subscriber(keys.alive(run_id), on_alive, history=True):
-            child_wall = f"{max_wall_s + 30.0:.1f}"
+            child_wall = f"{max_wall_s + CHILD_WALL_EXTRA_S:.1f}"
             common = ["--run-dir", str(out), "--run-id", run_id, "--connect", ep, "--mode", mode,
                       "--max-wall-s", child_wall, "--step-timeout-s", f"{step_timeout_s:g}"]
             argvs = {COORDINATOR: [sys.executable, "-P", "-m", "testbed", "coordinator", *common, "--expect", RECORDER,
@@ -256,9 +259,11 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
             exit_deadline = time.monotonic() + EXIT_TIMEOUT_S
             codes = {}
             for name, p in children.items():
-                extra = RECORDER_EXIT_TIMEOUT_S - EXIT_TIMEOUT_S if name == RECORDER else 0.0
+                if name == RECORDER:  # draining its backlog: as long as it writes, up to its own wall limit
+                    codes[name] = wait_recorder(p, mcap_size(out), until=deadline + CHILD_WALL_EXTRA_S)
+                    continue
                 try:
-                    codes[name] = p.wait(timeout=max(0.1, exit_deadline + extra - time.monotonic()))
+                    codes[name] = p.wait(timeout=max(0.1, exit_deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     codes[name] = None
             security = None
@@ -285,7 +290,7 @@ def run_multiprocess(s: Scenario, out: Path, *, mode: str = "lockstep", run_id: 
         bus_lost = isinstance(exc, _RouterLost)
         raise
     finally:
-        reaped = _reap(children)
+        reaped = _reap(children, mcap_size(out), deadline + CHILD_WALL_EXTRA_S)
         if router is not None:  # stopped now, or its exit (a killed router's) recorded
             reaped[ROUTER] = _stop_router(router)
         if bus_lost:  # the coordinator may have finished the run alone, every vehicle a ghost: not the run
@@ -621,19 +626,50 @@ def _warn_denials(security: dict, procs_dir: Path) -> None:
               f"{procs_dir / 'router.log'})", file=sys.stderr, flush=True)
 
 
-def _reap(children: dict[str, subprocess.Popen]) -> dict[str, int | None]:
+def mcap_size(out: Path):
+    """``run.mcap``'s size in ``out`` now, as a function (-1 while there is none): the recorder's progress."""
+    path = Path(out) / "run.mcap"
+
+    def size() -> int:
+        try:
+            return path.stat().st_size
+        except OSError:
+            return -1
+    return size
+
+
+def wait_recorder(p, progress, until: float, stall_s: float = RECORDER_EXIT_TIMEOUT_S,
+                  poll_s: float = RECORDER_POLL_S, clock=time.monotonic) -> int | None:
+    """The recorder's exit code once it exits, waiting while it writes the backlog it has queued (a
+    recorder behind by minutes at N = 50: docs/performance.md "scale"): as long as ``progress()``
+    (``mcap_size``) changed in the last ``stall_s``, and at most until ``until`` (on ``clock``: its
+    own wall limit, when it stops by itself); None if it still runs then. A fixed wait (60 s) killed
+    a recorder that was still writing, and so failed a run whose recording was whole."""
+    last, changed = progress(), clock()
+    while True:
+        left = min(until, changed + stall_s) - clock()
+        if left <= 0:
+            return p.poll()
+        try:
+            return p.wait(timeout=min(poll_s, left))
+        except subprocess.TimeoutExpired:
+            pass
+        now = progress()
+        if now != last:
+            last, changed = now, clock()
+
+
+def _reap(children: dict[str, subprocess.Popen], progress=lambda: 0, until: float = math.inf) -> dict[str, int | None]:
     """Terminate (SIGTERM: each stops cleanly) what still runs, kill what will not stop; exit codes.
     Once the coordinator is gone the recorder closes the recording by itself, after writing what it
-    has queued (seconds behind when busy): it gets up to ``RECORDER_EXIT_TIMEOUT_S`` for that first."""
+    has queued (seconds to minutes behind when busy): it is waited for while it writes first
+    (``wait_recorder``: ``progress``, at most until ``until``)."""
     coord, rec = children.get(COORDINATOR), children.get(RECORDER)
     for name, p in children.items():
         if p.poll() is None and name != RECORDER:
             p.terminate()
     if rec is not None and rec.poll() is None and coord is not None and coord.poll() is not None:
-        try:
-            rec.wait(timeout=RECORDER_EXIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            pass
+        wait_recorder(rec, progress, until)
     if rec is not None and rec.poll() is None:
         rec.terminate()
     end = time.monotonic() + EXIT_TIMEOUT_S
