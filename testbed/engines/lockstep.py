@@ -42,7 +42,6 @@ run exits 0. ``metrics.json`` gains ``processes`` (every exit code and fault) an
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import signal
@@ -659,7 +658,7 @@ def wait_recorder(p, progress, until: float, stall_s: float = RECORDER_EXIT_TIME
             last, changed = now, clock()
 
 
-def _reap(children: dict[str, subprocess.Popen], progress=lambda: 0, until: float = math.inf) -> dict[str, int | None]:
+def _reap(children: dict[str, subprocess.Popen], progress, until: float) -> dict[str, int | None]:
     """Terminate (SIGTERM: each stops cleanly) what still runs, kill what will not stop; exit codes.
     Once the coordinator is gone the recorder closes the recording by itself, after writing what it
     has queued (seconds to minutes behind when busy): it is waited for while it writes first
